@@ -1,0 +1,67 @@
+"""Settings of the sim_bridge node, one frozen dataclass shared by the node and offline tools."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+from sim_bridge import pendulum
+
+MODES = ("lockstep", "realtime")
+INITIAL_STATES = ("random", "swingup")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """sim_bridge parameters. Field metadata "doc" becomes the ROS parameter description."""
+
+    mode: str = "lockstep"
+    variant: str = "standard"
+    image_size: int = 64
+    episode_frames: int = 30
+    max_episodes: int = 0
+    initial_state: str = "random"
+    seed: int = 0
+    command_timeout: float = 1.0
+    wait_for_subscribers: int = 0
+    start_timeout: float = 30.0
+    realtime_factor: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        pendulum.get_variant(self.variant)
+        if not 16 <= self.image_size <= 1024:
+            raise ValueError(f"image_size must be in [16, 1024], got {self.image_size}")
+        if self.episode_frames < 2:
+            raise ValueError(f"episode_frames must be >= 2, got {self.episode_frames}")
+        if self.max_episodes < 0:
+            raise ValueError(f"max_episodes must be >= 0 (0 = unlimited), got {self.max_episodes}")
+        if self.initial_state not in INITIAL_STATES:
+            raise ValueError(
+                f"initial_state must be one of {INITIAL_STATES}, got {self.initial_state!r}"
+            )
+        if not self.command_timeout > 0:
+            raise ValueError(f"command_timeout must be > 0 s, got {self.command_timeout}")
+        if self.wait_for_subscribers < 0:
+            raise ValueError(f"wait_for_subscribers must be >= 0, got {self.wait_for_subscribers}")
+        if not self.start_timeout > 0:
+            raise ValueError(f"start_timeout must be > 0 s, got {self.start_timeout}")
+        if not self.realtime_factor > 0:
+            raise ValueError(f"realtime_factor must be > 0, got {self.realtime_factor}")
+
+
+DESCRIPTIONS: dict[str, str] = {
+    "mode": "lockstep: wait for one command per frame; realtime: step at 1/dt wall-clock (ZOH)",
+    "variant": f"pendulum variant, one of {sorted(pendulum.VARIANTS)}",
+    "image_size": "square camera image size in pixels",
+    "episode_frames": "frames per episode (30 frames = 28 usable transitions)",
+    "max_episodes": "stop stepping after this many episodes (0 = run until shut down)",
+    "initial_state": "random: exploration U(-pi,pi) x U(-8,8); swingup: pi+-0.05, +-0.05",
+    "seed": "seed of the initial-state sampler",
+    "command_timeout": "lockstep: seconds to wait for a command before applying zero (counted)",
+    "wait_for_subscribers": "before the first frame, wait for this many image subscribers",
+    "start_timeout": "seconds to wait for the subscribers before starting anyway (logged)",
+    "realtime_factor": "realtime: wall-clock speed-up (1.0 = 20 Hz for dt = 0.05)",
+}
+
+assert set(DESCRIPTIONS) == {f.name for f in fields(SimConfig)}

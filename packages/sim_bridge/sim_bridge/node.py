@@ -1,0 +1,358 @@
+"""sim_bridge node: steps the pendulum, publishes camera frames, takes effort commands."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import Counter
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from dlgpd_interfaces.msg import StepInfo
+from dlgpd_interfaces.srv import ResetEpisode
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import CameraInfo, Image, JointState
+from std_msgs.msg import Float64MultiArray
+
+from dlgpd_common.ros_params import declare_config
+from sim_bridge import pendulum
+from sim_bridge.config import DESCRIPTIONS, SimConfig
+from sim_bridge.env import PendulumEnv, sanitize_effort
+
+JOINT_NAME = "hinge"
+FRAME_ID = "camera"
+
+
+def stamp(t: float):
+    from builtin_interfaces.msg import Time
+
+    sec = int(math.floor(t))
+    return Time(sec=sec, nanosec=int(round((t - sec) * 1e9)) % 1_000_000_000)
+
+
+class SimBridge(Node):
+    def __init__(self) -> None:
+        super().__init__("sim_bridge")
+        self.config: SimConfig = declare_config(self, SimConfig, DESCRIPTIONS)
+        self.env = PendulumEnv(self.config.variant, self.config.image_size, self.config.seed)
+        self.counters: Counter[str] = Counter()
+        self._lock = threading.Lock()
+        self._command_event = threading.Event()
+        self._latest_command: float | None = None
+        self._pending_reset: dict | None = None
+        self._episode = -1
+        self._step_index = 0
+        self._sim_step = 0  # global step count; sim time = _sim_step * dt, monotonic over episodes
+        self._stop = threading.Event()
+        self._held_command = 0.0  # realtime: zero-order hold of the last command
+
+        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        self.image_pub = self.create_publisher(Image, "camera/image_raw", qos)
+        self.info_pub = self.create_publisher(CameraInfo, "camera/camera_info", qos)
+        self.joint_pub = self.create_publisher(JointState, "joint_states", qos)
+        self.step_pub = self.create_publisher(StepInfo, "sim/step", qos)
+        self.clock_pub = self.create_publisher(Clock, "/clock", qos)
+        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.create_subscription(
+            Float64MultiArray, "effort_controller/commands", self._on_command, qos
+        )
+        self.create_service(
+            ResetEpisode, "~/reset", self._on_reset,
+            callback_group=MutuallyExclusiveCallbackGroup(),
+        )
+        self.create_timer(1.0, self._publish_diagnostics)
+        self._camera_info = self._make_camera_info()
+        self._thread = threading.Thread(target=self._run, name="sim_loop", daemon=True)
+        self._thread.start()
+        self.get_logger().info(
+            f"sim_bridge: {self.config.mode}, variant {self.config.variant}, "
+            f"{self.config.episode_frames} frames/episode, max_episodes {self.config.max_episodes}"
+        )
+
+    # -- inputs -----------------------------------------------------------------------------
+    def _on_command(self, msg: Float64MultiArray) -> None:
+        effort, problem = sanitize_effort(list(msg.data))
+        self.counters["commands_received"] += 1
+        if problem:
+            self.counters[f"commands_{problem}"] += 1
+            if self.counters[f"commands_{problem}"] == 1:
+                self.get_logger().warning(
+                    f"bad effort command ({problem}: {list(msg.data)[:4]}); "
+                    "using " + ("the clipped value" if problem == "clipped" else "zero")
+                    + "; further ones are only counted in /diagnostics"
+                )
+        with self._lock:
+            self._latest_command = effort
+        self._command_event.set()
+
+    def _on_reset(self, request: ResetEpisode.Request, response: ResetEpisode.Response):
+        try:
+            initial = None
+            if len(request.initial_state) not in (0, 2):
+                raise ValueError(
+                    f"initial_state must be empty or [theta, theta_dot], "
+                    f"got {len(request.initial_state)} values"
+                )
+            if len(request.initial_state) == 2:
+                theta, theta_dot = (float(x) for x in request.initial_state)
+                if not (math.isfinite(theta) and math.isfinite(theta_dot)):
+                    raise ValueError("initial_state must be finite")
+                if abs(theta_dot) > pendulum.MAX_SPEED:
+                    raise ValueError(f"theta_dot must be within +-{pendulum.MAX_SPEED}")
+                initial = (theta, theta_dot)
+            if request.variant:
+                pendulum.get_variant(request.variant)
+        except ValueError as exc:
+            self.counters["resets_rejected"] += 1
+            response.success = False
+            response.message = str(exc)
+            return response
+        with self._lock:
+            self._pending_reset = {
+                "initial": initial,
+                "seed": int(request.seed) if request.use_seed else None,
+                "variant": request.variant or None,
+            }
+            next_episode = self._episode + 1
+        self._command_event.set()  # wake a lockstep wait so the reset takes effect promptly
+        response.success = True
+        response.episode = next_episode
+        response.message = f"episode {next_episode} starts at the next frame"
+        return response
+
+    # -- simulation loop --------------------------------------------------------------------
+    def _wait_for_subscribers(self) -> None:
+        wanted = self.config.wait_for_subscribers
+        deadline = time.monotonic() + self.config.start_timeout
+        while wanted and not self._stop.is_set():
+            if self.image_pub.get_subscription_count() >= wanted:
+                time.sleep(0.3)  # let the matched readers finish their handshake
+                return
+            if time.monotonic() > deadline:
+                self.get_logger().warning(
+                    f"only {self.image_pub.get_subscription_count()} of {wanted} image "
+                    f"subscribers after {self.config.start_timeout} s; starting anyway"
+                )
+                return
+            time.sleep(0.05)
+
+    def _start_episode(self) -> None:
+        with self._lock:
+            request, self._pending_reset = self._pending_reset, None
+        initial = self.config.initial_state
+        if request is not None:
+            if request["variant"]:
+                self.env.set_variant(request["variant"])
+            if request["seed"] is not None:
+                self.env.seed(request["seed"])
+            if request["initial"] is not None:
+                initial = request["initial"]
+        self.env.reset(initial)
+        self._episode += 1
+        self._step_index = 0
+        self.counters["episodes"] += 1
+
+    def _run(self) -> None:
+        try:
+            self._wait_for_subscribers()
+            self._start_episode()
+            if self.config.mode == "lockstep":
+                self._run_lockstep()
+            else:
+                self._run_realtime()
+        except Exception as exc:  # keep the node alive for diagnostics, but say what happened
+            self.get_logger().error(f"simulation loop stopped: {exc!r}")
+            self.counters["loop_errors"] += 1
+
+    def _episode_over(self) -> bool:
+        return self._step_index >= self.config.episode_frames - 1
+
+    def _finish_or_next(self, truncated: bool) -> bool:
+        """Publish the episode end; return False when no further episode should run."""
+        self._publish_step(None, 0.0, episode_end=True, truncated=truncated)
+        if self.config.max_episodes and self._episode + 1 >= self.config.max_episodes:
+            with self._lock:
+                pending = self._pending_reset is not None
+            if not pending:
+                self.get_logger().info(f"finished {self._episode + 1} episode(s); idle")
+                return self._idle_until_reset()
+        self._start_episode()
+        return True
+
+    def _idle_until_reset(self) -> bool:
+        while not self._stop.is_set():
+            with self._lock:
+                if self._pending_reset is not None:
+                    break
+            time.sleep(0.02)
+        if self._stop.is_set():
+            return False
+        self._start_episode()
+        return True
+
+    def _take_command(self) -> float | None:
+        with self._lock:
+            command, self._latest_command = self._latest_command, None
+        self._command_event.clear()
+        return command
+
+    def _run_lockstep(self) -> None:
+        while not self._stop.is_set():
+            self._take_command()  # a stale command never answers a new frame
+            self._publish_frame()
+            if self._episode_over():
+                if not self._finish_or_next(truncated=False):
+                    return
+                continue
+            deadline = time.monotonic() + self.config.command_timeout
+            command = None
+            while command is None and not self._stop.is_set():
+                remaining = deadline - time.monotonic()
+                if remaining <= 0 or self._command_event.wait(remaining):
+                    command = self._take_command()
+                    with self._lock:
+                        reset_pending = self._pending_reset is not None
+                    if reset_pending or remaining <= 0:
+                        break
+            with self._lock:
+                reset_pending = self._pending_reset is not None
+            if reset_pending:
+                if not self._finish_or_next(truncated=True):
+                    return
+                continue
+            if command is None:
+                self.counters["command_timeouts"] += 1
+                command = 0.0
+            self._apply(command)
+
+    def _run_realtime(self) -> None:
+        period = pendulum.DT / self.config.realtime_factor
+        next_tick = time.monotonic()
+        while not self._stop.is_set():
+            self._take_command()
+            self._publish_frame()
+            next_tick += period
+            delay = next_tick - time.monotonic()
+            if delay > 0:
+                self._stop.wait(delay)
+            else:
+                self.counters["sim_overruns"] += 1
+                next_tick = time.monotonic()
+            with self._lock:
+                reset_pending = self._pending_reset is not None
+            if self._episode_over() or reset_pending:
+                if not self._finish_or_next(truncated=reset_pending and not self._episode_over()):
+                    return
+                next_tick = time.monotonic()
+                continue
+            command = self._take_command()
+            if command is None:
+                self.counters["deadline_misses"] += 1
+                command = self._held_command
+            self._held_command = command
+            self._apply(command)
+
+    def _apply(self, effort: float) -> None:
+        result = self.env.step(effort)
+        # StepInfo carries the effort before the variant's sign flip: what the controller sent.
+        self._publish_step([effort], result.reward, episode_end=False, truncated=False)
+        self._step_index += 1
+        self._sim_step += 1
+
+    # -- outputs ----------------------------------------------------------------------------
+    def _now(self) -> float:
+        return self._sim_step * pendulum.DT
+
+    def _publish_frame(self) -> None:
+        t = stamp(self._now())
+        self.clock_pub.publish(Clock(clock=t))
+        theta, theta_dot = self.env.state()
+        joints = JointState(name=[JOINT_NAME], position=[theta], velocity=[theta_dot])
+        joints.header.stamp = t
+        self.joint_pub.publish(joints)
+        pixels = self.env.render()
+        image = Image(
+            height=pixels.shape[0], width=pixels.shape[1], encoding="rgb8", is_bigendian=0,
+            step=pixels.shape[1] * 3, data=pixels.tobytes(),
+        )
+        image.header.stamp = t
+        image.header.frame_id = FRAME_ID
+        self.image_pub.publish(image)
+        self._camera_info.header.stamp = t
+        self.info_pub.publish(self._camera_info)
+        self.counters["frames"] += 1
+
+    def _publish_step(self, effort, reward: float, episode_end: bool, truncated: bool) -> None:
+        msg = StepInfo(
+            episode=self._episode, step=self._step_index, effort=effort or [],
+            reward=float(reward), episode_end=episode_end, truncated=truncated,
+            task=pendulum.TASK_NAME, variant=self.env.variant.name,
+            command_timeouts=self.counters["command_timeouts"],
+        )
+        msg.header.stamp = stamp(self._now())
+        msg.header.frame_id = FRAME_ID
+        self.step_pub.publish(msg)
+
+    def _make_camera_info(self) -> CameraInfo:
+        size = self.config.image_size
+        fovy = float(self.env.model.cam_fovy[0])
+        focal = (size / 2.0) / math.tan(math.radians(fovy) / 2.0)
+        c = size / 2.0
+        info = CameraInfo(height=size, width=size, distortion_model="plumb_bob")
+        info.d = [0.0] * 5
+        info.k = [focal, 0.0, c, 0.0, focal, c, 0.0, 0.0, 1.0]
+        info.r = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+        info.p = [focal, 0.0, c, 0.0, 0.0, focal, c, 0.0, 0.0, 0.0, 1.0, 0.0]
+        info.header.frame_id = FRAME_ID
+        return info
+
+    def _publish_diagnostics(self) -> None:
+        status = DiagnosticStatus(
+            level=DiagnosticStatus.OK, name=f"{self.get_fully_qualified_name()}: counters",
+            message=f"episode {self._episode} step {self._step_index}",
+            hardware_id="mujoco_pendulum",
+        )
+        keys = (
+            "frames", "episodes", "commands_received", "commands_length", "commands_nonfinite",
+            "commands_clipped", "command_timeouts", "deadline_misses", "sim_overruns",
+            "resets_rejected", "loop_errors",
+        )
+        status.values = [KeyValue(key=k, value=str(self.counters[k])) for k in keys]
+        if self.counters["loop_errors"]:
+            status.level = DiagnosticStatus.ERROR
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self.diag_pub.publish(msg)
+
+    def destroy_node(self) -> None:
+        self._stop.set()
+        self._command_event.set()
+        self._thread.join(timeout=2.0)
+        self.env.close()
+        super().destroy_node()
+
+
+def main(args=None) -> None:
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = SimBridge()
+        executor = MultiThreadedExecutor(num_threads=2)
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,114 @@
+"""The pendulum swing-up task in MuJoCo, with the equations of gym's Pendulum.
+
+Dynamics (angle 0 = upright, semi-implicit Euler, dt = 0.05)::
+
+    thdot' = clip(thdot + (3 g / (2 l) sin(th) + 3 / (m l^2) u) dt, -8, 8)
+    th'    = th + thdot' dt
+
+A uniform rod of length l and mass m hinged at one end has inertia m l^2 / 3 about the pivot and
+its centre of mass at l / 2, which gives exactly these equations with MuJoCo's Euler integrator.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+GRAVITY = 10.0
+LENGTH = 1.0
+DT = 0.05
+MAX_TORQUE = 2.0
+MAX_SPEED = 8.0
+TASK_NAME = "pendulum"
+
+
+@dataclass(frozen=True)
+class Variant:
+    """A change of the pendulum's intrinsic properties (DLGPD section 3.3)."""
+
+    name: str
+    mass: float = 1.0
+    action_sign: float = 1.0
+
+
+VARIANTS: dict[str, Variant] = {
+    v.name: v
+    for v in (
+        Variant("standard"),
+        Variant("mass_0.2", mass=0.2),
+        Variant("mass_1.5", mass=1.5),
+        Variant("inverted_action", action_sign=-1.0),
+    )
+}
+
+
+def get_variant(name: str) -> Variant:
+    """Return the named variant or raise with the list of valid names."""
+    try:
+        return VARIANTS[name]
+    except KeyError:
+        raise ValueError(
+            f"unknown pendulum variant {name!r}; expected one of {sorted(VARIANTS)}"
+        ) from None
+
+
+def angle_normalize(theta: np.ndarray | float) -> np.ndarray | float:
+    """Wrap an angle to [-pi, pi)."""
+    return ((theta + np.pi) % (2 * np.pi)) - np.pi
+
+
+def reward(theta: float, theta_dot: float, effort: float) -> float:
+    """gym Pendulum reward on the pre-step state and the applied (clipped) effort."""
+    th = float(angle_normalize(theta))
+    return -(th * th + 0.1 * theta_dot * theta_dot + 0.001 * effort * effort)
+
+
+def reference_step(
+    theta: float, theta_dot: float, effort: float, variant: Variant
+) -> tuple[float, float]:
+    """Closed-form gym step, used to test the MuJoCo model. ``effort`` is the raw command."""
+    u = float(np.clip(variant.action_sign * effort, -MAX_TORQUE, MAX_TORQUE))
+    m = variant.mass
+    new_dot = theta_dot + (3 * GRAVITY / (2 * LENGTH) * math.sin(theta) + 3.0 / (m * LENGTH**2) * u) * DT
+    new_dot = float(np.clip(new_dot, -MAX_SPEED, MAX_SPEED))
+    return theta + new_dot * DT, new_dot
+
+
+def mjcf(variant: Variant, image_size: int = 64) -> str:
+    """MJCF of the pendulum: hinge about y at the origin, rod pointing up (+z) at angle 0."""
+    m = variant.mass
+    inertia_com = m * LENGTH**2 / 12.0  # uniform rod about its centre; + m (l/2)^2 = m l^2 / 3
+    return f"""
+<mujoco model="pendulum_{variant.name}">
+  <option timestep="{DT}" gravity="0 0 -{GRAVITY}" integrator="Euler">
+    <flag contact="disable" energy="disable"/>
+  </option>
+  <visual>
+    <quality offsamples="0" shadowsize="0"/>
+    <global offwidth="{image_size}" offheight="{image_size}"/>
+    <headlight ambient="0.6 0.6 0.6" diffuse="0.4 0.4 0.4" specular="0 0 0"/>
+    <rgba haze="0.92 0.92 0.92 1"/>
+  </visual>
+  <asset>
+    <texture name="sky" type="skybox" builtin="flat" rgb1="0.92 0.92 0.92" rgb2="0.92 0.92 0.92"
+             width="8" height="8"/>
+  </asset>
+  <worldbody>
+    <camera name="front" pos="0 -3.2 0" xyaxes="1 0 0 0 0 1" fovy="45"/>
+    <body name="pole" pos="0 0 0">
+      <joint name="hinge" type="hinge" axis="0 1 0" damping="0" armature="0" limited="false"/>
+      <inertial pos="0 0 {LENGTH / 2}" mass="{m}" diaginertia="{inertia_com} {inertia_com} 1e-6"/>
+      <geom name="rod" type="capsule" fromto="0 0 0 0 0 {LENGTH}" size="0.08"
+            rgba="0.75 0.1 0.1 1" mass="0"/>
+    </body>
+    <geom name="pivot" type="sphere" pos="0 -0.1 0" size="0.06" rgba="0.1 0.1 0.1 1"
+          contype="0" conaffinity="0"/>
+  </worldbody>
+  <actuator>
+    <motor name="torque" joint="hinge" gear="1" ctrllimited="true"
+           ctrlrange="-{MAX_TORQUE} {MAX_TORQUE}"/>
+  </actuator>
+</mujoco>
+"""
