@@ -169,6 +169,8 @@ class SimBridge(Node):
         except Exception as exc:  # keep the node alive for diagnostics, but say what happened
             self.get_logger().error(f"simulation loop stopped: {exc!r}")
             self.counters["loop_errors"] += 1
+        finally:
+            self.env.close()  # the EGL context belongs to this thread
 
     def _episode_over(self) -> bool:
         return self._step_index >= self.config.episode_frames - 1
@@ -334,7 +336,6 @@ class SimBridge(Node):
         self._stop.set()
         self._command_event.set()
         self._thread.join(timeout=2.0)
-        self.env.close()
         super().destroy_node()
 
 
