@@ -18,7 +18,10 @@ export _ROS_WHEELS_BOOTSTRAP_COMPLETE=1
 export AMENT_PREFIX_PATH="${AMENT_PREFIX_PATH:-$VIRTUAL_ENV}"
 export CMAKE_PREFIX_PATH="${CMAKE_PREFIX_PATH:-$VIRTUAL_ENV}"
 if [ -f "$DLGPD_ROOT/ros_ws/install/local_setup.bash" ]; then
+  case $- in *u*) _dlgpd_nounset=1; set +u ;; *) _dlgpd_nounset= ;; esac
   # shellcheck disable=SC1091
   . "$DLGPD_ROOT/ros_ws/install/local_setup.bash"
+  [ -n "$_dlgpd_nounset" ] && set -u
+  unset _dlgpd_nounset
 fi
 unset _libs d _DLGPD_ROOT

@@ -126,7 +126,7 @@ class _OpenFile:
     writer: Writer
     stats: _FileStats
     channels: dict[str, int] = field(default_factory=dict)
-    bytes_at_open: int = 0
+    schemas: dict[str, int] = field(default_factory=dict)
 
 
 class BagWriter:
@@ -169,6 +169,11 @@ class BagWriter:
         self._closed = False
 
     # -- writing ----------------------------------------------------------------------------
+    def set_offered_qos(self, topic: str, profiles: list[dict]) -> None:
+        """Record the publishers' QoS for ``topic``; call before its first message."""
+        spec = self.topics[topic]
+        self.topics[topic] = TopicSpec(spec.name, spec.msgtype, tuple(profiles))
+
     def _new_file(self) -> _OpenFile:
         name = f"{self.path.name}_{len(self.files)}.mcap"
         stream = _DirectFile(self.path / name)
@@ -176,20 +181,26 @@ class BagWriter:
         writer.start(profile="ros2", library="dlgpd-recording")
         stats = _FileStats(name)
         self.files.append(stats)
-        opened = _OpenFile(stream, writer, stats)
-        schema_ids = {}
-        for topic in self.topics.values():
-            text, rihs01 = self._msgdefs[topic.msgtype]
-            if topic.msgtype not in schema_ids:
-                schema_ids[topic.msgtype] = writer.register_schema(
-                    topic.msgtype, "ros2msg", text.encode()
-                )
-            qos_text = yaml.dump(list(topic.offered_qos_profiles), Dumper=_NoAliasDumper, sort_keys=False).strip()
-            opened.channels[topic.name] = writer.register_channel(
-                topic.name, "cdr", schema_ids[topic.msgtype],
-                {"offered_qos_profiles": qos_text, "topic_type_hash": rihs01},
+        return _OpenFile(stream, writer, stats)
+
+    def _channel(self, opened: _OpenFile, topic: str) -> int:
+        """Channel id of ``topic`` in the open file, registering schema and channel once."""
+        if topic in opened.channels:
+            return opened.channels[topic]
+        spec = self.topics[topic]
+        text, rihs01 = self._msgdefs[spec.msgtype]
+        if spec.msgtype not in opened.schemas:
+            opened.schemas[spec.msgtype] = opened.writer.register_schema(
+                spec.msgtype, "ros2msg", text.encode()
             )
-        return opened
+        qos_text = yaml.dump(
+            list(spec.offered_qos_profiles), Dumper=_NoAliasDumper, sort_keys=False
+        ).strip()
+        opened.channels[topic] = opened.writer.register_channel(
+            topic, "cdr", opened.schemas[spec.msgtype],
+            {"offered_qos_profiles": qos_text, "topic_type_hash": rihs01},
+        )
+        return opened.channels[topic]
 
     def write(self, topic: str, data: bytes, log_time: int | None = None) -> None:
         """Append one serialized message; ``log_time`` in ns (default: wall clock now)."""
@@ -202,7 +213,8 @@ class BagWriter:
             self._close_file()
         if self._open is None:
             self._open = self._new_file()
-        self._open.writer.add_message(self._open.channels[topic], t, bytes(data), t)
+        channel = self._channel(self._open, topic)
+        self._open.writer.add_message(channel, t, bytes(data), t)
         self._open.stats.add(t)
         self.counts[topic] += 1
 
@@ -410,3 +422,79 @@ def _add_spec(specs: dict[str, TopicSpec], schema: Schema | None, channel: Chann
         return
     qos = yaml.safe_load(channel.metadata.get("offered_qos_profiles", "") or "[]") or []
     specs[channel.topic] = TopicSpec(channel.topic, schema.name, tuple(qos))
+
+
+# -- recovery and summaries ------------------------------------------------------------------
+@dataclass
+class RecoverReport:
+    files: list[FileReport]
+    messages: int
+    rewritten: list[str]
+
+
+def recover(path: str | Path) -> RecoverReport:
+    """Make a bag whose recorder was killed complete again, in place.
+
+    Every file without a valid footer is rewritten from its complete chunks (the damaged
+    original is kept as ``*.mcap.damaged``), and metadata.yaml is rebuilt from all files.
+    A bag that is already complete only gets its metadata.yaml checked and rewritten.
+    """
+    bag = Path(path)
+    if not bag.is_dir():
+        raise BagError(f"bag directory {bag} does not exist")
+    files = mcap_files(bag)
+    specs = topic_specs(bag)
+    reports: list[FileReport] = []
+    rewritten: list[str] = []
+    stats: list[_FileStats] = []
+    counts: Counter[str] = Counter()
+    store = typestore()
+    for file in files:
+        report = FileReport(str(file), complete=False)
+        reports.append(report)
+        try:
+            messages = list(_read_complete(file, report))
+        except Exception:  # noqa: BLE001
+            report.messages, report.complete = 0, False
+            messages = list(_read_stream(file, report))
+        stat = _FileStats(file.name)
+        for _, channel, message in messages:
+            stat.add(message.log_time)
+            counts[channel.topic] += 1
+        stats.append(stat)
+        if report.complete:
+            continue
+        tmp = file.with_suffix(".mcap.tmp")
+        tmp.unlink(missing_ok=True)
+        stream = _DirectFile(tmp)
+        writer = Writer(stream, compression=CompressionType.ZSTD)
+        writer.start(profile="ros2", library="dlgpd-recording recover")
+        schema_ids: dict[int, int] = {}
+        channel_ids: dict[int, int] = {}
+        for schema, channel, message in sorted(messages, key=lambda m: m[2].log_time):
+            if channel.id not in channel_ids:
+                if schema is None:
+                    continue
+                if schema.id not in schema_ids:
+                    schema_ids[schema.id] = writer.register_schema(
+                        schema.name, schema.encoding, schema.data
+                    )
+                channel_ids[channel.id] = writer.register_channel(
+                    channel.topic, channel.message_encoding, schema_ids[schema.id],
+                    dict(channel.metadata),
+                )
+            writer.add_message(
+                channel_ids[channel.id], message.log_time, message.data, message.publish_time,
+                message.sequence,
+            )
+        writer.add_metadata("rosbag2", {"serialized_metadata": "", "ros_distro": ROS_DISTRO})
+        writer.finish()
+        stream.close()
+        damaged = file.with_suffix(".mcap.damaged")
+        os.replace(file, damaged)
+        os.replace(tmp, file)
+        rewritten.append(file.name)
+    for spec in specs:
+        store.hash_rihs01(spec.msgtype)  # fails early for a type we cannot describe
+    write_metadata(bag, specs, stats, counts)
+    return RecoverReport(reports, sum(r.messages for r in reports), rewritten)

@@ -22,6 +22,7 @@ class SimConfig:
     initial_state: str = "random"
     seed: int = 0
     command_timeout: float = 1.0
+    autostart: bool = True
     wait_for_subscribers: int = 0
     start_timeout: float = 30.0
     realtime_factor: float = 1.0
@@ -59,7 +60,9 @@ DESCRIPTIONS: dict[str, str] = {
     "initial_state": "random: exploration U(-pi,pi) x U(-8,8); swingup: pi+-0.05, +-0.05",
     "seed": "seed of the initial-state sampler",
     "command_timeout": "lockstep: seconds to wait for a command before applying zero (counted)",
-    "wait_for_subscribers": "before the first frame, wait for this many image subscribers",
+    "autostart": "start the first episode at once; false: stay idle until a ~/reset call",
+    "wait_for_subscribers": "before the first frame, wait for this many image subscribers "
+    "(and, in lockstep, one command publisher)",
     "start_timeout": "seconds to wait for the subscribers before starting anyway (logged)",
     "realtime_factor": "realtime: wall-clock speed-up (1.0 = 20 Hz for dt = 0.05)",
 }

@@ -59,7 +59,7 @@ class SimBridge(Node):
         self.step_pub = self.create_publisher(StepInfo, "sim/step", qos)
         self.clock_pub = self.create_publisher(Clock, "/clock", qos)
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.create_subscription(
+        self.command_sub = self.create_subscription(
             Float64MultiArray, "effort_controller/commands", self._on_command, qos
         )
         self.create_service(
@@ -131,7 +131,10 @@ class SimBridge(Node):
         wanted = self.config.wait_for_subscribers
         deadline = time.monotonic() + self.config.start_timeout
         while wanted and not self._stop.is_set():
-            if self.image_pub.get_subscription_count() >= wanted:
+            commands_ready = (
+                self.config.mode != "lockstep" or self.command_sub.get_publisher_count() >= 1
+            )
+            if self.image_pub.get_subscription_count() >= wanted and commands_ready:
                 time.sleep(0.3)  # let the matched readers finish their handshake
                 return
             if time.monotonic() > deadline:
@@ -161,7 +164,10 @@ class SimBridge(Node):
     def _run(self) -> None:
         try:
             self._wait_for_subscribers()
-            self._start_episode()
+            if self.config.autostart:
+                self._start_episode()
+            elif not self._idle_until_reset():
+                return
             if self.config.mode == "lockstep":
                 self._run_lockstep()
             else:

@@ -1,0 +1,28 @@
+# make setup | demo | test | bench   (each runs setup first; setup is idempotent and quick)
+SHELL := /bin/bash
+ROOT := $(abspath $(dir $(lastword $(MAKEFILE_LIST))))
+ENV := source $(ROOT)/tools/env.sh &&
+PYTEST_ARGS ?=
+
+.PHONY: setup demo test test-fast bench lint clean
+
+setup:
+	@$(ROOT)/tools/setup.sh
+
+demo: setup
+	@$(ENV) bash $(ROOT)/tools/demo.sh
+
+test: setup
+	@$(ENV) cd $(ROOT) && python -m pytest $(PYTEST_ARGS)
+
+test-fast: setup
+	@$(ENV) cd $(ROOT) && python -m pytest -m "not slow" $(PYTEST_ARGS)
+
+bench: setup
+	@$(ENV) cd $(ROOT) && python bench/run.py
+
+lint: setup
+	@$(ENV) cd $(ROOT) && ruff check . && ruff format --check .
+
+clean:
+	rm -rf $(ROOT)/ros_ws/build $(ROOT)/ros_ws/install $(ROOT)/ros_ws/log $(ROOT)/ros_ws/.build-stamp

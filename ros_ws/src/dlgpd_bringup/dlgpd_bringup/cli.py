@@ -1,0 +1,152 @@
+"""The `dlgpd` command line: run graphs, explore, inspect and recover bags."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+
+def _cmd_up(args: argparse.Namespace) -> int:
+    from dlgpd_bringup.graphs import graph_path
+    from dlgpd_bringup.launcher import Launcher, load_graph
+
+    graph = load_graph(graph_path(args.graph))
+    if args.domain_id is not None:
+        os.environ["ROS_DOMAIN_ID"] = str(args.domain_id)
+    log_dir = args.log_dir or f"log/dlgpd/{time.strftime('%Y%m%d-%H%M%S')}"
+    launcher = Launcher(graph, log_dir, namespace=args.namespace)
+    stop = threading.Event()
+
+    def on_signal(signum, _frame) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    env = launcher.env
+    print(
+        f"dlgpd up: {len(graph.nodes)} nodes, namespace '{launcher.namespace or '/'}', "
+        f"ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}, "
+        f"ROS_AUTOMATIC_DISCOVERY_RANGE={env['ROS_AUTOMATIC_DISCOVERY_RANGE']}, logs in {log_dir}",
+        flush=True,
+    )
+    launcher.start()
+    while not stop.is_set():
+        if launcher.wait(timeout=0.2):
+            print("dlgpd up: every node has exited", flush=True)
+            break
+    codes = launcher.stop()
+    print(f"dlgpd up: stopped {codes}", flush=True)
+    return 0
+
+
+def _cmd_explore(args: argparse.Namespace) -> int:
+    from dlgpd_bringup.explore import explore
+    from recording.info import bag_info, format_info
+
+    result = explore(
+        args.episodes, args.bag, variant=args.variant, seed=args.seed,
+        namespace=args.namespace, verbose=args.verbose,
+    )
+    rate = result.transitions / result.seconds if result.seconds > 0 else float("nan")
+    print(
+        f"explore: {result.episodes} episodes, {result.transitions} transitions in "
+        f"{result.seconds:.2f} s ({rate:.0f} transitions/s), command timeouts "
+        f"{result.command_timeouts}, bag {result.bag}"
+    )
+    if args.json:
+        Path(args.json).write_text(json.dumps(result.__dict__ | {"transitions_per_s": rate}))
+    if args.info:
+        print(format_info(bag_info(result.bag)))
+    return 0 if result.recorder_exit in (0, None) else 1
+
+
+def _cmd_bag_info(args: argparse.Namespace) -> int:
+    from recording.info import bag_info, dump_yaml, format_info
+
+    info = bag_info(args.bag)
+    print(dump_yaml(info) if args.yaml else format_info(info))
+    return 0
+
+
+def _cmd_bag_recover(args: argparse.Namespace) -> int:
+    from recording.bag import recover
+
+    report = recover(args.bag)
+    for f in report.files:
+        state = "complete" if f.complete else f"recovered ({f.error or 'no footer'})"
+        print(f"{Path(f.path).name}: {f.messages} messages, {state}")
+    print(
+        f"recover: {report.messages} messages; rewrote {report.rewritten or 'nothing'}; "
+        f"metadata.yaml written"
+    )
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="dlgpd",
+        description="Image-based pendulum control with deep latent GP dynamics (ROS 2 graph).",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    up = sub.add_parser("up", help="run a node graph from a YAML file until Ctrl-C",
+                        description="Start every node of GRAPH as its own process.")
+    up.add_argument("graph", help="graph YAML file, or a shipped graph name (explore, "
+                    "random_realtime)")
+    up.add_argument("--namespace", default=None, help="namespace for the whole graph")
+    up.add_argument("--domain-id", type=int, default=None,
+                    help="ROS_DOMAIN_ID (default: the environment's, else 42)")
+    up.add_argument("--log-dir", default=None, help="per-node log files (default log/dlgpd/TIME)")
+    up.set_defaults(func=_cmd_up)
+
+    ex = sub.add_parser("explore", help="record random-exploration episodes into a bag",
+                        description="Run sim_bridge, the random planner and the recorder in "
+                        "lockstep; each episode has 30 frames (28 transitions).")
+    ex.add_argument("--episodes", type=int, required=True, help="number of episodes")
+    ex.add_argument("--bag", required=True, help="output bag directory, e.g. bags/explore")
+    ex.add_argument("--variant", default="standard",
+                    help="standard, mass_0.2, mass_1.5 or inverted_action")
+    ex.add_argument("--seed", type=int, default=0, help="seed of initial states and actions")
+    ex.add_argument("--namespace", default="", help="namespace of the graph")
+    ex.add_argument("--json", default=None, help="write the run summary to this JSON file")
+    ex.add_argument("--info", action="store_true", help="print `bag info` of the result")
+    ex.add_argument("--verbose", action="store_true", help="show the nodes' output")
+    ex.set_defaults(func=_cmd_explore)
+
+    bag = sub.add_parser("bag", help="inspect and repair bags",
+                         description="Inspect and repair rosbag2 MCAP bags.")
+    bag_sub = bag.add_subparsers(dest="bag_command", required=True, metavar="BAGCOMMAND")
+    info = bag_sub.add_parser("info", help="topics, types, counts, duration, episodes",
+                              description="Summarise a bag from its data (also a damaged one).")
+    info.add_argument("bag", help="bag directory")
+    info.add_argument("--yaml", action="store_true", help="machine-readable output")
+    info.set_defaults(func=_cmd_bag_info)
+    rec = bag_sub.add_parser("recover", help="repair a bag whose recorder was killed",
+                             description="Rewrite files without footer from their complete "
+                             "chunks (originals kept as *.mcap.damaged) and rebuild "
+                             "metadata.yaml.")
+    rec.add_argument("bag", help="bag directory")
+    rec.set_defaults(func=_cmd_bag_recover)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+    except (ValueError, FileNotFoundError, FileExistsError, TimeoutError, RuntimeError) as exc:
+        print(f"dlgpd {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

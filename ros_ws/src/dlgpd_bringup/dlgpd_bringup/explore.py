@@ -1,0 +1,224 @@
+"""`dlgpd explore`: random-exploration episodes through the real node graph, into a bag."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import sys
+import threading
+import time
+from pathlib import Path
+
+from dlgpd_bringup.graphs import graph_path
+from dlgpd_bringup.launcher import GraphSpec, Launcher, load_graph
+
+
+@dataclasses.dataclass
+class ExploreResult:
+    bag: str
+    episodes: int
+    transitions: int
+    seconds: float
+    command_timeouts: int
+    recorder_exit: int | None
+
+
+def private_domain_id() -> int:
+    """A domain id for a self-contained run, unlikely to collide with `dlgpd up` (42)."""
+    return 100 + os.getpid() % 100
+
+
+def prepare_environment() -> None:
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    os.environ.setdefault("ROS_DOMAIN_ID", str(private_domain_id()))
+
+
+def with_parameters(graph: GraphSpec, overrides: dict[str, dict]) -> GraphSpec:
+    nodes = []
+    for node in graph.nodes:
+        params = dict(node.parameters) | overrides.get(node.name, {})
+        nodes.append(dataclasses.replace(node, parameters=params))
+    return dataclasses.replace(graph, nodes=tuple(nodes))
+
+
+class _Monitor:
+    """The orchestrator's own node: starts the run, counts steps, reads the recorder's counts."""
+
+    def __init__(self, namespace: str) -> None:
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from dlgpd_interfaces.msg import StepInfo
+        from dlgpd_interfaces.srv import ResetEpisode
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+        rclpy.init(args=["--ros-args", "-r", f"__ns:=/{namespace.strip('/')}"] if namespace else None)
+        self.node = rclpy.create_node("dlgpd_explore")
+        self.steps = 0
+        self.complete = 0
+        self.truncated = 0
+        self.timeouts = 0
+        self.recorder_counts: dict[str, int] = {}
+        self._lock = threading.Lock()
+        qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+        self.node.create_subscription(StepInfo, "sim/step", self._on_step, qos)
+        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 50)
+        self.reset = self.node.create_client(ResetEpisode, "sim_bridge/reset")
+        self.ResetEpisode = ResetEpisode
+        self.executor = SingleThreadedExecutor()
+        self.executor.add_node(self.node)
+        self._spin = threading.Thread(target=self._spin_forever, daemon=True)
+        self._running = True
+        self._spin.start()
+
+    def _spin_forever(self) -> None:
+        while self._running:
+            self.executor.spin_once(timeout_sec=0.05)
+
+    def _on_step(self, msg) -> None:
+        with self._lock:
+            self.steps += 1
+            self.timeouts = int(msg.command_timeouts)
+            if msg.episode_end:
+                if msg.truncated:
+                    self.truncated += 1
+                else:
+                    self.complete += 1
+
+    def _on_diag(self, msg) -> None:
+        for status in msg.status:
+            if "recorder" in status.name:
+                with self._lock:
+                    for kv in status.values:
+                        if kv.key.startswith("count:"):
+                            self.recorder_counts[kv.key[6:]] = int(kv.value)
+
+    def topic(self, relative: str) -> str:
+        return self.node.resolve_topic_name(relative)
+
+    def graph_ready(self) -> bool:
+        n = self.node
+        return (
+            n.count_subscribers(self.topic("camera/image_raw")) >= 2
+            and n.count_subscribers(self.topic("sim/step")) >= 2
+            and n.count_subscribers(self.topic("joint_states")) >= 1
+            and n.count_publishers(self.topic("effort_controller/commands")) >= 1
+            and n.count_subscribers(self.topic("effort_controller/commands")) >= 2
+            and self.reset.service_is_ready()
+        )
+
+    def start(self, seed: int, timeout: float = 10.0) -> None:
+        request = self.ResetEpisode.Request(use_seed=True, seed=seed)
+        future = self.reset.call_async(request)
+        deadline = time.monotonic() + timeout
+        while not future.done():
+            if time.monotonic() > deadline:
+                raise TimeoutError("sim_bridge did not answer the reset request")
+            time.sleep(0.01)
+        response = future.result()
+        if not response.success:
+            raise RuntimeError(f"sim_bridge refused to start: {response.message}")
+
+    def close(self) -> None:
+        import rclpy
+
+        self._running = False
+        self._spin.join(timeout=1.0)
+        self.node.destroy_node()
+        rclpy.try_shutdown()
+
+
+def explore(
+    episodes: int, bag: str, variant: str = "standard", seed: int = 0,
+    namespace: str = "", log_dir: str | None = None, verbose: bool = False,
+    graph: str = "explore", timeout_per_episode: float = 60.0, chunk_size: int | None = None,
+) -> ExploreResult:
+    """Run the exploration graph for ``episodes`` episodes; returns what was recorded."""
+    if episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {episodes}")
+    bag_path = Path(bag).resolve()
+    if bag_path.exists() and any(bag_path.iterdir()):
+        raise FileExistsError(f"bag {bag} already exists; choose another --bag or delete it")
+    prepare_environment()
+    recorder = {"bag": str(bag_path)} | ({"chunk_size": chunk_size} if chunk_size else {})
+    spec = with_parameters(load_graph(graph_path(graph)), {
+        "sim_bridge": {"max_episodes": episodes, "variant": variant, "seed": seed},
+        "planner": {"seed": seed * 2 + 1},
+        "recorder": recorder,
+    })
+    log_dir = log_dir or str(bag_path.parent / "logs" / f"{bag_path.name}")
+    launcher = Launcher(spec, log_dir, namespace=namespace or None,
+                        output=sys.stdout if verbose else None)
+    started = time.monotonic()
+    monitor = None
+    launcher.start()
+    try:
+        monitor = _Monitor(namespace or spec.namespace)
+        deadline = time.monotonic() + 30.0
+        while not monitor.graph_ready():
+            _check_alive(launcher, log_dir)
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"graph not connected after 30 s; see logs in {log_dir}")
+            time.sleep(0.05)
+        time.sleep(0.5)  # discovery seen here; give the remote endpoints time to match too
+        t0 = time.monotonic()
+        monitor.start(seed)
+        last_report = 0
+        while monitor.complete < episodes:
+            _check_alive(launcher, log_dir)
+            if time.monotonic() - t0 > timeout_per_episode * episodes:
+                raise TimeoutError(f"exploration stalled at {monitor.complete}/{episodes} episodes")
+            if monitor.complete != last_report and (verbose or sys.stdout.isatty()):
+                print(f"explore: {monitor.complete}/{episodes} episodes", flush=True)
+                last_report = monitor.complete
+            time.sleep(0.02)
+        seconds = time.monotonic() - t0
+        _wait_for_recorder(monitor, monitor.steps, timeout=15.0)
+        timeouts = monitor.timeouts
+    finally:
+        if monitor is not None:
+            monitor.close()
+        codes = launcher.stop()
+    if codes.get("recorder") not in (0, None):
+        print(f"warning: recorder exited with {codes.get('recorder')}; see {log_dir}",
+              file=sys.stderr)
+    frames = 30
+    return ExploreResult(
+        bag=str(bag_path), episodes=episodes,
+        transitions=episodes * (int(_sim_param(spec, "episode_frames", frames)) - 2),
+        seconds=seconds, command_timeouts=timeouts, recorder_exit=codes.get("recorder"),
+    )
+
+
+def _sim_param(spec: GraphSpec, name: str, default):
+    for node in spec.nodes:
+        if node.name == "sim_bridge":
+            return node.parameters.get(name, default)
+    return default
+
+
+def _check_alive(launcher: Launcher, log_dir: str) -> None:
+    for name in ("sim_bridge", "planner", "recorder"):
+        child = launcher.child(name)
+        if child.process is not None and child.process.poll() is not None:
+            tail = ""
+            try:
+                tail = "\n".join(child.log_path.read_text().splitlines()[-15:])
+            except OSError:
+                pass
+            raise RuntimeError(
+                f"{name} exited with code {child.process.returncode}; log {child.log_path}:\n{tail}"
+            )
+
+
+def _wait_for_recorder(monitor: _Monitor, steps: int, timeout: float) -> None:
+    """Wait until the recorder reports as many frames and steps as the sim published."""
+    deadline = time.monotonic() + timeout
+    step_topic, image_topic = monitor.topic("sim/step"), monitor.topic("camera/image_raw")
+    while time.monotonic() < deadline:
+        counts = dict(monitor.recorder_counts)
+        if counts.get(step_topic, 0) >= steps and counts.get(image_topic, 0) >= steps:
+            return
+        time.sleep(0.05)
+    print(f"warning: recorder reported {monitor.recorder_counts} of {steps} steps",
+          file=sys.stderr)

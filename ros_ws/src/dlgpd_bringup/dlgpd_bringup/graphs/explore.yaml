@@ -1,0 +1,22 @@
+# Random exploration in lockstep: sim_bridge, the random planner and the recorder.
+# `dlgpd explore` fills in episodes, seed, variant and the bag path.
+nodes:
+  - name: sim_bridge
+    package: sim_bridge
+    executable: sim_bridge
+    parameters:
+      mode: lockstep
+      initial_state: random
+      episode_frames: 30
+      autostart: false
+      command_timeout: 2.0
+  - name: planner
+    package: planner
+    executable: planner
+    parameters:
+      policy: random
+  - name: recorder
+    package: recording
+    executable: recorder
+    parameters:
+      bag: bags/explore
