@@ -1,0 +1,81 @@
+"""Shared fixtures: loopback-only DDS and a private ROS domain for every test."""
+
+from __future__ import annotations
+
+import itertools
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+os.environ.setdefault("DLGPD_ROOT", str(REPO))
+
+_counter = itertools.count()
+
+
+def _next_domain() -> int:
+    # 120..229: clear of `dlgpd up` (42) and `dlgpd explore` (100..199 by pid is fine: tests pin
+    # their own). Spread by pid so parallel test runs on one machine do not share domains.
+    return 120 + (os.getpid() * 7 + next(_counter) * 13) % 110
+
+
+@pytest.fixture
+def ros_domain(monkeypatch) -> int:
+    """A fresh ROS_DOMAIN_ID for this test, exported to the processes it starts."""
+    domain = _next_domain()
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(domain))
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    return domain
+
+
+class RosProbe:
+    """A test-side rclpy node in its own context, spun in a background thread."""
+
+    def __init__(self, domain: int, name: str = "test_probe") -> None:
+        import threading
+
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, domain_id=domain)
+        self.node = rclpy.create_node(name, context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self._running = True
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+
+    def _spin(self) -> None:
+        while self._running and self.context.ok():
+            self.executor.spin_once(timeout_sec=0.05)
+
+    def wait_for(self, predicate, timeout: float = 20.0, what: str = "condition") -> None:
+        import time
+
+        deadline = time.monotonic() + timeout
+        while not predicate():
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"timed out after {timeout} s waiting for {what}")
+            time.sleep(0.02)
+
+    def call(self, client, request, timeout: float = 10.0):
+        future = client.call_async(request)
+        self.wait_for(future.done, timeout, f"service {client.srv_name}")
+        return future.result()
+
+    def close(self) -> None:
+        self._running = False
+        self._thread.join(timeout=2.0)
+        self.node.destroy_node()
+        self.context.try_shutdown()
+
+
+@pytest.fixture
+def ros_probe(ros_domain):
+    probe = RosProbe(ros_domain)
+    yield probe
+    probe.close()
+
