@@ -79,3 +79,29 @@ def ros_probe(ros_domain):
     yield probe
     probe.close()
 
+
+
+@pytest.fixture
+def run_graph(tmp_path, ros_domain):
+    """Start a graph (list of node dicts as in a graph YAML) as real processes; stopped after."""
+    from dlgpd_bringup.launcher import Launcher, parse_graph
+
+    launchers = []
+
+    def start(nodes: list[dict], namespace: str = ""):
+        graph = parse_graph({"nodes": nodes, "namespace": namespace})
+        launcher = Launcher(graph, tmp_path / f"logs{len(launchers)}", output=None)
+        launcher.start()
+        launchers.append(launcher)
+        return launcher
+
+    yield start
+    for launcher in launchers:
+        launcher.stop()
+
+
+def node_log(launcher, name: str) -> str:
+    try:
+        return launcher.child(name).log_path.read_text()
+    except OSError:
+        return ""

@@ -112,6 +112,7 @@ def load_episodes(path: str | Path, namespace: str | None = None) -> Dataset:
     states: dict[int, tuple[float, float]] = {}
     steps: dict[int, list] = defaultdict(list)
     dataset = Dataset()
+    ambiguous: set[int] = set()
     wanted = set(topics.values()) | ({joints} if joints else set())
     for m in read_messages(path, topics=wanted):
         try:
@@ -121,14 +122,23 @@ def load_episodes(path: str | Path, namespace: str | None = None) -> Dataset:
             continue
         if m.topic == topics[IMAGE_TOPIC]:
             try:
-                frames[_stamp_ns(msg.header)] = _image(msg)
+                image = _image(msg)
             except ValueError:
                 dataset.skipped["malformed_frames"] += 1
+                continue
+            t = _stamp_ns(msg.header)
+            if t in frames:
+                ambiguous.add(t)
+            frames[t] = image
         elif m.topic == topics[STEP_TOPIC]:
             steps[int(msg.episode)].append(msg)
         elif m.topic == joints and len(msg.position) and len(msg.velocity):
             states[_stamp_ns(msg.header)] = (float(msg.position[0]), float(msg.velocity[0]))
     for episode_id in sorted(steps):
+        stamps = {_stamp_ns(s.header) for s in steps[episode_id]}
+        if stamps & ambiguous:
+            dataset.skipped["duplicate_frame_stamps"] += 1
+            continue
         episode = _assemble(str(path), episode_id, steps[episode_id], frames, states, joints)
         if isinstance(episode, str):
             dataset.skipped[episode] += 1

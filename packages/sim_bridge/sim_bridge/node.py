@@ -153,6 +153,8 @@ class SimBridge(Node):
             if request["initial"] is not None:
                 initial = request["initial"]
         self.env.reset(initial)
+        if self._episode >= 0:
+            self._sim_step += 1  # a reset takes one dt: every frame keeps a unique stamp
         self._episode += 1
         self._step_index = 0
         self.counters["episodes"] += 1

@@ -1,0 +1,106 @@
+"""sim_bridge as a real process: bad effort commands and bad reset requests never crash it."""
+
+import math
+
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from dlgpd_interfaces.msg import StepInfo
+from dlgpd_interfaces.srv import ResetEpisode
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import Image, JointState
+from std_msgs.msg import Float64MultiArray
+
+from conftest import node_log
+
+QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+SIM = {
+    "name": "sim_bridge", "package": "sim_bridge", "executable": "sim_bridge",
+    "parameters": {"mode": "lockstep", "wait_for_subscribers": 1, "command_timeout": 5.0,
+                   "episode_frames": 200, "initial_state": "swingup"},
+}
+
+
+class SimProbe:
+    def __init__(self, probe):
+        node = probe.node
+        self.probe = probe
+        self.frames, self.steps, self.joints, self.diag = [], [], [], {}
+        node.create_subscription(Image, "camera/image_raw", self.frames.append, QOS)
+        node.create_subscription(StepInfo, "sim/step", self.steps.append, QOS)
+        node.create_subscription(JointState, "joint_states", self.joints.append, QOS)
+        node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 10)
+        self.commands = node.create_publisher(Float64MultiArray, "effort_controller/commands", QOS)
+        self.reset = node.create_client(ResetEpisode, "sim_bridge/reset")
+
+    def _on_diag(self, msg):
+        for status in msg.status:
+            if "sim_bridge" in status.name:
+                self.diag = {kv.key: int(kv.value) for kv in status.values}
+
+    def send_and_step(self, data):
+        """Answer the newest frame with ``data``; return the StepInfo of that step."""
+        n = len(self.steps)
+        self.commands.publish(Float64MultiArray(data=data))
+        self.probe.wait_for(lambda: len(self.steps) > n, 10, "StepInfo after a command")
+        return self.steps[n]
+
+
+@pytest.fixture
+def sim(run_graph, ros_probe):
+    sim_probe = SimProbe(ros_probe)
+    launcher = run_graph([SIM])
+    ros_probe.wait_for(lambda: len(sim_probe.frames) >= 1, 30, "the first frame")
+    sim_probe.launcher = launcher
+    return sim_probe
+
+
+def test_bad_commands_are_sanitised_and_counted(sim):
+    cases = [
+        ([0.5], 0.5), ([float("nan")], 0.0), ([float("inf")], 0.0), ([-float("inf")], 0.0),
+        ([5.0], 2.0), ([-7.0], -2.0), ([1.0, 2.0], 0.0), ([], 0.0), ([1.5], 1.5),
+    ]
+    for data, expected in cases:
+        step = sim.send_and_step(data)
+        assert list(step.effort) == [expected], f"command {data}"
+        assert math.isfinite(step.reward)
+    sim.probe.wait_for(lambda: sim.diag.get("commands_received", 0) >= len(cases), 5, "diagnostics")
+    assert sim.diag["commands_nonfinite"] == 3
+    assert sim.diag["commands_clipped"] == 2
+    assert sim.diag["commands_length"] == 2
+    assert sim.diag["loop_errors"] == 0
+    assert sim.launcher.running() == ["sim_bridge"]
+    assert "bad effort command" in node_log(sim.launcher, "sim_bridge")
+
+
+def test_bad_reset_requests_fail_cleanly(sim):
+    bad = [
+        ResetEpisode.Request(initial_state=[0.1, 0.2, 0.3]),
+        ResetEpisode.Request(initial_state=[float("nan"), 0.0]),
+        ResetEpisode.Request(initial_state=[0.0, 20.0]),
+        ResetEpisode.Request(variant="heavy_pole"),
+    ]
+    sim.probe.wait_for(sim.reset.service_is_ready, 10, "the reset service")
+    for request in bad:
+        response = sim.probe.call(sim.reset, request)
+        assert not response.success and response.message, request
+    step = sim.send_and_step([0.0])  # still stepping the same episode
+    assert step.episode == 0 and not step.episode_end
+
+    n_joints = len(sim.joints)
+    response = sim.probe.call(
+        sim.reset, ResetEpisode.Request(initial_state=[0.3, -1.0], variant="mass_1.5")
+    )
+    assert response.success and response.episode == 1
+    sim.commands.publish(Float64MultiArray(data=[0.0]))  # wakes the lockstep wait
+    sim.probe.wait_for(lambda: any(s.episode == 1 for s in sim.steps), 10, "episode 1")
+    truncated = [s for s in sim.steps if s.episode == 0 and s.episode_end]
+    assert truncated and truncated[0].truncated
+    sim.probe.wait_for(
+        lambda: any(abs(j.position[0] - 0.3) < 1e-9 for j in sim.joints[n_joints:]), 5,
+        "joint_states at the requested initial state",
+    )
+    first = next(j for j in sim.joints[n_joints:] if abs(j.position[0] - 0.3) < 1e-9)
+    assert first.velocity[0] == pytest.approx(-1.0)
+    assert next(s for s in sim.steps if s.episode == 1).variant == "mass_1.5"
+    sim.probe.wait_for(lambda: sim.diag.get("resets_rejected", 0) == 4, 5, "diagnostics")
+    assert sim.launcher.running() == ["sim_bridge"]
