@@ -30,12 +30,12 @@ class Episode:
 
     Attributes:
         frames: uint8 ``(T+2) x H x W x 3`` RGB frames i_0 .. i_{T+1}.
-        actions: float32 ``T x K``, a_1 .. a_T (the efforts the controller sent).
-        rewards: float32 ``T``, r(s_k, a_k) for k = 1 .. T.
+        actions: float64 ``T x K``, a_1 .. a_T (the efforts the controller sent).
+        rewards: float64 ``T``, r(s_k, a_k) for k = 1 .. T.
         states: float64 ``(T+2) x 2`` ground truth [theta, theta_dot] from ``joint_states``
             (evaluation and plots only), or None when the bag has no joint_states.
         stamps: int64 ``T+2`` sim time of each frame in ns.
-        first_action: float32 ``K``, a_0.
+        first_action: float64 ``K``, a_0.
     """
 
     bag: str
@@ -163,14 +163,14 @@ def _assemble(bag, episode_id, infos, frames, states, joints) -> Episode | str:
         return "missing_frames"
     if joints and any(t not in states for t in stamps):
         return "missing_joint_states"
-    efforts = [np.asarray(s.effort, dtype=np.float32) for s in infos[:-1]]
+    efforts = [np.asarray(s.effort, dtype=np.float64) for s in infos[:-1]]
     if len({e.shape for e in efforts}) != 1 or efforts[0].size == 0:
         return "inconsistent_efforts"
     return Episode(
         bag=bag, episode=episode_id, task=infos[0].task, variant=infos[0].variant,
         frames=np.stack([frames[t] for t in stamps]),
         actions=np.stack(efforts[1:]),
-        rewards=np.asarray([s.reward for s in infos[1:-1]], dtype=np.float32),
+        rewards=np.asarray([s.reward for s in infos[1:-1]], dtype=np.float64),
         states=np.asarray([states[t] for t in stamps]) if joints else None,
         stamps=np.asarray(stamps, dtype=np.int64),
         first_action=efforts[0],

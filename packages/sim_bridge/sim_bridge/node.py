@@ -208,26 +208,32 @@ class SimBridge(Node):
         self._command_event.clear()
         return command
 
+    def _await_command(self) -> tuple[float | None, bool]:
+        """Lockstep: wait for the answer to the frame just published, or a reset request."""
+        deadline = time.monotonic() + self.config.command_timeout
+        while not self._stop.is_set():
+            remaining = deadline - time.monotonic()
+            woke = remaining > 0 and self._command_event.wait(remaining)
+            command = self._take_command()
+            with self._lock:
+                reset_pending = self._pending_reset is not None
+            if command is not None or reset_pending or not woke:
+                return command, reset_pending
+        return None, False
+
     def _run_lockstep(self) -> None:
         while not self._stop.is_set():
             self._take_command()  # a stale command never answers a new frame
             self._publish_frame()
+            command, reset_pending = self._await_command()
+            if self._stop.is_set():
+                return
             if self._episode_over():
+                # The answer to an episode's last frame is consumed but never applied, so each
+                # command stays paired with the frame it answers.
                 if not self._finish_or_next(truncated=False):
                     return
                 continue
-            deadline = time.monotonic() + self.config.command_timeout
-            command = None
-            while command is None and not self._stop.is_set():
-                remaining = deadline - time.monotonic()
-                if remaining <= 0 or self._command_event.wait(remaining):
-                    command = self._take_command()
-                    with self._lock:
-                        reset_pending = self._pending_reset is not None
-                    if reset_pending or remaining <= 0:
-                        break
-            with self._lock:
-                reset_pending = self._pending_reset is not None
             if reset_pending:
                 if not self._finish_or_next(truncated=True):
                     return

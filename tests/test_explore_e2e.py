@@ -1,0 +1,111 @@
+"""End to end: `dlgpd explore` through separate processes gives a complete, exact bag."""
+
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+from rosbags.rosbag2 import Reader
+
+from conftest import REPO
+from recording.dataset import load_episodes
+from recording.types import typestore
+from sim_bridge import pendulum
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def explore_bag(tmp_path_factory):
+    bag = tmp_path_factory.mktemp("explore") / "explore3"
+    started = time.monotonic()
+    result = subprocess.run(
+        [str(REPO / "dlgpd"), "explore", "--episodes", "3", "--bag", str(bag), "--seed", "7"],
+        capture_output=True, text=True, timeout=180,
+        env=None,
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "3 episodes, 84 transitions" in result.stdout
+    assert time.monotonic() - started < 120
+    return bag
+
+
+def test_rosbags_reads_every_message(explore_bag):
+    with Reader(explore_bag) as reader:
+        topics = {c.topic: c for c in reader.connections}
+        assert {"/camera/image_raw", "/sim/step", "/joint_states", "/effort_controller/commands"} <= set(topics)
+        count = sum(1 for _ in reader.messages())
+        assert count == reader.message_count > 0
+        assert reader.connections[0].ext.offered_qos_profiles, "offered QoS recorded"
+        store = typestore()
+        for connection, _, raw in reader.messages(connections=[topics["/sim/step"]]):
+            msg = store.deserialize_cdr(raw, connection.msgtype)
+            assert msg.task == "pendulum"
+
+
+def test_mcap_library_reads_every_message(explore_bag):
+    total = 0
+    for file in sorted(Path(explore_bag).glob("*.mcap")):
+        with open(file, "rb") as stream:
+            reader = make_reader(stream, decoder_factories=[DecoderFactory()])
+            assert reader.get_header().profile == "ros2"
+            for schema, channel, message, decoded in reader.iter_decoded_messages():
+                assert schema.encoding == "ros2msg" and channel.message_encoding == "cdr"
+                total += 1
+    with Reader(explore_bag) as reader:
+        assert total == reader.message_count
+
+
+def test_dataset_shapes_and_rewards_match_ground_truth(explore_bag):
+    dataset = load_episodes(explore_bag)
+    assert len(dataset.episodes) == 3 and not dataset.skipped
+    store = typestore()
+    with Reader(explore_bag) as reader:
+        conns = [c for c in reader.connections if c.topic == "/effort_controller/commands"]
+        commands = [
+            list(store.deserialize_cdr(raw, c.msgtype).data)
+            for c, _, raw in reader.messages(connections=conns)
+        ]
+    sent = []
+    for episode in dataset.episodes:
+        assert episode.frames.shape == (30, 64, 64, 3) and episode.frames.dtype == np.uint8
+        assert episode.actions.shape == (28, 1) and episode.rewards.shape == (28,)
+        assert episode.states.shape == (30, 2) and episode.variant == "standard"
+        assert np.all(np.diff(episode.stamps) == 50_000_000)
+        assert np.all(np.abs(episode.actions) <= 2.0)
+        assert abs(episode.states[0, 0]) <= np.pi and abs(episode.states[0, 1]) <= 8.0
+        expected = [
+            pendulum.reward(*episode.states[k + 1], float(episode.actions[k, 0]))
+            for k in range(28)
+        ]
+        np.testing.assert_allclose(episode.rewards, expected, rtol=1e-12, atol=1e-12)
+        # the physics between recorded frames is the gym pendulum's
+        for k in range(29):
+            a = float(episode.first_action[0]) if k == 0 else float(episode.actions[k - 1, 0])
+            theta, theta_dot = pendulum.reference_step(*episode.states[k], a, pendulum.VARIANTS["standard"])
+            assert episode.states[k + 1] == pytest.approx([theta, theta_dot], abs=1e-6)
+        sent.append([float(episode.first_action[0])] + [float(a) for a in episode.actions[:, 0]])
+    # the efforts in StepInfo are exactly the commands the planner published, in order
+    # (the planner also answers each episode's last frame; the sim consumes that answer
+    # without applying it, which keeps every command paired with its frame)
+    applied = [c[0] for c in commands]
+    position = 0
+    for episode_actions in sent:
+        window = applied[position:position + 29]
+        assert window == pytest.approx(episode_actions, abs=0)
+        position += 30
+    frames_differ = [not np.array_equal(e.frames[0], e.frames[1]) for e in dataset.episodes]
+    assert all(frames_differ)
+
+
+def test_bag_info_reports_episodes(explore_bag):
+    result = subprocess.run(
+        [str(REPO / "dlgpd"), "bag", "info", str(explore_bag)],
+        capture_output=True, text=True, timeout=60,
+    )
+    assert result.returncode == 0, result.stderr
+    assert "3 complete, 0 truncated" in result.stdout
+    assert "/camera/image_raw" in result.stdout and "sensor_msgs/msg/Image" in result.stdout
