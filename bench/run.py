@@ -1,0 +1,171 @@
+"""Benchmarks (`make bench`): numbers go to bench/results/bench.json and are printed.
+
+- explore: `dlgpd explore` throughput in transitions per second (lockstep, separate processes).
+- render: MuJoCo EGL rendering time per 64x64 frame.
+- recorder: highest paced message rate the recorder node sustains with zero drops.
+
+Usage: python bench/run.py [explore] [render] [recorder]   (default: all)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+RESULTS = REPO / "bench" / "results" / "bench.json"
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+
+
+def bench_explore(episodes: int = 100, repeats: int = 2) -> dict:
+    runs = []
+    for i in range(repeats):
+        tmp = Path(tempfile.mkdtemp(prefix="dlgpd-bench-"))
+        summary = tmp / "summary.json"
+        started = time.monotonic()
+        subprocess.run(
+            [str(REPO / "dlgpd"), "explore", "--episodes", str(episodes), "--bag",
+             str(tmp / "bag"), "--seed", str(i), "--json", str(summary)],
+            check=True, capture_output=True, text=True,
+            env=os.environ | {"ROS_DOMAIN_ID": str(230 - i)},
+        )
+        wall = time.monotonic() - started
+        result = json.loads(summary.read_text())
+        size = sum(f.stat().st_size for f in (tmp / "bag").glob("*.mcap"))
+        runs.append({
+            "transitions_per_s": result["transitions_per_s"],
+            "transitions": result["transitions"],
+            "stepping_s": result["seconds"],
+            "wall_s_including_startup": wall,
+            "command_timeouts": result["command_timeouts"],
+            "bag_mb": size / 2**20,
+        })
+        shutil.rmtree(tmp)
+    best = max(r["transitions_per_s"] for r in runs)
+    return {"episodes": episodes, "runs": runs, "transitions_per_s_best": best,
+            "transitions_per_s_mean": float(np.mean([r["transitions_per_s"] for r in runs])),
+            "target_transitions_per_s": 200}
+
+
+def bench_render(frames: int = 2000) -> dict:
+    from sim_bridge.env import PendulumEnv
+
+    env = PendulumEnv()
+    rng = np.random.default_rng(0)
+    env.reset("random")
+    env.render()  # context creation
+    times = []
+    for _ in range(frames):
+        env.set_state(rng.uniform(-np.pi, np.pi), 0.0)
+        t = time.perf_counter()
+        env.render()
+        times.append(time.perf_counter() - t)
+    env.close()
+    ms = np.array(times) * 1e3
+    return {"frames": frames, "ms_p50": float(np.median(ms)), "ms_p95": float(np.percentile(ms, 95)),
+            "ms_mean": float(ms.mean())}
+
+
+def _recorder_trial(rate: float, seconds: float, payload: str, domain: int) -> dict:
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import Image
+    from std_msgs.msg import Float64MultiArray
+
+    from dlgpd_bringup.launcher import Launcher, parse_graph
+    from recording.bag import read_messages
+
+    tmp = Path(tempfile.mkdtemp(prefix="dlgpd-rec-"))
+    topic, msgtype = ("bench/payload", "sensor_msgs/msg/Image") if payload == "image" else (
+        "bench/payload", "std_msgs/msg/Float64MultiArray")
+    graph = parse_graph({"nodes": [{
+        "name": "recorder", "package": "recording", "executable": "recorder",
+        "parameters": {"bag": str(tmp / "bag"), "topics": [f"{topic}:{msgtype}"]},
+    }]})
+    env = os.environ | {"ROS_DOMAIN_ID": str(domain)}
+    launcher = Launcher(graph, tmp / "logs", env=env, output=None)
+    launcher.start()
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=domain)
+    node = rclpy.create_node("bench_publisher", context=context)
+    qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+    cls = Image if payload == "image" else Float64MultiArray
+    pub = node.create_publisher(cls, topic, qos)
+    if payload == "image":
+        msg = Image(height=64, width=64, encoding="rgb8", step=192,
+                    data=np.random.default_rng(0).integers(0, 255, 64 * 64 * 3, np.uint8).tobytes())
+    else:
+        msg = Float64MultiArray(data=[1.0])
+    counts = {}
+
+    def on_diag(d):
+        for s in d.status:
+            if "recorder" in s.name:
+                counts.update({kv.key: int(kv.value) for kv in s.values})
+
+    node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 10)
+    deadline = time.monotonic() + 30
+    while pub.get_subscription_count() < 1 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(1.0)
+    n = int(rate * seconds)
+    start = time.perf_counter()
+    for i in range(n):
+        target = start + i / rate
+        while time.perf_counter() < target:
+            pass
+        pub.publish(msg)
+    achieved = n / (time.perf_counter() - start)
+    time.sleep(2.0)
+    node.destroy_node()
+    context.try_shutdown()
+    launcher.stop()
+    recorded = sum(1 for _ in read_messages(tmp / "bag"))
+    shutil.rmtree(tmp)
+    return {"rate": rate, "achieved_rate": achieved, "published": n, "recorded": recorded,
+            "dropped": n - recorded}
+
+
+def bench_recorder() -> dict:
+    out = {}
+    for payload, rates in (("small", (2000, 5000, 7500, 10000, 20000)), ("image", (500, 1000, 2000, 4000))):
+        trials = []
+        for i, rate in enumerate(rates):
+            trial = _recorder_trial(rate, 4.0, payload, domain=200 + i + (10 if payload == "image" else 0))
+            trials.append(trial)
+            print(f"  recorder {payload}: {trial}", flush=True)
+            if trial["dropped"]:
+                break
+        ok = [t["achieved_rate"] for t in trials if t["dropped"] == 0]
+        out[payload] = {"trials": trials, "max_zero_drop_msgs_per_s": max(ok) if ok else 0.0}
+    return out
+
+
+def main(argv: list[str]) -> int:
+    wanted = argv or ["explore", "render", "recorder"]
+    results = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
+    results["machine"] = {"cpus": os.cpu_count(), "python": platform.python_version(),
+                          "date": time.strftime("%Y-%m-%d %H:%M:%S")}
+    for name in wanted:
+        print(f"bench {name} ...", flush=True)
+        results[name] = {"render": bench_render, "explore": bench_explore,
+                         "recorder": bench_recorder}[name]()
+        print(json.dumps(results[name], indent=2), flush=True)
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(json.dumps(results, indent=2))
+    print(f"results written to {RESULTS}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
