@@ -80,7 +80,6 @@ def ros_probe(ros_domain):
     probe.close()
 
 
-
 @pytest.fixture
 def run_graph(tmp_path, ros_domain):
     """Start a graph (list of node dicts as in a graph YAML) as real processes; stopped after."""

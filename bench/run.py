@@ -33,27 +33,45 @@ def bench_explore(episodes: int = 100, repeats: int = 2) -> dict:
         summary = tmp / "summary.json"
         started = time.monotonic()
         subprocess.run(
-            [str(REPO / "dlgpd"), "explore", "--episodes", str(episodes), "--bag",
-             str(tmp / "bag"), "--seed", str(i), "--json", str(summary)],
-            check=True, capture_output=True, text=True,
+            [
+                str(REPO / "dlgpd"),
+                "explore",
+                "--episodes",
+                str(episodes),
+                "--bag",
+                str(tmp / "bag"),
+                "--seed",
+                str(i),
+                "--json",
+                str(summary),
+            ],
+            check=True,
+            capture_output=True,
+            text=True,
             env=os.environ | {"ROS_DOMAIN_ID": str(230 - i)},
         )
         wall = time.monotonic() - started
         result = json.loads(summary.read_text())
         size = sum(f.stat().st_size for f in (tmp / "bag").glob("*.mcap"))
-        runs.append({
-            "transitions_per_s": result["transitions_per_s"],
-            "transitions": result["transitions"],
-            "stepping_s": result["seconds"],
-            "wall_s_including_startup": wall,
-            "command_timeouts": result["command_timeouts"],
-            "bag_mb": size / 2**20,
-        })
+        runs.append(
+            {
+                "transitions_per_s": result["transitions_per_s"],
+                "transitions": result["transitions"],
+                "stepping_s": result["seconds"],
+                "wall_s_including_startup": wall,
+                "command_timeouts": result["command_timeouts"],
+                "bag_mb": size / 2**20,
+            }
+        )
         shutil.rmtree(tmp)
     best = max(r["transitions_per_s"] for r in runs)
-    return {"episodes": episodes, "runs": runs, "transitions_per_s_best": best,
-            "transitions_per_s_mean": float(np.mean([r["transitions_per_s"] for r in runs])),
-            "target_transitions_per_s": 200}
+    return {
+        "episodes": episodes,
+        "runs": runs,
+        "transitions_per_s_best": best,
+        "transitions_per_s_mean": float(np.mean([r["transitions_per_s"] for r in runs])),
+        "target_transitions_per_s": 200,
+    }
 
 
 def bench_render(frames: int = 2000) -> dict:
@@ -71,8 +89,12 @@ def bench_render(frames: int = 2000) -> dict:
         times.append(time.perf_counter() - t)
     env.close()
     ms = np.array(times) * 1e3
-    return {"frames": frames, "ms_p50": float(np.median(ms)), "ms_p95": float(np.percentile(ms, 95)),
-            "ms_mean": float(ms.mean())}
+    return {
+        "frames": frames,
+        "ms_p50": float(np.median(ms)),
+        "ms_p95": float(np.percentile(ms, 95)),
+        "ms_mean": float(ms.mean()),
+    }
 
 
 def _recorder_trial(rate: float, seconds: float, payload: str, domain: int) -> dict:
@@ -86,12 +108,23 @@ def _recorder_trial(rate: float, seconds: float, payload: str, domain: int) -> d
     from recording.bag import read_messages
 
     tmp = Path(tempfile.mkdtemp(prefix="dlgpd-rec-"))
-    topic, msgtype = ("bench/payload", "sensor_msgs/msg/Image") if payload == "image" else (
-        "bench/payload", "std_msgs/msg/Float64MultiArray")
-    graph = parse_graph({"nodes": [{
-        "name": "recorder", "package": "recording", "executable": "recorder",
-        "parameters": {"bag": str(tmp / "bag"), "topics": [f"{topic}:{msgtype}"]},
-    }]})
+    topic, msgtype = (
+        ("bench/payload", "sensor_msgs/msg/Image")
+        if payload == "image"
+        else ("bench/payload", "std_msgs/msg/Float64MultiArray")
+    )
+    graph = parse_graph(
+        {
+            "nodes": [
+                {
+                    "name": "recorder",
+                    "package": "recording",
+                    "executable": "recorder",
+                    "parameters": {"bag": str(tmp / "bag"), "topics": [f"{topic}:{msgtype}"]},
+                }
+            ]
+        }
+    )
     env = os.environ | {"ROS_DOMAIN_ID": str(domain)}
     launcher = Launcher(graph, tmp / "logs", env=env, output=None)
     launcher.start()
@@ -102,8 +135,13 @@ def _recorder_trial(rate: float, seconds: float, payload: str, domain: int) -> d
     cls = Image if payload == "image" else Float64MultiArray
     pub = node.create_publisher(cls, topic, qos)
     if payload == "image":
-        msg = Image(height=64, width=64, encoding="rgb8", step=192,
-                    data=np.random.default_rng(0).integers(0, 255, 64 * 64 * 3, np.uint8).tobytes())
+        msg = Image(
+            height=64,
+            width=64,
+            encoding="rgb8",
+            step=192,
+            data=np.random.default_rng(0).integers(0, 255, 64 * 64 * 3, np.uint8).tobytes(),
+        )
     else:
         msg = Float64MultiArray(data=[1.0])
     counts = {}
@@ -132,16 +170,26 @@ def _recorder_trial(rate: float, seconds: float, payload: str, domain: int) -> d
     launcher.stop()
     recorded = sum(1 for _ in read_messages(tmp / "bag"))
     shutil.rmtree(tmp)
-    return {"rate": rate, "achieved_rate": achieved, "published": n, "recorded": recorded,
-            "dropped": n - recorded}
+    return {
+        "rate": rate,
+        "achieved_rate": achieved,
+        "published": n,
+        "recorded": recorded,
+        "dropped": n - recorded,
+    }
 
 
 def bench_recorder() -> dict:
     out = {}
-    for payload, rates in (("small", (2000, 5000, 7500, 10000, 20000)), ("image", (500, 1000, 2000, 4000))):
+    for payload, rates in (
+        ("small", (2000, 5000, 7500, 10000, 20000)),
+        ("image", (500, 1000, 2000, 4000)),
+    ):
         trials = []
         for i, rate in enumerate(rates):
-            trial = _recorder_trial(rate, 4.0, payload, domain=200 + i + (10 if payload == "image" else 0))
+            trial = _recorder_trial(
+                rate, 4.0, payload, domain=200 + i + (10 if payload == "image" else 0)
+            )
             trials.append(trial)
             print(f"  recorder {payload}: {trial}", flush=True)
             if trial["dropped"]:
@@ -154,12 +202,18 @@ def bench_recorder() -> dict:
 def main(argv: list[str]) -> int:
     wanted = argv or ["explore", "render", "recorder"]
     results = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
-    results["machine"] = {"cpus": os.cpu_count(), "python": platform.python_version(),
-                          "date": time.strftime("%Y-%m-%d %H:%M:%S")}
+    results["machine"] = {
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+    }
     for name in wanted:
         print(f"bench {name} ...", flush=True)
-        results[name] = {"render": bench_render, "explore": bench_explore,
-                         "recorder": bench_recorder}[name]()
+        results[name] = {
+            "render": bench_render,
+            "explore": bench_explore,
+            "recorder": bench_recorder,
+        }[name]()
         print(json.dumps(results[name], indent=2), flush=True)
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(results, indent=2))

@@ -24,7 +24,9 @@ def explore_bag(tmp_path_factory):
     started = time.monotonic()
     result = subprocess.run(
         [str(REPO / "dlgpd"), "explore", "--episodes", "3", "--bag", str(bag), "--seed", "7"],
-        capture_output=True, text=True, timeout=180,
+        capture_output=True,
+        text=True,
+        timeout=180,
         env=None,
     )
     assert result.returncode == 0, result.stdout + result.stderr
@@ -36,7 +38,12 @@ def explore_bag(tmp_path_factory):
 def test_rosbags_reads_every_message(explore_bag):
     with Reader(explore_bag) as reader:
         topics = {c.topic: c for c in reader.connections}
-        assert {"/camera/image_raw", "/sim/step", "/joint_states", "/effort_controller/commands"} <= set(topics)
+        assert {
+            "/camera/image_raw",
+            "/sim/step",
+            "/joint_states",
+            "/effort_controller/commands",
+        } <= set(topics)
         count = sum(1 for _ in reader.messages())
         assert count == reader.message_count > 0
         assert reader.connections[0].ext.offered_qos_profiles, "offered QoS recorded"
@@ -52,7 +59,7 @@ def test_mcap_library_reads_every_message(explore_bag):
         with open(file, "rb") as stream:
             reader = make_reader(stream, decoder_factories=[DecoderFactory()])
             assert reader.get_header().profile == "ros2"
-            for schema, channel, message, decoded in reader.iter_decoded_messages():
+            for schema, channel, _message, _decoded in reader.iter_decoded_messages():
                 assert schema.encoding == "ros2msg" and channel.message_encoding == "cdr"
                 total += 1
     with Reader(explore_bag) as reader:
@@ -85,7 +92,9 @@ def test_dataset_shapes_and_rewards_match_ground_truth(explore_bag):
         # the physics between recorded frames is the gym pendulum's
         for k in range(29):
             a = float(episode.first_action[0]) if k == 0 else float(episode.actions[k - 1, 0])
-            theta, theta_dot = pendulum.reference_step(*episode.states[k], a, pendulum.VARIANTS["standard"])
+            theta, theta_dot = pendulum.reference_step(
+                *episode.states[k], a, pendulum.VARIANTS["standard"]
+            )
             assert episode.states[k + 1] == pytest.approx([theta, theta_dot], abs=1e-6)
         sent.append([float(episode.first_action[0])] + [float(a) for a in episode.actions[:, 0]])
     # the efforts in StepInfo are exactly the commands the planner published, in order
@@ -94,7 +103,7 @@ def test_dataset_shapes_and_rewards_match_ground_truth(explore_bag):
     applied = [c[0] for c in commands]
     position = 0
     for episode_actions in sent:
-        window = applied[position:position + 29]
+        window = applied[position : position + 29]
         assert window == pytest.approx(episode_actions, abs=0)
         position += 30
     frames_differ = [not np.array_equal(e.frames[0], e.frames[1]) for e in dataset.episodes]
@@ -104,7 +113,9 @@ def test_dataset_shapes_and_rewards_match_ground_truth(explore_bag):
 def test_bag_info_reports_episodes(explore_bag):
     result = subprocess.run(
         [str(REPO / "dlgpd"), "bag", "info", str(explore_bag)],
-        capture_output=True, text=True, timeout=60,
+        capture_output=True,
+        text=True,
+        timeout=60,
     )
     assert result.returncode == 0, result.stderr
     assert "3 complete, 0 truncated" in result.stdout

@@ -26,7 +26,7 @@ def udp_ports(frame: bytes) -> tuple[int, int] | None:
     ethertype = struct.unpack("!H", frame[12:14])[0]
     if ethertype == 0x0800 and len(frame) >= 34 and frame[23] == 17:
         ihl = (frame[14] & 0x0F) * 4
-        return struct.unpack("!HH", frame[14 + ihl:18 + ihl])
+        return struct.unpack("!HH", frame[14 + ihl : 18 + ihl])
     if ethertype == 0x86DD and len(frame) >= 58 and frame[20] == 17:
         return struct.unpack("!HH", frame[54:58])
     return None
@@ -57,7 +57,9 @@ def test_no_dds_traffic_leaves_loopback(tmp_path, ros_domain):
     try:
         result = subprocess.run(
             [str(REPO / "dlgpd"), "explore", "--episodes", "2", "--bag", str(tmp_path / "b")],
-            capture_output=True, text=True, timeout=180,
+            capture_output=True,
+            text=True,
+            timeout=180,
         )
     finally:
         stop.set()

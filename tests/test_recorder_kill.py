@@ -24,19 +24,42 @@ def test_killed_recorder_loses_at_most_one_chunk(run_graph, ros_probe, tmp_path)
     def on_diag(msg):
         for status in msg.status:
             if "recorder" in status.name:
-                counts.update({kv.key[6:]: int(kv.value) for kv in status.values
-                               if kv.key.startswith("count:")})
+                counts.update(
+                    {
+                        kv.key[6:]: int(kv.value)
+                        for kv in status.values
+                        if kv.key.startswith("count:")
+                    }
+                )
 
     ros_probe.node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 50)
-    launcher = run_graph([
-        {"name": "recorder", "package": "recording", "executable": "recorder",
-         "parameters": {"bag": str(bag), "chunk_size": CHUNK, "max_file_mb": 0.03}},
-        {"name": "sim_bridge", "package": "sim_bridge", "executable": "sim_bridge",
-         "parameters": {"mode": "lockstep", "wait_for_subscribers": 2, "command_timeout": 120.0,
-                        "episode_frames": 30}},
-        {"name": "planner", "package": "planner", "executable": "planner",
-         "parameters": {"policy": "random"}},
-    ])
+    launcher = run_graph(
+        [
+            {
+                "name": "recorder",
+                "package": "recording",
+                "executable": "recorder",
+                "parameters": {"bag": str(bag), "chunk_size": CHUNK, "max_file_mb": 0.03},
+            },
+            {
+                "name": "sim_bridge",
+                "package": "sim_bridge",
+                "executable": "sim_bridge",
+                "parameters": {
+                    "mode": "lockstep",
+                    "wait_for_subscribers": 2,
+                    "command_timeout": 120.0,
+                    "episode_frames": 30,
+                },
+            },
+            {
+                "name": "planner",
+                "package": "planner",
+                "executable": "planner",
+                "parameters": {"policy": "random"},
+            },
+        ]
+    )
     ros_probe.wait_for(lambda: counts.get("/camera/image_raw", 0) > 250, 60, "250 frames")
     # Freeze the graph: the planner stops answering, so the lockstep sim stops stepping.
     planner = launcher.child("planner").process

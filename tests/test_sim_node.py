@@ -14,9 +14,16 @@ from conftest import node_log
 
 QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
 SIM = {
-    "name": "sim_bridge", "package": "sim_bridge", "executable": "sim_bridge",
-    "parameters": {"mode": "lockstep", "wait_for_subscribers": 1, "command_timeout": 5.0,
-                   "episode_frames": 200, "initial_state": "swingup"},
+    "name": "sim_bridge",
+    "package": "sim_bridge",
+    "executable": "sim_bridge",
+    "parameters": {
+        "mode": "lockstep",
+        "wait_for_subscribers": 1,
+        "command_timeout": 5.0,
+        "episode_frames": 200,
+        "initial_state": "swingup",
+    },
 }
 
 
@@ -56,14 +63,23 @@ def sim(run_graph, ros_probe):
 
 def test_bad_commands_are_sanitised_and_counted(sim):
     cases = [
-        ([0.5], 0.5), ([float("nan")], 0.0), ([float("inf")], 0.0), ([-float("inf")], 0.0),
-        ([5.0], 2.0), ([-7.0], -2.0), ([1.0, 2.0], 0.0), ([], 0.0), ([1.5], 1.5),
+        ([0.5], 0.5),
+        ([float("nan")], 0.0),
+        ([float("inf")], 0.0),
+        ([-float("inf")], 0.0),
+        ([5.0], 2.0),
+        ([-7.0], -2.0),
+        ([1.0, 2.0], 0.0),
+        ([], 0.0),
+        ([1.5], 1.5),
     ]
     for data, expected in cases:
         step = sim.send_and_step(data)
         assert list(step.effort) == [expected], f"command {data}"
         assert math.isfinite(step.reward)
-    sim.probe.wait_for(lambda: sim.diag.get("commands_received", 0) >= len(cases), 5, "diagnostics")
+    sim.probe.wait_for(
+        lambda: sim.diag.get("commands_received", 0) >= len(cases), 5, "diagnostics"
+    )
     assert sim.diag["commands_nonfinite"] == 3
     assert sim.diag["commands_clipped"] == 2
     assert sim.diag["commands_length"] == 2
@@ -96,7 +112,8 @@ def test_bad_reset_requests_fail_cleanly(sim):
     truncated = [s for s in sim.steps if s.episode == 0 and s.episode_end]
     assert truncated and truncated[0].truncated
     sim.probe.wait_for(
-        lambda: any(abs(j.position[0] - 0.3) < 1e-9 for j in sim.joints[n_joints:]), 5,
+        lambda: any(abs(j.position[0] - 0.3) < 1e-9 for j in sim.joints[n_joints:]),
+        5,
         "joint_states at the requested initial state",
     )
     first = next(j for j in sim.joints[n_joints:] if abs(j.position[0] - 0.3) < 1e-9)

@@ -4,15 +4,14 @@ from __future__ import annotations
 
 import time
 
-import rclpy
 from dlgpd_interfaces.msg import PlanInfo
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image
 from std_msgs.msg import Float64MultiArray
 
 from dlgpd_common.ros_params import declare_config
+from dlgpd_common.spin import spin_node
 from planner.policies import DESCRIPTIONS, PlannerConfig, make_policy
 
 
@@ -34,26 +33,19 @@ class Planner(Node):
         action = self.policy.act()
         self.command_pub.publish(Float64MultiArray(data=[float(a) for a in action]))
         info = PlanInfo(
-            method=self.policy.name, predicted_return=float("nan"),
-            compute_time=time.perf_counter() - start, evidence_id="",
-            planned_actions=[float(a) for a in action], action_dim=self.config.action_dim,
+            method=self.policy.name,
+            predicted_return=float("nan"),
+            compute_time=time.perf_counter() - start,
+            evidence_id="",
+            planned_actions=[float(a) for a in action],
+            action_dim=self.config.action_dim,
         )
         info.header = msg.header
         self.info_pub.publish(info)
 
 
 def main(args=None) -> None:
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = Planner()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    spin_node(Planner, args)
 
 
 if __name__ == "__main__":

@@ -57,16 +57,23 @@ class BagMessage:
 
 
 def qos_dict(
-    reliability: str = "reliable", durability: str = "volatile", depth: int = 10,
+    reliability: str = "reliable",
+    durability: str = "volatile",
+    depth: int = 10,
     history: str = "keep_last",
 ) -> dict:
     """One offered QoS profile as rosbag2 metadata version 9 writes it."""
     zero = {"sec": 0, "nsec": 0}
     infinite = {"sec": 9223372036, "nsec": 854775807}
     return {
-        "history": history, "depth": depth, "reliability": reliability,
-        "durability": durability, "deadline": infinite, "lifespan": infinite,
-        "liveliness": "automatic", "liveliness_lease_duration": infinite,
+        "history": history,
+        "depth": depth,
+        "reliability": reliability,
+        "durability": durability,
+        "deadline": infinite,
+        "lifespan": infinite,
+        "liveliness": "automatic",
+        "liveliness_lease_duration": infinite,
         "avoid_ros_namespace_conventions": False,
     } | ({} if depth else {"deadline": zero})
 
@@ -141,8 +148,12 @@ class BagWriter:
     """
 
     def __init__(
-        self, path: str | Path, topics: list[TopicSpec], chunk_size: int = 256 * 1024,
-        max_file_bytes: int = 64 * 1024 * 1024, max_file_seconds: float = 0.0,
+        self,
+        path: str | Path,
+        topics: list[TopicSpec],
+        chunk_size: int = 256 * 1024,
+        max_file_bytes: int = 64 * 1024 * 1024,
+        max_file_seconds: float = 0.0,
     ) -> None:
         self.path = Path(path)
         if self.path.exists() and any(self.path.iterdir()):
@@ -197,7 +208,9 @@ class BagWriter:
             list(spec.offered_qos_profiles), Dumper=_NoAliasDumper, sort_keys=False
         ).strip()
         opened.channels[topic] = opened.writer.register_channel(
-            topic, "cdr", opened.schemas[spec.msgtype],
+            topic,
+            "cdr",
+            opened.schemas[spec.msgtype],
             {"offered_qos_profiles": qos_text, "topic_type_hash": rihs01},
         )
         return opened.channels[topic]
@@ -223,7 +236,9 @@ class BagWriter:
         assert opened is not None
         if opened.stream.tell() >= self.max_file_bytes:
             return True
-        return bool(self.max_file_ns and opened.stats.count and t - opened.stats.start >= self.max_file_ns)
+        return bool(
+            self.max_file_ns and opened.stats.count and t - opened.stats.start >= self.max_file_ns
+        )
 
     def _close_file(self) -> None:
         opened, self._open = self._open, None
@@ -267,7 +282,9 @@ def write_metadata(
         "topics_with_message_count": [
             {
                 "topic_metadata": {
-                    "name": t.name, "type": t.msgtype, "serialization_format": "cdr",
+                    "name": t.name,
+                    "type": t.msgtype,
+                    "serialization_format": "cdr",
                     "offered_qos_profiles": list(t.offered_qos_profiles),
                     "type_description_hash": store.hash_rihs01(t.msgtype),
                 },
@@ -480,11 +497,16 @@ def recover(path: str | Path) -> RecoverReport:
                         schema.name, schema.encoding, schema.data
                     )
                 channel_ids[channel.id] = writer.register_channel(
-                    channel.topic, channel.message_encoding, schema_ids[schema.id],
+                    channel.topic,
+                    channel.message_encoding,
+                    schema_ids[schema.id],
                     dict(channel.metadata),
                 )
             writer.add_message(
-                channel_ids[channel.id], message.log_time, message.data, message.publish_time,
+                channel_ids[channel.id],
+                message.log_time,
+                message.data,
+                message.publish_time,
                 message.sequence,
             )
         writer.add_metadata("rosbag2", {"serialized_metadata": "", "ros_distro": ROS_DISTRO})

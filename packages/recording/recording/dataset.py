@@ -74,9 +74,7 @@ def _resolve(names: set[str], suffix: str, namespace: str | None) -> str | None:
         return full if full in names else None
     matches = sorted(n for n in names if n == "/" + suffix or n.endswith("/" + suffix))
     if len(matches) > 1:
-        raise BagError(
-            f"bag holds several {suffix} topics {matches}; pass the graph namespace"
-        )
+        raise BagError(f"bag holds several {suffix} topics {matches}; pass the graph namespace")
     return matches[0] if matches else None
 
 
@@ -167,7 +165,10 @@ def _assemble(bag, episode_id, infos, frames, states, joints) -> Episode | str:
     if len({e.shape for e in efforts}) != 1 or efforts[0].size == 0:
         return "inconsistent_efforts"
     return Episode(
-        bag=bag, episode=episode_id, task=infos[0].task, variant=infos[0].variant,
+        bag=bag,
+        episode=episode_id,
+        task=infos[0].task,
+        variant=infos[0].variant,
         frames=np.stack([frames[t] for t in stamps]),
         actions=np.stack(efforts[1:]),
         rewards=np.asarray([s.reward for s in infos[1:-1]], dtype=np.float64),

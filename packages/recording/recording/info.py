@@ -37,17 +37,27 @@ def bag_info(path: str | Path) -> dict:
         "path": str(bag),
         "metadata": (bag / METADATA).is_file() if bag.is_dir() else False,
         "files": [
-            {"path": Path(r.path).name, "complete": r.complete, "messages": r.messages,
-             **({"error": r.error} if r.error else {})}
+            {
+                "path": Path(r.path).name,
+                "complete": r.complete,
+                "messages": r.messages,
+                **({"error": r.error} if r.error else {}),
+            }
             for r in reports
         ],
         "duration_s": ((last - first) / 1e9) if first is not None else 0.0,
         "start_ns": first or 0,
         "messages": sum(counts.values()),
         "topics": [
-            {"name": name, "type": specs[name].msgtype, "count": counts[name],
-             "qos": [q.get("reliability", "?") + "/" + q.get("durability", "?")
-                     for q in specs[name].offered_qos_profiles]}
+            {
+                "name": name,
+                "type": specs[name].msgtype,
+                "count": counts[name],
+                "qos": [
+                    q.get("reliability", "?") + "/" + q.get("durability", "?")
+                    for q in specs[name].offered_qos_profiles
+                ],
+            }
             for name in sorted(specs)
         ],
         "episodes": {

@@ -7,13 +7,12 @@ import time
 from collections import Counter
 from dataclasses import dataclass
 
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
 from dlgpd_common.ros_params import declare_config
+from dlgpd_common.spin import spin_node
 from recording.bag import BagWriter, TopicSpec
 
 DEFAULT_TOPICS = (
@@ -79,9 +78,12 @@ def qos_to_dict(qos) -> dict:
         return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
 
     return {
-        "history": qos.history.name.lower(), "depth": int(qos.depth),
-        "reliability": qos.reliability.name.lower(), "durability": qos.durability.name.lower(),
-        "deadline": duration(qos.deadline), "lifespan": duration(qos.lifespan),
+        "history": qos.history.name.lower(),
+        "depth": int(qos.depth),
+        "reliability": qos.reliability.name.lower(),
+        "durability": qos.durability.name.lower(),
+        "deadline": duration(qos.deadline),
+        "lifespan": duration(qos.lifespan),
         "liveliness": qos.liveliness.name.lower(),
         "liveliness_lease_duration": duration(qos.liveliness_lease_duration),
         "avoid_ros_namespace_conventions": bool(qos.avoid_ros_namespace_conventions),
@@ -99,19 +101,25 @@ class Recorder(Node):
             parts = entry.split(":")
             topic = self.resolve_topic_name(parts[0])
             durability = (
-                DurabilityPolicy.TRANSIENT_LOCAL if len(parts) == 3 and parts[2] == "transient_local"
+                DurabilityPolicy.TRANSIENT_LOCAL
+                if len(parts) == 3 and parts[2] == "transient_local"
                 else DurabilityPolicy.VOLATILE
             )
             qos = QoSProfile(
-                depth=self.config.depth, reliability=ReliabilityPolicy.RELIABLE,
+                depth=self.config.depth,
+                reliability=ReliabilityPolicy.RELIABLE,
                 durability=durability,
             )
             specs.append(TopicSpec(topic, parts[1], ()))
-            self._subs.append(self.create_subscription(
-                message_class(parts[1]), topic, self._callback(topic), qos, raw=True
-            ))
+            self._subs.append(
+                self.create_subscription(
+                    message_class(parts[1]), topic, self._callback(topic), qos, raw=True
+                )
+            )
         self.writer = BagWriter(
-            self.config.bag, specs, chunk_size=self.config.chunk_size,
+            self.config.bag,
+            specs,
+            chunk_size=self.config.chunk_size,
             max_file_bytes=int(self.config.max_file_mb * 1024 * 1024),
             max_file_seconds=self.config.max_file_seconds,
         )
@@ -138,35 +146,28 @@ class Recorder(Node):
     def _publish_diagnostics(self) -> None:
         status = DiagnosticStatus(
             level=DiagnosticStatus.ERROR if self.errors else DiagnosticStatus.OK,
-            name=f"{self.get_fully_qualified_name()}: counters", message=self.config.bag,
+            name=f"{self.get_fully_qualified_name()}: counters",
+            message=self.config.bag,
         )
         status.values = [KeyValue(key=f"count:{t}", value=str(n)) for t, n in self.counts.items()]
-        status.values += [KeyValue(key=f"errors:{t}", value=str(n)) for t, n in self.errors.items()]
+        status.values += [
+            KeyValue(key=f"errors:{t}", value=str(n)) for t, n in self.errors.items()
+        ]
         msg = DiagnosticArray(status=[status])
         msg.header.stamp = self.get_clock().now().to_msg()
         self.diag_pub.publish(msg)
 
-    def close(self) -> None:
+    def destroy_node(self) -> None:
         self.writer.close()
         self.get_logger().info(
             f"closed {self.config.bag}: {sum(self.counts.values())} messages, "
             f"{sum(self.errors.values())} errors"
         )
+        super().destroy_node()
 
 
 def main(args=None) -> None:
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = Recorder()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.close()
-            node.destroy_node()
-        rclpy.try_shutdown()
+    spin_node(Recorder, args)
 
 
 if __name__ == "__main__":

@@ -28,7 +28,11 @@ def image_cdr(k: int, size: int = 16) -> bytes:
     pixels = np.random.default_rng(k).integers(0, 256, (size, size, 3), dtype=np.uint8)
     msg = Image(
         header=Header(stamp=Time(sec=k // 20, nanosec=(k % 20) * 50_000_000), frame_id="camera"),
-        height=size, width=size, encoding="rgb8", is_bigendian=0, step=size * 3,
+        height=size,
+        width=size,
+        encoding="rgb8",
+        is_bigendian=0,
+        step=size * 3,
         data=pixels.reshape(-1),
     )
     return store.serialize_cdr(msg, IMAGE)
@@ -83,9 +87,7 @@ WRITER_SCRIPT = textwrap.dedent(
 def test_sigkill_loses_at_most_the_open_chunk(tmp_path, kill_after):
     bag = tmp_path / "killed"
     chunk = 16 * 1024
-    script = WRITER_SCRIPT.format(
-        test_dir=os.path.dirname(__file__), bag=str(bag), chunk=chunk
-    )
+    script = WRITER_SCRIPT.format(test_dir=os.path.dirname(__file__), bag=str(bag), chunk=chunk)
     proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
     written = 0
     for line in proc.stdout:

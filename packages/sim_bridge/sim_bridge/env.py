@@ -91,9 +91,7 @@ class PendulumEnv:
         if not (math.isfinite(theta) and math.isfinite(theta_dot)):
             raise ValueError(f"initial state must be finite, got ({theta}, {theta_dot})")
         if abs(theta_dot) > pendulum.MAX_SPEED:
-            raise ValueError(
-                f"theta_dot must be within +-{pendulum.MAX_SPEED}, got {theta_dot}"
-            )
+            raise ValueError(f"theta_dot must be within +-{pendulum.MAX_SPEED}, got {theta_dot}")
         mujoco.mj_resetData(self.model, self.data)
         self.data.qpos[0] = theta
         self.data.qvel[0] = theta_dot
@@ -114,7 +112,9 @@ class PendulumEnv:
                 theta = math.pi + self._rng.uniform(-0.05, 0.05)
                 theta_dot = self._rng.uniform(-0.05, 0.05)
             else:
-                raise ValueError(f"initial must be 'random', 'swingup' or a state, got {initial!r}")
+                raise ValueError(
+                    f"initial must be 'random', 'swingup' or a state, got {initial!r}"
+                )
         else:
             theta, theta_dot = (float(x) for x in initial)
         self.set_state(theta, theta_dot)
@@ -122,7 +122,9 @@ class PendulumEnv:
 
     def step(self, effort: float) -> StepResult:
         """Apply ``effort`` (already sanitised, within the torque limit) for one dt."""
-        u = float(np.clip(self.variant.action_sign * effort, -pendulum.MAX_TORQUE, pendulum.MAX_TORQUE))
+        u = float(
+            np.clip(self.variant.action_sign * effort, -pendulum.MAX_TORQUE, pendulum.MAX_TORQUE)
+        )
         theta, theta_dot = self.state()
         r = pendulum.reward(theta, theta_dot, u)
         self.data.ctrl[0] = u

@@ -7,12 +7,9 @@ import threading
 import time
 from collections import Counter
 
-import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from dlgpd_interfaces.msg import StepInfo
 from dlgpd_interfaces.srv import ResetEpisode
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
@@ -20,6 +17,7 @@ from sensor_msgs.msg import CameraInfo, Image, JointState
 from std_msgs.msg import Float64MultiArray
 
 from dlgpd_common.ros_params import declare_config
+from dlgpd_common.spin import spin_node
 from sim_bridge import pendulum
 from sim_bridge.config import DESCRIPTIONS, SimConfig
 from sim_bridge.env import PendulumEnv, sanitize_effort
@@ -80,7 +78,8 @@ class SimBridge(Node):
             if self.counters[f"commands_{problem}"] == 1:
                 self.get_logger().warning(
                     f"bad effort command ({problem}: {list(msg.data)[:4]}); "
-                    "using " + ("the clipped value" if problem == "clipped" else "zero")
+                    "using "
+                    + ("the clipped value" if problem == "clipped" else "zero")
                     + "; further ones are only counted in /diagnostics"
                 )
         with self._lock:
@@ -290,8 +289,12 @@ class SimBridge(Node):
         self.joint_pub.publish(joints)
         pixels = self.env.render()
         image = Image(
-            height=pixels.shape[0], width=pixels.shape[1], encoding="rgb8", is_bigendian=0,
-            step=pixels.shape[1] * 3, data=pixels.tobytes(),
+            height=pixels.shape[0],
+            width=pixels.shape[1],
+            encoding="rgb8",
+            is_bigendian=0,
+            step=pixels.shape[1] * 3,
+            data=pixels.tobytes(),
         )
         image.header.stamp = t
         image.header.frame_id = FRAME_ID
@@ -302,9 +305,14 @@ class SimBridge(Node):
 
     def _publish_step(self, effort, reward: float, episode_end: bool, truncated: bool) -> None:
         msg = StepInfo(
-            episode=self._episode, step=self._step_index, effort=effort or [],
-            reward=float(reward), episode_end=episode_end, truncated=truncated,
-            task=pendulum.TASK_NAME, variant=self.env.variant.name,
+            episode=self._episode,
+            step=self._step_index,
+            effort=effort or [],
+            reward=float(reward),
+            episode_end=episode_end,
+            truncated=truncated,
+            task=pendulum.TASK_NAME,
+            variant=self.env.variant.name,
             command_timeouts=self.counters["command_timeouts"],
         )
         msg.header.stamp = stamp(self._now())
@@ -326,14 +334,23 @@ class SimBridge(Node):
 
     def _publish_diagnostics(self) -> None:
         status = DiagnosticStatus(
-            level=DiagnosticStatus.OK, name=f"{self.get_fully_qualified_name()}: counters",
+            level=DiagnosticStatus.OK,
+            name=f"{self.get_fully_qualified_name()}: counters",
             message=f"episode {self._episode} step {self._step_index}",
             hardware_id="mujoco_pendulum",
         )
         keys = (
-            "frames", "episodes", "commands_received", "commands_length", "commands_nonfinite",
-            "commands_clipped", "command_timeouts", "deadline_misses", "sim_overruns",
-            "resets_rejected", "loop_errors",
+            "frames",
+            "episodes",
+            "commands_received",
+            "commands_length",
+            "commands_nonfinite",
+            "commands_clipped",
+            "command_timeouts",
+            "deadline_misses",
+            "sim_overruns",
+            "resets_rejected",
+            "loop_errors",
         )
         status.values = [KeyValue(key=k, value=str(self.counters[k])) for k in keys]
         if self.counters["loop_errors"]:
@@ -350,19 +367,7 @@ class SimBridge(Node):
 
 
 def main(args=None) -> None:
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = SimBridge()
-        # The sim loop has its own thread; a single-threaded executor serves the callbacks
-        # (MultiThreadedExecutor added ~40 ms per command round trip here).
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    spin_node(SimBridge, args)
 
 
 if __name__ == "__main__":

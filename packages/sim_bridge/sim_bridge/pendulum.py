@@ -71,7 +71,9 @@ def reference_step(
     """Closed-form gym step, used to test the MuJoCo model. ``effort`` is the raw command."""
     u = float(np.clip(variant.action_sign * effort, -MAX_TORQUE, MAX_TORQUE))
     m = variant.mass
-    new_dot = theta_dot + (3 * GRAVITY / (2 * LENGTH) * math.sin(theta) + 3.0 / (m * LENGTH**2) * u) * DT
+    new_dot = (
+        theta_dot + (3 * GRAVITY / (2 * LENGTH) * math.sin(theta) + 3.0 / (m * LENGTH**2) * u) * DT
+    )
     new_dot = float(np.clip(new_dot, -MAX_SPEED, MAX_SPEED))
     return theta + new_dot * DT, new_dot
 

@@ -83,7 +83,7 @@ def test_upright_pole_is_above_the_pivot():
     up = env.render()
     env.reset((math.pi, 0.0))
     down = env.render()
-    red = lambda img: (img[..., 0].astype(int) - img[..., 1] > 80)  # noqa: E731
+    red = lambda img: img[..., 0].astype(int) - img[..., 1] > 80  # noqa: E731
     rows_up = np.nonzero(red(up).any(axis=1))[0]
     rows_down = np.nonzero(red(down).any(axis=1))[0]
     assert rows_up.mean() < 32 < rows_down.mean()  # image row 0 is the top

@@ -50,13 +50,18 @@ def _cmd_explore(args: argparse.Namespace) -> int:
     from recording.info import bag_info, format_info
 
     result = explore(
-        args.episodes, args.bag, variant=args.variant, seed=args.seed,
-        namespace=args.namespace, verbose=args.verbose,
+        args.episodes,
+        args.bag,
+        variant=args.variant,
+        seed=args.seed,
+        namespace=args.namespace,
+        verbose=args.verbose,
     )
     rate = result.transitions / result.seconds if result.seconds > 0 else float("nan")
     print(
         f"explore: {result.episodes} episodes, {result.transitions} transitions in "
-        f"{result.seconds:.2f} s ({rate:.0f} transitions/s), command timeouts "
+        f"{result.seconds:.2f} s ({rate:.0f} transitions/s; {result.wall_seconds:.1f} s with "
+        f"start-up and shutdown), command timeouts "
         f"{result.command_timeouts}, bag {result.bag}"
     )
     if args.json:
@@ -95,23 +100,35 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    up = sub.add_parser("up", help="run a node graph from a YAML file until Ctrl-C",
-                        description="Start every node of GRAPH as its own process.")
-    up.add_argument("graph", help="graph YAML file, or a shipped graph name (explore, "
-                    "random_realtime)")
+    up = sub.add_parser(
+        "up",
+        help="run a node graph from a YAML file until Ctrl-C",
+        description="Start every node of GRAPH as its own process.",
+    )
+    up.add_argument(
+        "graph", help="graph YAML file, or a shipped graph name (explore, random_realtime)"
+    )
     up.add_argument("--namespace", default=None, help="namespace for the whole graph")
-    up.add_argument("--domain-id", type=int, default=None,
-                    help="ROS_DOMAIN_ID (default: the environment's, else 42)")
+    up.add_argument(
+        "--domain-id",
+        type=int,
+        default=None,
+        help="ROS_DOMAIN_ID (default: the environment's, else 42)",
+    )
     up.add_argument("--log-dir", default=None, help="per-node log files (default log/dlgpd/TIME)")
     up.set_defaults(func=_cmd_up)
 
-    ex = sub.add_parser("explore", help="record random-exploration episodes into a bag",
-                        description="Run sim_bridge, the random planner and the recorder in "
-                        "lockstep; each episode has 30 frames (28 transitions).")
+    ex = sub.add_parser(
+        "explore",
+        help="record random-exploration episodes into a bag",
+        description="Run sim_bridge, the random planner and the recorder in "
+        "lockstep; each episode has 30 frames (28 transitions).",
+    )
     ex.add_argument("--episodes", type=int, required=True, help="number of episodes")
     ex.add_argument("--bag", required=True, help="output bag directory, e.g. bags/explore")
-    ex.add_argument("--variant", default="standard",
-                    help="standard, mass_0.2, mass_1.5 or inverted_action")
+    ex.add_argument(
+        "--variant", default="standard", help="standard, mass_0.2, mass_1.5 or inverted_action"
+    )
     ex.add_argument("--seed", type=int, default=0, help="seed of initial states and actions")
     ex.add_argument("--namespace", default="", help="namespace of the graph")
     ex.add_argument("--json", default=None, help="write the run summary to this JSON file")
@@ -119,18 +136,25 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--verbose", action="store_true", help="show the nodes' output")
     ex.set_defaults(func=_cmd_explore)
 
-    bag = sub.add_parser("bag", help="inspect and repair bags",
-                         description="Inspect and repair rosbag2 MCAP bags.")
+    bag = sub.add_parser(
+        "bag", help="inspect and repair bags", description="Inspect and repair rosbag2 MCAP bags."
+    )
     bag_sub = bag.add_subparsers(dest="bag_command", required=True, metavar="BAGCOMMAND")
-    info = bag_sub.add_parser("info", help="topics, types, counts, duration, episodes",
-                              description="Summarise a bag from its data (also a damaged one).")
+    info = bag_sub.add_parser(
+        "info",
+        help="topics, types, counts, duration, episodes",
+        description="Summarise a bag from its data (also a damaged one).",
+    )
     info.add_argument("bag", help="bag directory")
     info.add_argument("--yaml", action="store_true", help="machine-readable output")
     info.set_defaults(func=_cmd_bag_info)
-    rec = bag_sub.add_parser("recover", help="repair a bag whose recorder was killed",
-                             description="Rewrite files without footer from their complete "
-                             "chunks (originals kept as *.mcap.damaged) and rebuild "
-                             "metadata.yaml.")
+    rec = bag_sub.add_parser(
+        "recover",
+        help="repair a bag whose recorder was killed",
+        description="Rewrite files without footer from their complete "
+        "chunks (originals kept as *.mcap.damaged) and rebuild "
+        "metadata.yaml.",
+    )
     rec.add_argument("bag", help="bag directory")
     rec.set_defaults(func=_cmd_bag_recover)
     return parser

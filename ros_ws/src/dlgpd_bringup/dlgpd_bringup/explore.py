@@ -19,6 +19,7 @@ class ExploreResult:
     episodes: int
     transitions: int
     seconds: float
+    wall_seconds: float
     command_timeouts: int
     recorder_exit: int | None
 
@@ -52,7 +53,9 @@ class _Monitor:
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.qos import QoSProfile, ReliabilityPolicy
 
-        rclpy.init(args=["--ros-args", "-r", f"__ns:=/{namespace.strip('/')}"] if namespace else None)
+        rclpy.init(
+            args=["--ros-args", "-r", f"__ns:=/{namespace.strip('/')}"] if namespace else None
+        )
         self.node = rclpy.create_node("dlgpd_explore")
         self.steps = 0
         self.complete = 0
@@ -129,9 +132,16 @@ class _Monitor:
 
 
 def explore(
-    episodes: int, bag: str, variant: str = "standard", seed: int = 0,
-    namespace: str = "", log_dir: str | None = None, verbose: bool = False,
-    graph: str = "explore", timeout_per_episode: float = 60.0, chunk_size: int | None = None,
+    episodes: int,
+    bag: str,
+    variant: str = "standard",
+    seed: int = 0,
+    namespace: str = "",
+    log_dir: str | None = None,
+    verbose: bool = False,
+    graph: str = "explore",
+    timeout_per_episode: float = 60.0,
+    chunk_size: int | None = None,
 ) -> ExploreResult:
     """Run the exploration graph for ``episodes`` episodes; returns what was recorded."""
     if episodes < 1:
@@ -141,14 +151,18 @@ def explore(
         raise FileExistsError(f"bag {bag} already exists; choose another --bag or delete it")
     prepare_environment()
     recorder = {"bag": str(bag_path)} | ({"chunk_size": chunk_size} if chunk_size else {})
-    spec = with_parameters(load_graph(graph_path(graph)), {
-        "sim_bridge": {"max_episodes": episodes, "variant": variant, "seed": seed},
-        "planner": {"seed": seed * 2 + 1},
-        "recorder": recorder,
-    })
+    spec = with_parameters(
+        load_graph(graph_path(graph)),
+        {
+            "sim_bridge": {"max_episodes": episodes, "variant": variant, "seed": seed},
+            "planner": {"seed": seed * 2 + 1},
+            "recorder": recorder,
+        },
+    )
     log_dir = log_dir or str(bag_path.parent / "logs" / f"{bag_path.name}")
-    launcher = Launcher(spec, log_dir, namespace=namespace or None,
-                        output=sys.stdout if verbose else None)
+    launcher = Launcher(
+        spec, log_dir, namespace=namespace or None, output=sys.stdout if verbose else None
+    )
     started = time.monotonic()
     monitor = None
     launcher.start()
@@ -167,7 +181,9 @@ def explore(
         while monitor.complete < episodes:
             _check_alive(launcher, log_dir)
             if time.monotonic() - t0 > timeout_per_episode * episodes:
-                raise TimeoutError(f"exploration stalled at {monitor.complete}/{episodes} episodes")
+                raise TimeoutError(
+                    f"exploration stalled at {monitor.complete}/{episodes} episodes"
+                )
             if monitor.complete != last_report and (verbose or sys.stdout.isatty()):
                 print(f"explore: {monitor.complete}/{episodes} episodes", flush=True)
                 last_report = monitor.complete
@@ -180,13 +196,19 @@ def explore(
             monitor.close()
         codes = launcher.stop()
     if codes.get("recorder") not in (0, None):
-        print(f"warning: recorder exited with {codes.get('recorder')}; see {log_dir}",
-              file=sys.stderr)
+        print(
+            f"warning: recorder exited with {codes.get('recorder')}; see {log_dir}",
+            file=sys.stderr,
+        )
     frames = 30
     return ExploreResult(
-        bag=str(bag_path), episodes=episodes,
+        bag=str(bag_path),
+        episodes=episodes,
         transitions=episodes * (int(_sim_param(spec, "episode_frames", frames)) - 2),
-        seconds=seconds, command_timeouts=timeouts, recorder_exit=codes.get("recorder"),
+        seconds=seconds,
+        wall_seconds=time.monotonic() - started,
+        command_timeouts=timeouts,
+        recorder_exit=codes.get("recorder"),
     )
 
 
@@ -220,5 +242,6 @@ def _wait_for_recorder(monitor: _Monitor, steps: int, timeout: float) -> None:
         if counts.get(step_topic, 0) >= steps and counts.get(image_topic, 0) >= steps:
             return
         time.sleep(0.05)
-    print(f"warning: recorder reported {monitor.recorder_counts} of {steps} steps",
-          file=sys.stderr)
+    print(
+        f"warning: recorder reported {monitor.recorder_counts} of {steps} steps", file=sys.stderr
+    )

@@ -153,8 +153,12 @@ class Launcher:
     """
 
     def __init__(
-        self, graph: GraphSpec, log_dir: str | Path, namespace: str | None = None,
-        env: dict[str, str] | None = None, output: TextIO | None = sys.stdout,
+        self,
+        graph: GraphSpec,
+        log_dir: str | Path,
+        namespace: str | None = None,
+        env: dict[str, str] | None = None,
+        output: TextIO | None = sys.stdout,
     ) -> None:
         self.graph = graph
         self.namespace = graph.namespace if namespace is None else namespace
@@ -195,8 +199,13 @@ class Launcher:
     def _spawn(self, child: _Child) -> None:
         child.starts += 1
         child.process = subprocess.Popen(
-            child.command, env=child.env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=_die_with_parent,
+            child.command,
+            env=child.env,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+            preexec_fn=_die_with_parent,
         )
         self._say(child.spec.name, f"started pid {child.process.pid} (start {child.starts})")
         child.pump = threading.Thread(
@@ -258,7 +267,8 @@ class Launcher:
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
             alive = [
-                c for c in self._children
+                c
+                for c in self._children
                 if (c.process and c.process.poll() is None)
                 or (c.spec.respawn and not self._stopping.is_set())
             ]

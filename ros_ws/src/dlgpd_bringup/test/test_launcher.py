@@ -15,10 +15,20 @@ from dlgpd_bringup.launcher import parse_graph, ros_environment
 
 GRAPH = {
     "nodes": [
-        {"name": "sim_bridge", "package": "sim_bridge", "executable": "sim_bridge",
-         "parameters": {"mode": "realtime", "initial_state": "swingup", "episode_frames": 100}},
-        {"name": "planner", "package": "planner", "executable": "planner", "respawn": True,
-         "respawn_delay": 0.5, "parameters": {"policy": "zero"}},
+        {
+            "name": "sim_bridge",
+            "package": "sim_bridge",
+            "executable": "sim_bridge",
+            "parameters": {"mode": "realtime", "initial_state": "swingup", "episode_frames": 100},
+        },
+        {
+            "name": "planner",
+            "package": "planner",
+            "executable": "planner",
+            "respawn": True,
+            "respawn_delay": 0.5,
+            "parameters": {"policy": "zero"},
+        },
     ]
 }
 
@@ -52,7 +62,9 @@ class Up:
         path.write_text(yaml.safe_dump(graph))
         self.proc = subprocess.Popen(
             [str(REPO / "dlgpd"), "up", str(path), "--log-dir", str(tmp_path / "logs"), *extra],
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
         )
         self.lines: list[str] = []
         self.pids: dict[str, list[int]] = {}
@@ -100,8 +112,9 @@ def wait_dead(pids, timeout):
 def test_signal_stops_every_child_within_5_s(tmp_path, ros_domain, sig):
     up = Up(tmp_path)
     up.wait_for(lambda: len(up.pids) == 2, what="two nodes started")
-    up.wait_for(lambda: any("sim_bridge: realtime" in line for line in up.lines),
-                what="sim_bridge running")
+    up.wait_for(
+        lambda: any("sim_bridge: realtime" in line for line in up.lines), what="sim_bridge running"
+    )
     pids = up.all_pids()
     started = time.monotonic()
     up.proc.send_signal(sig)
@@ -144,17 +157,25 @@ def test_unknown_executable_fails_clearly(tmp_path, ros_domain):
     bad = {"nodes": [{"name": "x", "package": "no_such_pkg", "executable": "x"}]}
     path = tmp_path / "bad.yaml"
     path.write_text(yaml.safe_dump(bad))
-    result = subprocess.run([str(REPO / "dlgpd"), "up", str(path)], capture_output=True,
-                            text=True, timeout=60)
+    result = subprocess.run(
+        [str(REPO / "dlgpd"), "up", str(path)], capture_output=True, text=True, timeout=60
+    )
     assert result.returncode == 2
     assert "no_such_pkg" in result.stderr and "not found" in result.stderr
 
 
 def test_every_subcommand_has_help():
-    for args in (["--help"], ["up", "--help"], ["explore", "--help"], ["bag", "--help"],
-                 ["bag", "info", "--help"], ["bag", "recover", "--help"]):
-        result = subprocess.run([str(REPO / "dlgpd"), *args], capture_output=True, text=True,
-                                timeout=60)
+    for args in (
+        ["--help"],
+        ["up", "--help"],
+        ["explore", "--help"],
+        ["bag", "--help"],
+        ["bag", "info", "--help"],
+        ["bag", "recover", "--help"],
+    ):
+        result = subprocess.run(
+            [str(REPO / "dlgpd"), *args], capture_output=True, text=True, timeout=60
+        )
         assert result.returncode == 0 and "usage: dlgpd" in result.stdout, args
 
 
