@@ -20,7 +20,7 @@ class Planner(Node):
         super().__init__("planner")
         self.config: PlannerConfig = declare_config(self, PlannerConfig, DESCRIPTIONS)
         self.policy = make_policy(self.config)
-        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
         self.command_pub = self.create_publisher(
             Float64MultiArray, "effort_controller/commands", qos
         )

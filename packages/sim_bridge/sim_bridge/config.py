@@ -26,6 +26,7 @@ class SimConfig:
     wait_for_subscribers: int = 0
     start_timeout: float = 30.0
     realtime_factor: float = 1.0
+    qos_depth: int = 1000
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -47,6 +48,8 @@ class SimConfig:
             raise ValueError(f"wait_for_subscribers must be >= 0, got {self.wait_for_subscribers}")
         if not self.start_timeout > 0:
             raise ValueError(f"start_timeout must be > 0 s, got {self.start_timeout}")
+        if self.qos_depth < 1:
+            raise ValueError(f"qos_depth must be >= 1, got {self.qos_depth}")
         if not self.realtime_factor > 0:
             raise ValueError(f"realtime_factor must be > 0, got {self.realtime_factor}")
 
@@ -65,6 +68,8 @@ DESCRIPTIONS: dict[str, str] = {
     "(and, in lockstep, one command publisher)",
     "start_timeout": "seconds to wait for the subscribers before starting anyway (logged)",
     "realtime_factor": "realtime: wall-clock speed-up (1.0 = 20 Hz for dt = 0.05)",
+    "qos_depth": "history depth of the reliable publishers (a lagging subscriber loses nothing "
+    "until it is this many messages behind)",
 }
 
 assert set(DESCRIPTIONS) == {f.name for f in fields(SimConfig)}

@@ -49,7 +49,9 @@ class SimBridge(Node):
         self._stop = threading.Event()
         self._held_command = 0.0  # realtime: zero-order hold of the last command
 
-        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        # Deep reliable history: a subscriber that lags for a moment (the recorder compressing a
+        # chunk) catches up instead of losing samples that keep-last 10 would overwrite.
+        qos = QoSProfile(depth=self.config.qos_depth, reliability=ReliabilityPolicy.RELIABLE)
         self.image_pub = self.create_publisher(Image, "camera/image_raw", qos)
         self.info_pub = self.create_publisher(CameraInfo, "camera/camera_info", qos)
         self.joint_pub = self.create_publisher(JointState, "joint_states", qos)

@@ -68,6 +68,12 @@ def _cmd_explore(args: argparse.Namespace) -> int:
         Path(args.json).write_text(json.dumps(result.__dict__ | {"transitions_per_s": rate}))
     if args.info:
         print(format_info(bag_info(result.bag)))
+    if result.recorder_missing:
+        print(
+            f"dlgpd explore: error: the bag misses {result.recorder_missing} frames/steps",
+            file=sys.stderr,
+        )
+        return 1
     return 0 if result.recorder_exit in (0, None) else 1
 
 
@@ -91,6 +97,19 @@ def _cmd_bag_recover(args: argparse.Namespace) -> int:
         f"metadata.yaml written"
     )
     return 0
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from dlgpd_bringup.train_cmd import run_training
+
+    run_training(args)
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from dlgpd_bringup.evaluate_cmd import run_evaluation
+
+    return run_evaluation(args)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -160,9 +179,15 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _raise_interrupt(signum, _frame) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     args = build_parser().parse_args(argv)
+    if args.command != "up":  # `up` installs its own handlers; elsewhere SIGTERM = Ctrl-C
+        signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:

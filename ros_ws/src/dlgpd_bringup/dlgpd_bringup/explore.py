@@ -22,6 +22,7 @@ class ExploreResult:
     wall_seconds: float
     command_timeouts: int
     recorder_exit: int | None
+    recorder_missing: int = 0
 
 
 def private_domain_id() -> int:
@@ -61,6 +62,7 @@ class _Monitor:
         self.complete = 0
         self.truncated = 0
         self.timeouts = 0
+        self.sim_counters: dict[str, int] = {}
         self.recorder_counts: dict[str, int] = {}
         self._lock = threading.Lock()
         qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
@@ -90,6 +92,9 @@ class _Monitor:
 
     def _on_diag(self, msg) -> None:
         for status in msg.status:
+            if "sim_bridge" in status.name:
+                with self._lock:
+                    self.sim_counters = {kv.key: int(kv.value) for kv in status.values}
             if "recorder" in status.name:
                 with self._lock:
                     for kv in status.values:
@@ -180,6 +185,8 @@ def explore(
         last_report = 0
         while monitor.complete < episodes:
             _check_alive(launcher, log_dir)
+            if monitor.sim_counters.get("episodes", 0) >= episodes and _sim_idle(monitor):
+                break  # the sim is done even if this monitor missed a StepInfo
             if time.monotonic() - t0 > timeout_per_episode * episodes:
                 raise TimeoutError(
                     f"exploration stalled at {monitor.complete}/{episodes} episodes"
@@ -189,7 +196,8 @@ def explore(
                 last_report = monitor.complete
             time.sleep(0.02)
         seconds = time.monotonic() - t0
-        _wait_for_recorder(monitor, monitor.steps, timeout=15.0)
+        frames = episodes * int(_sim_param(spec, "episode_frames", 30))
+        missing = _wait_for_recorder(monitor, frames, timeout=15.0)
         timeouts = monitor.timeouts
     finally:
         if monitor is not None:
@@ -200,15 +208,15 @@ def explore(
             f"warning: recorder exited with {codes.get('recorder')}; see {log_dir}",
             file=sys.stderr,
         )
-    frames = 30
     return ExploreResult(
         bag=str(bag_path),
         episodes=episodes,
-        transitions=episodes * (int(_sim_param(spec, "episode_frames", frames)) - 2),
+        transitions=episodes * (int(_sim_param(spec, "episode_frames", 30)) - 2),
         seconds=seconds,
         wall_seconds=time.monotonic() - started,
         command_timeouts=timeouts,
         recorder_exit=codes.get("recorder"),
+        recorder_missing=missing,
     )
 
 
@@ -231,6 +239,12 @@ def _check_alive(launcher: Launcher, log_dir: str) -> None:
             raise RuntimeError(
                 f"{name} exited with code {child.process.returncode}; log {child.log_path}:\n{tail}"
             )
+
+
+def _sim_idle(monitor: _Monitor) -> bool:
+    before = monitor.sim_counters.get("frames", -1)
+    time.sleep(1.2)  # diagnostics come once a second
+    return monitor.sim_counters.get("frames", -2) == before
 
 
 def _wait_for_recorder(monitor: _Monitor, steps: int, timeout: float) -> None:

@@ -1,0 +1,168 @@
+"""The DLGPD model: encoder, decoder, transition GPs, reward GP and the latent normalisation.
+
+Saved as a folder: ``model.safetensors`` (all tensors, loaded without pickle) and
+``model.json`` (architecture, normalisation, training record). The normalisation statistics are
+part of the checkpoint, so a loaded model needs no training data to encode consistently.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from latent_encoder.networks import Decoder, Encoder, NetworkConfig
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from gp_dynamics.gps import RewardGP, TransitionGP, hyperparameters
+from gp_dynamics.posterior import MEAN_CONSTANT, MEAN_IDENTITY, GPHyper, GPPosterior
+
+WEIGHTS = "model.safetensors"
+RECORD = "model.json"
+FORMAT = "dlgpd-model/1"
+
+
+class CheckpointError(RuntimeError):
+    """A model folder that is missing, corrupted or does not match this code."""
+
+
+class DLGPDModel(nn.Module):
+    """All learned parts. ``latent_mean`` / ``latent_std`` standardise encoder means for the GPs."""
+
+    def __init__(self, network: NetworkConfig, action_dim: int = 1) -> None:
+        super().__init__()
+        self.network, self.action_dim = network, action_dim
+        d = network.latent_dim
+        self.encoder = Encoder(network)
+        self.decoder = Decoder(network)
+        self.transition = TransitionGP(d, action_dim)
+        self.reward = RewardGP(d, action_dim)
+        self.register_buffer("latent_mean", torch.zeros(d))
+        self.register_buffer("latent_std", torch.ones(d))
+        self.register_buffer("minimum_reward", torch.tensor(0.0))
+
+    @property
+    def latent_dim(self) -> int:
+        return self.network.latent_dim
+
+    def normalise(self, latent: torch.Tensor) -> torch.Tensor:
+        return (latent - self.latent_mean) / self.latent_std
+
+    def denormalise(self, latent: torch.Tensor) -> torch.Tensor:
+        return latent * self.latent_std + self.latent_mean
+
+    @torch.no_grad()
+    def encode_mean(self, obs: torch.Tensor, batch: int = 2048) -> torch.Tensor:
+        """Normalised encoder means ``N x D`` of observations ``N x 6 x R x R``."""
+        out = [self.encoder(obs[i : i + batch])[0] for i in range(0, obs.shape[0], batch)]
+        return self.normalise(torch.cat(out)) if out else torch.zeros(0, self.latent_dim)
+
+    def transition_hyper(self) -> GPHyper:
+        return GPHyper(**hyperparameters(self.transition), mean=MEAN_IDENTITY)
+
+    def reward_hyper(self) -> GPHyper:
+        h = hyperparameters(self.reward)
+        return GPHyper(
+            **h, mean=MEAN_CONSTANT, constant=self.reward.mean_module.constant.detach().reshape(1)
+        )
+
+    # -- checkpoint -------------------------------------------------------------------------
+    def save(self, folder: str | Path, record: dict) -> str:
+        """Write weights and JSON record; returns the checkpoint id (hash of the weights)."""
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        tensors = {k: v.detach().contiguous().clone() for k, v in self.state_dict().items()}
+        save_file(tensors, str(folder / WEIGHTS), metadata={"format": FORMAT})
+        digest = hashlib.sha256((folder / WEIGHTS).read_bytes()).hexdigest()[:16]
+        full = {
+            "format": FORMAT,
+            "checkpoint_id": digest,
+            "network": self.network.to_dict(),
+            "action_dim": self.action_dim,
+            "normalisation": {"mean": self.latent_mean.tolist(), "std": self.latent_std.tolist()},
+            "minimum_reward": float(self.minimum_reward),
+        } | record
+        (folder / RECORD).write_text(json.dumps(full, indent=2))
+        return digest
+
+
+@dataclass
+class LoadedModel:
+    model: DLGPDModel
+    record: dict
+
+    @property
+    def checkpoint_id(self) -> str:
+        return self.record["checkpoint_id"]
+
+
+def load_model(folder: str | Path) -> LoadedModel:
+    """Load a model folder safely (safetensors, no pickle); clear errors when it is not usable."""
+    folder = Path(folder)
+    weights, record_path = folder / WEIGHTS, folder / RECORD
+    for path in (weights, record_path):
+        if not path.is_file():
+            raise CheckpointError(
+                f"{path} is missing; train a model with `dlgpd train --out {folder}`"
+            )
+    try:
+        record = json.loads(record_path.read_text())
+    except json.JSONDecodeError as exc:
+        raise CheckpointError(f"{record_path} is not valid JSON: {exc}") from None
+    if record.get("format") != FORMAT:
+        raise CheckpointError(
+            f"{folder} has format {record.get('format')!r}, this code reads {FORMAT!r}"
+        )
+    digest = hashlib.sha256(weights.read_bytes()).hexdigest()[:16]
+    if digest != record.get("checkpoint_id"):
+        raise CheckpointError(
+            f"{weights} does not match its record (hash {digest}, expected "
+            f"{record.get('checkpoint_id')}): the file is corrupted or was replaced"
+        )
+    try:
+        tensors = load_file(str(weights))
+    except Exception as exc:  # noqa: BLE001 (safetensors raises several types)
+        raise CheckpointError(f"{weights} cannot be read: {exc}") from None
+    network = NetworkConfig.from_dict(record["network"])
+    model = DLGPDModel(network, int(record["action_dim"]))
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(tensors))
+    unexpected = sorted(set(tensors) - set(expected))
+    wrong = sorted(
+        k for k in set(expected) & set(tensors) if expected[k].shape != tensors[k].shape
+    )
+    if missing or unexpected or wrong:
+        raise CheckpointError(
+            f"{weights} does not fit the {network.name} architecture: missing {missing[:3]}, "
+            f"unexpected {unexpected[:3]}, wrong shape {wrong[:3]}"
+        )
+    model.load_state_dict(tensors)
+    model.eval()
+    return LoadedModel(model, record)
+
+
+class Dynamics:
+    """Transition and reward posteriors of one evidence version (used by planners)."""
+
+    def __init__(self, model: DLGPDModel, evidence, dtype: torch.dtype = torch.float32) -> None:
+        x = torch.cat([evidence.states, evidence.actions], dim=1)
+        self.evidence_id = evidence.evidence_id
+        self.latent_dim, self.action_dim = model.latent_dim, model.action_dim
+        self.transition = GPPosterior(model.transition_hyper(), x, evidence.next_states.T, dtype)
+        reward_x = torch.cat([evidence.reward_states, evidence.reward_actions], dim=1)
+        self.reward = GPPosterior(model.reward_hyper(), reward_x, evidence.rewards[None], dtype)
+
+    def step(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Mean next states ``M x D`` for ``M x D`` states and ``M x K`` actions."""
+        return self.transition.mean(torch.cat([states, actions], dim=1)).T
+
+    def step_with_variance(self, states, actions) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, var = self.transition.mean_and_variance(torch.cat([states, actions], dim=1))
+        return mean.T, var.T
+
+    def reward_of(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Mean reward ``M`` of r(s, a)."""
+        return self.reward.mean(torch.cat([states, actions], dim=1))[0]

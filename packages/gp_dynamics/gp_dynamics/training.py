@@ -1,0 +1,270 @@
+"""Joint training of encoder, decoder, transition GPs and reward GP (DLGPD eq. 3 + SNR penalty).
+
+Per batch of whole episodes (every observation encoded once, consecutive pairs as transitions):
+
+    loss = BCE(decoder(s'), o')                    (I)   reconstruction, one reparametrised sample
+         - sum_d log sigma_d(o')                   (II)  encoder entropy (up to a constant)
+         - sum_d MLL_d(S' | S, A) / N              (III) transition GPs on batch-standardised S, S'
+         - MLL(R | sg(S), A) / N                   (IV)  reward GP, no gradient into the encoder
+         + sum_k (log SNR_k / log 10)^8            SNR penalty (appendix B)
+
+averaged per transition. Latents are standardised batch-wise for the GPs; after training the
+statistics of the encoder means over the whole training set are stored in the model.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+
+import gpytorch
+import numpy as np
+import torch
+from latent_encoder.networks import CONFIGS
+from torch.nn import functional as F
+
+from gp_dynamics.data import Rollouts
+from gp_dynamics.evidence import build_evidence, encode_rollouts
+from gp_dynamics.gps import enforce_noise_floor, snr_penalty
+from gp_dynamics.model import DLGPDModel, Dynamics
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Training recipe. ``paper``: 64x64 paper networks, batch 1024, 2000 epochs."""
+
+    network: str = "fast"
+    epochs: int = 150
+    batch_transitions: int = 1024
+    learning_rate: float = 1e-3
+    seed: int = 0
+    validation_episodes: int = 10
+    validation_evidence: int = 50
+    validation_horizon: int = 10
+    threads: int = 2
+
+    def __post_init__(self) -> None:
+        if self.network not in CONFIGS:
+            raise ValueError(f"network must be one of {sorted(CONFIGS)}, got {self.network!r}")
+        for name in ("epochs", "batch_transitions", "threads"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not self.learning_rate > 0:
+            raise ValueError(f"learning_rate must be > 0, got {self.learning_rate}")
+
+
+PRESETS = {
+    "fast": TrainConfig(),
+    "paper": TrainConfig(network="paper", epochs=2000, batch_transitions=1024),
+}
+
+
+@dataclass
+class EpochLog:
+    epoch: int
+    loss: float
+    reconstruction: float
+    entropy: float
+    transition_mll: float
+    reward_mll: float
+    snr: float
+    seconds: float
+
+
+def _standardise(s: torch.Tensor, s2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    both = torch.cat([s, s2])
+    mean, std = both.mean(0), both.std(0).clamp_min(1e-6)
+    return (s - mean) / std, (s2 - mean) / std
+
+
+def batch_loss(model: DLGPDModel, obs: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor):
+    """Loss terms of one batch: ``obs`` E x (T+1) x 6 x R x R, ``actions`` E x T x K, ``rewards`` E x T."""
+    e, t1 = obs.shape[:2]
+    flat = obs.reshape(e * t1, *obs.shape[2:])
+    mean, std = model.encoder(flat)
+    sample = mean + std * torch.randn_like(std)
+    latent = sample.reshape(e, t1, -1)
+    s = latent[:, :-1].reshape(-1, model.latent_dim)
+    s2 = latent[:, 1:].reshape(-1, model.latent_dim)
+    a = actions.reshape(-1, model.action_dim)
+    r = rewards.reshape(-1)
+    n = s.shape[0]
+
+    # (I) reconstruction of O' and (II) entropy of q(S' | O')
+    next_idx = torch.arange(e * t1).reshape(e, t1)[:, 1:].reshape(-1)
+    logits = model.decoder(sample[next_idx])
+    target = flat[next_idx]
+    reconstruction = F.binary_cross_entropy_with_logits(logits, target, reduction="sum") / n
+    entropy = std[next_idx].log().sum(-1).mean()
+
+    # (III) transition GPs on batch-standardised latents
+    sn, s2n = _standardise(s, s2)
+    x = torch.cat([sn, a], dim=1)
+    gp = model.transition
+    xb = gp.batched_inputs(x)
+    gp.set_train_data(inputs=xb, targets=s2n.T, strict=False)
+    transition_mll = gpytorch.mlls.ExactMarginalLogLikelihood(gp.likelihood, gp)(
+        gp(xb), s2n.T
+    ).sum()
+
+    # (IV) reward GP, no gradient into the encoder
+    xr = torch.cat([sn.detach(), a], dim=1)
+    rg = model.reward
+    rg.set_train_data(inputs=xr, targets=r, strict=False)
+    reward_mll = gpytorch.mlls.ExactMarginalLogLikelihood(rg.likelihood, rg)(rg(xr), r)
+
+    snr = snr_penalty(gp) + snr_penalty(rg)
+    loss = reconstruction - entropy - transition_mll - reward_mll + snr
+    return loss, {
+        "reconstruction": reconstruction.item(),
+        "entropy": entropy.item(),
+        "transition_mll": transition_mll.item(),
+        "reward_mll": reward_mll.item(),
+        "snr": snr.item(),
+    }
+
+
+def train(
+    rollouts: Rollouts,
+    config: TrainConfig,
+    progress=None,
+    log=print,
+) -> tuple[DLGPDModel, list[EpochLog], dict]:
+    """Train on all but ``config.validation_episodes`` episodes; returns model, logs, validation."""
+    torch.manual_seed(config.seed)
+    np.random.seed(config.seed)
+    torch.set_num_threads(config.threads)
+    network = CONFIGS[config.network]
+    if rollouts.frames.shape[-1] != network.resolution:
+        raise ValueError(
+            f"rollouts are at {rollouts.frames.shape[-1]} px, the {network.name} network needs "
+            f"{network.resolution}"
+        )
+    generator = torch.Generator().manual_seed(config.seed)
+    order = torch.randperm(rollouts.episodes, generator=generator)
+    n_val = min(config.validation_episodes, max(0, rollouts.episodes - 2))
+    train_set, val_set = rollouts.subset(order[n_val:]), rollouts.subset(order[:n_val])
+    model = DLGPDModel(network, rollouts.actions.shape[-1])
+    model.minimum_reward.fill_(float(train_set.rewards.min()))
+    model.reward.initialise(
+        train_set.rewards[: max(1, config.batch_transitions // 28)].reshape(-1),
+        float(train_set.rewards.min()),
+    )
+    model.train()
+    optimiser = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
+    per_episode = rollouts.actions.shape[1]
+    episodes_per_batch = max(1, config.batch_transitions // per_episode)
+    logs: list[EpochLog] = []
+    for epoch in range(config.epochs):
+        started = time.monotonic()
+        perm = torch.randperm(train_set.episodes, generator=generator)
+        sums = {
+            "loss": 0.0,
+            "reconstruction": 0.0,
+            "entropy": 0.0,
+            "transition_mll": 0.0,
+            "reward_mll": 0.0,
+            "snr": 0.0,
+        }
+        batches = 0
+        for start in range(0, train_set.episodes, episodes_per_batch):
+            idx = perm[start : start + episodes_per_batch]
+            if len(idx) < max(2, episodes_per_batch // 2):
+                continue  # a tiny remainder batch makes a poor GP subset
+            obs = train_set.observations(idx)
+            loss, terms = batch_loss(model, obs, train_set.actions[idx], train_set.rewards[idx])
+            optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            optimiser.step()
+            enforce_noise_floor(model.transition)
+            enforce_noise_floor(model.reward)
+            sums["loss"] += loss.item()
+            for k, v in terms.items():
+                sums[k] += v
+            batches += 1
+        entry = EpochLog(
+            epoch + 1,
+            *(
+                sums[k] / max(1, batches)
+                for k in (
+                    "loss",
+                    "reconstruction",
+                    "entropy",
+                    "transition_mll",
+                    "reward_mll",
+                    "snr",
+                )
+            ),
+            time.monotonic() - started,
+        )
+        logs.append(entry)
+        if progress is not None:
+            progress(entry)
+    model.eval()
+    finalise_normalisation(model, train_set)
+    validation = validate(model, train_set, val_set, config) if n_val else {}
+    return model, logs, validation
+
+
+@torch.no_grad()
+def finalise_normalisation(model: DLGPDModel, rollouts: Rollouts) -> None:
+    """Fixed latent statistics from the encoder means of the whole training set (paper 2.2)."""
+    model.latent_mean.zero_()
+    model.latent_std.fill_(1.0)
+    s, _, s2, _ = encode_rollouts(model, rollouts)
+    both = torch.cat([s, s2])
+    model.latent_mean.copy_(both.mean(0))
+    model.latent_std.copy_(both.std(0).clamp_min(1e-6))
+
+
+@torch.no_grad()
+def validate(
+    model: DLGPDModel, train_set: Rollouts, val_set: Rollouts, config: TrainConfig
+) -> dict:
+    """Open-loop multi-step prediction on held-out episodes, conditioned on training evidence.
+
+    From the encoder mean of each validation episode's first observation, the transition GP
+    mean is rolled forward with the recorded actions; errors are measured against the encoder
+    means of the true observations (normalised latent RMSE) and in image space (per-pixel
+    binary cross-entropy and mean absolute error of the decoded prediction).
+    """
+    n_evidence = min(config.validation_evidence, train_set.episodes)
+    evidence = build_evidence(model, train_set.subset(list(range(n_evidence))))
+    dynamics = Dynamics(model, evidence, dtype=torch.float64)
+    obs = val_set.observations(slice(None))
+    e, t1 = obs.shape[:2]
+    truth = model.encode_mean(obs.reshape(e * t1, *obs.shape[2:])).reshape(e, t1, -1).double()
+    horizon = min(config.validation_horizon, t1 - 1)
+    state = truth[:, 0]
+    latent_rmse, image_bce, image_mae, reward_rmse = [], [], [], []
+    for h in range(1, horizon + 1):
+        action = val_set.actions[:, h - 1].double()
+        reward_pred = dynamics.reward_of(state, action).double()
+        reward_rmse.append(
+            float((reward_pred - val_set.rewards[:, h - 1].double()).pow(2).mean().sqrt())
+        )
+        state = dynamics.step(state, action).double()
+        latent_rmse.append(float((state - truth[:, h]).pow(2).mean().sqrt()))
+        logits = model.decoder(model.denormalise(state.float()))
+        target = obs[:, h]
+        image_bce.append(float(F.binary_cross_entropy_with_logits(logits, target)))
+        image_mae.append(float((torch.sigmoid(logits) - target).abs().mean()))
+    one_step_reward = dynamics.reward_of(
+        truth[:, :-1].reshape(-1, model.latent_dim),
+        val_set.actions.reshape(-1, model.action_dim).double(),
+    )
+    reward_err = one_step_reward.double() - val_set.rewards.reshape(-1).double()
+    return {
+        "episodes": e,
+        "evidence_rollouts": n_evidence,
+        "horizon": horizon,
+        "latent_rmse": latent_rmse,
+        "image_bce": image_bce,
+        "image_mae": image_mae,
+        "reward_rmse_open_loop": reward_rmse,
+        "reward_rmse_one_step": float(reward_err.pow(2).mean().sqrt()),
+    }
+
+
+def describe(config: TrainConfig) -> dict:
+    return asdict(config)

@@ -1,0 +1,189 @@
+"""gp_dynamics core: posterior vs a numpy reference, gpytorch agreement, checkpoints, training."""
+
+import json
+import subprocess
+import sys
+
+import gpytorch
+import numpy as np
+import pytest
+import torch
+from gp_dynamics.gps import TransitionGP, enforce_noise_floor, snr_penalty
+from gp_dynamics.model import CheckpointError, DLGPDModel, Dynamics, load_model
+from gp_dynamics.posterior import MEAN_CONSTANT, MEAN_IDENTITY, GPHyper, GPPosterior
+from latent_encoder.networks import NetworkConfig
+
+TINY = NetworkConfig("tiny", 16, (8, 8), 3, (8, 8))
+
+
+def numpy_posterior(ls, os_, noise, x, y, xq, prior):
+    """Textbook GP regression (Rasmussen & Williams eq. 2.25/2.26) in numpy, one GP."""
+
+    def k(a, b):
+        d = ((a[:, None, :] - b[None, :, :]) / ls) ** 2
+        return os_ * np.exp(-0.5 * d.sum(-1))
+
+    kxx = k(x, x) + noise * np.eye(len(x))
+    kqx = k(xq, x)
+    mean = prior(xq) + kqx @ np.linalg.solve(kxx, y - prior(x))
+    var = os_ - np.einsum("ij,ji->i", kqx, np.linalg.solve(kxx, kqx.T))
+    return mean, var
+
+
+def test_posterior_matches_numpy_reference():
+    rng = np.random.default_rng(0)
+    x, xq = rng.normal(size=(40, 4)), rng.normal(size=(25, 4))
+    y = np.stack([np.sin(x[:, 0]) + x[:, g] for g in range(3)])
+    hyper = GPHyper(
+        torch.tensor(rng.uniform(0.5, 2.0, (3, 4))),
+        torch.tensor([1.0, 0.5, 2.0]),
+        torch.tensor([0.1, 0.05, 0.2]),
+        MEAN_IDENTITY,
+    )
+    post = GPPosterior(hyper, torch.tensor(x), torch.tensor(y))
+    mean, var = post.mean_and_variance(torch.tensor(xq))
+    for g in range(3):
+        ref_mean, ref_var = numpy_posterior(
+            hyper.lengthscale[g].numpy(),
+            float(hyper.outputscale[g]),
+            float(hyper.noise[g]),
+            x,
+            y[g],
+            xq,
+            lambda z, g=g: z[:, g],
+        )
+        np.testing.assert_allclose(mean[g].numpy(), ref_mean, atol=1e-5)
+        np.testing.assert_allclose(var[g].numpy(), ref_var, atol=1e-5)
+        np.testing.assert_allclose(post.mean(torch.tensor(xq))[g].numpy(), ref_mean, atol=1e-5)
+    constant = GPHyper(
+        hyper.lengthscale[:1],
+        hyper.outputscale[:1],
+        hyper.noise[:1],
+        MEAN_CONSTANT,
+        torch.tensor([-5.0]),
+    )
+    post = GPPosterior(constant, torch.tensor(x), torch.tensor(y[:1]))
+    ref, _ = numpy_posterior(
+        hyper.lengthscale[0].numpy(), 1.0, 0.1, x, y[0], xq, lambda z: np.full(len(z), -5.0)
+    )
+    np.testing.assert_allclose(post.mean(torch.tensor(xq))[0].numpy(), ref, atol=1e-5)
+
+
+def test_posterior_agrees_with_gpytorch_and_jacobian_is_exact():
+    torch.manual_seed(1)
+    gp = TransitionGP(3, 1).double()
+    with torch.no_grad():
+        gp.covar_module.base_kernel.lengthscale = torch.rand(3, 1, 4).double() + 0.5
+    x = torch.randn(30, 4, dtype=torch.float64)
+    y = torch.randn(3, 30, dtype=torch.float64)
+    gp.set_train_data(gp.batched_inputs(x), y, strict=False)
+    gp.eval()
+    xq = torch.randn(7, 4, dtype=torch.float64)
+    with torch.no_grad(), gpytorch.settings.fast_computations(False, False, False):
+        ref = gp(gp.batched_inputs(xq)).mean
+    from gp_dynamics.gps import hyperparameters
+
+    post = GPPosterior(GPHyper(**hyperparameters(gp), mean=MEAN_IDENTITY), x, y)
+    torch.testing.assert_close(post.mean(xq), ref, atol=1e-5, rtol=1e-5)
+    jac = post.jacobian_mean(xq)
+    numeric = torch.autograd.functional.jacobian(lambda z: post.mean(z[None])[:, 0], xq[0])
+    torch.testing.assert_close(jac[:, 0], numeric, atol=1e-6, rtol=1e-6)
+
+
+def test_noise_floor_and_snr_penalty():
+    gp = TransitionGP(3, 1)
+    gp.likelihood.noise = 1e-6
+    enforce_noise_floor(gp)
+    assert torch.all(gp.likelihood.noise >= 1e-3 * gp.covar_module.outputscale - 1e-9)
+    gp.likelihood.noise = gp.covar_module.outputscale.detach()[:, None]
+    assert float(snr_penalty(gp)) == pytest.approx(0.0, abs=1e-9)
+    gp.likelihood.noise = 1e-4 * gp.covar_module.outputscale.detach()[:, None]
+    assert float(snr_penalty(gp)) == pytest.approx(3 * 2.0**8, rel=1e-4)  # SNR 100 -> (2)^8
+
+
+def fake_rollouts(episodes=6, steps=8, resolution=16, seed=0):
+    from gp_dynamics.data import Rollouts
+
+    g = torch.Generator().manual_seed(seed)
+    frames = torch.zeros(episodes, steps + 2, 3, resolution, resolution)
+    angles = torch.rand(episodes, 1, generator=g) * 6.28 + 0.3 * torch.arange(steps + 2)
+    cols = ((torch.sin(angles) + 1) * (resolution - 1) / 2).long()
+    for e in range(episodes):
+        for t in range(steps + 2):
+            frames[e, t, 0, :, cols[e, t]] = 1.0  # a vertical red line moving sideways
+    actions = torch.rand(episodes, steps, 1, generator=g) * 4 - 2
+    rewards = -torch.cos(angles[:, 1:-1]) - 1
+    states = torch.stack([angles, torch.zeros_like(angles)], -1).double()
+    return Rollouts(frames, actions, rewards, states, ["standard"] * episodes, ["fake"])
+
+
+def test_training_runs_and_lowers_the_loss():
+    from gp_dynamics import training
+
+    rollouts = fake_rollouts()
+    config = training.TrainConfig(
+        epochs=15,
+        batch_transitions=24,
+        validation_episodes=1,
+        validation_evidence=3,
+        validation_horizon=3,
+        threads=1,
+    )
+    old = training.CONFIGS.copy()
+    training.CONFIGS["fast"] = TINY
+    try:
+        model, logs, validation = training.train(rollouts, config)
+    finally:
+        training.CONFIGS.update(old)
+    assert logs[-1].loss < logs[0].loss
+    assert logs[-1].reconstruction < logs[0].reconstruction
+    assert validation["horizon"] == 3 and len(validation["latent_rmse"]) == 3
+    assert torch.all(model.latent_std > 0)
+
+
+def test_save_load_predicts_identically_and_rejects_bad_checkpoints(tmp_path):
+    from gp_dynamics.evidence import build_evidence
+
+    torch.manual_seed(0)
+    model = DLGPDModel(TINY)
+    model.latent_mean.copy_(torch.tensor([0.1, -0.2, 0.3]))
+    model.latent_std.copy_(torch.tensor([1.5, 0.5, 2.0]))
+    model.eval()
+    rollouts = fake_rollouts()
+    checkpoint = model.save(tmp_path / "m", {"note": "test"})
+    loaded = load_model(tmp_path / "m")
+    assert loaded.checkpoint_id == checkpoint
+    ev_a = build_evidence(model, rollouts)
+    ev_b = build_evidence(loaded.model, rollouts)
+    assert ev_a.evidence_id == ev_b.evidence_id
+    s = torch.randn(5, 3)
+    a = torch.randn(5, 1)
+    da, db = Dynamics(model, ev_a), Dynamics(loaded.model, ev_b)
+    torch.testing.assert_close(da.step(s, a), db.step(s, a), atol=0, rtol=0)
+    torch.testing.assert_close(da.reward_of(s, a), db.reward_of(s, a), atol=0, rtol=0)
+    record = json.loads((tmp_path / "m" / "model.json").read_text())
+    assert record["normalisation"]["std"] == pytest.approx([1.5, 0.5, 2.0])
+
+    weights = tmp_path / "m" / "model.safetensors"
+    data = bytearray(weights.read_bytes())
+    data[-10] ^= 0xFF
+    weights.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match="corrupted or was replaced"):
+        load_model(tmp_path / "m")
+    with pytest.raises(CheckpointError, match="missing"):
+        load_model(tmp_path / "nothing")
+    other = DLGPDModel(NetworkConfig("tiny", 16, (8, 8), 2, (8, 8)))
+    other.save(tmp_path / "o", {})
+    record = json.loads((tmp_path / "o" / "model.json").read_text())
+    record["network"]["latent_dim"] = 3
+    (tmp_path / "o" / "model.json").write_text(json.dumps(record))
+    with pytest.raises(CheckpointError, match="does not fit"):
+        load_model(tmp_path / "o")
+
+
+def test_core_imports_no_ros():
+    code = (
+        "import sys, gp_dynamics.training, gp_dynamics.model, gp_dynamics.objective; "
+        "assert 'rclpy' not in sys.modules"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)

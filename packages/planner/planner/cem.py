@@ -1,0 +1,86 @@
+"""Cross-entropy method over action sequences (DLGPD section 2.4). Knows nothing of GPs or ROS.
+
+The optimiser sees only ``objective(actions) -> returns`` with actions ``N x H x K`` and returns
+``N``. Non-finite returns rank last (never near the top).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+
+
+@dataclass(frozen=True)
+class CEMConfig:
+    """Paper settings: horizon 20, 1000 candidates, 100 elites, <= 30 iterations, stop when the
+    first action's elite std <= 0.01. ``warm_start`` shifts the previous mean by one step."""
+
+    horizon: int = 20
+    candidates: int = 1000
+    elites: int = 100
+    iterations: int = 30
+    min_std: float = 0.01
+    initial_std: float = 1.0
+    warm_start: bool = False
+    action_low: float = -2.0
+    action_high: float = 2.0
+
+    def __post_init__(self) -> None:
+        if self.horizon < 1 or self.candidates < 2 or self.iterations < 1:
+            raise ValueError("horizon, candidates and iterations must be >= 1 (candidates >= 2)")
+        if not 1 <= self.elites <= self.candidates:
+            raise ValueError(f"elites must be in [1, candidates], got {self.elites}")
+        if not self.action_low < self.action_high:
+            raise ValueError("action_low must be < action_high")
+
+
+PAPER = CEMConfig()
+
+
+@dataclass
+class CEMResult:
+    actions: torch.Tensor  # H x K, the final mean
+    predicted_return: float
+    iterations: int
+
+
+class CEM:
+    """Stateful CEM (keeps the previous plan for warm starts)."""
+
+    def __init__(self, config: CEMConfig, action_dim: int = 1, seed: int = 0) -> None:
+        self.config, self.action_dim = config, action_dim
+        self.generator = torch.Generator().manual_seed(seed)
+        self._previous: torch.Tensor | None = None
+
+    def reset(self) -> None:
+        self._previous = None
+
+    def plan(self, objective: Callable[[torch.Tensor], torch.Tensor]) -> CEMResult:
+        c = self.config
+        h, k = c.horizon, self.action_dim
+        mean = torch.zeros(h, k)
+        if c.warm_start and self._previous is not None:
+            mean[:-1] = self._previous[1:]
+        std = torch.full((h, k), c.initial_std)
+        best_return, iterations = float("-inf"), 0
+        for iterations in range(1, c.iterations + 1):
+            # sample
+            noise = torch.randn(c.candidates, h, k, generator=self.generator)
+            candidates = (mean + std * noise).clamp(c.action_low, c.action_high)
+            # score
+            returns = objective(candidates)
+            returns = torch.where(
+                torch.isfinite(returns), returns, torch.full_like(returns, -torch.inf)
+            )
+            # select elites
+            top = torch.topk(returns, c.elites).indices
+            elites = candidates[top]
+            # update
+            mean, std = elites.mean(0), elites.std(0, unbiased=False)
+            best_return = float(returns[top].mean())
+            if float(std[0].max()) <= c.min_std:
+                break
+        self._previous = mean
+        return CEMResult(mean, best_return, iterations)

@@ -1,0 +1,94 @@
+"""`dlgpd evaluate` command: load model and evidence, run trials, print and save the record."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import torch
+from gp_dynamics.data import load_rollouts
+from gp_dynamics.evidence import build_evidence
+from gp_dynamics.model import Dynamics, load_model
+
+from dlgpd_bringup.evaluation import run_trial, summary
+from planner.cem import CEMConfig
+
+CEM_PRESETS = {
+    "paper": CEMConfig(),
+    "fast": CEMConfig(candidates=300, elites=30, iterations=5, warm_start=True),
+}
+
+
+def select_rollouts(rollouts, count: int, seed: int):
+    if not count or count >= rollouts.episodes:
+        return rollouts
+    if seed < 0:
+        return rollouts.subset(list(range(count)))
+    order = torch.randperm(rollouts.episodes, generator=torch.Generator().manual_seed(seed))
+    return rollouts.subset(order[:count].tolist())
+
+
+def cem_config(args) -> CEMConfig:
+    config = CEM_PRESETS[args.cem]
+    overrides = {
+        k: getattr(args, k)
+        for k in ("candidates", "iterations", "horizon")
+        if getattr(args, k) is not None
+    }
+    if "candidates" in overrides:
+        overrides["elites"] = max(1, overrides["candidates"] // 10)
+    return dataclasses.replace(config, **overrides)
+
+
+def run_evaluation(args) -> int:
+    torch.set_num_threads(2)
+    loaded = load_model(args.model)
+    model = loaded.model
+    pool = load_rollouts(args.evidence, model.network.resolution)
+    chosen = select_rollouts(pool, args.max_rollouts, args.evidence_seed)
+    evidence = build_evidence(model, chosen, checkpoint_id=loaded.checkpoint_id)
+    dynamics = Dynamics(model, evidence)
+    config = cem_config(args)
+    print(
+        f"evaluate: model {args.model} ({loaded.checkpoint_id}), evidence {evidence.rollouts} "
+        f"rollouts / {evidence.transitions} transitions of {list(evidence.variants)} "
+        f"(id {evidence.evidence_id}), variant {args.variant}, CEM {config.candidates} x "
+        f"{config.iterations} h{config.horizon}",
+        flush=True,
+    )
+    trials = []
+    for k in range(args.episodes):
+        started = time.monotonic()
+        trial = run_trial(
+            loaded, dynamics, config, args.variant, args.seed + k, args.steps, args.reward_samples
+        )
+        trials.append(trial)
+        print(
+            f"  episode {k} (seed {args.seed + k}): return {trial.total:9.1f}  "
+            f"success {str(trial.success):5}  ({time.monotonic() - started:.0f} s, "
+            f"plan {sum(trial.plan_ms) / len(trial.plan_ms):.0f} ms/step)",
+            flush=True,
+        )
+    record = summary(trials) | {
+        "model": str(args.model),
+        "checkpoint_id": loaded.checkpoint_id,
+        "evidence": {
+            "bags": list(args.evidence),
+            "rollouts": evidence.rollouts,
+            "evidence_seed": args.evidence_seed,
+            "evidence_id": evidence.evidence_id,
+            "variants": list(evidence.variants),
+        },
+        "variant": args.variant,
+        "cem": dataclasses.asdict(config),
+        "reward_samples": args.reward_samples,
+    }
+    print(
+        f"mean return {record['mean_return']:.1f}, successes {record['successes']}/{len(trials)}"
+    )
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(record, indent=2))
+    return 0

@@ -1,0 +1,89 @@
+"""`dlgpd evaluate`: closed-loop swing-up trials in the ROS-free env, planning from pixels.
+
+One function wires the parts: the env renders a frame, the encoder maps the two newest frames
+to a latent, CEM plans on the GP posterior of the evidence, the first action is applied.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from gp_dynamics.model import Dynamics, LoadedModel
+from gp_dynamics.objective import make_objective
+from latent_encoder.preprocess import FrameStacker
+
+from planner.cem import CEM, CEMConfig
+from sim_bridge.env import PendulumEnv
+
+TRIAL_STEPS = 150
+SUCCESS_WINDOW = 25
+SUCCESS_REWARD = -1.0
+
+
+@dataclass
+class Trial:
+    seed: int
+    rewards: list[float] = field(default_factory=list)
+    plan_ms: list[float] = field(default_factory=list)
+
+    @property
+    def total(self) -> float:
+        return float(np.sum(self.rewards))
+
+    @property
+    def success(self) -> bool:
+        tail = self.rewards[-SUCCESS_WINDOW:]
+        return len(tail) == SUCCESS_WINDOW and all(r > SUCCESS_REWARD for r in tail)
+
+
+def run_trial(
+    loaded: LoadedModel,
+    dynamics: Dynamics,
+    cem_config: CEMConfig,
+    variant: str,
+    seed: int,
+    steps: int = TRIAL_STEPS,
+    reward_samples: int = 0,
+) -> Trial:
+    """One swing-up from theta = pi +- 0.05, theta_dot = +-0.05 (seeded), ``steps`` planned steps."""
+    model = loaded.model
+    env = PendulumEnv(variant, image_size=64, seed=seed)
+    env.reset("swingup")
+    stacker = FrameStacker(model.network.resolution)
+    cem = CEM(cem_config, model.action_dim, seed=seed)
+    generator = torch.Generator().manual_seed(seed)
+    trial = Trial(seed)
+    try:
+        for _ in range(steps):
+            obs = stacker.push(env.render())
+            started = time.perf_counter()
+            with torch.no_grad():
+                latent = model.encode_mean(obs[None])[0]
+                objective = make_objective(dynamics, latent, reward_samples, generator)
+                plan = cem.plan(objective)
+            trial.plan_ms.append((time.perf_counter() - started) * 1e3)
+            action = float(plan.actions[0, 0])
+            trial.rewards.append(env.step(action).reward)
+    finally:
+        env.close()
+    return trial
+
+
+def summary(trials: list[Trial]) -> dict:
+    return {
+        "episodes": [
+            {
+                "return": t.total,
+                "success": t.success,
+                "rewards": t.rewards,
+                "seed": t.seed,
+                "plan_ms_p50": float(np.median(t.plan_ms)) if t.plan_ms else 0.0,
+            }
+            for t in trials
+        ],
+        "mean_return": float(np.mean([t.total for t in trials])) if trials else float("nan"),
+        "successes": int(sum(t.success for t in trials)),
+    }

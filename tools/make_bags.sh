@@ -1,0 +1,9 @@
+#!/usr/bin/env bash
+# The exploration bags behind the shipped model and its evaluation (seeds recorded here).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+explore() { [ -f "bags/$1/metadata.yaml" ] || ./dlgpd explore --bag "bags/$1" --episodes "$2" --seed "$3" --variant "$4"; }
+explore pendulum_train     500 1 standard         # training data (paper: 500 random rollouts)
+explore pendulum_evidence  200 2 standard         # separate evidence pool for evaluation
+explore pendulum_mass_1.5   50 3 mass_1.5         # transfer: heavier pole
+explore pendulum_inverted   50 4 inverted_action  # transfer: inverted motor
