@@ -37,6 +37,7 @@ class TrainConfig:
     epochs: int = 150
     batch_transitions: int = 1024
     learning_rate: float = 1e-3
+    transition_weight: float = 1.0
     seed: int = 0
     validation_episodes: int = 10
     validation_evidence: int = 50
@@ -77,7 +78,10 @@ def _standardise(s: torch.Tensor, s2: torch.Tensor) -> tuple[torch.Tensor, torch
     return (s - mean) / std, (s2 - mean) / std
 
 
-def batch_loss(model: DLGPDModel, obs: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor):
+def batch_loss(
+    model: DLGPDModel, obs: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor,
+    transition_weight: float = 1.0,
+):
     """Loss terms of one batch: ``obs`` E x (T+1) x 6 x R x R, ``actions`` E x T x K, ``rewards`` E x T."""
     e, t1 = obs.shape[:2]
     flat = obs.reshape(e * t1, *obs.shape[2:])
@@ -114,7 +118,7 @@ def batch_loss(model: DLGPDModel, obs: torch.Tensor, actions: torch.Tensor, rewa
     reward_mll = gpytorch.mlls.ExactMarginalLogLikelihood(rg.likelihood, rg)(rg(xr), r)
 
     snr = snr_penalty(gp) + snr_penalty(rg)
-    loss = reconstruction - entropy - transition_mll - reward_mll + snr
+    loss = reconstruction - entropy - transition_weight * transition_mll - reward_mll + snr
     return loss, {
         "reconstruction": reconstruction.item(),
         "entropy": entropy.item(),
@@ -172,7 +176,10 @@ def train(
             if len(idx) < max(2, episodes_per_batch // 2):
                 continue  # a tiny remainder batch makes a poor GP subset
             obs = train_set.observations(idx)
-            loss, terms = batch_loss(model, obs, train_set.actions[idx], train_set.rewards[idx])
+            loss, terms = batch_loss(
+                model, obs, train_set.actions[idx], train_set.rewards[idx],
+                config.transition_weight,
+            )
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             optimiser.step()
@@ -264,6 +271,25 @@ def validate(
         "reward_rmse_open_loop": reward_rmse,
         "reward_rmse_one_step": float(reward_err.pow(2).mean().sqrt()),
     }
+
+
+def state_decodability(latents: torch.Tensor, rollouts: Rollouts, k: int = 10) -> dict:
+    """How well the true (cos theta, sin theta, theta_dot) can be read from the latent means.
+
+    Leave-one-out k-nearest-neighbour regression; R^2 per quantity (1 = perfectly decodable).
+    Uses ground truth from joint_states, for diagnosis only.
+    """
+    states = rollouts.states[:, 1:].reshape(-1, 2)
+    if torch.isnan(states).any():
+        return {}
+    x = latents.reshape(-1, latents.shape[-1]).double()
+    y = torch.stack([states[:, 0].cos(), states[:, 0].sin(), states[:, 1]], 1)
+    d = torch.cdist(x, x)
+    d.fill_diagonal_(float("inf"))
+    idx = d.topk(min(k, len(x) - 1), largest=False).indices
+    residual = y - y[idx].mean(1)
+    r2 = 1 - residual.var(0) / y.var(0).clamp_min(1e-12)
+    return {"cos": float(r2[0]), "sin": float(r2[1]), "theta_dot": float(r2[2])}
 
 
 def describe(config: TrainConfig) -> dict:

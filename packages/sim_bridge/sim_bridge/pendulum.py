@@ -91,19 +91,19 @@ def mjcf(variant: Variant, image_size: int = 64) -> str:
     <quality offsamples="0" shadowsize="0"/>
     <global offwidth="{image_size}" offheight="{image_size}"/>
     <headlight ambient="0.6 0.6 0.6" diffuse="0.4 0.4 0.4" specular="0 0 0"/>
-    <rgba haze="0.92 0.92 0.92 1"/>
+    <rgba haze="1 1 1 1"/>
   </visual>
   <asset>
-    <texture name="sky" type="skybox" builtin="flat" rgb1="0.92 0.92 0.92" rgb2="0.92 0.92 0.92"
+    <texture name="sky" type="skybox" builtin="flat" rgb1="1 1 1" rgb2="1 1 1"
              width="8" height="8"/>
   </asset>
   <worldbody>
-    <camera name="front" pos="0 -3.2 0" xyaxes="1 0 0 0 0 1" fovy="45"/>
+    <camera name="front" pos="0 -2.9 0" xyaxes="1 0 0 0 0 1" fovy="45"/>
     <body name="pole" pos="0 0 0">
       <joint name="hinge" type="hinge" axis="0 1 0" damping="0" armature="0" limited="false"/>
       <inertial pos="0 0 {LENGTH / 2}" mass="{m}" diaginertia="{inertia_com} {inertia_com} 1e-6"/>
-      <geom name="rod" type="capsule" fromto="0 0 0 0 0 {LENGTH}" size="0.08"
-            rgba="0.75 0.1 0.1 1" mass="0"/>
+      <geom name="rod" type="capsule" fromto="0 0 0 0 0 {LENGTH}" size="0.1"
+            rgba="0.8 0.1 0.1 1" mass="0"/>
     </body>
     <geom name="pivot" type="sphere" pos="0 -0.1 0" size="0.06" rgba="0.1 0.1 0.1 1"
           contype="0" conaffinity="0"/>

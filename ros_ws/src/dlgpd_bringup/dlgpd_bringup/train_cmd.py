@@ -84,6 +84,17 @@ def plot_latents(model, rollouts, path: Path) -> None:
     plt.close(fig)
 
 
+def command_line(args) -> str:
+    """The exact `dlgpd train` command that reproduces this model."""
+    parts = ["./dlgpd", "train", "--bags", *map(str, args.bags), "--out", str(args.out),
+             "--config", args.config, "--seed", str(args.seed)]
+    for flag, value in (("--epochs", args.epochs), ("--batch", args.batch), ("--lr", args.lr),
+                        ("--max-rollouts", args.max_rollouts or None)):
+        if value is not None:
+            parts += [flag, str(value)]
+    return " ".join(parts)
+
+
 def run_training(args) -> None:
     out = Path(args.out)
     if out.exists() and any(out.iterdir()):
@@ -96,6 +107,8 @@ def run_training(args) -> None:
         overrides["epochs"] = args.epochs
     if args.batch is not None:
         overrides["batch_transitions"] = args.batch
+    if args.lr is not None:
+        overrides["learning_rate"] = args.lr
     config = dataclasses.replace(preset, **overrides)
     network = CONFIGS[config.network]
     started = time.monotonic()
@@ -113,23 +126,7 @@ def run_training(args) -> None:
     seconds = time.monotonic() - started
     record = {
         "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
-        "command": "dlgpd " + " ".join(sys.argv[1:])
-        if sys.argv[0].endswith("cli.py")
-        else " ".join(
-            [
-                "dlgpd train",
-                "--bags",
-                *args.bags,
-                "--out",
-                str(args.out),
-                "--config",
-                args.config,
-                "--seed",
-                str(args.seed),
-            ]
-            + (["--epochs", str(args.epochs)] if args.epochs else [])
-            + (["--batch", str(args.batch)] if args.batch else [])
-        ),
+        "command": command_line(args),
         "recipe": args.config,
         "train_config": dataclasses.asdict(config),
         "seed": args.seed,
