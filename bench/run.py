@@ -3,6 +3,7 @@
 - explore: `dlgpd explore` throughput in transitions per second (lockstep, separate processes).
 - render: MuJoCo EGL rendering time per 64x64 frame.
 - recorder: highest paced message rate the recorder node sustains with zero drops.
+- train: wall time of the default training recipe from bags, validation, a 3-trial evaluation.
 
 Usage: python bench/run.py [explore] [render] [recorder]   (default: all)
 """
@@ -199,8 +200,58 @@ def bench_recorder() -> dict:
     return out
 
 
+def bench_train() -> dict:
+    """Wall time of the default recipe from bags to a model, plus a short evaluation."""
+    subprocess.run([str(REPO / "tools" / "make_bags.sh")], check=True)
+    tmp = Path(tempfile.mkdtemp(prefix="dlgpd-train-"))
+    started = time.monotonic()
+    subprocess.run(
+        [
+            str(REPO / "dlgpd"),
+            "train",
+            "--bags",
+            str(REPO / "bags/pendulum_train"),
+            "--out",
+            str(tmp / "model"),
+        ],
+        check=True,
+    )
+    seconds = time.monotonic() - started
+    record = json.loads((tmp / "model" / "model.json").read_text())
+    subprocess.run(
+        [
+            str(REPO / "dlgpd"),
+            "evaluate",
+            "--model",
+            str(tmp / "model"),
+            "--evidence",
+            str(REPO / "bags/pendulum_evidence"),
+            "--max-rollouts",
+            "50",
+            "--episodes",
+            "3",
+            "--cem",
+            "fast",
+            "--json",
+            str(tmp / "eval.json"),
+        ],
+        check=True,
+    )
+    evaluation = json.loads((tmp / "eval.json").read_text())
+    shutil.rmtree(tmp)
+    return {
+        "train_wall_s": seconds,
+        "target_s": 1200,
+        "recipe": record["train_config"],
+        "validation": record["validation"],
+        "eval_mean_return": evaluation["mean_return"],
+        "eval_successes": evaluation["successes"],
+        "eval_episodes": 3,
+    }
+
+
 def main(argv: list[str]) -> int:
-    wanted = argv or ["explore", "render", "recorder"]
+    wanted = argv or ["explore", "render", "recorder", "train"]
     results = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
     results["machine"] = {
         "cpus": os.cpu_count(),

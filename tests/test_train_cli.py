@@ -10,8 +10,9 @@ from recording.bag import BagWriter, TopicSpec
 
 
 def dlgpd(*args, timeout=900):
-    return subprocess.run([str(REPO / "dlgpd"), *map(str, args)], capture_output=True,
-                          text=True, timeout=timeout)
+    return subprocess.run(
+        [str(REPO / "dlgpd"), *map(str, args)], capture_output=True, text=True, timeout=timeout
+    )
 
 
 def test_train_names_the_missing_topic(tmp_path):
@@ -44,8 +45,23 @@ def test_tiny_train_and_evaluate_end_to_end(tmp_path, ros_domain):
     for name in ("losses.png", "latents.png", "model.safetensors"):
         assert (out / name).stat().st_size > 1000
     report = tmp_path / "eval.json"
-    result = dlgpd("evaluate", "--model", out, "--evidence", bag, "--max-rollouts", "5",
-                   "--episodes", "1", "--steps", "10", "--cem", "fast", "--json", report)
+    result = dlgpd(
+        "evaluate",
+        "--model",
+        out,
+        "--evidence",
+        bag,
+        "--max-rollouts",
+        "5",
+        "--episodes",
+        "1",
+        "--steps",
+        "10",
+        "--cem",
+        "fast",
+        "--json",
+        report,
+    )
     assert result.returncode == 0, result.stderr[-2000:]
     data = json.loads(report.read_text())
     assert len(data["episodes"]) == 1 and len(data["episodes"][0]["rewards"]) == 10

@@ -31,13 +31,17 @@ from gp_dynamics.model import DLGPDModel, Dynamics
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Training recipe. ``paper``: 64x64 paper networks, batch 1024, 2000 epochs."""
+    """Training recipe. ``paper``: 64x64 paper networks, batch 1024, Adam 1e-3, 2000 epochs.
+
+    ``fast`` (default): 32x32 network, batch 512, Adam 3e-3, and the transition-GP term weighted
+    by 20 - with weight 1 the encoder had not learned the velocity after 60 epochs.
+    """
 
     network: str = "fast"
     epochs: int = 150
-    batch_transitions: int = 1024
-    learning_rate: float = 1e-3
-    transition_weight: float = 1.0
+    batch_transitions: int = 512
+    learning_rate: float = 3e-3
+    transition_weight: float = 20.0
     seed: int = 0
     validation_episodes: int = 10
     validation_evidence: int = 50
@@ -56,7 +60,13 @@ class TrainConfig:
 
 PRESETS = {
     "fast": TrainConfig(),
-    "paper": TrainConfig(network="paper", epochs=2000, batch_transitions=1024),
+    "paper": TrainConfig(
+        network="paper",
+        epochs=2000,
+        batch_transitions=1024,
+        learning_rate=1e-3,
+        transition_weight=1.0,
+    ),
 }
 
 
@@ -79,7 +89,10 @@ def _standardise(s: torch.Tensor, s2: torch.Tensor) -> tuple[torch.Tensor, torch
 
 
 def batch_loss(
-    model: DLGPDModel, obs: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor,
+    model: DLGPDModel,
+    obs: torch.Tensor,
+    actions: torch.Tensor,
+    rewards: torch.Tensor,
     transition_weight: float = 1.0,
 ):
     """Loss terms of one batch: ``obs`` E x (T+1) x 6 x R x R, ``actions`` E x T x K, ``rewards`` E x T."""
@@ -177,7 +190,10 @@ def train(
                 continue  # a tiny remainder batch makes a poor GP subset
             obs = train_set.observations(idx)
             loss, terms = batch_loss(
-                model, obs, train_set.actions[idx], train_set.rewards[idx],
+                model,
+                obs,
+                train_set.actions[idx],
+                train_set.rewards[idx],
                 config.transition_weight,
             )
             optimiser.zero_grad(set_to_none=True)

@@ -155,14 +155,21 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--verbose", action="store_true", help="show the nodes' output")
     ex.set_defaults(func=_cmd_explore)
 
-    tr = sub.add_parser("train", help="train the DLGPD model from exploration bags",
-                        description="Jointly train encoder, decoder, transition and reward GPs "
-                        "on the complete episodes of the bags; writes checkpoint, JSON record "
-                        "and plots to --out.")
+    tr = sub.add_parser(
+        "train",
+        help="train the DLGPD model from exploration bags",
+        description="Jointly train encoder, decoder, transition and reward GPs "
+        "on the complete episodes of the bags; writes checkpoint, JSON record "
+        "and plots to --out.",
+    )
     tr.add_argument("--bags", nargs="+", required=True, help="exploration bag directories")
     tr.add_argument("--out", required=True, help="output model folder, e.g. models/NAME")
-    tr.add_argument("--config", default="fast", choices=["fast", "paper"],
-                    help="recipe: fast (32x32, light CNN) or paper (64x64, 2000 epochs)")
+    tr.add_argument(
+        "--config",
+        default="fast",
+        choices=["fast", "paper"],
+        help="recipe: fast (32x32, light CNN) or paper (64x64, 2000 epochs)",
+    )
     tr.add_argument("--epochs", type=int, default=None, help="override the recipe's epochs")
     tr.add_argument("--batch", type=int, default=None, help="transitions per batch")
     tr.add_argument("--lr", type=float, default=None, help="Adam learning rate")
@@ -171,24 +178,39 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--force", action="store_true", help="overwrite an existing --out folder")
     tr.set_defaults(func=_cmd_train)
 
-    ev = sub.add_parser("evaluate", help="closed-loop swing-up trials without ROS",
-                        description="Swing-up trials in the ROS-free env from pixels, planning "
-                        "with CEM on the model conditioned on evidence rollouts.")
+    ev = sub.add_parser(
+        "evaluate",
+        help="closed-loop swing-up trials without ROS",
+        description="Swing-up trials in the ROS-free env from pixels, planning "
+        "with CEM on the model conditioned on evidence rollouts.",
+    )
     ev.add_argument("--model", required=True, help="model folder")
     ev.add_argument("--evidence", nargs="+", required=True, help="evidence bag directories")
     ev.add_argument("--max-rollouts", type=int, default=50, help="evidence rollouts (0 = all)")
-    ev.add_argument("--evidence-seed", type=int, default=-1,
-                    help="draw the rollouts at random with this seed (-1: the first N)")
+    ev.add_argument(
+        "--evidence-seed",
+        type=int,
+        default=-1,
+        help="draw the rollouts at random with this seed (-1: the first N)",
+    )
     ev.add_argument("--variant", default="standard", help="variant of the simulated pendulum")
     ev.add_argument("--episodes", type=int, default=3, help="number of trials")
     ev.add_argument("--seed", type=int, default=0, help="start-state seed of the first trial")
-    ev.add_argument("--cem", default="paper", choices=["paper", "fast"],
-                    help="paper: 1000 x 30 iterations; fast: 300 candidates x 5, warm start")
+    ev.add_argument(
+        "--cem",
+        default="paper",
+        choices=["paper", "fast"],
+        help="paper: 1000 x 30 iterations; fast: 300 candidates x 5, warm start",
+    )
     ev.add_argument("--candidates", type=int, default=None, help="override CEM candidates")
     ev.add_argument("--iterations", type=int, default=None, help="override CEM iterations")
     ev.add_argument("--horizon", type=int, default=None, help="override the planning horizon")
-    ev.add_argument("--reward-samples", type=int, default=0,
-                    help="average the reward GP over this many samples of the predicted state")
+    ev.add_argument(
+        "--reward-samples",
+        type=int,
+        default=0,
+        help="average the reward GP over this many samples of the predicted state",
+    )
     ev.add_argument("--steps", type=int, default=150, help="planned steps per trial")
     ev.add_argument("--json", default=None, help="write the per-episode record here")
     ev.set_defaults(func=_cmd_evaluate)

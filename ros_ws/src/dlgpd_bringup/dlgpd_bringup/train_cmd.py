@@ -86,10 +86,24 @@ def plot_latents(model, rollouts, path: Path) -> None:
 
 def command_line(args) -> str:
     """The exact `dlgpd train` command that reproduces this model."""
-    parts = ["./dlgpd", "train", "--bags", *map(str, args.bags), "--out", str(args.out),
-             "--config", args.config, "--seed", str(args.seed)]
-    for flag, value in (("--epochs", args.epochs), ("--batch", args.batch), ("--lr", args.lr),
-                        ("--max-rollouts", args.max_rollouts or None)):
+    parts = [
+        "./dlgpd",
+        "train",
+        "--bags",
+        *map(str, args.bags),
+        "--out",
+        str(args.out),
+        "--config",
+        args.config,
+        "--seed",
+        str(args.seed),
+    ]
+    for flag, value in (
+        ("--epochs", args.epochs),
+        ("--batch", args.batch),
+        ("--lr", args.lr),
+        ("--max-rollouts", args.max_rollouts or None),
+    ):
         if value is not None:
             parts += [flag, str(value)]
     return " ".join(parts)
