@@ -65,7 +65,8 @@ class CEM:
             mean[:-1] = self._previous[1:]
         std = torch.full((h, k), c.initial_std)
         best_return, iterations = float("-inf"), 0
-        for iterations in range(1, c.iterations + 1):
+        for iteration in range(1, c.iterations + 1):
+            iterations = iteration
             # sample
             noise = torch.randn(c.candidates, h, k, generator=self.generator)
             candidates = (mean + std * noise).clamp(c.action_low, c.action_high)
