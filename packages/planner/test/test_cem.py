@@ -1,0 +1,61 @@
+"""planner core: CEM finds optima, ranks non-finite returns last, warm-starts; policies seeded."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from planner.cem import CEM, CEMConfig
+from planner.policies import PlannerConfig, make_policy
+
+
+def test_cem_finds_the_optimum_of_a_quadratic():
+    target = torch.linspace(-1.5, 1.5, 8).reshape(8, 1)
+    config = CEMConfig(horizon=8, candidates=400, elites=40, iterations=30)
+    result = CEM(config, seed=0).plan(lambda a: -((a - target) ** 2).sum((1, 2)))
+    torch.testing.assert_close(result.actions, target, atol=0.05, rtol=0)
+    assert result.iterations < 30  # early stop on the first action's elite std
+
+
+def test_cem_respects_limits_and_ranks_nan_last():
+    config = CEMConfig(horizon=3, candidates=200, elites=20, iterations=10)
+
+    def objective(a):  # best at +5 (outside the limits); NaN for negative first actions
+        r = -((a - 5.0) ** 2).sum((1, 2))
+        return torch.where(a[:, 0, 0] < 0, torch.full_like(r, float("nan")), r)
+
+    result = CEM(config, seed=1).plan(objective)
+    assert torch.all(result.actions <= 2.0) and float(result.actions[0, 0]) > 1.5
+    assert np.isfinite(result.predicted_return)
+
+
+def test_warm_start_shifts_the_previous_plan():
+    config = CEMConfig(
+        horizon=4, candidates=50, elites=5, iterations=1, warm_start=True, initial_std=1e-6
+    )
+    cem = CEM(config, seed=0)
+    first = cem.plan(lambda a: a.sum((1, 2)))
+    second = cem.plan(lambda a: a.sum((1, 2)))
+    torch.testing.assert_close(second.actions[:-1], first.actions[1:], atol=1e-4, rtol=0)
+
+
+def test_bad_cem_settings_are_rejected():
+    with pytest.raises(ValueError, match="elites"):
+        CEMConfig(candidates=10, elites=20)
+
+
+def test_random_policy_is_seeded_and_bounded():
+    a = [make_policy(PlannerConfig(seed=4)).act() for _ in range(1)]
+    p1, p2 = make_policy(PlannerConfig(seed=4)), make_policy(PlannerConfig(seed=4))
+    seq1 = np.array([p1.act() for _ in range(100)])
+    seq2 = np.array([p2.act() for _ in range(100)])
+    np.testing.assert_array_equal(seq1, seq2)
+    assert np.all(np.abs(seq1) <= 2.0) and seq1.std() > 0.9 and a
+    assert np.all(make_policy(PlannerConfig(policy="zero")).act() == 0)
+
+
+def test_core_imports_no_ros():
+    code = "import sys, planner.cem, planner.policies; assert 'rclpy' not in sys.modules"
+    subprocess.run([sys.executable, "-c", code], check=True)
