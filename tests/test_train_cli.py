@@ -28,7 +28,7 @@ def test_train_refuses_a_missing_bag_and_evaluate_a_missing_model(tmp_path):
     result = dlgpd("train", "--bags", tmp_path / "nope", "--out", tmp_path / "m")
     assert result.returncode == 2 and "does not exist" in result.stderr
     result = dlgpd("evaluate", "--model", tmp_path / "nomodel", "--evidence", tmp_path)
-    assert result.returncode == 2 and "model.json is missing" in result.stderr
+    assert result.returncode == 2 and "is missing; train a model" in result.stderr
 
 
 @pytest.mark.slow

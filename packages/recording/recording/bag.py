@@ -176,8 +176,8 @@ class BagWriter:
         self.max_file_ns = int(max_file_seconds * 1e9)
         self.files: list[_FileStats] = []
         self.counts: Counter[str] = Counter()
-        self._open: _OpenFile | None = None
         self._closed = False
+        self._open: _OpenFile | None = self._new_file()  # an empty bag is still a valid bag
 
     # -- writing ----------------------------------------------------------------------------
     def set_offered_qos(self, topic: str, profiles: list[dict]) -> None:
@@ -431,6 +431,18 @@ def topic_specs(path: str | Path) -> list[TopicSpec]:
         except Exception:  # noqa: BLE001
             for schema, channel, _ in _read_stream(file, report):
                 _add_spec(specs, schema, channel)
+    meta = Path(path) / METADATA
+    if meta.is_file():  # topics declared but never published are listed only there
+        try:
+            info = yaml.safe_load(meta.read_text())["rosbag2_bagfile_information"]
+            for entry in info.get("topics_with_message_count", []):
+                t = entry["topic_metadata"]
+                specs.setdefault(
+                    t["name"],
+                    TopicSpec(t["name"], t["type"], tuple(t.get("offered_qos_profiles") or ())),
+                )
+        except (yaml.YAMLError, KeyError, TypeError):
+            pass
     return list(specs.values())
 
 

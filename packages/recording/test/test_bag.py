@@ -96,14 +96,17 @@ def test_sigkill_loses_at_most_the_open_chunk(tmp_path, kill_after):
             proc.send_signal(signal.SIGKILL)
             break
     proc.wait()
+    for line in proc.stdout:  # lines the child printed before the kill landed
+        written = int(line)
     assert not (bag / "metadata.yaml").exists()
     with pytest.raises(Exception):  # noqa: B017 (both libraries refuse a file with no footer)
         Reader(bag).open()
     recovered = [m.log_time for m in read_messages(bag)]
     assert recovered == list(range(1, len(recovered) + 1)), "every complete chunk, in order"
+    # the child may have finished one more write than it printed
     lost = written - len(recovered)
     per_message = len(image_cdr(0)) + 31  # MCAP message record overhead
-    assert 0 <= lost * per_message <= chunk + per_message, f"lost {lost} messages"
+    assert -1 <= lost and lost * per_message <= chunk + per_message, f"lost {lost} messages"
     report = recover(bag)
     assert report.rewritten and report.messages == len(recovered)
     with Reader(bag) as reader:
