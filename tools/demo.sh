@@ -10,3 +10,10 @@ echo "== dlgpd bag info $bag"
 ./dlgpd bag info "$bag"
 echo
 echo "Node logs: bags/logs/$(basename "$bag")/"
+
+if [ -f models/pendulum/model.json ]; then
+  echo
+  echo "== dlgpd evaluate: one swing-up trial from pixels with the shipped model (models/pendulum),"
+  echo "   20 evidence rollouts from the bag just recorded, CEM 300 x 5"
+  ./dlgpd evaluate --model models/pendulum --evidence "$bag" --max-rollouts 20 --episodes 1 --cem fast
+fi

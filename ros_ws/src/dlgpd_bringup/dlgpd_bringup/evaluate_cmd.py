@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import time
 from pathlib import Path
 
@@ -43,7 +44,7 @@ def cem_config(args) -> CEMConfig:
 
 
 def run_evaluation(args) -> int:
-    torch.set_num_threads(2)
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
     loaded = load_model(args.model)
     model = loaded.model
     pool = load_rollouts(args.evidence, model.network.resolution)
