@@ -278,6 +278,7 @@ def validate(
     )
     reward_err = one_step_reward.double() - val_set.rewards.reshape(-1).double()
     return {
+        "state_r2": state_decodability(truth, val_set),
         "episodes": e,
         "evidence_rollouts": n_evidence,
         "horizon": horizon,

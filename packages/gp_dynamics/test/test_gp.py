@@ -138,6 +138,7 @@ def test_training_runs_and_lowers_the_loss():
     assert logs[-1].loss < logs[0].loss
     assert logs[-1].reconstruction < logs[0].reconstruction
     assert validation["horizon"] == 3 and len(validation["latent_rmse"]) == 3
+    assert set(validation["state_r2"]) == {"cos", "sin", "theta_dot"}
     assert torch.all(model.latent_std > 0)
 
 
