@@ -200,7 +200,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--cem",
         default="paper",
         choices=["paper", "fast"],
-        help="paper: 1000 x 30 iterations; fast: 300 candidates x 5, warm start",
+        help="paper: 1000 x 30 iterations, horizon 20; fast: 300 x 5, horizon 30, warm start",
     )
     ev.add_argument("--candidates", type=int, default=None, help="override CEM candidates")
     ev.add_argument("--iterations", type=int, default=None, help="override CEM iterations")

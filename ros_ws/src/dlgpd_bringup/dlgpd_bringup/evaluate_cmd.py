@@ -18,7 +18,9 @@ from planner.cem import CEMConfig
 
 CEM_PRESETS = {
     "paper": CEMConfig(),
-    "fast": CEMConfig(candidates=300, elites=30, iterations=5, warm_start=True),
+    # 300 x 5 with a shifted warm start; horizon 30, because with horizon 20 the learned model
+    # let 3 of 9 trials settle into holding the pole at ~160 degrees (return ~ -1140).
+    "fast": CEMConfig(horizon=30, candidates=300, elites=30, iterations=5, warm_start=True),
 }
 
 
