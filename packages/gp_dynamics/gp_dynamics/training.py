@@ -38,7 +38,7 @@ class TrainConfig:
     """
 
     network: str = "fast"
-    epochs: int = 150
+    epochs: int = 250
     batch_transitions: int = 512
     learning_rate: float = 3e-3
     transition_weight: float = 20.0
