@@ -264,6 +264,7 @@ def main(argv: list[str]) -> int:
             "render": bench_render,
             "explore": bench_explore,
             "recorder": bench_recorder,
+            "train": bench_train,
         }[name]()
         print(json.dumps(results[name], indent=2), flush=True)
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
