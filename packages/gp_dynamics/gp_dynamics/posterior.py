@@ -81,10 +81,11 @@ class GPPosterior:
         self._chol = torch.linalg.cholesky(k)  # G x N x N
         residual = targets.double() - self._prior_mean(x)
         self._alpha = torch.cholesky_solve(residual.unsqueeze(-1), self._chol).squeeze(-1)
+        # query-time copies in the prediction dtype
         self._scaled_q = self._scaled.to(dtype)
-        self._alpha_q = self._alpha.to(dtype)
+        self._sq_q = self._scaled_q.pow(2).sum(-1).unsqueeze(1)  # G x 1 x N
+        self._weights_q = (self._alpha * h.outputscale.view(-1, 1)).to(dtype).unsqueeze(-1)
         self._lengthscale_q = h.lengthscale.to(dtype)
-        self._outputscale_q = h.outputscale.to(dtype)
 
     def _prior_mean(self, x: torch.Tensor) -> torch.Tensor:
         """``M x Din`` -> ``G x M``."""
@@ -93,14 +94,10 @@ class GPPosterior:
         constant = self.hyper.constant.to(x.dtype)
         return constant.view(-1, 1).expand(self.num_gps, x.shape[0])
 
-    def _cross(self, x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
-        if dtype == self.dtype:
-            scaled, ls, os_ = self._scaled_q, self._lengthscale_q, self._outputscale_q
-        else:
-            scaled = self._scaled.to(dtype)
-            ls, os_ = self.hyper.lengthscale.to(dtype), self.hyper.outputscale.to(dtype)
-        xq = x.unsqueeze(0) / ls.unsqueeze(1)
-        return os_.view(-1, 1, 1) * torch.exp(-0.5 * _sqdist(xq, scaled))  # G x M x N
+    def _cross64(self, x: torch.Tensor) -> torch.Tensor:
+        """Prior cross-covariance ``G x M x N`` in float64 (variance and Jacobian paths)."""
+        xq = x.unsqueeze(0) / self.hyper.lengthscale.unsqueeze(1)
+        return self.hyper.outputscale.view(-1, 1, 1) * torch.exp(-0.5 * _sqdist(xq, self._scaled))
 
     def mean(self, x: torch.Tensor) -> torch.Tensor:
         """Posterior mean ``G x M`` at queries ``M x Din`` (the hot path of planning).
@@ -110,19 +107,16 @@ class GPPosterior:
         """
         x = x.to(self.dtype)
         xq = x.unsqueeze(0) / self._lengthscale_q.unsqueeze(1)  # G x M x Din
-        if not hasattr(self, "_sq_q"):
-            self._sq_q = self._scaled_q.pow(2).sum(-1).unsqueeze(1)  # G x 1 x N
         k = torch.baddbmm(self._sq_q, xq, self._scaled_q.transpose(1, 2), alpha=-2.0)
         k.add_(xq.pow(2).sum(-1, keepdim=True)).clamp_(min=0.0).mul_(-0.5).exp_()
-        weights = (self._alpha_q * self._outputscale_q.view(-1, 1)).unsqueeze(-1)
-        return torch.bmm(k, weights).squeeze(-1) + self._prior_mean(x)
+        return torch.bmm(k, self._weights_q).squeeze(-1) + self._prior_mean(x)
 
     def mean_and_variance(
         self, x: torch.Tensor, include_noise: bool = False
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Posterior mean and variance ``G x M`` of f (or of y with ``include_noise``)."""
         xd = x.double()
-        cross = self._cross(xd, torch.float64)
+        cross = self._cross64(xd)
         mean = (cross @ self._alpha.unsqueeze(-1)).squeeze(-1) + self._prior_mean(xd)
         v = torch.linalg.solve_triangular(self._chol, cross.transpose(-1, -2), upper=False)
         var = self.hyper.outputscale.view(-1, 1) - v.pow(2).sum(-2)
@@ -134,8 +128,7 @@ class GPPosterior:
         """d mean / d x ``G x M x Din`` in closed form for the RBF kernel (for iLQR)."""
         xd = x.double()
         xq = xd.unsqueeze(0) / self.hyper.lengthscale.unsqueeze(1)
-        cross = self.hyper.outputscale.view(-1, 1, 1) * torch.exp(-0.5 * _sqdist(xq, self._scaled))
-        weighted = cross * self._alpha.unsqueeze(1)  # G x M x N
+        weighted = self._cross64(xd) * self._alpha.unsqueeze(1)  # G x M x N
         diff = self._scaled.unsqueeze(1) - xq.unsqueeze(2)  # G x M x N x Din (scaled units)
         grad = (weighted.unsqueeze(-1) * diff).sum(2) / self.hyper.lengthscale.unsqueeze(1)
         if self.hyper.mean == MEAN_IDENTITY:

@@ -63,7 +63,6 @@ def qos_dict(
     history: str = "keep_last",
 ) -> dict:
     """One offered QoS profile as rosbag2 metadata version 9 writes it."""
-    zero = {"sec": 0, "nsec": 0}
     infinite = {"sec": 9223372036, "nsec": 854775807}
     return {
         "history": history,
@@ -75,7 +74,7 @@ def qos_dict(
         "liveliness": "automatic",
         "liveliness_lease_duration": infinite,
         "avoid_ros_namespace_conventions": False,
-    } | ({} if depth else {"deadline": zero})
+    }
 
 
 @dataclass
@@ -477,7 +476,6 @@ def recover(path: str | Path) -> RecoverReport:
     rewritten: list[str] = []
     stats: list[_FileStats] = []
     counts: Counter[str] = Counter()
-    store = typestore()
     for file in files:
         report = FileReport(str(file), complete=False)
         reports.append(report)
@@ -528,7 +526,5 @@ def recover(path: str | Path) -> RecoverReport:
         os.replace(file, damaged)
         os.replace(tmp, file)
         rewritten.append(file.name)
-    for spec in specs:
-        store.hash_rihs01(spec.msgtype)  # fails early for a type we cannot describe
     write_metadata(bag, specs, stats, counts)
     return RecoverReport(reports, sum(r.messages for r in reports), rewritten)

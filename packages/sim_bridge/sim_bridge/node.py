@@ -7,6 +7,7 @@ import threading
 import time
 from collections import Counter
 
+from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from dlgpd_interfaces.msg import StepInfo
 from dlgpd_interfaces.srv import ResetEpisode
@@ -26,9 +27,7 @@ JOINT_NAME = "hinge"
 FRAME_ID = "camera"
 
 
-def stamp(t: float):
-    from builtin_interfaces.msg import Time
-
+def stamp(t: float) -> Time:
     sec = int(math.floor(t))
     return Time(sec=sec, nanosec=int(round((t - sec) * 1e9)) % 1_000_000_000)
 
