@@ -15,7 +15,7 @@ statistics of the encoder means over the whole training set are stored in the mo
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import gpytorch
 import numpy as np
@@ -307,7 +307,3 @@ def state_decodability(latents: torch.Tensor, rollouts: Rollouts, k: int = 10) -
     residual = y - y[idx].mean(1)
     r2 = 1 - residual.var(0) / y.var(0).clamp_min(1e-12)
     return {"cos": float(r2[0]), "sin": float(r2[1]), "theta_dot": float(r2[2])}
-
-
-def describe(config: TrainConfig) -> dict:
-    return asdict(config)

@@ -20,7 +20,6 @@ from recording.types import typestore
 IMAGE_TOPIC = "camera/image_raw"
 STEP_TOPIC = "sim/step"
 JOINT_TOPIC = "joint_states"
-COMMAND_TOPIC = "effort_controller/commands"
 REQUIRED = (IMAGE_TOPIC, STEP_TOPIC)
 
 

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from dlgpd_bringup.graphs import graph_path
 from dlgpd_bringup.launcher import GraphSpec, Launcher, load_graph
+from sim_bridge.config import SimConfig
 
 
 @dataclasses.dataclass
@@ -165,6 +166,8 @@ def explore(
         },
     )
     log_dir = log_dir or str(bag_path.parent / "logs" / f"{bag_path.name}")
+    # the sim's own default when the graph file does not set it (one source of truth)
+    episode_frames = int(_sim_param(spec, "episode_frames", SimConfig().episode_frames))
     launcher = Launcher(
         spec, log_dir, namespace=namespace or None, output=sys.stdout if verbose else None
     )
@@ -196,7 +199,7 @@ def explore(
                 last_report = monitor.complete
             time.sleep(0.02)
         seconds = time.monotonic() - t0
-        frames = episodes * int(_sim_param(spec, "episode_frames", 30))
+        frames = episodes * episode_frames
         missing = _wait_for_recorder(monitor, frames, timeout=15.0)
         timeouts = monitor.timeouts
     finally:
@@ -211,7 +214,7 @@ def explore(
     return ExploreResult(
         bag=str(bag_path),
         episodes=episodes,
-        transitions=episodes * (int(_sim_param(spec, "episode_frames", 30)) - 2),
+        transitions=episodes * (episode_frames - 2),
         seconds=seconds,
         wall_seconds=time.monotonic() - started,
         command_timeouts=timeouts,
