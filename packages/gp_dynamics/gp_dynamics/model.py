@@ -18,7 +18,15 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from gp_dynamics.gps import RewardGP, TransitionGP, hyperparameters
-from gp_dynamics.posterior import MEAN_CONSTANT, MEAN_IDENTITY, GPHyper, GPPosterior
+from gp_dynamics.posterior import (
+    MEAN_CONSTANT,
+    MEAN_IDENTITY,
+    GPHyper,
+    GPPosterior,
+    MeanSnapshot,
+    snapshot,
+    sparse_snapshot,
+)
 
 WEIGHTS = "model.safetensors"
 RECORD = "model.json"
@@ -166,3 +174,31 @@ class Dynamics:
     def reward_of(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Mean reward ``M`` of r(s, a)."""
         return self.reward.mean(torch.cat([states, actions], dim=1))[0]
+
+
+POSTERIORS = ("sparse", "exact")
+
+
+def mean_snapshots(
+    model: DLGPDModel, evidence, posterior: str = "sparse", inducing_points: int = 256
+) -> tuple[MeanSnapshot, MeanSnapshot]:
+    """Transition and reward mean snapshots of one evidence version (what planners evaluate).
+
+    "exact" factorises the full kernel matrices (O(N^3) once, O(N) per query); "sparse" keeps at
+    most ``inducing_points`` per GP (projected-process mean), O(N * points^2) once and
+    O(points) per query.
+    """
+    x = torch.cat([evidence.states, evidence.actions], dim=1)
+    reward_x = torch.cat([evidence.reward_states, evidence.reward_actions], dim=1)
+    t_hyper, r_hyper = model.transition_hyper(), model.reward_hyper()
+    if posterior == "exact":
+        return (
+            snapshot(GPPosterior(t_hyper, x, evidence.next_states.T)),
+            snapshot(GPPosterior(r_hyper, reward_x, evidence.rewards[None])),
+        )
+    if posterior != "sparse":
+        raise ValueError(f"posterior must be one of {POSTERIORS}, got {posterior!r}")
+    return (
+        sparse_snapshot(t_hyper, x, evidence.next_states.T, inducing_points),
+        sparse_snapshot(r_hyper, reward_x, evidence.rewards[None], inducing_points),
+    )

@@ -12,6 +12,7 @@ from collections.abc import Callable
 import torch
 
 from gp_dynamics.model import Dynamics
+from gp_dynamics.posterior import FusedMean
 
 
 def make_objective(
@@ -44,6 +45,26 @@ def make_objective(
                     state, variance = dynamics.step_with_variance(state, a)
                 else:
                     state = dynamics.step(state, a)
+        return total
+
+    return objective
+
+
+def make_mean_objective(
+    fused: FusedMean, start: torch.Tensor
+) -> Callable[[torch.Tensor], torch.Tensor]:
+    """Objective over actions ``N x H x K`` from one fused snapshot: mean propagation, reward at
+    the mean state. All of a plan's evaluations use this one ``fused`` (one evidence version)."""
+    start = start.reshape(1, -1).to(fused.dtype)
+
+    def objective(actions: torch.Tensor) -> torch.Tensor:
+        n, horizon, _ = actions.shape
+        actions = actions.to(fused.dtype)
+        state = start.expand(n, -1)
+        total = torch.zeros(n, dtype=fused.dtype)
+        for t in range(horizon):
+            state, reward = fused(torch.cat([state, actions[:, t]], dim=1))
+            total += reward
         return total
 
     return objective

@@ -137,3 +137,172 @@ class GPPosterior:
                 eye[g, :, g] = 1.0
             grad = grad + eye
         return grad.to(self.dtype)
+
+
+@dataclass(frozen=True)
+class MeanSnapshot:
+    """Everything needed to evaluate posterior means, as plain float64 tensors (no Cholesky).
+
+    ``mean_g(x) = prior_g(x) + sum_n weights[g, n] * exp(-|x / l_g - points[g, n]|^2 / 2)`` with
+    ``points`` the evidence inputs already divided by the lengthscales (``G x N x Din``) and
+    ``weights = outputscale * alpha`` (``G x N``). Small enough to send over a topic (50 rollouts:
+    ~28k numbers per GP group) and immutable, so one snapshot is one evidence version.
+    """
+
+    lengthscale: torch.Tensor  # G x Din
+    points: torch.Tensor  # G x N x Din
+    weights: torch.Tensor  # G x N
+    mean: str
+    constant: torch.Tensor | None = None  # G, for mean "constant"
+
+    @property
+    def num_gps(self) -> int:
+        return int(self.weights.shape[0])
+
+
+def snapshot(posterior: GPPosterior) -> MeanSnapshot:
+    h = posterior.hyper
+    return MeanSnapshot(
+        lengthscale=h.lengthscale.clone(),
+        points=posterior._scaled.clone(),
+        weights=(posterior._alpha * h.outputscale.view(-1, 1)).clone(),
+        mean=h.mean,
+        constant=None if h.constant is None else h.constant.clone(),
+    )
+
+
+class FusedMean:
+    """Transition and reward posterior means in one batched kernel evaluation.
+
+    Both groups take the same query (s, a), so their kernels are stacked into one batch of
+    G = D + 1 GPs (a reward set of another size is padded with zero-weight points, which changes
+    nothing). Each GP's exponent -|u - v|^2 / 2 comes out of a single matrix product of augmented
+    vectors [u, 1, -|u|^2/2] . [v, -|v|^2/2, 1], so a query costs one bmm, one in-place exp and
+    one bmm: about half the memory passes of `GPPosterior.mean`. Results agree with it to
+    float32 rounding.
+    """
+
+    def __init__(
+        self, transition: MeanSnapshot, reward: MeanSnapshot, dtype: torch.dtype = torch.float32
+    ) -> None:
+        if transition.mean != MEAN_IDENTITY or reward.mean != MEAN_CONSTANT:
+            raise ValueError("expected identity-mean transition GPs and a constant-mean reward GP")
+        if reward.num_gps != 1:
+            raise ValueError(f"expected one reward GP, got {reward.num_gps}")
+        din = transition.lengthscale.shape[1]
+        if reward.lengthscale.shape[1] != din:
+            raise ValueError("transition and reward GPs must share the input dimension")
+        self.latent_dim = transition.num_gps
+        self.input_dim = din
+        self.dtype = dtype
+        n = max(transition.points.shape[1], reward.points.shape[1])
+
+        def padded(s: MeanSnapshot) -> tuple[torch.Tensor, torch.Tensor]:
+            pad = n - s.points.shape[1]
+            points = torch.nn.functional.pad(s.points.double(), (0, 0, 0, pad))
+            return points, torch.nn.functional.pad(s.weights.double(), (0, pad))
+
+        tp, tw = padded(transition)
+        rp, rw = padded(reward)
+        points, weights = torch.cat([tp, rp]), torch.cat([tw, rw])  # G x N x Din, G x N
+        self.num_points = n
+        half_sq = -0.5 * points.pow(2).sum(-1, keepdim=True)  # G x N x 1
+        ones = torch.ones_like(half_sq)
+        # G x (Din + 2) x N, so that [u, 1, -|u|^2/2] @ it = u.v - |v|^2/2 - |u|^2/2
+        self._right = torch.cat([points, half_sq, ones], dim=-1).transpose(1, 2).to(dtype)
+        self._weights = weights.to(dtype).unsqueeze(-1).contiguous()  # G x N x 1
+        self._inv_lengthscale = (
+            1.0 / torch.cat([transition.lengthscale, reward.lengthscale]).double()
+        ).to(dtype)  # G x Din
+        self._reward_constant = float(reward.constant.reshape(-1)[0])
+
+    def __call__(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Queries ``M x Din`` (state then action) -> next states ``M x D``, rewards ``M``."""
+        x = x.to(self.dtype)
+        u = x.unsqueeze(0) * self._inv_lengthscale.unsqueeze(1)  # G x M x Din
+        left = torch.cat(
+            [u, torch.ones_like(u[..., :1]), -0.5 * u.pow(2).sum(-1, keepdim=True)], dim=-1
+        )
+        k = torch.bmm(left, self._right)  # G x M x N exponents
+        k.clamp_(max=0.0).exp_()
+        out = torch.bmm(k, self._weights).squeeze(-1)  # G x M
+        d = self.latent_dim
+        next_states = out[:d].T + x[:, :d]
+        rewards = out[d] + self._reward_constant
+        return next_states, rewards
+
+
+def _pivoted_cholesky(scaled: torch.Tensor, outputscale: float, max_points: int, tol: float):
+    """Greedy pivoted Cholesky of the RBF kernel matrix of ``scaled`` points ``N x Din``.
+
+    Picks the point of largest residual prior variance until ``max_points`` are chosen or every
+    residual is below ``tol * outputscale``. Returns the chosen indices.
+    """
+    n = scaled.shape[0]
+    diag = torch.full((n,), float(outputscale), dtype=torch.float64)
+    rows = torch.zeros(min(max_points, n), n, dtype=torch.float64)
+    chosen: list[int] = []
+    for j in range(rows.shape[0]):
+        i = int(torch.argmax(diag))
+        if float(diag[i]) <= tol * outputscale:
+            break
+        chosen.append(i)
+        row = outputscale * torch.exp(-0.5 * (scaled - scaled[i]).pow(2).sum(-1))
+        row = row - rows[:j, i] @ rows[:j]
+        rows[j] = row / diag[i].sqrt()
+        diag = (diag - rows[j].pow(2)).clamp_min_(0.0)
+    return chosen
+
+
+def sparse_snapshot(
+    hyper: GPHyper,
+    inputs: torch.Tensor,
+    targets: torch.Tensor,
+    max_points: int = 256,
+    tolerance: float = 1e-6,
+) -> MeanSnapshot:
+    """Projected-process (DTC) posterior mean on at most ``max_points`` inducing points per GP.
+
+    The inducing points are evidence inputs picked by a pivoted Cholesky of each GP's kernel
+    matrix; the weights are ``(noise K_ZZ + K_ZX K_XZ)^-1 K_ZX (y - prior)``, solved stably as
+    ``L^-T (noise I + V V^T)^-1 V y`` with ``V = L^-1 K_ZX``. Prediction costs O(max_points) per
+    query whatever the evidence size. With the shipped pendulum model, 128 points already track
+    the exact mean to ~1/15 of the observation noise (see the gp_dynamics tests and the README).
+    """
+    x = inputs.double()
+    y = targets.double()
+    lengthscale = hyper.lengthscale.double()
+    outputscale, noise = hyper.outputscale.double(), hyper.noise.double()
+    g_count = y.shape[0]
+    if hyper.mean == MEAN_IDENTITY:
+        residual = y - x[:, :g_count].T
+    else:
+        residual = y - hyper.constant.double().view(-1, 1)
+    all_points, all_weights = [], []
+    for g in range(g_count):
+        scaled = x / lengthscale[g]
+        os = float(outputscale[g])
+        chosen = _pivoted_cholesky(scaled, os, max_points, tolerance)
+        z = scaled[chosen]
+        kzz = os * torch.exp(-0.5 * _sqdist(z[None], z[None])[0])
+        kzz = kzz + 1e-9 * os * torch.eye(len(chosen), dtype=torch.float64)
+        kzx = os * torch.exp(-0.5 * _sqdist(z[None], scaled[None])[0])
+        chol = torch.linalg.cholesky(kzz)
+        v = torch.linalg.solve_triangular(chol, kzx, upper=False)  # M x N
+        b = float(noise[g]) * torch.eye(len(chosen), dtype=torch.float64) + v @ v.T
+        inner = torch.linalg.solve(b, v @ residual[g].unsqueeze(-1))
+        weights = torch.linalg.solve_triangular(chol.T, inner, upper=True).squeeze(-1) * os
+        all_points.append(z)
+        all_weights.append(weights)
+    m = max(p.shape[0] for p in all_points)
+    points = torch.stack(
+        [torch.nn.functional.pad(p, (0, 0, 0, m - p.shape[0])) for p in all_points]
+    )
+    weights = torch.stack([torch.nn.functional.pad(w, (0, m - w.shape[0])) for w in all_weights])
+    return MeanSnapshot(
+        lengthscale=lengthscale.clone(),
+        points=points,
+        weights=weights,
+        mean=hyper.mean,
+        constant=None if hyper.constant is None else hyper.constant.double().clone(),
+    )

@@ -211,6 +211,18 @@ def build_parser() -> argparse.ArgumentParser:
         default=0,
         help="average the reward GP over this many samples of the predicted state",
     )
+    ev.add_argument(
+        "--posterior",
+        default="exact",
+        choices=["exact", "sparse"],
+        help="exact GP means, or the projected-process means the live planner uses",
+    )
+    ev.add_argument(
+        "--inducing-points",
+        type=int,
+        default=128,
+        help="inducing points per GP for --posterior sparse",
+    )
     ev.add_argument("--steps", type=int, default=150, help="planned steps per trial")
     ev.add_argument("--json", default=None, help="write the per-episode record here")
     ev.set_defaults(func=_cmd_evaluate)

@@ -11,7 +11,8 @@ from pathlib import Path
 import torch
 from gp_dynamics.data import load_rollouts
 from gp_dynamics.evidence import build_evidence
-from gp_dynamics.model import Dynamics, load_model
+from gp_dynamics.model import Dynamics, load_model, mean_snapshots
+from gp_dynamics.posterior import FusedMean
 
 from dlgpd_bringup.evaluation import run_trial, summary
 from planner.cem import CEMConfig
@@ -52,13 +53,21 @@ def run_evaluation(args) -> int:
     pool = load_rollouts(args.evidence, model.network.resolution)
     chosen = select_rollouts(pool, args.max_rollouts, args.evidence_seed)
     evidence = build_evidence(model, chosen, checkpoint_id=loaded.checkpoint_id)
-    dynamics = Dynamics(model, evidence)
+    if args.reward_samples:
+        if args.posterior != "exact":
+            raise SystemExit("--reward-samples needs --posterior exact (predictive variances)")
+        dynamics = Dynamics(model, evidence)
+    else:
+        dynamics = FusedMean(
+            *mean_snapshots(model, evidence, args.posterior, args.inducing_points)
+        )
     config = cem_config(args)
     print(
         f"evaluate: model {args.model} ({loaded.checkpoint_id}), evidence {evidence.rollouts} "
         f"rollouts / {evidence.transitions} transitions of {list(evidence.variants)} "
         f"(id {evidence.evidence_id}), variant {args.variant}, CEM {config.candidates} x "
-        f"{config.iterations} h{config.horizon}",
+        f"{config.iterations} h{config.horizon}, {args.posterior} posterior"
+        + (f" ({args.inducing_points} inducing points)" if args.posterior == "sparse" else ""),
         flush=True,
     )
     trials = []
@@ -87,6 +96,8 @@ def run_evaluation(args) -> int:
         "variant": args.variant,
         "cem": dataclasses.asdict(config),
         "reward_samples": args.reward_samples,
+        "posterior": args.posterior,
+        "inducing_points": args.inducing_points if args.posterior == "sparse" else None,
     }
     print(
         f"mean return {record['mean_return']:.1f}, successes {record['successes']}/{len(trials)}"

@@ -7,12 +7,14 @@ to a latent, CEM plans on the GP posterior of the evidence, the first action is 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 from gp_dynamics.model import Dynamics, LoadedModel
-from gp_dynamics.objective import make_objective
+from gp_dynamics.objective import make_mean_objective, make_objective
+from gp_dynamics.posterior import FusedMean
 from latent_encoder.preprocess import FrameStacker
 
 from planner.cem import CEM, CEMConfig
@@ -39,9 +41,20 @@ class Trial:
         return len(tail) == SUCCESS_WINDOW and all(r > SUCCESS_REWARD for r in tail)
 
 
+def objective_factory(
+    dynamics: Dynamics | FusedMean, reward_samples: int = 0, seed: int = 0
+) -> Callable[[torch.Tensor], Callable]:
+    """start latent -> CEM objective; a FusedMean snapshot (what the live planner runs) or the
+    cached exact posteriors with optional reward sampling."""
+    if isinstance(dynamics, FusedMean):
+        return lambda latent: make_mean_objective(dynamics, latent)
+    generator = torch.Generator().manual_seed(seed)
+    return lambda latent: make_objective(dynamics, latent, reward_samples, generator)
+
+
 def run_trial(
     loaded: LoadedModel,
-    dynamics: Dynamics,
+    dynamics: Dynamics | FusedMean,
     cem_config: CEMConfig,
     variant: str,
     seed: int,
@@ -54,7 +67,7 @@ def run_trial(
     env.reset("swingup")
     stacker = FrameStacker(model.network.resolution)
     cem = CEM(cem_config, model.action_dim, seed=seed)
-    generator = torch.Generator().manual_seed(seed)
+    make = objective_factory(dynamics, reward_samples, seed)
     trial = Trial(seed)
     try:
         for _ in range(steps):
@@ -62,8 +75,7 @@ def run_trial(
             started = time.perf_counter()
             with torch.no_grad():
                 latent = model.encode_mean(obs[None])[0]
-                objective = make_objective(dynamics, latent, reward_samples, generator)
-                plan = cem.plan(objective)
+                plan = cem.plan(make(latent))
             trial.plan_ms.append((time.perf_counter() - started) * 1e3)
             action = float(plan.actions[0, 0])
             trial.rewards.append(env.step(action).reward)
