@@ -11,6 +11,7 @@ setup(
         (f"share/{PACKAGE}", ["package.xml"]),
     ],
     install_requires=["setuptools"],
+    entry_points={"console_scripts": [f"gp_dynamics = {PACKAGE}.node:main"]},
     zip_safe=True,
     maintainer="DLGPD developers",
     maintainer_email="dlgpd-dev@example.com",

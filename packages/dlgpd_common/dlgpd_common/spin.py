@@ -5,17 +5,28 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import rclpy
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 
 
-def spin_node(make_node: Callable[[], Node], args: list[str] | None = None) -> None:
-    """Create the node, spin it until Ctrl-C or SIGTERM, then destroy it and shut down."""
+def spin_node(
+    make_node: Callable[[], Node], args: list[str] | None = None, threads: int = 1
+) -> None:
+    """Create the node, spin it until Ctrl-C or SIGTERM, then destroy it and shut down.
+
+    ``threads`` > 1 spins a MultiThreadedExecutor (for nodes whose slow callbacks, in their own
+    callback group, must not block the others); one thread is much cheaper per message.
+    """
     rclpy.init(args=args)
     node = None
     try:
         node = make_node()
-        rclpy.spin(node)
+        if threads > 1:
+            executor = MultiThreadedExecutor(num_threads=threads)
+            executor.add_node(node)
+            executor.spin()
+        else:
+            rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:

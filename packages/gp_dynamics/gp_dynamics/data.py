@@ -102,3 +102,13 @@ def load_rollouts(
     if max_rollouts:
         episodes = episodes[:max_rollouts]
     return from_episodes(episodes, resolution, [str(b) for b in bags])
+
+
+def select_rollouts(rollouts: Rollouts, count: int, seed: int = -1) -> Rollouts:
+    """``count`` episodes (0 = all): the first ones for ``seed`` < 0, else a seeded random draw."""
+    if not count or count >= rollouts.episodes:
+        return rollouts
+    if seed < 0:
+        return rollouts.subset(list(range(count)))
+    order = torch.randperm(rollouts.episodes, generator=torch.Generator().manual_seed(seed))
+    return rollouts.subset(order[:count].tolist())

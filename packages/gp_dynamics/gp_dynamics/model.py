@@ -13,8 +13,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+from latent_encoder.checkpoint import (  # noqa: F401 (CheckpointError is re-exported)
+    FORMAT,
+    RECORD,
+    WEIGHTS,
+    CheckpointError,
+    load_state,
+    read_checkpoint,
+)
 from latent_encoder.networks import Decoder, Encoder, NetworkConfig
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 from torch import nn
 
 from gp_dynamics.gps import RewardGP, TransitionGP, hyperparameters
@@ -27,14 +35,6 @@ from gp_dynamics.posterior import (
     snapshot,
     sparse_snapshot,
 )
-
-WEIGHTS = "model.safetensors"
-RECORD = "model.json"
-FORMAT = "dlgpd-model/1"
-
-
-class CheckpointError(RuntimeError):
-    """A model folder that is missing, corrupted or does not match this code."""
 
 
 class DLGPDModel(nn.Module):
@@ -109,45 +109,10 @@ class LoadedModel:
 
 def load_model(folder: str | Path) -> LoadedModel:
     """Load a model folder safely (safetensors, no pickle); clear errors when it is not usable."""
-    folder = Path(folder)
-    weights, record_path = folder / WEIGHTS, folder / RECORD
-    for path in (weights, record_path):
-        if not path.is_file():
-            raise CheckpointError(
-                f"{path} is missing; train a model with `dlgpd train --out {folder}`"
-            )
-    try:
-        record = json.loads(record_path.read_text())
-    except json.JSONDecodeError as exc:
-        raise CheckpointError(f"{record_path} is not valid JSON: {exc}") from None
-    if record.get("format") != FORMAT:
-        raise CheckpointError(
-            f"{folder} has format {record.get('format')!r}, this code reads {FORMAT!r}"
-        )
-    digest = hashlib.sha256(weights.read_bytes()).hexdigest()[:16]
-    if digest != record.get("checkpoint_id"):
-        raise CheckpointError(
-            f"{weights} does not match its record (hash {digest}, expected "
-            f"{record.get('checkpoint_id')}): the file is corrupted or was replaced"
-        )
-    try:
-        tensors = load_file(str(weights))
-    except Exception as exc:  # noqa: BLE001 (safetensors raises several types)
-        raise CheckpointError(f"{weights} cannot be read: {exc}") from None
+    record, tensors = read_checkpoint(folder)
     network = NetworkConfig.from_dict(record["network"])
     model = DLGPDModel(network, int(record["action_dim"]))
-    expected = model.state_dict()
-    missing = sorted(set(expected) - set(tensors))
-    unexpected = sorted(set(tensors) - set(expected))
-    wrong = sorted(
-        k for k in set(expected) & set(tensors) if expected[k].shape != tensors[k].shape
-    )
-    if missing or unexpected or wrong:
-        raise CheckpointError(
-            f"{weights} does not fit the {network.name} architecture: missing {missing[:3]}, "
-            f"unexpected {unexpected[:3]}, wrong shape {wrong[:3]}"
-        )
-    model.load_state_dict(tensors)
+    load_state(model, tensors, f"{folder} does not fit the {network.name} architecture")
     model.eval()
     return LoadedModel(model, record)
 

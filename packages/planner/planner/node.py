@@ -1,12 +1,20 @@
-"""planner node: answers every camera frame with one effort command."""
+"""planner node: one effort command per input (camera frame or latent) and a PlanInfo.
+
+policy random/zero answers camera frames (exploration). policy cem answers latents by CEM on
+the gp_dynamics snapshot; without fresh latents or a live gp_dynamics it commands zero effort.
+"""
 
 from __future__ import annotations
 
 import time
 
-from dlgpd_interfaces.msg import PlanInfo
+import numpy as np
+import torch
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from dlgpd_interfaces.msg import DynamicsSnapshot, EvidenceInfo, Latent, PlanInfo
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
-from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image
 from std_msgs.msg import Float64MultiArray
 
@@ -14,34 +22,154 @@ from dlgpd_common.ros_params import declare_config
 from dlgpd_common.spin import spin_node
 from planner.policies import DESCRIPTIONS, PlannerConfig, make_policy
 
+LATCHED = QoSProfile(
+    depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
+)
+
 
 class Planner(Node):
     def __init__(self) -> None:
         super().__init__("planner")
         self.config: PlannerConfig = declare_config(self, PlannerConfig, DESCRIPTIONS)
-        self.policy = make_policy(self.config)
         qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
         self.command_pub = self.create_publisher(
             Float64MultiArray, "effort_controller/commands", qos
         )
         self.info_pub = self.create_publisher(PlanInfo, "planner/info", qos)
-        self.create_subscription(Image, "camera/image_raw", self._on_image, qos)
-        self.get_logger().info(f"planner: policy {self.policy.name}, seed {self.config.seed}")
+        log = self.get_logger()
+        if self.config.policy != "cem":
+            self.policy = make_policy(self.config)
+            self.create_subscription(Image, "camera/image_raw", self._on_image, qos)
+            log.info(f"planner: policy {self.policy.name}, seed {self.config.seed}")
+            return
+        self._setup_cem()
 
+    # -- model-free policies ----------------------------------------------------------------
     def _on_image(self, msg: Image) -> None:
         start = time.perf_counter()
         action = self.policy.act()
+        self._publish(action, self.policy.name, msg.header, start, planned=action)
+
+    def _publish(
+        self, action, method, header, start, evidence_id="", predicted=float("nan"), planned=()
+    ) -> None:
+        action = np.clip(
+            np.asarray(action, float), self.config.action_low, self.config.action_high
+        )
         self.command_pub.publish(Float64MultiArray(data=[float(a) for a in action]))
         info = PlanInfo(
-            method=self.policy.name,
-            predicted_return=float("nan"),
+            method=method,
+            predicted_return=float(predicted),
             compute_time=time.perf_counter() - start,
-            evidence_id="",
-            planned_actions=[float(a) for a in action],
+            evidence_id=evidence_id,
+            planned_actions=[float(a) for a in np.asarray(planned).reshape(-1)],
             action_dim=self.config.action_dim,
         )
-        info.header = msg.header
+        if header is not None:
+            info.header = header
         self.info_pub.publish(info)
+
+    # -- cem --------------------------------------------------------------------------------
+    def _setup_cem(self) -> None:
+        from gp_dynamics.posterior import FusedMean
+        from gp_dynamics.snapshot_msg import msg_to_means
+
+        from planner.control import Controller, Snapshot
+
+        c = self.config
+        torch.set_num_threads(c.threads)
+        self._FusedMean, self._msg_to_means, self._Snapshot = FusedMean, msg_to_means, Snapshot
+        self.controller = Controller(c.cem(), c.action_dim, c.dynamics_timeout, c.seed)
+        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._last_latent: float | None = None
+        self._last_header = None
+        self._timed_out = False
+        self._last_reason = ""
+        self.create_subscription(
+            Latent,
+            "latent",
+            self._on_latent,
+            QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE),
+        )
+        self.create_subscription(
+            DynamicsSnapshot, f"{c.dynamics}/snapshot", self._on_snapshot, LATCHED
+        )
+        self.create_subscription(
+            EvidenceInfo, f"{c.dynamics}/evidence", self._on_evidence, LATCHED
+        )
+        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.create_timer(0.05, self._check_latent_timeout, clock=self._steady)
+        self.create_timer(1.0, self._publish_diagnostics)
+        self.get_logger().info(
+            f"planner: CEM {c.candidates} x {c.iterations}, horizon {c.horizon}, warm start "
+            f"{c.warm_start}, dynamics from {c.dynamics}, {c.threads} thread(s)"
+        )
+
+    def _on_snapshot(self, msg: DynamicsSnapshot) -> None:
+        try:
+            fused = self._FusedMean(
+                self._msg_to_means(msg.transition), self._msg_to_means(msg.reward)
+            )
+        except ValueError as exc:
+            self.controller.counters["snapshots_rejected"] += 1
+            self.get_logger().error(f"rejected a dynamics snapshot ({exc}); keeping the old one")
+            return
+        self.controller.on_snapshot(self._Snapshot(msg.evidence_id, fused), time.monotonic())
+        self.get_logger().info(f"dynamics snapshot {msg.evidence_id} ({msg.posterior}) in use")
+
+    def _on_evidence(self, msg: EvidenceInfo) -> None:
+        self.controller.on_heartbeat(msg.evidence_id, time.monotonic())
+
+    def _on_latent(self, msg: Latent) -> None:
+        start = time.perf_counter()
+        self._last_latent, self._last_header, self._timed_out = time.monotonic(), msg.header, False
+        latent = np.asarray(msg.mean, dtype=np.float64)
+        decision = self.controller.act(latent, int(msg.episode), int(msg.step), time.monotonic())
+        self._report(decision.reason)
+        self._publish(
+            decision.action,
+            decision.method,
+            msg.header,
+            start,
+            decision.evidence_id,
+            decision.predicted_return,
+            decision.planned if decision.planned is not None else decision.action,
+        )
+
+    def _report(self, reason: str) -> None:
+        """Log each change of state once (not every control step)."""
+        if reason != self._last_reason:
+            if reason:
+                self.get_logger().warning(f"commanding zero effort: {reason}")
+            else:
+                self.get_logger().info("planning again")
+            self._last_reason = reason
+
+    def _check_latent_timeout(self) -> None:
+        if self._last_latent is None or self._timed_out:
+            return
+        silent = time.monotonic() - self._last_latent
+        if silent > self.config.latent_timeout:
+            self._timed_out = True  # once per gap: a zero-order-hold sim keeps the zero
+            self.controller.counters["latent_timeouts"] += 1
+            self._report(f"no fresh latent for {silent:.2f} s")
+            self._publish(
+                np.zeros(self.config.action_dim), "zero", self._last_header, time.perf_counter()
+            )
+
+    def _publish_diagnostics(self) -> None:
+        counts = self.controller.counters
+        snapshot = self.controller.snapshot
+        status = DiagnosticStatus(
+            level=DiagnosticStatus.WARN if self._last_reason else DiagnosticStatus.OK,
+            name=f"{self.get_fully_qualified_name()}: counters",
+            message=self._last_reason or "planning",
+            values=[KeyValue(key=k, value=str(v)) for k, v in sorted(counts.items())]
+            + [KeyValue(key="evidence_id", value=snapshot.evidence_id if snapshot else "")],
+        )
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self.diag_pub.publish(msg)
 
 
 def main(args=None) -> None:

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-POLICIES = ("random", "zero")
+POLICIES = ("random", "zero", "cem")
 
 
 @dataclass(frozen=True)
@@ -18,6 +18,17 @@ class PlannerConfig:
     action_dim: int = 1
     action_low: float = -2.0
     action_high: float = 2.0
+    # cem: plans on the snapshot published by the gp_dynamics node
+    horizon: int = 30
+    candidates: int = 300
+    elites: int = 30
+    iterations: int = 5
+    min_std: float = 0.01
+    warm_start: bool = True
+    dynamics: str = "gp_dynamics"
+    latent_timeout: float = 0.25
+    dynamics_timeout: float = 1.5
+    threads: int = 1
 
     def __post_init__(self) -> None:
         if self.policy not in POLICIES:
@@ -28,6 +39,26 @@ class PlannerConfig:
             raise ValueError(
                 f"action_low must be < action_high, got {self.action_low} >= {self.action_high}"
             )
+        if not self.latent_timeout > 0 or not self.dynamics_timeout > 0:
+            raise ValueError("latent_timeout and dynamics_timeout must be > 0 s")
+        if self.threads < 1:
+            raise ValueError(f"threads must be >= 1, got {self.threads}")
+        if self.policy == "cem":
+            self.cem()  # validates the CEM settings
+
+    def cem(self):
+        from planner.cem import CEMConfig
+
+        return CEMConfig(
+            horizon=self.horizon,
+            candidates=self.candidates,
+            elites=self.elites,
+            iterations=self.iterations,
+            min_std=self.min_std,
+            warm_start=self.warm_start,
+            action_low=self.action_low,
+            action_high=self.action_high,
+        )
 
 
 DESCRIPTIONS = {
@@ -36,6 +67,17 @@ DESCRIPTIONS = {
     "action_dim": "number of actuated joints",
     "action_low": "lower torque limit (N m)",
     "action_high": "upper torque limit (N m)",
+    "horizon": "cem: planning horizon (steps)",
+    "candidates": "cem: action sequences sampled per iteration",
+    "elites": "cem: best sequences that refit the sampling distribution",
+    "iterations": "cem: at most this many iterations per control step",
+    "min_std": "cem: stop early when the first action's elite std is at most this",
+    "warm_start": "cem: start from the previous plan shifted by one step",
+    "dynamics": "cem: name of the gp_dynamics node whose ~/snapshot and ~/evidence are used",
+    "latent_timeout": "cem: seconds without a latent after which zero effort is commanded",
+    "dynamics_timeout": "cem: seconds without a gp_dynamics heartbeat after which the planner "
+    "holds zero effort",
+    "threads": "cem: torch threads for planning",
 }
 
 
@@ -66,4 +108,5 @@ class ZeroPolicy:
 
 
 def make_policy(config: PlannerConfig) -> RandomPolicy | ZeroPolicy:
+    """The model-free policies (cem is run by the node on gp_dynamics snapshots)."""
     return RandomPolicy(config) if config.policy == "random" else ZeroPolicy(config)

@@ -25,6 +25,7 @@ DEFAULT_TOPICS = (
     "latent:dlgpd_interfaces/msg/Latent",
     "labeler/sparse_reward:dlgpd_interfaces/msg/SparseLabel",
     "gp_dynamics/evidence:dlgpd_interfaces/msg/EvidenceInfo:transient_local",
+    "gp_dynamics/snapshot:dlgpd_interfaces/msg/DynamicsSnapshot:transient_local",
     "/clock:rosgraph_msgs/msg/Clock",
 )
 

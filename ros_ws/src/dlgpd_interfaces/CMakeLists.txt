@@ -12,6 +12,8 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/SparseLabel.msg"
   "msg/PlanInfo.msg"
   "msg/EvidenceInfo.msg"
+  "msg/GPMeans.msg"
+  "msg/DynamicsSnapshot.msg"
   "srv/SwapEvidence.srv"
   "srv/ResetEpisode.srv"
   DEPENDENCIES std_msgs builtin_interfaces

@@ -112,6 +112,100 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return run_evaluation(args)
 
 
+def _cmd_control(args: argparse.Namespace) -> int:
+    from dlgpd_bringup.control import control
+
+    return control(args)
+
+
+def _cmd_trials(args: argparse.Namespace) -> int:
+    from dlgpd_bringup.control import trials
+
+    return trials(args)
+
+
+def _cmd_swap(args: argparse.Namespace) -> int:
+    from dlgpd_bringup.control import swap_evidence
+
+    return swap_evidence(args)
+
+
+def _graph_client_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--namespace", default="", help="namespace of the running graph")
+    p.add_argument(
+        "--domain-id",
+        type=int,
+        default=None,
+        help="ROS_DOMAIN_ID of the graph (default: $ROS_DOMAIN_ID, else 42 like `dlgpd control`)",
+    )
+
+
+def _add_control_parsers(sub) -> None:
+    co = sub.add_parser(
+        "control",
+        help="swing-up trials through the live node graph (recorded)",
+        description="Run sim_bridge, latent_encoder, gp_dynamics, planner (CEM) and recorder, "
+        "then K swing-up trials; print per-episode return, success and latency.",
+    )
+    co.add_argument("--model", default="models/pendulum", help="model folder")
+    co.add_argument(
+        "--evidence", nargs="+", default=["bags/pendulum_evidence"], help="evidence bags"
+    )
+    co.add_argument("--bag-root", default="bags", help="gp_dynamics' bag root (swaps stay inside)")
+    co.add_argument("--max-rollouts", type=int, default=50, help="evidence rollouts (0 = all)")
+    co.add_argument(
+        "--evidence-seed", type=int, default=-1, help="random evidence draw (-1: the first N)"
+    )
+    co.add_argument("--variant", default="standard", help="pendulum variant of the trials")
+    co.add_argument("--episodes", type=int, default=3, help="number of trials")
+    co.add_argument("--seed", type=int, default=0, help="start-state seed of the first trial")
+    co.add_argument("--steps", type=int, default=150, help="planned steps per trial")
+    co.add_argument("--realtime", action="store_true", help="20 Hz wall clock instead of lockstep")
+    co.add_argument("--bag", default=None, help="output bag (default bags/control-TIME)")
+    co.add_argument("--json", default=None, help="write the per-episode record here")
+    co.add_argument("--posterior", default="sparse", choices=["sparse", "exact"])
+    co.add_argument("--inducing-points", type=int, default=128, help="per GP (sparse)")
+    co.add_argument("--horizon", type=int, default=None, help="override the CEM horizon")
+    co.add_argument("--candidates", type=int, default=None, help="override CEM candidates")
+    co.add_argument("--iterations", type=int, default=None, help="override CEM iterations")
+    co.add_argument("--threads", type=int, default=1, help="planner torch threads")
+    co.add_argument("--graph", default="control", help="graph YAML (default: the shipped one)")
+    co.add_argument("--log-dir", default=None, help="per-node logs (default bags/logs/BAGNAME)")
+    co.add_argument("--start-timeout", type=float, default=120.0, help="seconds to get ready")
+    co.add_argument("--serve", action="store_true", help="keep the graph running after the trials")
+    co.add_argument("--verbose", action="store_true", help="show the nodes' output")
+    _graph_client_args(co)
+    co.set_defaults(func=_cmd_control)
+
+    tr = sub.add_parser(
+        "trials",
+        help="swing-up trials against a running control graph",
+        description="Reset the running sim K times and report returns (see control --serve).",
+    )
+    tr.add_argument("--variant", default="", help="switch the sim to this variant first")
+    tr.add_argument("--episodes", type=int, default=3, help="number of trials")
+    tr.add_argument("--seed", type=int, default=0, help="start-state seed of the first trial")
+    tr.add_argument("--json", default=None, help="write the per-episode record here")
+    tr.add_argument("--start-timeout", type=float, default=30.0, help="seconds to find the graph")
+    _graph_client_args(tr)
+    tr.set_defaults(func=_cmd_trials)
+
+    sw = sub.add_parser(
+        "swap-evidence",
+        help="replace gp_dynamics' evidence while the graph runs",
+        description="Call gp_dynamics/swap_evidence. Paths are relative to gp_dynamics' bag "
+        "root. Exit 0 on success; on failure the old evidence stays in force.",
+    )
+    sw.add_argument("--bags", nargs="+", required=True, help="bags relative to the bag root")
+    sw.add_argument("--max-rollouts", type=int, default=0, help="rollouts to use (0 = all)")
+    sw.add_argument(
+        "--model", default="both", choices=["both", "transition", "reward"], help="which GPs"
+    )
+    sw.add_argument("--timeout", type=float, default=300.0, help="seconds to wait for the answer")
+    _graph_client_args(sw)
+    sw.set_defaults(func=_cmd_swap)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="dlgpd",
@@ -226,6 +320,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--steps", type=int, default=150, help="planned steps per trial")
     ev.add_argument("--json", default=None, help="write the per-episode record here")
     ev.set_defaults(func=_cmd_evaluate)
+    _add_control_parsers(sub)
 
     bag = sub.add_parser(
         "bag", help="inspect and repair bags", description="Inspect and repair rosbag2 MCAP bags."

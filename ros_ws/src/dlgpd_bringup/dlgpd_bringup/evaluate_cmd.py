@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 import torch
-from gp_dynamics.data import load_rollouts
+from gp_dynamics.data import load_rollouts, select_rollouts
 from gp_dynamics.evidence import build_evidence
 from gp_dynamics.model import Dynamics, load_model, mean_snapshots
 from gp_dynamics.posterior import FusedMean
@@ -23,15 +23,6 @@ CEM_PRESETS = {
     # let 3 of 9 trials settle into holding the pole at ~160 degrees (return ~ -1140).
     "fast": CEMConfig(horizon=30, candidates=300, elites=30, iterations=5, warm_start=True),
 }
-
-
-def select_rollouts(rollouts, count: int, seed: int):
-    if not count or count >= rollouts.episodes:
-        return rollouts
-    if seed < 0:
-        return rollouts.subset(list(range(count)))
-    order = torch.randperm(rollouts.episodes, generator=torch.Generator().manual_seed(seed))
-    return rollouts.subset(order[:count].tolist())
 
 
 def cem_config(args) -> CEMConfig:

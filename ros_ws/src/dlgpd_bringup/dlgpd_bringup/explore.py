@@ -230,9 +230,14 @@ def _sim_param(spec: GraphSpec, name: str, default):
     return default
 
 
-def _check_alive(launcher: Launcher, log_dir: str) -> None:
-    for name in ("sim_bridge", "planner", "recorder"):
+def _check_alive(
+    launcher: Launcher, log_dir: str, names=("sim_bridge", "planner", "recorder")
+) -> None:
+    """Raise with the log tail when a node that does not respawn has exited."""
+    for name in names:
         child = launcher.child(name)
+        if child.spec.respawn:
+            continue
         if child.process is not None and child.process.poll() is not None:
             tail = ""
             try:

@@ -1,0 +1,157 @@
+"""gp_dynamics node: owns the evidence, publishes it as mean snapshots, serves ~/swap_evidence.
+
+Planners evaluate the published snapshot locally (one plan = one snapshot), so prediction never
+waits for this node and continues on the old evidence while a swap is being built here.
+"""
+
+from __future__ import annotations
+
+import time
+
+import torch
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from dlgpd_interfaces.msg import DynamicsSnapshot, EvidenceInfo
+from dlgpd_interfaces.srv import SwapEvidence
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+from dlgpd_common.ros_params import declare_config
+from dlgpd_common.spin import spin_node
+from gp_dynamics.model import load_model
+from gp_dynamics.snapshot_msg import snapshot_msg
+from gp_dynamics.store import DESCRIPTIONS, EvidenceStore, GPDynamicsConfig, SwapError
+
+LATCHED = QoSProfile(
+    depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
+)
+
+
+def _time(t: float) -> Time:
+    sec = int(t)
+    return Time(sec=sec, nanosec=int((t - sec) * 1e9))
+
+
+class GPDynamicsNode(Node):
+    def __init__(self) -> None:
+        super().__init__("gp_dynamics")
+        self.config: GPDynamicsConfig = declare_config(self, GPDynamicsConfig, DESCRIPTIONS)
+        torch.set_num_threads(self.config.threads)
+        self.loaded = load_model(self.config.model)
+        self.store = EvidenceStore(self.loaded, self.config)
+        self.counters = {"swaps_succeeded": 0, "swaps_failed": 0}
+        self.snapshot_pub = self.create_publisher(DynamicsSnapshot, "~/snapshot", LATCHED)
+        self.evidence_pub = self.create_publisher(EvidenceInfo, "~/evidence", LATCHED)
+        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        log = self.get_logger()
+        try:
+            version, how = self.store.start()
+            log.info(
+                f"gp_dynamics: model {self.config.model} ({self.loaded.checkpoint_id}); {how}: "
+                f"{list(version.bag_paths)}, {version.evidence.rollouts} rollouts, "
+                f"{version.evidence.transitions} transitions, evidence {version.evidence_id} "
+                f"({self.config.posterior} posterior, built in {version.seconds:.2f} s)"
+            )
+            self._publish(version)
+        except SwapError as exc:
+            log.error(
+                f"gp_dynamics: no evidence in force ({exc}); planners hold zero effort until a "
+                "~/swap_evidence call succeeds"
+            )
+        self.create_service(
+            SwapEvidence,
+            "~/swap_evidence",
+            self._on_swap,
+            callback_group=MutuallyExclusiveCallbackGroup(),
+        )
+        periodic = MutuallyExclusiveCallbackGroup()
+        self.create_timer(self.config.heartbeat_period, self._heartbeat, callback_group=periodic)
+        self.create_timer(1.0, self._publish_diagnostics, callback_group=periodic)
+
+    def _evidence_info(self, version) -> EvidenceInfo:
+        e = version.evidence
+        return EvidenceInfo(
+            evidence_id=e.evidence_id,
+            source_bags=list(version.bag_paths),
+            transitions=e.transitions,
+            rollouts=e.rollouts,
+            checkpoint_id=e.checkpoint_id,
+            stamp=_time(version.installed),
+            variants=list(e.variants),
+            posterior=self.config.posterior,
+            inducing_points=self.config.inducing_points
+            if self.config.posterior == "sparse"
+            else 0,
+        )
+
+    def _publish(self, version) -> None:
+        model = self.loaded.model
+        msg = snapshot_msg(
+            version,
+            self.loaded.checkpoint_id,
+            self.config.posterior,
+            model.latent_dim,
+            model.action_dim,
+        )
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self.snapshot_pub.publish(msg)  # the snapshot first: its id is announced only after
+        self.evidence_pub.publish(self._evidence_info(version))
+
+    def _heartbeat(self) -> None:
+        version = self.store.current
+        if version is not None:
+            self.evidence_pub.publish(self._evidence_info(version))
+
+    def _on_swap(self, request: SwapEvidence.Request, response: SwapEvidence.Response):
+        started = time.monotonic()
+        old = self.store.current
+        try:
+            version = self.store.swap(
+                list(request.bag_paths), int(request.max_rollouts), request.model or "both"
+            )
+        except SwapError as exc:
+            self.counters["swaps_failed"] += 1
+            response.success = False
+            response.message = f"swap refused: {exc}; evidence {old.evidence_id if old else 'none'} stays in force"
+            response.evidence_id = old.evidence_id if old else ""
+            response.transitions = old.evidence.transitions if old else 0
+            response.seconds = time.monotonic() - started
+            self.get_logger().warning(response.message)
+            return response
+        self._publish(version)
+        self.counters["swaps_succeeded"] += 1
+        response.success = True
+        response.evidence_id = version.evidence_id
+        response.transitions = version.evidence.transitions
+        response.seconds = time.monotonic() - started
+        response.message = (
+            f"evidence {version.evidence_id} in force: {version.evidence.rollouts} rollouts, "
+            f"{version.evidence.transitions} transitions of {list(version.evidence.variants)} "
+            f"from {list(version.bag_paths)} (was {old.evidence_id if old else 'none'})"
+        )
+        self.get_logger().info(f"swap: {response.message} in {response.seconds:.2f} s")
+        return response
+
+    def _publish_diagnostics(self) -> None:
+        version = self.store.current
+        values = [KeyValue(key=k, value=str(v)) for k, v in self.counters.items()]
+        values.append(KeyValue(key="evidence_id", value=version.evidence_id if version else ""))
+        status = DiagnosticStatus(
+            level=DiagnosticStatus.OK if version else DiagnosticStatus.ERROR,
+            name=f"{self.get_fully_qualified_name()}: counters",
+            message=f"evidence {version.evidence_id}" if version else "no evidence in force",
+            hardware_id=self.loaded.checkpoint_id,
+            values=values,
+        )
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self.diag_pub.publish(msg)
+
+
+def main(args=None) -> None:
+    spin_node(GPDynamicsNode, args, threads=2)
+
+
+if __name__ == "__main__":
+    main()

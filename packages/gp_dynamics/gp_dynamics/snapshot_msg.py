@@ -1,0 +1,56 @@
+"""MeanSnapshot <-> dlgpd_interfaces/DynamicsSnapshot (message classes only, no rclpy)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from dlgpd_interfaces.msg import DynamicsSnapshot, GPMeans
+
+from gp_dynamics.posterior import MEAN_CONSTANT, MeanSnapshot
+
+
+def means_to_msg(s: MeanSnapshot) -> GPMeans:
+    g, n, din = s.points.shape
+    return GPMeans(
+        num_gps=g,
+        input_dim=din,
+        num_points=n,
+        lengthscale=s.lengthscale.double().reshape(-1).numpy(),
+        points=s.points.double().reshape(-1).numpy(),
+        weights=s.weights.double().reshape(-1).numpy(),
+        prior=s.mean,
+        constant=[] if s.constant is None else s.constant.double().reshape(-1).tolist(),
+    )
+
+
+def msg_to_means(m: GPMeans) -> MeanSnapshot:
+    g, n, din = int(m.num_gps), int(m.num_points), int(m.input_dim)
+    sizes = {"lengthscale": g * din, "points": g * n * din, "weights": g * n}
+    for name, size in sizes.items():
+        if len(getattr(m, name)) != size:
+            raise ValueError(f"GPMeans.{name} has {len(getattr(m, name))} values, expected {size}")
+    if m.prior == MEAN_CONSTANT and len(m.constant) != g:
+        raise ValueError(f"GPMeans.constant has {len(m.constant)} values, expected {g}")
+
+    def tensor(values, *shape):
+        return torch.from_numpy(np.asarray(values, dtype=np.float64).reshape(shape).copy())
+
+    return MeanSnapshot(
+        lengthscale=tensor(m.lengthscale, g, din),
+        points=tensor(m.points, g, n, din),
+        weights=tensor(m.weights, g, n),
+        mean=m.prior,
+        constant=tensor(m.constant, g) if m.prior == MEAN_CONSTANT else None,
+    )
+
+
+def snapshot_msg(version, checkpoint_id: str, posterior: str, latent_dim: int, action_dim: int):
+    return DynamicsSnapshot(
+        evidence_id=version.evidence_id,
+        checkpoint_id=checkpoint_id,
+        posterior=posterior,
+        latent_dim=latent_dim,
+        action_dim=action_dim,
+        transition=means_to_msg(version.transition),
+        reward=means_to_msg(version.reward),
+    )

@@ -1,0 +1,223 @@
+"""The evidence store behind the gp_dynamics node (no ROS): validate, build, switch atomically.
+
+A swap request is validated (paths inside the bag root, readable bags with the required topics,
+complete episodes of the same task), encoded and factorised off to the side; only a finished
+version replaces the current one, by a single reference assignment. Any failure raises
+`SwapError` with the reason, and the current version stays in force.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from gp_dynamics.data import Rollouts, load_rollouts, select_rollouts
+from gp_dynamics.evidence import Evidence, _digest, build_evidence
+from gp_dynamics.model import POSTERIORS, LoadedModel, mean_snapshots
+from gp_dynamics.posterior import MeanSnapshot
+
+WHICH = ("both", "transition", "reward")
+
+
+class SwapError(RuntimeError):
+    """A swap request that cannot be served; the message says why."""
+
+
+@dataclass(frozen=True)
+class GPDynamicsConfig:
+    """gp_dynamics node parameters."""
+
+    model: str = "models/pendulum"
+    bag_root: str = "bags"
+    evidence: tuple[str, ...] = ("pendulum_evidence",)
+    max_rollouts: int = 50
+    evidence_seed: int = -1
+    task: str = "pendulum"
+    posterior: str = "sparse"
+    inducing_points: int = 128
+    threads: int = 1
+    heartbeat_period: float = 0.5
+    state_file: str = ""
+
+    def __post_init__(self) -> None:
+        if not self.evidence:
+            raise ValueError("evidence must name at least one bag (relative to bag_root)")
+        if self.max_rollouts < 0:
+            raise ValueError(f"max_rollouts must be >= 0 (0 = all), got {self.max_rollouts}")
+        if self.posterior not in POSTERIORS:
+            raise ValueError(f"posterior must be one of {POSTERIORS}, got {self.posterior!r}")
+        if self.inducing_points < 1:
+            raise ValueError(f"inducing_points must be >= 1, got {self.inducing_points}")
+        if self.threads < 1:
+            raise ValueError(f"threads must be >= 1, got {self.threads}")
+        if not self.heartbeat_period > 0:
+            raise ValueError(f"heartbeat_period must be > 0 s, got {self.heartbeat_period}")
+
+
+DESCRIPTIONS = {
+    "model": "model folder (model.json + model.safetensors)",
+    "bag_root": "directory that every evidence bag path is relative to (and must stay inside)",
+    "evidence": "evidence bags at start, relative to bag_root",
+    "max_rollouts": "evidence rollouts at start (0 = all complete episodes)",
+    "evidence_seed": "draw the start evidence at random with this seed (-1 = the first ones)",
+    "task": "task every evidence episode must belong to",
+    "posterior": f"one of {POSTERIORS}: how the planner evaluates the GP means",
+    "inducing_points": "inducing points per GP for the sparse posterior",
+    "threads": "torch threads for building evidence (keep the planner's cores free)",
+    "heartbeat_period": "seconds between republications of ~/evidence (planners treat a "
+    "silent gp_dynamics as gone)",
+    "state_file": "JSON file that remembers the last successful swap, so a restarted node "
+    "comes back with it ('' = start from the parameters every time)",
+}
+
+
+@dataclass(frozen=True)
+class EvidenceVersion:
+    """One installed evidence version and the snapshots planners evaluate."""
+
+    evidence: Evidence
+    transition: MeanSnapshot
+    reward: MeanSnapshot
+    bag_paths: tuple[str, ...]
+    max_rollouts: int
+    seconds: float
+    installed: float
+
+    @property
+    def evidence_id(self) -> str:
+        return self.evidence.evidence_id
+
+
+class EvidenceStore:
+    def __init__(self, loaded: LoadedModel, config: GPDynamicsConfig) -> None:
+        self.loaded, self.config = loaded, config
+        self.bag_root = Path(config.bag_root).resolve()
+        self._current: EvidenceVersion | None = None
+        self._swap_lock = threading.Lock()  # one swap at a time
+
+    @property
+    def current(self) -> EvidenceVersion | None:
+        return self._current
+
+    # -- validation -------------------------------------------------------------------------
+    def resolve(self, bag_paths: list[str] | tuple[str, ...]) -> list[Path]:
+        if not bag_paths:
+            raise SwapError("no bag paths given")
+        resolved = []
+        for raw in bag_paths:
+            if not raw or not raw.strip():
+                raise SwapError("an empty bag path was given")
+            path = (self.bag_root / raw).resolve()
+            if not path.is_relative_to(self.bag_root):
+                raise SwapError(f"{raw!r} is outside the bag root {self.bag_root}")
+            if not path.exists():
+                raise SwapError(f"bag {raw!r} does not exist under {self.bag_root}")
+            if not path.is_dir() or not any(path.glob("*.mcap")):
+                raise SwapError(f"{raw!r} is not a bag directory (no .mcap files)")
+            resolved.append(path)
+        return resolved
+
+    def _load(self, paths: list[Path], max_rollouts: int, seed: int) -> Rollouts:
+        resolution = self.loaded.model.network.resolution
+        try:
+            pool = load_rollouts(
+                paths, resolution, 0 if seed >= 0 else max_rollouts, self.config.task
+            )
+        except SwapError:
+            raise
+        except Exception as exc:  # noqa: BLE001 (corrupt bags raise many types; all are refusals)
+            raise SwapError(f"cannot use {[p.name for p in paths]}: {exc}") from None
+        if pool.episodes == 0:
+            raise SwapError(f"no complete episodes in {[p.name for p in paths]}")
+        return select_rollouts(pool, max_rollouts, seed)
+
+    # -- building and switching -------------------------------------------------------------
+    def prepare(
+        self,
+        bag_paths: list[str] | tuple[str, ...],
+        max_rollouts: int = 0,
+        which: str = "both",
+        seed: int = -1,
+    ) -> EvidenceVersion:
+        """Build (but do not install) a new version; raises SwapError with the reason."""
+        which = which or "both"
+        if which not in WHICH:
+            raise SwapError(f"model must be one of {WHICH}, got {which!r}")
+        if which != "both" and self._current is None:
+            raise SwapError(f"a {which}-only swap needs evidence in force for the other model")
+        started = time.monotonic()
+        paths = self.resolve(bag_paths)
+        rollouts = self._load(paths, max_rollouts, seed)
+        model, checkpoint = self.loaded.model, self.loaded.checkpoint_id
+        with torch.no_grad():
+            new = build_evidence(model, rollouts, checkpoint_id=checkpoint)
+            if which != "both":
+                new = _combine(self._current.evidence, new, which, checkpoint)
+            try:
+                transition, reward = mean_snapshots(
+                    model, new, self.config.posterior, self.config.inducing_points
+                )
+            except Exception as exc:  # noqa: BLE001 (e.g. a factorisation that fails)
+                raise SwapError(f"cannot condition the GPs on this evidence: {exc}") from None
+        for snap in (transition, reward):
+            if not (torch.isfinite(snap.weights).all() and torch.isfinite(snap.points).all()):
+                raise SwapError("the evidence gives non-finite GP weights; not installed")
+        rel = tuple(str(p.relative_to(self.bag_root)) for p in paths)
+        return EvidenceVersion(
+            new, transition, reward, rel, max_rollouts, time.monotonic() - started, time.time()
+        )
+
+    def install(self, version: EvidenceVersion) -> None:
+        self._current = version  # one reference: readers see the old or the new, never a mix
+        if self.config.state_file:
+            state = {"bag_paths": list(version.bag_paths), "max_rollouts": version.max_rollouts}
+            tmp = Path(self.config.state_file + ".tmp")
+            tmp.parent.mkdir(parents=True, exist_ok=True)
+            tmp.write_text(json.dumps(state))
+            tmp.replace(self.config.state_file)
+
+    def swap(
+        self, bag_paths, max_rollouts: int = 0, which: str = "both", seed: int = -1
+    ) -> EvidenceVersion:
+        if not self._swap_lock.acquire(blocking=False):
+            raise SwapError("another swap is being built; try again when it has finished")
+        try:
+            version = self.prepare(bag_paths, max_rollouts, which, seed)
+            self.install(version)
+            return version
+        finally:
+            self._swap_lock.release()
+
+    def start(self) -> tuple[EvidenceVersion, str]:
+        """The evidence at start: the remembered swap if there is a usable one, else the params."""
+        c = self.config
+        if c.state_file and Path(c.state_file).is_file():
+            try:
+                state = json.loads(Path(c.state_file).read_text())
+                version = self.swap(state["bag_paths"], int(state["max_rollouts"]))
+                return version, f"restored the last swap from {c.state_file}"
+            except (SwapError, KeyError, ValueError, TypeError) as exc:
+                note = f"ignored {c.state_file} ({exc}); "
+        else:
+            note = ""
+        version = self.swap(list(c.evidence), c.max_rollouts, "both", c.evidence_seed)
+        return version, note + "evidence from the parameters"
+
+
+def _combine(current: Evidence, new: Evidence, which: str, checkpoint: str) -> Evidence:
+    """Keep the current evidence of the model that is not being swapped."""
+    t, r = (new, current) if which == "transition" else (current, new)
+    parts = (t.states, t.actions, t.next_states, r.reward_states, r.reward_actions, r.rewards)
+    return Evidence(
+        *parts,
+        evidence_id=_digest(*parts, extra=checkpoint),
+        sources=tuple(dict.fromkeys(t.sources + r.sources)),
+        rollouts=t.rollouts,
+        checkpoint_id=checkpoint,
+        variants=t.variants,
+    )

@@ -1,0 +1,124 @@
+"""latent_encoder node: camera/image_raw (+ sim/step for episode boundaries) -> latent."""
+
+from __future__ import annotations
+
+import time
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from dlgpd_interfaces.msg import Latent, StepInfo
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import Image
+
+from dlgpd_common.ros_params import declare_config
+from dlgpd_common.spin import spin_node
+from latent_encoder.checkpoint import load_encoder
+from latent_encoder.stream import (
+    DESCRIPTIONS,
+    DROP_REASONS,
+    EncoderConfig,
+    Frame,
+    LatentStream,
+    set_threads,
+)
+
+
+def _nanoseconds(stamp) -> int:
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+class LatentEncoderNode(Node):
+    def __init__(self) -> None:
+        super().__init__("latent_encoder")
+        self.config: EncoderConfig = declare_config(self, EncoderConfig, DESCRIPTIONS)
+        set_threads(self.config.threads)
+        encoder = load_encoder(self.config.model)
+        self.model_id = encoder.checkpoint_id
+        self.stream = LatentStream(encoder, self.config)
+        self._stamps: dict[int, object] = {}
+        qos = QoSProfile(depth=self.config.qos_depth, reliability=ReliabilityPolicy.RELIABLE)
+        self.latent_pub = self.create_publisher(Latent, "latent", qos)
+        self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        # StepInfo first: when both are ready in one wait, the step event is handled first
+        self.create_subscription(StepInfo, "sim/step", self._on_step, qos)
+        self.create_subscription(Image, "camera/image_raw", self._on_image, qos)
+        if self.config.step_wait > 0:
+            self.create_timer(min(0.01, self.config.step_wait), self._on_poll)
+        self.create_timer(1.0, self._publish_diagnostics)
+        self.get_logger().info(
+            f"latent_encoder: model {self.config.model} ({self.model_id}), "
+            f"{encoder.network.name} network at {encoder.network.resolution} px, latent "
+            f"dim {encoder.network.latent_dim}"
+        )
+
+    def _on_step(self, msg: StepInfo) -> None:
+        self._emit(
+            self.stream.push_step(
+                _nanoseconds(msg.header.stamp), int(msg.episode), int(msg.step), msg.episode_end
+            )
+        )
+
+    def _on_image(self, msg: Image) -> None:
+        stamp = _nanoseconds(msg.header.stamp)
+        frame = Frame(stamp, msg.encoding, msg.height, msg.width, msg.step, bytes(msg.data))
+        self._stamps[stamp] = msg.header
+        out, reason = self.stream.push_frame(frame, time.monotonic())
+        if reason is not None:
+            self._stamps.pop(stamp, None)
+            if self.stream.dropped[reason] == 1:
+                self.get_logger().warning(
+                    f"dropped a frame ({reason}: {msg.encoding} {msg.width}x{msg.height}, step "
+                    f"{msg.step}, {len(msg.data)} bytes; expected rgb8 "
+                    f"{self.config.image_size}x{self.config.image_size}); further drops of "
+                    "this kind are only counted in /diagnostics"
+                )
+        self._emit(out)
+
+    def _on_poll(self) -> None:
+        self._emit(self.stream.poll(time.monotonic()))
+
+    def _emit(self, latents) -> None:
+        for latent in latents:
+            header = self._stamps.pop(latent.stamp, None)
+            msg = Latent(
+                mean=[float(x) for x in latent.mean],
+                std=[float(x) for x in latent.std],
+                model_id=self.model_id,
+                episode=latent.episode,
+                step=latent.step,
+            )
+            if header is not None:
+                msg.header = header
+            self.latent_pub.publish(msg)
+        if len(self._stamps) > 100:  # headers of frames that never produced a latent
+            for key in sorted(self._stamps)[:-10]:
+                del self._stamps[key]
+
+    def _publish_diagnostics(self) -> None:
+        counts = self.stream.counters
+        values = [KeyValue(key=k, value=str(counts[k])) for k in ("encoded", "restarts")]
+        values.append(
+            KeyValue(key="frames_without_step_info", value=str(counts["frames_without_step_info"]))
+        )
+        values += [
+            KeyValue(key=f"dropped_{r}", value=str(self.stream.dropped[r])) for r in DROP_REASONS
+        ]
+        level = DiagnosticStatus.WARN if sum(self.stream.dropped.values()) else DiagnosticStatus.OK
+        status = DiagnosticStatus(
+            level=level,
+            name=f"{self.get_fully_qualified_name()}: counters",
+            message=f"{counts['encoded']} latents, {sum(self.stream.dropped.values())} dropped",
+            hardware_id=self.model_id,
+            values=values,
+        )
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self.diag_pub.publish(msg)
+
+
+def main(args=None) -> None:
+    spin_node(LatentEncoderNode, args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,497 @@
+"""`dlgpd control`, `dlgpd trials`, `dlgpd swap-evidence`: swing-up trials through the live graph.
+
+`control` launches sim_bridge, latent_encoder, gp_dynamics, planner and recorder, runs K trials
+and stops (or, with --serve, keeps the graph up). `trials` runs trials against a graph that is
+already up, `swap-evidence` calls gp_dynamics' ~/swap_evidence. The trial client measures
+frame-in -> command-out latency as the time from a camera frame's arrival to the arrival of
+the PlanInfo with the same stamp (the planner publishes it right after the command).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import sys
+import threading
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from dlgpd_bringup.evaluation import SUCCESS_REWARD, SUCCESS_WINDOW, TRIAL_STEPS
+from dlgpd_bringup.explore import _check_alive, with_parameters
+from dlgpd_bringup.graphs import graph_path
+from dlgpd_bringup.launcher import Launcher, load_graph
+
+DEFAULT_DOMAIN = "42"
+
+
+def prepare_environment() -> None:
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    os.environ.setdefault("ROS_DOMAIN_ID", DEFAULT_DOMAIN)
+
+
+@dataclasses.dataclass
+class EpisodeRecord:
+    episode: int
+    seed: int
+    variant: str
+    rewards: list[float]
+    latency_ms: list[float]
+    deadline_misses: int
+    command_timeouts: int
+    zero_plans: int
+    evidence_ids: list[str]
+
+    @property
+    def total(self) -> float:
+        return float(np.sum(self.rewards))
+
+    @property
+    def success(self) -> bool:
+        tail = self.rewards[-SUCCESS_WINDOW:]
+        return len(tail) == SUCCESS_WINDOW and all(r > SUCCESS_REWARD for r in tail)
+
+
+def _percentiles(values: list[float]) -> dict:
+    if not values:
+        return {"p50": float("nan"), "p95": float("nan")}
+    return {"p50": float(np.percentile(values, 50)), "p95": float(np.percentile(values, 95))}
+
+
+class GraphClient:
+    """The orchestrator's node: resets episodes, follows steps, plans, evidence and counters."""
+
+    def __init__(self, namespace: str = "", name: str = "dlgpd_control") -> None:
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from dlgpd_interfaces.msg import EvidenceInfo, PlanInfo, StepInfo
+        from dlgpd_interfaces.srv import ResetEpisode, SwapEvidence
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import Image
+
+        self.context = rclpy.Context()
+        ros_args = ["--ros-args", "-r", f"__ns:=/{namespace.strip('/')}"] if namespace else []
+        rclpy.init(args=["dlgpd"] + ros_args, context=self.context)
+        self.node = rclpy.create_node(name, context=self.context)
+        self._lock = threading.Lock()
+        self.steps: dict[int, list] = defaultdict(list)  # episode -> StepInfo
+        self.ended: set[int] = set()
+        self.image_arrival: dict[int, float] = {}
+        self.plans: dict[int, tuple[float, str, str]] = {}  # stamp -> (arrival, method, id)
+        self.evidence = None
+        self.diag: dict[str, dict[str, str]] = {}
+        self.diag_time: dict[str, float] = {}
+        qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+        latched = QoSProfile(
+            depth=1,
+            reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.TRANSIENT_LOCAL,
+        )
+        n = self.node
+        n.create_subscription(StepInfo, "sim/step", self._on_step, qos)
+        n.create_subscription(Image, "camera/image_raw", self._on_image, qos)
+        n.create_subscription(PlanInfo, "planner/info", self._on_plan, qos)
+        n.create_subscription(EvidenceInfo, "gp_dynamics/evidence", self._on_evidence, latched)
+        n.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 50)
+        self.reset_client = n.create_client(ResetEpisode, "sim_bridge/reset")
+        self.swap_client = n.create_client(SwapEvidence, "gp_dynamics/swap_evidence")
+        self.ResetEpisode, self.SwapEvidence = ResetEpisode, SwapEvidence
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(n)
+        self._running = True
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+
+    # -- callbacks --------------------------------------------------------------------------
+    def _spin(self) -> None:
+        while self._running:
+            self.executor.spin_once(timeout_sec=0.05)
+
+    @staticmethod
+    def _ns(stamp) -> int:
+        return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+    def _on_image(self, msg) -> None:
+        with self._lock:
+            self.image_arrival[self._ns(msg.header.stamp)] = time.monotonic()
+
+    def _on_plan(self, msg) -> None:
+        with self._lock:
+            self.plans[self._ns(msg.header.stamp)] = (
+                time.monotonic(),
+                msg.method,
+                msg.evidence_id,
+            )
+
+    def _on_step(self, msg) -> None:
+        with self._lock:
+            self.steps[int(msg.episode)].append(msg)
+            if msg.episode_end:
+                self.ended.add(int(msg.episode))
+
+    def _on_evidence(self, msg) -> None:
+        self.evidence = msg
+
+    def _on_diag(self, msg) -> None:
+        for status in msg.status:
+            name = status.name.split(":")[0].strip().rsplit("/", 1)[-1]
+            with self._lock:
+                self.diag[name] = {kv.key: kv.value for kv in status.values}
+                self.diag_time[name] = time.monotonic()
+
+    # -- helpers ----------------------------------------------------------------------------
+    def topic(self, relative: str) -> str:
+        return self.node.resolve_topic_name(relative)
+
+    def _call(self, client, request, timeout: float):
+        if not client.wait_for_service(timeout_sec=timeout):
+            raise TimeoutError(f"service {client.srv_name} is not available")
+        future = client.call_async(request)
+        deadline = time.monotonic() + timeout
+        while not future.done():
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"no answer from {client.srv_name} within {timeout:.0f} s")
+            time.sleep(0.005)
+        return future.result()
+
+    def fresh_diag(self, name: str, after: float, timeout: float = 3.0) -> dict[str, str]:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self._lock:
+                if self.diag_time.get(name, -1.0) > after:
+                    return dict(self.diag[name])
+            time.sleep(0.02)
+        return dict(self.diag.get(name, {}))
+
+    def wait_ready(self, timeout: float, alive=lambda: None) -> None:
+        """Until the sim, encoder, planner and gp_dynamics are connected and planning is possible."""
+        n = self.node
+        deadline = time.monotonic() + timeout
+        while True:
+            alive()
+            planner = self.diag.get("planner", {})
+            ready = (
+                self.reset_client.service_is_ready()
+                and n.count_subscribers(self.topic("camera/image_raw")) >= 2
+                and n.count_publishers(self.topic("latent")) >= 1
+                and n.count_subscribers(self.topic("effort_controller/commands")) >= 1
+                and self.evidence is not None
+                and planner.get("evidence_id", "") == self.evidence.evidence_id
+            )
+            if ready:
+                return
+            if time.monotonic() > deadline:
+                raise TimeoutError(
+                    f"graph not ready after {timeout:.0f} s (evidence "
+                    f"{'received' if self.evidence else 'missing'}, planner {planner or 'silent'})"
+                )
+            time.sleep(0.05)
+
+    def run_episode(
+        self,
+        seed: int,
+        variant: str = "",
+        initial_state: tuple[float, float] | None = None,
+        timeout: float = 600.0,
+        alive=lambda: None,
+    ) -> EpisodeRecord:
+        before = self.fresh_diag("sim_bridge", after=-1.0)
+        request = self.ResetEpisode.Request(use_seed=True, seed=seed, variant=variant)
+        if initial_state is not None:
+            request.initial_state = [float(x) for x in initial_state]
+        response = self._call(self.reset_client, request, 10.0)
+        if not response.success:
+            raise RuntimeError(f"sim_bridge refused the reset: {response.message}")
+        episode = int(response.episode)
+        deadline = time.monotonic() + timeout
+        while episode not in self.ended:
+            alive()
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"episode {episode} did not end within {timeout:.0f} s")
+            time.sleep(0.01)
+        ended_at = time.monotonic()
+        with self._lock:
+            infos = list(self.steps.pop(episode))
+        after = self.fresh_diag("sim_bridge", after=ended_at)
+        stamps = [self._ns(s.header.stamp) for s in infos if len(s.effort)]
+        latency, zeros, ids = [], 0, []
+        time.sleep(0.05)  # the PlanInfo of the last frame
+        with self._lock:
+            for t in stamps:
+                plan = self.plans.pop(t, None)
+                arrived = self.image_arrival.pop(t, None)
+                if plan is None:
+                    continue
+                if arrived is not None:
+                    latency.append((plan[0] - arrived) * 1e3)
+                zeros += plan[1] == "zero"
+                if plan[2] and (not ids or ids[-1] != plan[2]):
+                    ids.append(plan[2])
+
+        def delta(key: str) -> int:
+            return int(after.get(key, 0)) - int(before.get(key, 0))
+
+        return EpisodeRecord(
+            episode=episode,
+            seed=seed,
+            variant=infos[-1].variant if infos else variant,
+            rewards=[float(s.reward) for s in infos if len(s.effort)],
+            latency_ms=latency,
+            deadline_misses=delta("deadline_misses"),
+            command_timeouts=delta("command_timeouts"),
+            zero_plans=zeros,
+            evidence_ids=ids,
+        )
+
+    def swap(
+        self, bag_paths: list[str], max_rollouts: int = 0, model: str = "both", timeout=300.0
+    ):
+        request = self.SwapEvidence.Request(
+            bag_paths=list(bag_paths), max_rollouts=max_rollouts, model=model
+        )
+        return self._call(self.swap_client, request, timeout)
+
+    def close(self) -> None:
+        self._running = False
+        self._thread.join(timeout=1.0)
+        self.node.destroy_node()
+        self.context.try_shutdown()
+
+
+def print_episode(k: int, r: EpisodeRecord) -> None:
+    lat = _percentiles(r.latency_ms)
+    print(
+        f"  episode {k} (seed {r.seed}, {r.variant}): return {r.total:9.1f}  success "
+        f"{str(r.success):5}  latency p50 {lat['p50']:.1f} ms p95 {lat['p95']:.1f} ms  "
+        f"deadline misses {r.deadline_misses}  zero plans {r.zero_plans}  evidence "
+        f"{','.join(r.evidence_ids) or '-'}",
+        flush=True,
+    )
+
+
+def summary(records: list[EpisodeRecord], extra: dict) -> dict:
+    latency = [x for r in records for x in r.latency_ms]
+    return {
+        "episodes": [
+            {
+                "return": r.total,
+                "success": r.success,
+                "rewards": r.rewards,
+                "seed": r.seed,
+                "variant": r.variant,
+                "latency_ms": _percentiles(r.latency_ms),
+                "deadline_misses": r.deadline_misses,
+                "command_timeouts": r.command_timeouts,
+                "zero_plans": r.zero_plans,
+                "evidence_ids": r.evidence_ids,
+            }
+            for r in records
+        ],
+        "mean_return": float(np.mean([r.total for r in records])) if records else float("nan"),
+        "successes": int(sum(r.success for r in records)),
+        "latency_ms": _percentiles(latency),
+        "deadline_misses": int(sum(r.deadline_misses for r in records)),
+    } | extra
+
+
+def run_trials(client: GraphClient, episodes: int, seed: int, variant: str, alive) -> list:
+    records = []
+    for k in range(episodes):
+        record = client.run_episode(seed + k, variant, alive=alive)
+        records.append(record)
+        print_episode(k, record)
+    return records
+
+
+def _write_json(path: str | None, record: dict) -> None:
+    if path:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(json.dumps(record, indent=2))
+
+
+def _relative_bags(bags: list[str], root: Path) -> list[str]:
+    out = []
+    for b in bags:
+        p = Path(b).resolve()
+        if not p.is_relative_to(root):
+            raise SystemExit(f"dlgpd control: evidence bag {b} is not under --bag-root {root}")
+        out.append(str(p.relative_to(root)))
+    return out
+
+
+def control(args) -> int:
+    """`dlgpd control`: the whole graph, K trials, recorded."""
+    prepare_environment()
+    if args.domain_id is not None:
+        os.environ["ROS_DOMAIN_ID"] = str(args.domain_id)
+    root = Path(args.bag_root).resolve()
+    evidence = _relative_bags(args.evidence, root)
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    bag = Path(args.bag or f"bags/control-{stamp}").resolve()
+    if bag.exists() and any(bag.iterdir()):
+        raise SystemExit(f"dlgpd control: bag {bag} already exists; choose another --bag")
+    log_dir = Path(args.log_dir or bag.parent / "logs" / bag.name)
+    planner = {"seed": args.seed, "threads": args.threads}
+    planner |= {
+        k: v
+        for k, v in (
+            ("horizon", args.horizon),
+            ("candidates", args.candidates),
+            ("iterations", args.iterations),
+        )
+        if v is not None
+    }
+    if args.candidates is not None:
+        planner["elites"] = max(1, args.candidates // 10)
+    spec = with_parameters(
+        load_graph(graph_path(args.graph)),
+        {
+            "sim_bridge": {
+                "mode": "realtime" if args.realtime else "lockstep",
+                "variant": args.variant,
+                "episode_frames": args.steps + 1,
+                "seed": args.seed,
+            },
+            "latent_encoder": {"model": args.model},
+            "gp_dynamics": {
+                "model": args.model,
+                "bag_root": str(root),
+                "evidence": evidence,
+                "max_rollouts": args.max_rollouts,
+                "evidence_seed": args.evidence_seed,
+                "posterior": args.posterior,
+                "inducing_points": args.inducing_points,
+                "state_file": str(log_dir / "gp_dynamics_state.json"),
+            },
+            "planner": planner,
+            "recorder": {"bag": str(bag)},
+        },
+    )
+    launcher = Launcher(
+        spec,
+        str(log_dir),
+        namespace=args.namespace or None,
+        output=sys.stdout if args.verbose else None,
+    )
+    print(
+        f"control: model {args.model}, evidence {evidence} ({args.max_rollouts} rollouts), "
+        f"variant {args.variant}, {'real time' if args.realtime else 'lockstep'}, "
+        f"ROS_DOMAIN_ID={os.environ['ROS_DOMAIN_ID']}, bag {bag}, logs {log_dir}",
+        flush=True,
+    )
+    names = [n.name for n in spec.nodes]
+    alive = lambda: _check_alive(launcher, str(log_dir), names)  # noqa: E731
+    client = None
+    launcher.start()
+    code = 0
+    try:
+        client = GraphClient(args.namespace or spec.namespace)
+        client.wait_ready(args.start_timeout, alive)
+        ev = client.evidence
+        print(
+            f"control: evidence {ev.evidence_id} in force ({ev.rollouts} rollouts, "
+            f"{ev.transitions} transitions, {ev.posterior} posterior)",
+            flush=True,
+        )
+        records = run_trials(client, args.episodes, args.seed, args.variant, alive)
+        record = summary(
+            records,
+            {
+                "model": args.model,
+                "evidence": {
+                    "bags": list(args.evidence),
+                    "rollouts": int(ev.rollouts),
+                    "evidence_seed": args.evidence_seed,
+                    "evidence_id": ev.evidence_id,
+                },
+                "variant": args.variant,
+                "mode": "realtime" if args.realtime else "lockstep",
+                "planner": planner,
+                "posterior": args.posterior,
+                "bag": str(bag),
+            },
+        )
+        lat = record["latency_ms"]
+        print(
+            f"mean return {record['mean_return']:.1f}, successes {record['successes']}/"
+            f"{len(records)}, latency p50 {lat['p50']:.1f} ms p95 {lat['p95']:.1f} ms, deadline "
+            f"misses {record['deadline_misses']}; bag {bag}",
+            flush=True,
+        )
+        _write_json(args.json, record)
+        if args.serve:
+            print("control: graph keeps running (Ctrl-C to stop)", flush=True)
+            while True:
+                alive()
+                time.sleep(0.2)
+    except KeyboardInterrupt:
+        pass
+    except (TimeoutError, RuntimeError) as exc:
+        print(f"dlgpd control: error: {exc}; logs in {log_dir}", file=sys.stderr)
+        code = 1
+    finally:
+        if client is not None:
+            client.close()
+        launcher.stop()
+    return code
+
+
+def trials(args) -> int:
+    """`dlgpd trials`: swing-up trials against a running control graph."""
+    prepare_environment()
+    if args.domain_id is not None:
+        os.environ["ROS_DOMAIN_ID"] = str(args.domain_id)
+    client = GraphClient(args.namespace, name="dlgpd_trials")
+    try:
+        client.wait_ready(args.start_timeout)
+        records = run_trials(client, args.episodes, args.seed, args.variant, lambda: None)
+        record = summary(
+            records, {"variant": args.variant, "evidence_id": client.evidence.evidence_id}
+        )
+        print(
+            f"mean return {record['mean_return']:.1f}, successes {record['successes']}/"
+            f"{len(records)}, latency p95 {record['latency_ms']['p95']:.1f} ms",
+            flush=True,
+        )
+        _write_json(args.json, record)
+    except TimeoutError as exc:
+        print(
+            f"dlgpd trials: error: {exc} (is `dlgpd control --serve` running in domain "
+            f"{os.environ['ROS_DOMAIN_ID']}?)",
+            file=sys.stderr,
+        )
+        return 1
+    finally:
+        client.close()
+    return 0
+
+
+def swap_evidence(args) -> int:
+    """`dlgpd swap-evidence`: one ~/swap_evidence call; exit 0 when the swap succeeded."""
+    prepare_environment()
+    if args.domain_id is not None:
+        os.environ["ROS_DOMAIN_ID"] = str(args.domain_id)
+    client = GraphClient(args.namespace, name="dlgpd_swap")
+    try:
+        response = client.swap(args.bags, args.max_rollouts, args.model, timeout=args.timeout)
+    except TimeoutError as exc:
+        print(
+            f"dlgpd swap-evidence: error: {exc} (domain {os.environ['ROS_DOMAIN_ID']})",
+            file=sys.stderr,
+        )
+        return 1
+    finally:
+        client.close()
+    state = "succeeded" if response.success else "FAILED"
+    print(
+        f"swap {state} in {response.seconds:.2f} s: {response.message} (evidence "
+        f"{response.evidence_id}, {response.transitions} transitions)"
+    )
+    return 0 if response.success else 1
+
+
+TRIAL_STEPS_DEFAULT = TRIAL_STEPS
