@@ -144,14 +144,24 @@ class Dynamics:
 POSTERIORS = ("sparse", "exact")
 
 
+SPARSE_TOLERANCE = 1e-4
+
+
 def mean_snapshots(
-    model: DLGPDModel, evidence, posterior: str = "sparse", inducing_points: int = 256
+    model: DLGPDModel,
+    evidence,
+    posterior: str = "sparse",
+    inducing_points: int = 384,
+    tolerance: float = SPARSE_TOLERANCE,
 ) -> tuple[MeanSnapshot, MeanSnapshot]:
     """Transition and reward mean snapshots of one evidence version (what planners evaluate).
 
     "exact" factorises the full kernel matrices (O(N^3) once, O(N) per query); "sparse" keeps at
-    most ``inducing_points`` per GP (projected-process mean), O(N * points^2) once and
-    O(points) per query.
+    most ``inducing_points`` per GP (projected-process mean), fewer where the residual prior
+    variance of every evidence point is already below ``tolerance`` x outputscale;
+    O(N * points^2) once and O(points) per query. 128 points per GP were NOT enough for the
+    shipped model: its reward GP (lengthscale ~0.5) then misled CEM into the hold-at-160-degree
+    trap in 2 of 3 trials; the tolerance 1e-4 picks ~260 reward and ~140-180 transition points.
     """
     x = torch.cat([evidence.states, evidence.actions], dim=1)
     reward_x = torch.cat([evidence.reward_states, evidence.reward_actions], dim=1)
@@ -164,6 +174,6 @@ def mean_snapshots(
     if posterior != "sparse":
         raise ValueError(f"posterior must be one of {POSTERIORS}, got {posterior!r}")
     return (
-        sparse_snapshot(t_hyper, x, evidence.next_states.T, inducing_points),
-        sparse_snapshot(r_hyper, reward_x, evidence.rewards[None], inducing_points),
+        sparse_snapshot(t_hyper, x, evidence.next_states.T, inducing_points, tolerance),
+        sparse_snapshot(r_hyper, reward_x, evidence.rewards[None], inducing_points, tolerance),
     )

@@ -58,13 +58,6 @@ def make_mean_objective(
     start = start.reshape(1, -1).to(fused.dtype)
 
     def objective(actions: torch.Tensor) -> torch.Tensor:
-        n, horizon, _ = actions.shape
-        actions = actions.to(fused.dtype)
-        state = start.expand(n, -1)
-        total = torch.zeros(n, dtype=fused.dtype)
-        for t in range(horizon):
-            state, reward = fused(torch.cat([state, actions[:, t]], dim=1))
-            total += reward
-        return total
+        return fused.rollout_returns(start[0], actions)
 
     return objective

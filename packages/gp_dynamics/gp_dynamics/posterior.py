@@ -215,6 +215,57 @@ class FusedMean:
             1.0 / torch.cat([transition.lengthscale, reward.lengthscale]).double()
         ).to(dtype)  # G x Din
         self._reward_constant = float(reward.constant.reshape(-1)[0])
+        # Rollout form: one plain matmul per step for all G GPs. With x_aug = [x, x*x, 1],
+        # x_aug @ proj gives every exponent -|x / l_g - v_gn|^2 / 2 exactly (columns g*N + n),
+        # and exp(...) @ block-diagonal weights gives the G means.
+        # Zero-weight (padding) points are left out, so GPs with fewer points cost less.
+        inv = self._inv_lengthscale.double()  # G x Din
+        columns, blocks = [], []
+        for i in range(self.latent_dim + 1):
+            keep = weights[i] != 0
+            v = points[i][keep]  # N_i x Din (scaled inputs)
+            columns.append(
+                torch.cat(
+                    [
+                        (v * inv[i]).T,  # x . v / l
+                        (-0.5 * inv[i].pow(2)).unsqueeze(1).expand(din, v.shape[0]),  # x^2
+                        -0.5 * v.pow(2).sum(-1, keepdim=True).T,  # constant
+                    ]
+                )
+            )
+            blocks.append(weights[i][keep])
+        self._proj = torch.cat(columns, dim=1).to(dtype).contiguous()  # (2 Din + 1) x sum N_i
+        block = torch.zeros(self._proj.shape[1], self.latent_dim + 1, dtype=torch.float64)
+        offset = 0
+        for i, w in enumerate(blocks):
+            block[offset : offset + w.shape[0], i] = w
+            offset += w.shape[0]
+        self._block_weights = block.to(dtype)
+        self.points_per_gp = [int(w.shape[0]) for w in blocks]
+
+    def rollout_returns(self, start: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Sum of mean rewards along mean trajectories: ``start`` ``D``, actions ``M x H x K``.
+
+        The planning hot path: preallocated buffers and ~7 tensor operations per step, because
+        at planning sizes (M ~ 300, N ~ 128) per-operation overhead costs more than the
+        arithmetic.
+        """
+        m, horizon, k = actions.shape
+        d, din = self.latent_dim, self.input_dim
+        actions = actions.to(self.dtype)
+        buf = torch.empty(m, 2 * din + 1, dtype=self.dtype)
+        buf[:, :d] = start.to(self.dtype).reshape(1, d)
+        buf[:, 2 * din] = 1.0
+        kernel = torch.empty(m, self._proj.shape[1], dtype=self.dtype)
+        total = torch.zeros(m, dtype=self.dtype)
+        for t in range(horizon):
+            buf[:, d:din] = actions[:, t]
+            torch.mul(buf[:, :din], buf[:, :din], out=buf[:, din : 2 * din])
+            torch.mm(buf, self._proj, out=kernel)
+            out = kernel.exp_() @ self._block_weights  # M x G
+            total += out[:, d]
+            buf[:, :d] += out[:, :d]
+        return total + horizon * self._reward_constant
 
     def __call__(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Queries ``M x Din`` (state then action) -> next states ``M x D``, rewards ``M``."""

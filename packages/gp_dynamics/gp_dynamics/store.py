@@ -39,7 +39,7 @@ class GPDynamicsConfig:
     evidence_seed: int = -1
     task: str = "pendulum"
     posterior: str = "sparse"
-    inducing_points: int = 128
+    inducing_points: int = 384
     threads: int = 1
     heartbeat_period: float = 0.5
     state_file: str = ""
@@ -67,7 +67,8 @@ DESCRIPTIONS = {
     "evidence_seed": "draw the start evidence at random with this seed (-1 = the first ones)",
     "task": "task every evidence episode must belong to",
     "posterior": f"one of {POSTERIORS}: how the planner evaluates the GP means",
-    "inducing_points": "inducing points per GP for the sparse posterior",
+    "inducing_points": "at most this many inducing points per GP for the sparse posterior (fewer "
+    "when the tolerance is met earlier)",
     "threads": "torch threads for building evidence (keep the planner's cores free)",
     "heartbeat_period": "seconds between republications of ~/evidence (planners treat a "
     "silent gp_dynamics as gone)",

@@ -159,7 +159,7 @@ class LatentStream:
             self.stacker.reset()
         else:
             self._step += 1
-        pixels = np.frombuffer(frame.data, np.uint8).reshape(frame.height, frame.width, 3)
+        pixels = np.frombuffer(frame.data, np.uint8).reshape(frame.height, frame.width, 3).copy()
         obs = self.stacker.push(pixels)
         mean, std = self.encoder.encode(obs[None])
         self._last_stamp = frame.stamp

@@ -24,6 +24,7 @@ class CEMConfig:
     min_std: float = 0.01
     initial_std: float = 1.0
     warm_start: bool = False
+    keep_elites: int = 0
     action_low: float = -2.0
     action_high: float = 2.0
 
@@ -34,6 +35,8 @@ class CEMConfig:
             raise ValueError(f"elites must be in [1, candidates], got {self.elites}")
         if not self.action_low < self.action_high:
             raise ValueError("action_low must be < action_high")
+        if not 0 <= self.keep_elites <= self.elites:
+            raise ValueError(f"keep_elites must be in [0, elites], got {self.keep_elites}")
 
 
 PAPER = CEMConfig()
@@ -53,23 +56,30 @@ class CEM:
         self.config, self.action_dim = config, action_dim
         self.generator = torch.Generator().manual_seed(seed)
         self._previous: torch.Tensor | None = None
+        self._kept: torch.Tensor | None = None
 
     def reset(self) -> None:
         self._previous = None
+        self._kept = None
 
     def plan(self, objective: Callable[[torch.Tensor], torch.Tensor]) -> CEMResult:
         c = self.config
         h, k = c.horizon, self.action_dim
         mean = torch.zeros(h, k)
+        kept = None
         if c.warm_start and self._previous is not None:
             mean[:-1] = self._previous[1:]
+            if self._kept is not None:  # last step's best sequences, shifted by one step
+                kept = torch.cat([self._kept[:, 1:], self._kept[:, -1:]], dim=1)
         std = torch.full((h, k), c.initial_std)
         best_return, iterations = float("-inf"), 0
         for iteration in range(1, c.iterations + 1):
             iterations = iteration
-            # sample
+            # sample (keeping the best few of the previous iteration, as in iCEM)
             noise = torch.randn(c.candidates, h, k, generator=self.generator)
             candidates = (mean + std * noise).clamp(c.action_low, c.action_high)
+            if kept is not None:
+                candidates[: kept.shape[0]] = kept
             # score
             returns = objective(candidates)
             returns = torch.where(
@@ -78,10 +88,12 @@ class CEM:
             # select elites
             top = torch.topk(returns, c.elites).indices
             elites = candidates[top]
+            kept = elites[: c.keep_elites] if c.keep_elites else None
             # update
             mean, std = elites.mean(0), elites.std(0, unbiased=False)
             best_return = float(returns[top].mean())
             if float(std[0].max()) <= c.min_std:
                 break
         self._previous = mean
+        self._kept = kept
         return CEMResult(mean, best_return, iterations)

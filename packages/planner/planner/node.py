@@ -136,10 +136,12 @@ class Planner(Node):
             decision.planned if decision.planned is not None else decision.action,
         )
 
-    def _report(self, reason: str) -> None:
+    def _report(self, reason: str, quiet: bool = False) -> None:
         """Log each change of state once (not every control step)."""
         if reason != self._last_reason:
-            if reason:
+            if reason and quiet:
+                self.get_logger().info(f"commanding zero effort: {reason}")
+            elif reason:
                 self.get_logger().warning(f"commanding zero effort: {reason}")
             else:
                 self.get_logger().info("planning again")
@@ -152,7 +154,8 @@ class Planner(Node):
         if silent > self.config.latent_timeout:
             self._timed_out = True  # once per gap: a zero-order-hold sim keeps the zero
             self.controller.counters["latent_timeouts"] += 1
-            self._report(f"no fresh latent for {silent:.2f} s")
+            # info, not a warning: between episodes the sim is idle by design
+            self._report(f"no fresh latent for {silent:.2f} s (sim idle?)", quiet=True)
             self._publish(
                 np.zeros(self.config.action_dim), "zero", self._last_header, time.perf_counter()
             )

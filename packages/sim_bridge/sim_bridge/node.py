@@ -171,6 +171,8 @@ class SimBridge(Node):
             else:
                 self._run_realtime()
         except Exception as exc:  # keep the node alive for diagnostics, but say what happened
+            if self._stop.is_set() or not self.context.ok():
+                return  # shutting down: a publish raced the context teardown
             self.get_logger().error(f"simulation loop stopped: {exc!r}")
             self.counters["loop_errors"] += 1
         finally:

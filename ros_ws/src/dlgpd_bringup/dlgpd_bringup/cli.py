@@ -164,7 +164,9 @@ def _add_control_parsers(sub) -> None:
     co.add_argument("--bag", default=None, help="output bag (default bags/control-TIME)")
     co.add_argument("--json", default=None, help="write the per-episode record here")
     co.add_argument("--posterior", default="sparse", choices=["sparse", "exact"])
-    co.add_argument("--inducing-points", type=int, default=128, help="per GP (sparse)")
+    co.add_argument(
+        "--inducing-points", type=int, default=None, help="at most N per GP (gp_dynamics default)"
+    )
     co.add_argument("--horizon", type=int, default=None, help="override the CEM horizon")
     co.add_argument("--candidates", type=int, default=None, help="override CEM candidates")
     co.add_argument("--iterations", type=int, default=None, help="override CEM iterations")
@@ -314,8 +316,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument(
         "--inducing-points",
         type=int,
-        default=128,
-        help="inducing points per GP for --posterior sparse",
+        default=None,
+        help="at most N inducing points per GP for --posterior sparse (gp_dynamics default)",
     )
     ev.add_argument("--steps", type=int, default=150, help="planned steps per trial")
     ev.add_argument("--json", default=None, help="write the per-episode record here")

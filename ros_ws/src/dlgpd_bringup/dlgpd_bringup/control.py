@@ -364,13 +364,14 @@ def control(args) -> int:
                 "max_rollouts": args.max_rollouts,
                 "evidence_seed": args.evidence_seed,
                 "posterior": args.posterior,
-                "inducing_points": args.inducing_points,
                 "state_file": str(log_dir / "gp_dynamics_state.json"),
             },
             "planner": planner,
             "recorder": {"bag": str(bag)},
         },
     )
+    if args.inducing_points is not None:
+        spec = with_parameters(spec, {"gp_dynamics": {"inducing_points": args.inducing_points}})
     launcher = Launcher(
         spec,
         str(log_dir),

@@ -13,6 +13,7 @@ from gp_dynamics.data import load_rollouts, select_rollouts
 from gp_dynamics.evidence import build_evidence
 from gp_dynamics.model import Dynamics, load_model, mean_snapshots
 from gp_dynamics.posterior import FusedMean
+from gp_dynamics.store import GPDynamicsConfig
 
 from dlgpd_bringup.evaluation import run_trial, summary
 from planner.cem import CEMConfig
@@ -38,6 +39,8 @@ def cem_config(args) -> CEMConfig:
 
 
 def run_evaluation(args) -> int:
+    if args.inducing_points is None:
+        args.inducing_points = GPDynamicsConfig.inducing_points  # the live graph's default
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
     loaded = load_model(args.model)
     model = loaded.model

@@ -9,6 +9,7 @@ nodes:
       mode: lockstep
       initial_state: swingup
       episode_frames: 151
+      max_episodes: 1     # one trial per ~/reset, idle in between
       autostart: false
       command_timeout: 2.0
   - name: latent_encoder
