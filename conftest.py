@@ -104,3 +104,38 @@ def node_log(launcher, name: str) -> str:
         return launcher.child(name).log_path.read_text()
     except OSError:
         return ""
+
+
+@pytest.fixture(scope="session")
+def evidence_bags(tmp_path_factory) -> dict[str, Path]:
+    """Small exploration bags recorded by the real `dlgpd explore` (standard and mass_1.5),
+    under one bag root: {"root": ..., "standard": ..., "mass_1.5": ...}."""
+    import subprocess
+
+    root = tmp_path_factory.mktemp("bag_root")
+    out = {"root": root}
+    env = dict(os.environ)
+    env.pop("ROS_DOMAIN_ID", None)  # explore picks a private domain
+    for variant, seed, episodes in (("standard", 11, 8), ("mass_1.5", 12, 8)):
+        bag = root / f"explore_{variant}"
+        subprocess.run(
+            [
+                str(REPO / "dlgpd"),
+                "explore",
+                "--episodes",
+                str(episodes),
+                "--bag",
+                str(bag),
+                "--variant",
+                variant,
+                "--seed",
+                str(seed),
+            ],
+            check=True,
+            cwd=REPO,
+            env=env,
+            capture_output=True,
+            timeout=180,
+        )
+        out[variant] = bag
+    return out

@@ -25,6 +25,7 @@ class CEMConfig:
     initial_std: float = 1.0
     warm_start: bool = False
     keep_elites: int = 0
+    noise_beta: float = 0.0
     action_low: float = -2.0
     action_high: float = 2.0
 
@@ -62,6 +63,20 @@ class CEM:
         self._previous = None
         self._kept = None
 
+    def _noise(self, n: int, h: int, k: int) -> torch.Tensor:
+        """Unit-variance sampling noise ``n x h x k``; temporally correlated ("colored", power
+        ~ 1/f^beta, as in iCEM) when ``noise_beta`` > 0, white otherwise."""
+        beta = self.config.noise_beta
+        if beta <= 0 or h < 2:
+            return torch.randn(n, h, k, generator=self.generator)
+        freqs = torch.fft.rfftfreq(h)
+        freqs[0] = freqs[1]
+        scale = freqs.pow(-beta / 2.0).view(1, -1, 1)
+        re = torch.randn(n, freqs.shape[0], k, generator=self.generator)
+        im = torch.randn(n, freqs.shape[0], k, generator=self.generator)
+        signal = torch.fft.irfft(torch.complex(re, im) * scale, n=h, dim=1)
+        return signal / signal.pow(2).mean(dim=1, keepdim=True).sqrt().clamp_min(1e-8)
+
     def plan(self, objective: Callable[[torch.Tensor], torch.Tensor]) -> CEMResult:
         c = self.config
         h, k = c.horizon, self.action_dim
@@ -76,7 +91,7 @@ class CEM:
         for iteration in range(1, c.iterations + 1):
             iterations = iteration
             # sample (keeping the best few of the previous iteration, as in iCEM)
-            noise = torch.randn(c.candidates, h, k, generator=self.generator)
+            noise = self._noise(c.candidates, h, k)
             candidates = (mean + std * noise).clamp(c.action_low, c.action_high)
             if kept is not None:
                 candidates[: kept.shape[0]] = kept

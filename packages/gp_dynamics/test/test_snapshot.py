@@ -1,0 +1,94 @@
+"""The planner's fast GP means against the cached exact posterior."""
+
+import pytest
+import torch
+from gp_dynamics.model import DLGPDModel, mean_snapshots
+from gp_dynamics.objective import make_mean_objective
+from gp_dynamics.posterior import FusedMean, GPHyper, GPPosterior, snapshot, sparse_snapshot
+from latent_encoder.networks import FAST
+
+
+def _problem(n=300, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand(n, 4, generator=g, dtype=torch.float64) * 4 - 2
+    nxt = x[:, :3] + 0.1 * torch.sin(x[:, [1, 2, 0]] + x[:, 3:4])
+    reward = -(x[:, :3] ** 2).sum(1) + 0.05 * torch.randn(n, generator=g, dtype=torch.float64)
+    th = GPHyper(
+        torch.tensor([[0.8, 0.7, 0.9, 5.0], [0.6, 1.0, 0.9, 4.0], [0.7, 0.6, 1.1, 6.0]]),
+        torch.tensor([0.02, 0.015, 0.012]),
+        torch.tensor([1e-4, 1e-4, 1e-4]),
+        "identity",
+    )
+    rh = GPHyper(
+        torch.tensor([[0.5, 0.5, 0.6, 8.0]]),
+        torch.tensor([5.0]),
+        torch.tensor([0.1]),
+        "constant",
+        torch.tensor([-12.0]),
+    )
+    return x, nxt, reward, th, rh
+
+
+def test_fused_mean_matches_exact_posteriors():
+    x, nxt, reward, th, rh = _problem()
+    tp, rp = GPPosterior(th, x, nxt.T), GPPosterior(rh, x, reward[None])
+    fused = FusedMean(snapshot(tp), snapshot(rp), dtype=torch.float64)
+    q = torch.rand(50, 4, dtype=torch.float64) * 5 - 2.5
+    states, rewards = fused(q)
+    torch.testing.assert_close(states, tp.mean(q).T, atol=1e-9, rtol=0)
+    torch.testing.assert_close(rewards, rp.mean(q)[0], atol=1e-9, rtol=0)
+
+
+def test_rollout_returns_equal_the_step_by_step_loop():
+    x, nxt, reward, th, rh = _problem()
+    fused = FusedMean(
+        snapshot(GPPosterior(th, x, nxt.T)),
+        sparse_snapshot(rh, x, reward[None], 64, tolerance=1e-6),  # unequal point counts
+        dtype=torch.float64,
+    )
+    start = torch.tensor([0.3, -0.2, 0.1], dtype=torch.float64)
+    actions = torch.rand(20, 15, 1, dtype=torch.float64) * 4 - 2
+    state, total = start.expand(20, -1), torch.zeros(20, dtype=torch.float64)
+    for t in range(15):
+        state, r = fused(torch.cat([state, actions[:, t]], 1))
+        total += r
+    torch.testing.assert_close(fused.rollout_returns(start, actions), total, atol=1e-8, rtol=0)
+    objective = make_mean_objective(fused, start)
+    torch.testing.assert_close(objective(actions), total, atol=1e-8, rtol=0)
+
+
+def test_sparse_mean_converges_to_exact():
+    x, nxt, reward, th, rh = _problem(n=400)
+    exact = GPPosterior(rh, x, reward[None])
+    transition = snapshot(GPPosterior(th, x, nxt.T))
+    q = x[:200] + 0.05
+    errors = []
+    for points in (50, 200, 400):
+        sparse = FusedMean(
+            transition, sparse_snapshot(rh, x, reward[None], points, 0.0), dtype=torch.float64
+        )
+        assert sparse.points_per_gp[-1] == points
+        errors.append(float((sparse(q)[1] - exact.mean(q)[0]).pow(2).mean().sqrt()))
+    assert errors[0] > errors[1] > errors[2]
+    assert errors[2] < 1e-5 * float(reward.std())  # all points: the exact posterior mean
+
+
+def test_sparse_tolerance_stops_early_and_all_weights_are_finite():
+    x, nxt, _, th, _ = _problem(n=600)
+    s = sparse_snapshot(th, x, nxt.T, 500, tolerance=1e-2)
+    assert s.points.shape[1] < 500
+    assert torch.isfinite(s.weights).all()
+
+
+def test_mean_snapshots_of_a_model_have_one_reward_gp():
+    model = DLGPDModel(FAST)
+    x, nxt, reward, _, _ = _problem(n=100)
+
+    class Ev:
+        states, actions, next_states = x[:, :3].float(), x[:, 3:].float(), nxt.float()
+        reward_states, reward_actions, rewards = x[:, :3].float(), x[:, 3:].float(), reward.float()
+
+    t, r = mean_snapshots(model, Ev, "exact")
+    assert t.num_gps == 3 and r.num_gps == 1
+    with pytest.raises(ValueError, match="posterior must be one of"):
+        mean_snapshots(model, Ev, "approximate")

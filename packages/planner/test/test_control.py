@@ -1,0 +1,85 @@
+"""The MPC controller: plans with one snapshot, zero effort without a live gp_dynamics."""
+
+import numpy as np
+import torch
+from gp_dynamics.posterior import FusedMean, GPHyper, GPPosterior, snapshot
+
+from planner.cem import CEM, CEMConfig
+from planner.control import Controller, Snapshot
+
+CEM_SMALL = CEMConfig(horizon=5, candidates=30, elites=5, iterations=2, warm_start=True)
+
+
+def fused(shift: float) -> FusedMean:
+    """Dynamics s' = s + shift; reward = -(s0 - 1)^2: the best action cannot change s."""
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(60, 4, generator=g, dtype=torch.float64) * 4 - 2
+    th = GPHyper(torch.ones(3, 4), torch.full((3,), 1.0), torch.full((3,), 1e-4), "identity")
+    rh = GPHyper(
+        torch.ones(1, 4),
+        torch.tensor([1.0]),
+        torch.tensor([1e-4]),
+        "constant",
+        torch.tensor([0.0]),
+    )
+    nxt = x[:, :3] + shift
+    reward = -((x[:, 0] - 1) ** 2)
+    return FusedMean(
+        snapshot(GPPosterior(th, x, nxt.T)), snapshot(GPPosterior(rh, x, reward[None]))
+    )
+
+
+def test_zero_effort_until_snapshot_and_heartbeat():
+    c = Controller(CEM_SMALL, 1, dynamics_timeout=1.0)
+    latent = np.zeros(3)
+    d = c.act(latent, 0, 0, now=0.0)
+    assert d.method == "zero" and "no dynamics snapshot" in d.reason
+    c.on_snapshot(Snapshot("ev1", fused(0.0)), now=0.0)
+    assert c.act(latent, 0, 1, now=0.0).reason.startswith("no heartbeat")
+    c.on_heartbeat("ev1", now=0.0)
+    d = c.act(latent, 0, 2, now=0.5)
+    assert d.method == "cem" and d.evidence_id == "ev1" and d.planned.shape == (5, 1)
+    assert np.all(np.abs(d.planned) <= 2.0)
+    d = c.act(latent, 0, 3, now=1.6)  # the server went silent
+    assert d.method == "zero" and "silent" in d.reason and d.action.tolist() == [0.0]
+
+
+def test_nonfinite_and_wrong_size_latents_give_zero():
+    c = Controller(CEM_SMALL, 1, dynamics_timeout=1.0)
+    c.on_snapshot(Snapshot("ev1", fused(0.0)), 0.0)
+    c.on_heartbeat("ev1", 0.0)
+    assert c.act(np.array([np.nan, 0, 0]), 0, 0, 0.1).method == "zero"
+    assert c.act(np.zeros(4), 0, 0, 0.1).reason.startswith("latent of size 4")
+    assert c.counters["latents_nonfinite"] == 1 and c.counters["latents_wrong_size"] == 1
+
+
+def test_each_plan_uses_the_snapshot_in_force_when_it_started():
+    c = Controller(CEM_SMALL, 1, dynamics_timeout=10.0)
+    c.on_snapshot(Snapshot("old", fused(0.0)), 0.0)
+    c.on_heartbeat("old", 0.0)
+    assert c.act(np.zeros(3), 0, 0, 0.1).evidence_id == "old"
+    c.on_snapshot(Snapshot("new", fused(0.1)), 0.2)
+    ids = [c.act(np.zeros(3), 0, k, 0.3).evidence_id for k in range(1, 4)]
+    assert ids == ["new"] * 3
+
+
+def test_cem_colored_noise_and_kept_elites():
+    config = CEMConfig(
+        horizon=10,
+        candidates=50,
+        elites=5,
+        iterations=3,
+        warm_start=True,
+        noise_beta=2.0,
+        keep_elites=2,
+    )
+    cem = CEM(config, 1, seed=0)
+    noise = cem._noise(2000, 10, 1)
+    assert abs(float(noise.std()) - 1.0) < 0.05
+    lag1 = float((noise[:, 1:] * noise[:, :-1]).mean())
+    assert lag1 > 0.5  # temporally correlated
+    target = torch.linspace(-1, 1, 10).view(1, 10, 1)
+    objective = lambda a: -((a - target) ** 2).sum((1, 2))  # noqa: E731
+    first = cem.plan(objective)
+    second = cem.plan(objective)
+    assert second.predicted_return >= first.predicted_return - 0.5
