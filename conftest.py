@@ -139,3 +139,33 @@ def evidence_bags(tmp_path_factory) -> dict[str, Path]:
         )
         out[variant] = bag
     return out
+
+
+def other_task_bag(source: Path, target: Path) -> Path:
+    """A copy of ``source`` whose StepInfo messages claim another task (once per target)."""
+    from recording.bag import BagWriter, TopicSpec, read_messages
+    from recording.types import typestore
+
+    if target.exists():
+        return target
+    store = typestore()
+    messages = list(read_messages(source))
+    topics = {m.topic: m.msgtype for m in messages}
+    with BagWriter(target, [TopicSpec(t, ty) for t, ty in topics.items()]) as writer:
+        for m in messages:
+            data = m.data
+            if m.msgtype.endswith("StepInfo"):
+                msg = store.deserialize_cdr(m.data, m.msgtype)
+                msg.task = "cartpole"
+                data = store.serialize_cdr(msg, m.msgtype)
+            writer.write(m.topic, data, log_time=m.log_time)
+    return target
+
+
+def empty_bag(target: Path) -> Path:
+    """A valid bag with a sim/step topic and no messages."""
+    from recording.bag import BagWriter, TopicSpec
+
+    if not target.exists():
+        BagWriter(target, [TopicSpec("/sim/step", "dlgpd_interfaces/msg/StepInfo")]).close()
+    return target

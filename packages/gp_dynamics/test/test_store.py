@@ -6,9 +6,8 @@ import pytest
 from gp_dynamics.model import load_model
 from gp_dynamics.store import EvidenceStore, GPDynamicsConfig, SwapError
 
-from conftest import REPO
-from recording.bag import BagWriter, TopicSpec, read_messages
-from recording.types import typestore
+from conftest import REPO, other_task_bag
+from recording.bag import BagWriter, TopicSpec
 
 
 @pytest.fixture(scope="module")
@@ -19,21 +18,6 @@ def loaded():
 def make_store(loaded, root, **kw):
     config = GPDynamicsConfig(bag_root=str(root), evidence=("explore_standard",), **kw)
     return EvidenceStore(loaded, config)
-
-
-def other_task_bag(source, target):
-    """A copy of ``source`` whose StepInfo messages claim another task."""
-    store = typestore()
-    messages = list(read_messages(source))
-    topics = {m.topic: m.msgtype for m in messages}
-    with BagWriter(target, [TopicSpec(t, ty) for t, ty in topics.items()]) as writer:
-        for m in messages:
-            data = m.data
-            if m.msgtype.endswith("StepInfo"):
-                msg = store.deserialize_cdr(m.data, m.msgtype)
-                msg.task = "cartpole"
-                data = store.serialize_cdr(msg, m.msgtype)
-            writer.write(m.topic, data, log_time=m.log_time)
 
 
 def test_swaps_fail_cleanly_and_keep_the_old_evidence(loaded, evidence_bags, tmp_path):

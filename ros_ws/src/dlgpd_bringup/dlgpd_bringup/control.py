@@ -15,7 +15,7 @@ import os
 import sys
 import threading
 import time
-from collections import defaultdict
+from collections import defaultdict, deque
 from pathlib import Path
 
 import numpy as np
@@ -83,6 +83,8 @@ class GraphClient:
         self.image_arrival: dict[int, float] = {}
         self.plans: dict[int, tuple[float, str, str]] = {}  # stamp -> (arrival, method, id)
         self.evidence = None
+        # (arrival, stamp, method, evidence id, first action) of recent PlanInfo, for checks
+        self.plan_log: deque = deque(maxlen=20000)
         self.diag: dict[str, dict[str, str]] = {}
         self.diag_time: dict[str, float] = {}
         qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
@@ -120,12 +122,11 @@ class GraphClient:
             self.image_arrival[self._ns(msg.header.stamp)] = time.monotonic()
 
     def _on_plan(self, msg) -> None:
+        now, stamp = time.monotonic(), self._ns(msg.header.stamp)
+        first = msg.planned_actions[0] if len(msg.planned_actions) else float("nan")
         with self._lock:
-            self.plans[self._ns(msg.header.stamp)] = (
-                time.monotonic(),
-                msg.method,
-                msg.evidence_id,
-            )
+            self.plans[stamp] = (now, msg.method, msg.evidence_id)
+            self.plan_log.append((now, stamp, msg.method, msg.evidence_id, float(first)))
 
     def _on_step(self, msg) -> None:
         with self._lock:

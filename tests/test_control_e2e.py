@@ -1,0 +1,264 @@
+"""The live control graph through real processes: control CLI, evidence swaps, failures."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import threading
+import time
+
+import pytest
+
+from conftest import REPO, empty_bag, node_log, other_task_bag
+
+MODEL = str(REPO / "models" / "pendulum")
+pytestmark = pytest.mark.slow
+
+
+def control_nodes(root, mode="lockstep", frames=121, **planner) -> list[dict]:
+    return [
+        {
+            "name": "sim_bridge",
+            "package": "sim_bridge",
+            "executable": "sim_bridge",
+            "parameters": {
+                "mode": mode,
+                "initial_state": "swingup",
+                "episode_frames": frames,
+                "max_episodes": 1,
+                "autostart": False,
+                "command_timeout": 2.0,
+            },
+        },
+        {
+            "name": "latent_encoder",
+            "package": "latent_encoder",
+            "executable": "latent_encoder",
+            "parameters": {"model": MODEL},
+        },
+        {
+            "name": "gp_dynamics",
+            "package": "gp_dynamics",
+            "executable": "gp_dynamics",
+            "respawn": True,
+            "respawn_delay": 0.5,
+            "parameters": {
+                "model": MODEL,
+                "bag_root": str(root),
+                "evidence": ["explore_standard"],
+                "max_rollouts": 8,
+            },
+        },
+        {
+            "name": "planner",
+            "package": "planner",
+            "executable": "planner",
+            "parameters": {
+                "policy": "cem",
+                "candidates": 100,
+                "elites": 10,
+                "iterations": 3,
+                "horizon": 20,
+            }
+            | planner,
+        },
+    ]
+
+
+@pytest.fixture
+def client(ros_domain):
+    from dlgpd_bringup.control import GraphClient
+
+    c = GraphClient()
+    yield c
+    c.close()
+
+
+def test_control_cli_runs_a_recorded_lockstep_episode(evidence_bags, tmp_path, ros_domain):
+    root = evidence_bags["root"]
+    out, bag = tmp_path / "run.json", tmp_path / "bag"
+    proc = subprocess.run(
+        [
+            str(REPO / "dlgpd"),
+            "control",
+            "--evidence",
+            str(root / "explore_standard"),
+            "--bag-root",
+            str(root),
+            "--max-rollouts",
+            "8",
+            "--episodes",
+            "1",
+            "--steps",
+            "30",
+            "--candidates",
+            "100",
+            "--iterations",
+            "3",
+            "--bag",
+            str(bag),
+            "--json",
+            str(out),
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    record = json.loads(out.read_text())
+    (episode,) = record["episodes"]
+    assert len(episode["rewards"]) == 30
+    assert episode["zero_plans"] == 0 and len(episode["evidence_ids"]) == 1
+    assert episode["evidence_ids"] == [record["evidence"]["evidence_id"]]
+    assert record["latency_ms"]["p50"] > 0 and record["mode"] == "lockstep"
+    assert "latency p50" in proc.stdout
+    from recording.bag import read_messages
+    from recording.types import typestore
+
+    store, counts, plans = typestore(), {}, []
+    for m in read_messages(bag):
+        counts[m.topic] = counts.get(m.topic, 0) + 1
+        if m.topic == "/planner/info":
+            plans.append(store.deserialize_cdr(m.data, m.msgtype))
+    assert counts["/camera/image_raw"] == 31 and counts["/latent"] == 31
+    assert counts["/gp_dynamics/snapshot"] == 1
+    cem = [p for p in plans if p.method == "cem"]
+    assert len(cem) >= 30 and {p.evidence_id for p in cem} == set(episode["evidence_ids"])
+
+
+def test_swap_during_an_episode_and_failed_swaps(evidence_bags, run_graph, client, tmp_path):
+    root = evidence_bags["root"]
+    (root / "broken").mkdir(exist_ok=True)
+    (root / "broken" / "broken_0.mcap").write_bytes(b"\x89MCAP0\r\n" + os.urandom(4000))
+    empty_bag(root / "empty")
+    other_task_bag(evidence_bags["standard"], root / "cartpole")
+    launcher = run_graph(control_nodes(root))
+    client.wait_ready(90.0)
+    old = client.evidence.evidence_id
+    result = {}
+    runner = threading.Thread(target=lambda: result.setdefault("ep", client.run_episode(3)))
+    runner.start()
+    client.node.get_logger().info("waiting for plans")
+    deadline = time.monotonic() + 60
+    while sum(1 for p in client.plan_log if p[2] == "cem") < 20:
+        assert time.monotonic() < deadline, node_log(launcher, "planner")
+        time.sleep(0.05)
+    response = client.swap(["explore_mass_1.5"], 8, "both")
+    swapped_at = time.monotonic()
+    assert response.success, response.message
+    new = response.evidence_id
+    assert new != old and response.transitions == 8 * 28 and response.seconds > 0
+    reasons = {
+        "nothing_here": "does not exist",
+        "broken": "cannot use",
+        "empty": "no camera/image_raw topic",
+        "cartpole": "task 'cartpole'",
+        "../elsewhere": "outside the bag root",
+    }
+    for path, reason in reasons.items():
+        failed = client.swap([path], 8, "both")
+        assert not failed.success and "stays in force" in failed.message
+        assert reason in failed.message, failed.message
+        assert failed.evidence_id == new
+    runner.join(timeout=120)
+    episode = result["ep"]
+    assert len(episode.rewards) == 120
+    log = [p for p in client.plan_log if p[2] == "cem"]
+    ids = [p[3] for p in sorted(log, key=lambda p: p[1])]
+    switch = ids.index(new)
+    assert switch > 0 and set(ids[:switch]) == {old} and set(ids[switch:]) == {new}
+    # every plan that arrived after the swap answer used the new evidence
+    assert all(p[3] == new for p in log if p[0] > swapped_at + 0.2)
+    assert episode.evidence_ids == [old, new]
+    assert client.evidence.evidence_id == new
+
+
+def test_encoder_drops_malformed_images_and_keeps_running(run_graph, ros_probe):
+    from diagnostic_msgs.msg import DiagnosticArray
+    from dlgpd_interfaces.msg import Latent
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import Image
+
+    launcher = run_graph(
+        [
+            {
+                "name": "latent_encoder",
+                "package": "latent_encoder",
+                "executable": "latent_encoder",
+                "parameters": {"model": MODEL, "step_wait": 0.0},
+            }
+        ]
+    )
+    qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+    node = ros_probe.node
+    pub = node.create_publisher(Image, "camera/image_raw", qos)
+    latents, diag = [], {}
+    node.create_subscription(Latent, "latent", latents.append, qos)
+
+    def on_diag(msg):
+        for s in msg.status:
+            if "latent_encoder" in s.name:
+                diag.update({kv.key: kv.value for kv in s.values})
+
+    node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 10)
+    ros_probe.wait_for(lambda: pub.get_subscription_count() > 0, 60, "latent_encoder")
+    good = bytes([255]) * (64 * 64 * 3)
+    bad = [
+        Image(height=64, width=64, encoding="mono8", step=64, data=bytes(64 * 64)),
+        Image(height=32, width=32, encoding="rgb8", step=96, data=bytes(32 * 96)),
+        Image(height=64, width=64, encoding="rgb8", step=200, data=bytes(64 * 200)),
+        Image(height=64, width=64, encoding="rgb8", step=192, data=bytes(10)),
+    ]
+    for k, image in enumerate(bad * 3):
+        image.header.stamp.sec = k
+        pub.publish(image)
+    ok = Image(height=64, width=64, encoding="rgb8", step=192, data=good)
+    ok.header.stamp.sec = 100
+    pub.publish(ok)
+    ros_probe.wait_for(lambda: len(latents) == 1, 20, "a latent from the good frame")
+    assert latents[0].header.stamp.sec == 100 and latents[0].step == 0
+    assert len(latents[0].mean) == 3
+    ros_probe.wait_for(lambda: diag.get("dropped_data_length") == "3", 5, "drop counters")
+    assert diag["dropped_encoding"] == diag["dropped_size"] == diag["dropped_step"] == "3"
+    assert launcher.child("latent_encoder").process.poll() is None
+    text = node_log(launcher, "latent_encoder")
+    assert text.count("dropped a frame (encoding") == 1  # logged once per kind
+
+
+def test_killed_gp_dynamics_is_respawned_while_the_planner_holds_zero(
+    evidence_bags, run_graph, client
+):
+    root = evidence_bags["root"]
+    launcher = run_graph(control_nodes(root, mode="realtime", frames=800, dynamics_timeout=1.0))
+    client.wait_ready(90.0)
+    evidence = client.evidence.evidence_id
+    runner = threading.Thread(target=lambda: client.run_episode(5), daemon=True)
+    runner.start()
+    deadline = time.monotonic() + 60
+    while sum(1 for p in client.plan_log if p[2] == "cem") < 10:
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    gp = launcher.child("gp_dynamics").process
+    os.killpg(gp.pid, signal.SIGKILL)
+    killed = time.monotonic()
+    deadline = killed + 60
+    while not any(p[0] > killed and p[2] == "zero" for p in client.plan_log):
+        assert time.monotonic() < deadline, "planner never held zero"
+        time.sleep(0.05)
+    while not any(
+        p[0] > killed and p[2] == "cem" and p[3] == evidence
+        for p in client.plan_log
+        if any(q[2] == "zero" and q[0] < p[0] for q in client.plan_log if q[0] > killed)
+    ):
+        assert time.monotonic() < deadline, node_log(launcher, "gp_dynamics")
+        time.sleep(0.1)
+    after = [p for p in client.plan_log if p[0] > killed]
+    zeros = [p for p in after if p[2] == "zero"]
+    assert zeros and all(p[4] == 0.0 for p in zeros)
+    first_zero = zeros[0][0]
+    assert first_zero - killed < 3.0  # dynamics_timeout 1 s plus a control step
+    assert launcher.child("gp_dynamics").process.pid != gp.pid
+    assert "commanding zero effort: gp_dynamics silent" in node_log(launcher, "planner")
