@@ -4,8 +4,11 @@
 - render: MuJoCo EGL rendering time per 64x64 frame.
 - recorder: highest paced message rate the recorder node sustains with zero drops.
 - train: wall time of the default training recipe from bags, validation, a 3-trial evaluation.
+- control: `dlgpd control --realtime` frame-in -> command-out latency p50/p95, deadline misses
+  per episode and returns for 25..200 evidence rollouts; evidence swap time through the
+  service for 50 and 200 rollouts; ROS-free plan time of the sparse and exact posteriors.
 
-Usage: python bench/run.py [explore] [render] [recorder]   (default: all)
+Usage: python bench/run.py [explore] [render] [recorder] [train] [control]   (default: all)
 """
 
 from __future__ import annotations
@@ -250,8 +253,134 @@ def bench_train() -> dict:
     }
 
 
+def _plan_times(sizes: list[int]) -> dict:
+    """ROS-free: ms per CEM plan (shipped settings) with sparse and exact GP means, 1 thread."""
+    code = f"""
+import json, time, torch
+from gp_dynamics.data import load_rollouts, select_rollouts
+from gp_dynamics.evidence import build_evidence
+from gp_dynamics.model import load_model, mean_snapshots
+from gp_dynamics.objective import make_mean_objective
+from gp_dynamics.posterior import FusedMean
+from planner.cem import CEM
+from planner.policies import PlannerConfig
+torch.set_num_threads(1)
+loaded = load_model("models/pendulum"); m = loaded.model
+pool = load_rollouts(["bags/pendulum_evidence"], m.network.resolution)
+out = {{}}
+for n in {sizes}:
+    ev = build_evidence(m, select_rollouts(pool, n, 0), checkpoint_id=loaded.checkpoint_id)
+    for posterior in ("sparse", "exact"):
+        fused = FusedMean(*mean_snapshots(m, ev, posterior))
+        cem = CEM(PlannerConfig(policy="cem").cem())
+        objective = make_mean_objective(fused, ev.states[0])
+        cem.plan(objective)
+        times = []
+        for _ in range(10):
+            t = time.perf_counter(); cem.plan(objective); times.append(time.perf_counter() - t)
+        out[f"{{posterior}}_{{n}}"] = {{"plan_ms_median": 1e3 * sorted(times)[5],
+                                        "points_per_gp": fused.points_per_gp}}
+print(json.dumps(out))
+"""
+    proc = subprocess.run(
+        [sys.executable, "-c", code], check=True, capture_output=True, text=True, cwd=REPO
+    )
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def bench_control(sizes=(25, 50, 100, 200), episodes: int = 3) -> dict:
+    """Real-time control latency and deadline misses against evidence size; swap times."""
+    subprocess.run([str(REPO / "tools" / "make_bags.sh")], check=True)
+    tmp = Path(tempfile.mkdtemp(prefix="dlgpd-control-"))
+    env = os.environ | {"ROS_DOMAIN_ID": "231"}
+    curve = {}
+    for n in sizes:
+        out = tmp / f"control_{n}.json"
+        subprocess.run(
+            [
+                str(REPO / "dlgpd"),
+                "control",
+                "--realtime",
+                "--episodes",
+                str(episodes),
+                "--max-rollouts",
+                str(n),
+                "--evidence-seed",
+                "0",
+                "--bag",
+                str(tmp / f"bag_{n}"),
+                "--json",
+                str(out),
+            ],
+            check=True,
+            capture_output=True,
+            text=True,
+            env=env,
+            cwd=REPO,
+        )
+        r = json.loads(out.read_text())
+        curve[str(n)] = {
+            "latency_ms": r["latency_ms"],
+            "deadline_misses_per_episode": r["deadline_misses"] / episodes,
+            "mean_return": r["mean_return"],
+            "successes": r["successes"],
+            "episodes": episodes,
+        }
+        print(f"  {n} rollouts: {curve[str(n)]}", flush=True)
+    # swap times through the service, against a serving graph
+    serve = subprocess.Popen(
+        [
+            str(REPO / "dlgpd"),
+            "control",
+            "--episodes",
+            "0",
+            "--serve",
+            "--bag",
+            str(tmp / "bag_swap"),
+        ],
+        env=env,
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    swaps: dict[str, list[float]] = {}
+    try:
+        for line in serve.stdout:
+            if "graph keeps running" in line:
+                break
+        for n in (50, 200, 50, 200):
+            proc = subprocess.run(
+                [
+                    str(REPO / "dlgpd"),
+                    "swap-evidence",
+                    "--bags",
+                    "pendulum_evidence",
+                    "--max-rollouts",
+                    str(n),
+                ],
+                check=True,
+                capture_output=True,
+                text=True,
+                env=env,
+                cwd=REPO,
+            )
+            seconds = float(proc.stdout.split(" in ")[1].split(" s")[0])
+            swaps.setdefault(str(n), []).append(seconds)
+    finally:
+        serve.send_signal(2)
+        serve.wait(timeout=30)
+    shutil.rmtree(tmp, ignore_errors=True)
+    return {
+        "realtime_curve": curve,
+        "target": "p95 <= 50 ms with 50 rollouts, no missed deadlines",
+        "swap_seconds": swaps,
+        "plan_ms_rosfree": _plan_times([50, 200]),
+    }
+
+
 def main(argv: list[str]) -> int:
-    wanted = argv or ["explore", "render", "recorder", "train"]
+    wanted = argv or ["explore", "render", "recorder", "train", "control"]
     results = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
     results["machine"] = {
         "cpus": os.cpu_count(),
@@ -265,6 +394,7 @@ def main(argv: list[str]) -> int:
             "explore": bench_explore,
             "recorder": bench_recorder,
             "train": bench_train,
+            "control": bench_control,
         }[name]()
         print(json.dumps(results[name], indent=2), flush=True)
     RESULTS.parent.mkdir(parents=True, exist_ok=True)

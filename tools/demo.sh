@@ -1,19 +1,60 @@
 #!/usr/bin/env bash
-# make demo: record a short random-exploration run through the real node graph, then show it.
+# make demo: the transfer story on the shipped model, through the live ROS 2 graph in real time.
+#  1. record standard evidence; start the control graph (sim, encoder, gp_dynamics, CEM planner,
+#     recorder) at 20 Hz and swing up the standard pendulum;
+#  2. switch the sim to a changed pole (DEMO_VARIANT, default mass_1.5): the controller struggles;
+#  3. record an exploration bag on the changed system and swap the GP evidence with one service
+#     call while the graph keeps running; 4. swing up the changed pendulum again.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bag="bags/demo-$(date +%Y%m%d-%H%M%S)"
-echo "== dlgpd explore: 20 episodes (sim_bridge + random planner + recorder, lockstep) -> $bag"
-./dlgpd explore --episodes 20 --bag "$bag" --seed 0
-echo
-echo "== dlgpd bag info $bag"
-./dlgpd bag info "$bag"
-echo
-echo "Node logs: bags/logs/$(basename "$bag")/"
+variant="${DEMO_VARIANT:-mass_1.5}"
+run="demo-$(date +%Y%m%d-%H%M%S)"
+dir="bags/$run"
+export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-$((60 + $$ % 40))}"
+export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
+mkdir -p "$dir"
+started=$(date +%s)
 
-if [ -f models/pendulum/model.json ]; then
-  echo
-  echo "== dlgpd evaluate: one swing-up trial from pixels with the shipped model (models/pendulum),"
-  echo "   20 evidence rollouts from the bag just recorded, CEM 300 x 5"
-  ./dlgpd evaluate --model models/pendulum --evidence "$bag" --max-rollouts 20 --episodes 1 --cem fast
-fi
+echo "== 1/5 record 200 random-exploration episodes of the standard pendulum -> $dir/evidence_standard"
+./dlgpd explore --episodes 200 --bag "$dir/evidence_standard" --seed 2
+
+echo "== 2/5 start the control graph (real time, 20 Hz) on 50 of them; domain $ROS_DOMAIN_ID"
+./dlgpd control --model models/pendulum --evidence "$dir/evidence_standard" --max-rollouts 50 \
+  --evidence-seed 0 --realtime --episodes 0 --serve --bag "$dir/control" > "$dir/control.log" 2>&1 &
+control=$!
+trap 'kill -INT $control 2>/dev/null || true; wait $control 2>/dev/null || true' EXIT
+for _ in $(seq 600); do
+  grep -q "graph keeps running" "$dir/control.log" && break
+  kill -0 $control 2>/dev/null || { cat "$dir/control.log"; exit 1; }
+  sleep 0.2
+done
+grep "evidence .* in force" "$dir/control.log"
+./dlgpd trials --variant standard --episodes 2 --seed 0 --json "$dir/1_standard.json"
+
+echo "== 3/5 the sim switches to $variant; same evidence"
+./dlgpd trials --variant "$variant" --episodes 2 --seed 0 --json "$dir/2_${variant}_before.json"
+
+echo "== 4/5 record 100 exploration episodes on $variant, swap the evidence (graph keeps running)"
+./dlgpd explore --episodes 100 --bag "$dir/evidence_$variant" --variant "$variant" --seed 7
+./dlgpd swap-evidence --bags "$run/evidence_$variant" --max-rollouts 100
+
+echo "== 5/5 $variant again, on the swapped evidence"
+./dlgpd trials --variant "$variant" --episodes 2 --seed 0 --json "$dir/3_${variant}_after.json"
+
+python3 - "$dir" "$variant" <<'PY'
+import json, sys
+d, v = sys.argv[1], sys.argv[2]
+rows = [("standard pendulum, standard evidence", "1_standard"),
+        (f"{v}, standard evidence", f"2_{v}_before"),
+        (f"{v}, {v} evidence (swapped)", f"3_{v}_after")]
+print("\nsummary (2 trials each, 150 steps at 20 Hz; success = last 25 rewards > -1)")
+for label, name in rows:
+    r = json.load(open(f"{d}/{name}.json"))
+    rets = ", ".join(f"{e['return']:.0f}" for e in r["episodes"])
+    print(f"  {label:42s} mean return {r['mean_return']:8.1f}  ({rets})  successes "
+          f"{r['successes']}/{len(r['episodes'])}  latency p95 {r['latency_ms']['p95']:.0f} ms")
+PY
+echo
+echo "bags: $dir/evidence_standard, $dir/evidence_$variant (exploration), $dir/control (the"
+echo "whole controlled run: camera, latents, commands, plans, evidence); node logs: $dir/logs/control"
+echo "demo took $(( $(date +%s) - started )) s"
