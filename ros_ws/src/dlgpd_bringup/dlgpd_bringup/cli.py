@@ -56,6 +56,7 @@ def _cmd_explore(args: argparse.Namespace) -> int:
         seed=args.seed,
         namespace=args.namespace,
         verbose=args.verbose,
+        domain_id=args.domain_id,
     )
     rate = result.transitions / result.seconds if result.seconds > 0 else float("nan")
     print(
@@ -246,6 +247,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ex.add_argument("--seed", type=int, default=0, help="seed of initial states and actions")
     ex.add_argument("--namespace", default="", help="namespace of the graph")
+    ex.add_argument(
+        "--domain-id",
+        type=int,
+        default=None,
+        help="ROS_DOMAIN_ID of the exploration graph (default: a private one, 100 + pid %% 100, "
+        "so it never meets a running control graph)",
+    )
     ex.add_argument("--json", default=None, help="write the run summary to this JSON file")
     ex.add_argument("--info", action="store_true", help="print `bag info` of the result")
     ex.add_argument("--verbose", action="store_true", help="show the nodes' output")

@@ -426,6 +426,8 @@ def control(args) -> int:
         )
         _write_json(args.json, record)
         if args.serve:
+            client.close()  # stop following the topics: `dlgpd trials` clients do that
+            client = None
             print("control: graph keeps running (Ctrl-C to stop)", flush=True)
             while True:
                 alive()

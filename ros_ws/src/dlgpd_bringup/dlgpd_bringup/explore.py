@@ -28,12 +28,18 @@ class ExploreResult:
 
 def private_domain_id() -> int:
     """A domain id for a self-contained run, unlikely to collide with `dlgpd up` (42)."""
-    return 100 + os.getpid() % 100
+    domain = 100 + os.getpid() % 100
+    if os.environ.get("ROS_DOMAIN_ID") == str(domain):  # never the ambient graph's domain
+        domain = 100 + (domain - 99) % 100
+    return domain
 
 
-def prepare_environment() -> None:
+def prepare_environment(domain_id: int | None = None) -> None:
+    """Loopback discovery unless set, and a domain of its own: an exploration graph has the
+    standard node and topic names, so sharing the ambient ROS_DOMAIN_ID with a running control
+    graph would cross the two (pass ``domain_id`` to choose one)."""
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    os.environ.setdefault("ROS_DOMAIN_ID", str(private_domain_id()))
+    os.environ["ROS_DOMAIN_ID"] = str(private_domain_id() if domain_id is None else domain_id)
 
 
 def with_parameters(graph: GraphSpec, overrides: dict[str, dict]) -> GraphSpec:
@@ -148,6 +154,7 @@ def explore(
     graph: str = "explore",
     timeout_per_episode: float = 60.0,
     chunk_size: int | None = None,
+    domain_id: int | None = None,
 ) -> ExploreResult:
     """Run the exploration graph for ``episodes`` episodes; returns what was recorded."""
     if episodes < 1:
@@ -155,7 +162,7 @@ def explore(
     bag_path = Path(bag).resolve()
     if bag_path.exists() and any(bag_path.iterdir()):
         raise FileExistsError(f"bag {bag} already exists; choose another --bag or delete it")
-    prepare_environment()
+    prepare_environment(domain_id)
     recorder = {"bag": str(bag_path)} | ({"chunk_size": chunk_size} if chunk_size else {})
     spec = with_parameters(
         load_graph(graph_path(graph)),
