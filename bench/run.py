@@ -368,7 +368,7 @@ def bench_control(sizes=(25, 50, 100, 200), episodes: int = 3) -> dict:
             seconds = float(proc.stdout.split(" in ")[1].split(" s")[0])
             swaps.setdefault(str(n), []).append(seconds)
     finally:
-        serve.send_signal(2)
+        serve.terminate()
         serve.wait(timeout=30)
     shutil.rmtree(tmp, ignore_errors=True)
     return {

@@ -22,7 +22,8 @@ echo "== 2/5 start the control graph (real time, 20 Hz) on 50 of them; domain $R
 ./dlgpd control --model models/pendulum --evidence "$dir/evidence_standard" --max-rollouts 50 \
   --evidence-seed 0 --realtime --episodes 0 --serve --bag "$dir/control" > "$dir/control.log" 2>&1 &
 control=$!
-trap 'kill -INT $control 2>/dev/null || true; wait $control 2>/dev/null || true' EXIT
+# SIGTERM: a background job of a script ignores SIGINT
+trap 'kill -TERM $control 2>/dev/null || true; wait $control 2>/dev/null || true' EXIT
 for _ in $(seq 600); do
   grep -q "graph keeps running" "$dir/control.log" && break
   kill -0 $control 2>/dev/null || { cat "$dir/control.log"; exit 1; }

@@ -42,8 +42,9 @@ class LatentEncoderNode(Node):
         # StepInfo first: when both are ready in one wait, the step event is handled first
         self.create_subscription(StepInfo, "sim/step", self._on_step, qos)
         self.create_subscription(Image, "camera/image_raw", self._on_image, qos)
-        if self.config.step_wait > 0:
-            self.create_timer(min(0.01, self.config.step_wait), self._on_poll)
+        # armed only while a frame waits for its step information (no idle wake-ups)
+        self._poll = self.create_timer(max(0.005, self.config.step_wait / 2), self._on_poll)
+        self._poll.cancel()
         self.create_timer(1.0, self._publish_diagnostics)
         self.get_logger().info(
             f"latent_encoder: model {self.config.model} ({self.model_id}), "
@@ -63,6 +64,8 @@ class LatentEncoderNode(Node):
         frame = Frame(stamp, msg.encoding, msg.height, msg.width, msg.step, bytes(msg.data))
         self._stamps[stamp] = msg.header
         out, reason = self.stream.push_frame(frame, time.monotonic())
+        if self.stream.waiting and self.config.step_wait > 0 and self._poll.is_canceled():
+            self._poll.reset()
         if reason is not None:
             self._stamps.pop(stamp, None)
             if self.stream.dropped[reason] == 1:
@@ -76,6 +79,8 @@ class LatentEncoderNode(Node):
 
     def _on_poll(self) -> None:
         self._emit(self.stream.poll(time.monotonic()))
+        if not self.stream.waiting:
+            self._poll.cancel()
 
     def _emit(self, latents) -> None:
         for latent in latents:

@@ -97,6 +97,11 @@ class LatentStream:
         self._info: tuple[int, int, int, bool] | None = None
         self._pending: tuple[Frame, float] | None = None
 
+    @property
+    def waiting(self) -> bool:
+        """A frame is waiting for the step information of the frame before it."""
+        return self._pending is not None
+
     # -- inputs -----------------------------------------------------------------------------
     def push_step(self, stamp: int, episode: int, step: int, episode_end: bool) -> list[LatentOut]:
         if self._info is None or stamp >= self._info[0]:

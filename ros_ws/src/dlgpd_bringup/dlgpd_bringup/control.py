@@ -148,8 +148,8 @@ class GraphClient:
     def topic(self, relative: str) -> str:
         return self.node.resolve_topic_name(relative)
 
-    def _call(self, client, request, timeout: float):
-        if not client.wait_for_service(timeout_sec=timeout):
+    def _call(self, client, request, timeout: float, discovery: float = 15.0):
+        if not client.wait_for_service(timeout_sec=min(timeout, discovery)):
             raise TimeoutError(f"service {client.srv_name} is not available")
         future = client.call_async(request)
         deadline = time.monotonic() + timeout
