@@ -241,30 +241,34 @@ class FusedMean:
             block[offset : offset + w.shape[0], i] = w
             offset += w.shape[0]
         self._block_weights = block.to(dtype)
+        self._proj_t = self._proj.T.contiguous()  # sum N_i x (2 Din + 1)
+        self._weights_t = self._block_weights.T.contiguous()  # G x sum N_i
         self.points_per_gp = [int(w.shape[0]) for w in blocks]
 
     def rollout_returns(self, start: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Sum of mean rewards along mean trajectories: ``start`` ``D``, actions ``M x H x K``.
 
-        The planning hot path: preallocated buffers and ~7 tensor operations per step, because
-        at planning sizes (M ~ 300, N ~ 128) per-operation overhead costs more than the
-        arithmetic.
+        The planning hot path: preallocated buffers in a points-major layout (the kernel is
+        ``sum N_i x M``, so the weighted sum is a short-and-wide matrix product) and five tensor
+        operations per step, because at planning sizes per-operation overhead and memory passes
+        cost more than the arithmetic.
         """
         m, horizon, k = actions.shape
         d, din = self.latent_dim, self.input_dim
-        actions = actions.to(self.dtype)
-        buf = torch.empty(m, 2 * din + 1, dtype=self.dtype)
-        buf[:, :d] = start.to(self.dtype).reshape(1, d)
-        buf[:, 2 * din] = 1.0
-        kernel = torch.empty(m, self._proj.shape[1], dtype=self.dtype)
+        actions_t = actions.to(self.dtype).permute(1, 2, 0)  # H x K x M
+        buf = torch.empty(2 * din + 1, m, dtype=self.dtype)  # rows: x, x*x, 1
+        buf[:d] = start.to(self.dtype).reshape(d, 1)
+        buf[2 * din] = 1.0
+        kernel = torch.empty(self._proj_t.shape[0], m, dtype=self.dtype)
+        out = torch.empty(d + 1, m, dtype=self.dtype)
         total = torch.zeros(m, dtype=self.dtype)
         for t in range(horizon):
-            buf[:, d:din] = actions[:, t]
-            torch.mul(buf[:, :din], buf[:, :din], out=buf[:, din : 2 * din])
-            torch.mm(buf, self._proj, out=kernel)
-            out = kernel.exp_() @ self._block_weights  # M x G
-            total += out[:, d]
-            buf[:, :d] += out[:, :d]
+            buf[d:din] = actions_t[t]
+            torch.mul(buf[:din], buf[:din], out=buf[din : 2 * din])
+            torch.mm(self._proj_t, buf, out=kernel)
+            torch.mm(self._weights_t, kernel.exp_(), out=out)  # G x M
+            total += out[d]
+            buf[:d] += out[:d]
         return total + horizon * self._reward_constant
 
     def __call__(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

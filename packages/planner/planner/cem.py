@@ -6,6 +6,7 @@ The optimiser sees only ``objective(actions) -> returns`` with actions ``N x H x
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -58,6 +59,7 @@ class CEM:
         self.generator = torch.Generator().manual_seed(seed)
         self._previous: torch.Tensor | None = None
         self._kept: torch.Tensor | None = None
+        self.budget_stops = 0
 
     def reset(self) -> None:
         self._previous = None
@@ -77,8 +79,13 @@ class CEM:
         signal = torch.fft.irfft(torch.complex(re, im) * scale, n=h, dim=1)
         return signal / signal.pow(2).mean(dim=1, keepdim=True).sqrt().clamp_min(1e-8)
 
-    def plan(self, objective: Callable[[torch.Tensor], torch.Tensor]) -> CEMResult:
+    def plan(
+        self, objective: Callable[[torch.Tensor], torch.Tensor], budget: float | None = None
+    ) -> CEMResult:
+        """Optimise; with ``budget`` (seconds), stop before an iteration that would overrun it
+        (at least one iteration always runs), so a loaded machine costs quality, not deadlines."""
         c = self.config
+        started = time.perf_counter()
         h, k = c.horizon, self.action_dim
         mean = torch.zeros(h, k)
         kept = None
@@ -109,6 +116,11 @@ class CEM:
             best_return = float(returns[top].mean())
             if float(std[0].max()) <= c.min_std:
                 break
+            if budget is not None:
+                elapsed = time.perf_counter() - started
+                if elapsed * (iteration + 1) / iteration > budget:
+                    self.budget_stops += 1
+                    break
         self._previous = mean
         self._kept = kept
         return CEMResult(mean, best_return, iterations)

@@ -37,9 +37,15 @@ class Decision:
 
 class Controller:
     def __init__(
-        self, cem: CEMConfig, action_dim: int, dynamics_timeout: float, seed: int = 0
+        self,
+        cem: CEMConfig,
+        action_dim: int,
+        dynamics_timeout: float,
+        seed: int = 0,
+        plan_budget: float = 0.0,
     ) -> None:
         self.cem = CEM(cem, action_dim, seed)
+        self.plan_budget = plan_budget or None
         self.action_dim = action_dim
         self.dynamics_timeout = dynamics_timeout
         self.snapshot: Snapshot | None = None
@@ -85,7 +91,9 @@ class Controller:
             self.cem.reset()
         self._episode = episode
         with torch.no_grad():
-            plan = self.cem.plan(make_mean_objective(snapshot.fused, torch.from_numpy(latent)))
+            objective = make_mean_objective(snapshot.fused, torch.from_numpy(latent))
+            plan = self.cem.plan(objective, self.plan_budget)
+        self.counters["plans_cut_by_budget"] = self.cem.budget_stops
         actions = plan.actions.double().numpy()
         self.counters["plans"] += 1
         return Decision(

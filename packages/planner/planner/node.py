@@ -79,7 +79,9 @@ class Planner(Node):
         c = self.config
         torch.set_num_threads(c.threads)
         self._FusedMean, self._msg_to_means, self._Snapshot = FusedMean, msg_to_means, Snapshot
-        self.controller = Controller(c.cem(), c.action_dim, c.dynamics_timeout, c.seed)
+        self.controller = Controller(
+            c.cem(), c.action_dim, c.dynamics_timeout, c.seed, c.plan_budget
+        )
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._last_latent: float | None = None
         self._last_header = None

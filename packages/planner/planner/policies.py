@@ -26,6 +26,7 @@ class PlannerConfig:
     min_std: float = 0.01
     warm_start: bool = True
     dynamics: str = "gp_dynamics"
+    plan_budget: float = 0.035
     latent_timeout: float = 0.25
     dynamics_timeout: float = 1.5
     threads: int = 1
@@ -41,6 +42,8 @@ class PlannerConfig:
             )
         if not self.latent_timeout > 0 or not self.dynamics_timeout > 0:
             raise ValueError("latent_timeout and dynamics_timeout must be > 0 s")
+        if self.plan_budget < 0:
+            raise ValueError(f"plan_budget must be >= 0 s, got {self.plan_budget}")
         if self.threads < 1:
             raise ValueError(f"threads must be >= 1, got {self.threads}")
         if self.policy == "cem":
@@ -74,6 +77,8 @@ DESCRIPTIONS = {
     "min_std": "cem: stop early when the first action's elite std is at most this",
     "warm_start": "cem: start from the previous plan shifted by one step",
     "dynamics": "cem: name of the gp_dynamics node whose ~/snapshot and ~/evidence are used",
+    "plan_budget": "cem: seconds of planning per control step; CEM stops early rather than "
+    "overrun it (0 = always run every iteration)",
     "latent_timeout": "cem: seconds without a latent after which zero effort is commanded",
     "dynamics_timeout": "cem: seconds without a gp_dynamics heartbeat after which the planner "
     "holds zero effort",
