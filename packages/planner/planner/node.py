@@ -116,6 +116,10 @@ class Planner(Node):
             self.controller.counters["snapshots_rejected"] += 1
             self.get_logger().error(f"rejected a dynamics snapshot ({exc}); keeping the old one")
             return
+        # one throw-away rollout: allocations and caches warm before the first real deadline
+        fused.rollout_returns(
+            torch.zeros(fused.latent_dim), torch.zeros(8, 4, self.config.action_dim)
+        )
         self.controller.on_snapshot(self._Snapshot(msg.evidence_id, fused), time.monotonic())
         self.get_logger().info(f"dynamics snapshot {msg.evidence_id} ({msg.posterior}) in use")
 

@@ -146,8 +146,8 @@ class SimBridge(Node):
             request, self._pending_reset = self._pending_reset, None
         initial = self.config.initial_state
         if request is not None:
-            if request["variant"]:
-                self.env.set_variant(request["variant"])
+            if request["variant"] and request["variant"] != self.env.variant.name:
+                self.env.set_variant(request["variant"])  # rebuilds the model and renderer
             if request["seed"] is not None:
                 self.env.seed(request["seed"])
             if request["initial"] is not None:
@@ -251,6 +251,10 @@ class SimBridge(Node):
         while not self._stop.is_set():
             self._take_command()
             self._publish_frame()
+            if self._step_index == 0:
+                # the first frame of an episode may be slow (a new variant's renderer); the
+                # planner's deadline counts from its publication
+                next_tick = time.monotonic()
             next_tick += period
             delay = next_tick - time.monotonic()
             if delay > 0:
