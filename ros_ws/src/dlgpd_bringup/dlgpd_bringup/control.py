@@ -168,22 +168,27 @@ class GraphClient:
             time.sleep(0.02)
         return dict(self.diag.get(name, {}))
 
+    def _subscribers(self, relative: str) -> set[str]:
+        """Names of the nodes subscribed to a topic (so this client's own reader never counts)."""
+        infos = self.node.get_subscriptions_info_by_topic(self.topic(relative))
+        return {i.node_name for i in infos}
+
     def wait_ready(self, timeout: float, alive=lambda: None) -> None:
         """Until the sim, encoder, planner and gp_dynamics are connected and planning is possible."""
-        n = self.node
         deadline = time.monotonic() + timeout
         while True:
             alive()
             planner = self.diag.get("planner", {})
             ready = (
                 self.reset_client.service_is_ready()
-                and n.count_subscribers(self.topic("camera/image_raw")) >= 2
-                and n.count_publishers(self.topic("latent")) >= 1
-                and n.count_subscribers(self.topic("effort_controller/commands")) >= 1
+                and "latent_encoder" in self._subscribers("camera/image_raw")
+                and "planner" in self._subscribers("latent")
+                and "sim_bridge" in self._subscribers("effort_controller/commands")
                 and self.evidence is not None
                 and planner.get("evidence_id", "") == self.evidence.evidence_id
             )
             if ready:
+                time.sleep(0.5)  # seen from here; give the nodes' own endpoints time to match
                 return
             if time.monotonic() > deadline:
                 raise TimeoutError(
@@ -247,6 +252,17 @@ class GraphClient:
             zero_plans=zeros,
             evidence_ids=ids,
         )
+
+    def wait_for_recorder(self, timeout: float = 10.0) -> bool:
+        """Until the recorder reports every frame's latent (it lags a little behind the graph)."""
+        deadline = time.monotonic() + timeout
+        image, latent = self.topic("camera/image_raw"), self.topic("latent")
+        while time.monotonic() < deadline:
+            counts = self.fresh_diag("recorder", after=time.monotonic(), timeout=2.0)
+            frames = int(counts.get(f"count:{image}", 0))
+            if frames and int(counts.get(f"count:{latent}", 0)) >= frames:
+                return True
+        return False
 
     def swap(
         self, bag_paths: list[str], max_rollouts: int = 0, model: str = "both", timeout=300.0
@@ -425,6 +441,8 @@ def control(args) -> int:
             flush=True,
         )
         _write_json(args.json, record)
+        if records and not client.wait_for_recorder():
+            print("control: warning: the recorder did not confirm every latent", file=sys.stderr)
         if args.serve:
             client.close()  # stop following the topics: `dlgpd trials` clients do that
             client = None
