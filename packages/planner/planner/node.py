@@ -162,9 +162,8 @@ class Planner(Node):
             self.controller.counters["latent_timeouts"] += 1
             # info, not a warning: between episodes the sim is idle by design
             self._report(f"no fresh latent for {silent:.2f} s (sim idle?)", quiet=True)
-            self._publish(
-                np.zeros(self.config.action_dim), "zero", self._last_header, time.perf_counter()
-            )
+            zero = np.zeros(self.config.action_dim)
+            self._publish(zero, "zero", self._last_header, time.perf_counter(), planned=zero)
 
     def _publish_diagnostics(self) -> None:
         counts = self.controller.counters

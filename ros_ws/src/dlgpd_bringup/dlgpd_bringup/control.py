@@ -125,7 +125,8 @@ class GraphClient:
         now, stamp = time.monotonic(), self._ns(msg.header.stamp)
         first = msg.planned_actions[0] if len(msg.planned_actions) else float("nan")
         with self._lock:
-            self.plans[stamp] = (now, msg.method, msg.evidence_id)
+            # the first answer per frame (a later latent-timeout zero reuses the last stamp)
+            self.plans.setdefault(stamp, (now, msg.method, msg.evidence_id))
             self.plan_log.append((now, stamp, msg.method, msg.evidence_id, float(first)))
 
     def _on_step(self, msg) -> None:
