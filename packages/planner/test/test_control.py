@@ -83,3 +83,15 @@ def test_cem_colored_noise_and_kept_elites():
     first = cem.plan(objective)
     second = cem.plan(objective)
     assert second.predicted_return >= first.predicted_return - 0.5
+
+
+def test_cores_import_no_ros():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, planner.control, gp_dynamics.store, gp_dynamics.posterior, "
+        "latent_encoder.stream, latent_encoder.checkpoint; "
+        "assert not {'rclpy', 'dlgpd_interfaces'} & set(sys.modules), 'a core imported ROS'"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
