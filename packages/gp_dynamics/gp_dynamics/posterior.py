@@ -216,33 +216,32 @@ class FusedMean:
         ).to(dtype)  # G x Din
         self._reward_constant = float(reward.constant.reshape(-1)[0])
         # Rollout form: one plain matmul per step for all G GPs. With x_aug = [x, x*x, 1],
-        # x_aug @ proj gives every exponent -|x / l_g - v_gn|^2 / 2 exactly (columns g*N + n),
-        # and exp(...) @ block-diagonal weights gives the G means.
-        # Zero-weight (padding) points are left out, so GPs with fewer points cost less.
+        # proj @ x_aug gives every exponent -|x / l_g - v_gn|^2 / 2 exactly (one row per
+        # point), and the block-diagonal weights @ exp(...) give the G means. Zero-weight
+        # (padding) points are left out, so GPs with fewer points cost less.
         inv = self._inv_lengthscale.double()  # G x Din
-        columns, blocks = [], []
+        rows, blocks = [], []
         for i in range(self.latent_dim + 1):
             keep = weights[i] != 0
             v = points[i][keep]  # N_i x Din (scaled inputs)
-            columns.append(
+            rows.append(
                 torch.cat(
                     [
-                        (v * inv[i]).T,  # x . v / l
-                        (-0.5 * inv[i].pow(2)).unsqueeze(1).expand(din, v.shape[0]),  # x^2
-                        -0.5 * v.pow(2).sum(-1, keepdim=True).T,  # constant
-                    ]
+                        v * inv[i],  # x . v / l
+                        (-0.5 * inv[i].pow(2)).expand(v.shape[0], din),  # x * x
+                        -0.5 * v.pow(2).sum(-1, keepdim=True),  # 1
+                    ],
+                    dim=1,
                 )
             )
             blocks.append(weights[i][keep])
-        self._proj = torch.cat(columns, dim=1).to(dtype).contiguous()  # (2 Din + 1) x sum N_i
-        block = torch.zeros(self._proj.shape[1], self.latent_dim + 1, dtype=torch.float64)
+        self._proj_t = torch.cat(rows).to(dtype).contiguous()  # sum N_i x (2 Din + 1)
+        weights_t = torch.zeros(self.latent_dim + 1, self._proj_t.shape[0], dtype=torch.float64)
         offset = 0
         for i, w in enumerate(blocks):
-            block[offset : offset + w.shape[0], i] = w
+            weights_t[i, offset : offset + w.shape[0]] = w
             offset += w.shape[0]
-        self._block_weights = block.to(dtype)
-        self._proj_t = self._proj.T.contiguous()  # sum N_i x (2 Din + 1)
-        self._weights_t = self._block_weights.T.contiguous()  # G x sum N_i
+        self._weights_t = weights_t.to(dtype)  # G x sum N_i, block-diagonal
         self.points_per_gp = [int(w.shape[0]) for w in blocks]
 
     def rollout_returns(self, start: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 
+import torch
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from dlgpd_interfaces.msg import Latent, StepInfo
 from rclpy.node import Node
@@ -19,7 +20,6 @@ from latent_encoder.stream import (
     EncoderConfig,
     Frame,
     LatentStream,
-    set_threads,
 )
 
 
@@ -31,7 +31,7 @@ class LatentEncoderNode(Node):
     def __init__(self) -> None:
         super().__init__("latent_encoder")
         self.config: EncoderConfig = declare_config(self, EncoderConfig, DESCRIPTIONS)
-        set_threads(self.config.threads)
+        torch.set_num_threads(self.config.threads)
         encoder = load_encoder(self.config.model)
         self.model_id = encoder.checkpoint_id
         self.stream = LatentStream(encoder, self.config)

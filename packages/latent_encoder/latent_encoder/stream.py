@@ -12,7 +12,6 @@ from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 from latent_encoder.checkpoint import LoadedEncoder
 from latent_encoder.preprocess import FrameStacker
@@ -170,7 +169,3 @@ class LatentStream:
         self._last_stamp = frame.stamp
         self.counters["encoded"] += 1
         return [LatentOut(frame.stamp, mean[0].numpy(), std[0].numpy(), self._episode, self._step)]
-
-
-def set_threads(threads: int) -> None:
-    torch.set_num_threads(threads)

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dlgpd_bringup.evaluation import SUCCESS_REWARD, SUCCESS_WINDOW, TRIAL_STEPS
+from dlgpd_bringup.evaluation import SUCCESS_REWARD, SUCCESS_WINDOW
 from dlgpd_bringup.explore import _check_alive, with_parameters
 from dlgpd_bringup.graphs import graph_path
 from dlgpd_bringup.launcher import Launcher, load_graph
@@ -341,6 +341,19 @@ def _relative_bags(bags: list[str], root: Path) -> list[str]:
     return out
 
 
+def _preflight(model: str, bags: list[Path]) -> None:
+    """Fail in a second, not after the start timeout, when a node could only crash-loop."""
+    from latent_encoder.checkpoint import CheckpointError, read_checkpoint
+
+    try:
+        read_checkpoint(model)
+    except CheckpointError as exc:
+        raise SystemExit(f"dlgpd control: {exc}") from None
+    for bag in bags:
+        if not bag.is_dir() or not any(bag.glob("*.mcap")):
+            raise SystemExit(f"dlgpd control: evidence bag {bag} does not exist or has no .mcap")
+
+
 def control(args) -> int:
     """`dlgpd control`: the whole graph, K trials, recorded."""
     prepare_environment()
@@ -348,6 +361,7 @@ def control(args) -> int:
         os.environ["ROS_DOMAIN_ID"] = str(args.domain_id)
     root = Path(args.bag_root).resolve()
     evidence = _relative_bags(args.evidence, root)
+    _preflight(args.model, [root / e for e in evidence])
     stamp = time.strftime("%Y%m%d-%H%M%S")
     bag = Path(args.bag or f"bags/control-{stamp}").resolve()
     if bag.exists() and any(bag.iterdir()):
@@ -515,6 +529,3 @@ def swap_evidence(args) -> int:
         f"{response.evidence_id}, {response.transitions} transitions)"
     )
     return 0 if response.success else 1
-
-
-TRIAL_STEPS_DEFAULT = TRIAL_STEPS
