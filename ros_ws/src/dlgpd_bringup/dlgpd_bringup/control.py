@@ -24,6 +24,7 @@ from dlgpd_bringup.evaluation import SUCCESS_REWARD, SUCCESS_WINDOW
 from dlgpd_bringup.explore import _check_alive, with_parameters
 from dlgpd_bringup.graphs import graph_path
 from dlgpd_bringup.launcher import Launcher, load_graph
+from planner.policies import PlannerConfig
 
 DEFAULT_DOMAIN = "42"
 
@@ -402,6 +403,7 @@ def control(args) -> int:
             "recorder": {"bag": str(bag)},
         },
     )
+    planner_config = dict(next(n.parameters for n in spec.nodes if n.name == "planner"))
     if args.inducing_points is not None:
         spec = with_parameters(spec, {"gp_dynamics": {"inducing_points": args.inducing_points}})
     launcher = Launcher(
@@ -435,6 +437,7 @@ def control(args) -> int:
             records,
             {
                 "model": args.model,
+                "checkpoint_id": ev.checkpoint_id,
                 "evidence": {
                     "bags": list(args.evidence),
                     "rollouts": int(ev.rollouts),
@@ -443,7 +446,8 @@ def control(args) -> int:
                 },
                 "variant": args.variant,
                 "mode": "realtime" if args.realtime else "lockstep",
-                "planner": planner,
+                "planner": planner_config,
+                "cem": dataclasses.asdict(PlannerConfig(**planner_config).cem()),
                 "posterior": args.posterior,
                 "bag": str(bag),
             },
