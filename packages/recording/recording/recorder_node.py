@@ -59,7 +59,8 @@ class RecorderConfig:
 
 
 DESCRIPTIONS = {
-    "bag": "output bag directory (must not exist or be empty)",
+    "bag": "output bag directory (must not exist or be empty); '{time}' becomes the start time, "
+    "e.g. bags/control-{time}",
     "topics": "entries 'topic:pkg/msg/Type[:transient_local]'; relative names use the namespace",
     "chunk_size": "uncompressed bytes per MCAP chunk: the most a killed recorder can lose",
     "max_file_mb": "split to a new .mcap file beyond this size",
@@ -117,8 +118,9 @@ class Recorder(Node):
                     message_class(parts[1]), topic, self._callback(topic), qos, raw=True
                 )
             )
+        self.bag = self.config.bag.replace("{time}", time.strftime("%Y%m%d-%H%M%S"))
         self.writer = BagWriter(
-            self.config.bag,
+            self.bag,
             specs,
             chunk_size=self.config.chunk_size,
             max_file_bytes=int(self.config.max_file_mb * 1024 * 1024),
@@ -126,7 +128,7 @@ class Recorder(Node):
         )
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_timer(0.5, self._publish_diagnostics)
-        self.get_logger().info(f"recording {len(specs)} topics to {self.config.bag}")
+        self.get_logger().info(f"recording {len(specs)} topics to {self.bag}")
 
     def _callback(self, topic: str):
         def on_message(data: bytes) -> None:
@@ -148,7 +150,7 @@ class Recorder(Node):
         status = DiagnosticStatus(
             level=DiagnosticStatus.ERROR if self.errors else DiagnosticStatus.OK,
             name=f"{self.get_fully_qualified_name()}: counters",
-            message=self.config.bag,
+            message=self.bag,
         )
         status.values = [KeyValue(key=f"count:{t}", value=str(n)) for t, n in self.counts.items()]
         status.values += [
@@ -161,7 +163,7 @@ class Recorder(Node):
     def destroy_node(self) -> None:
         self.writer.close()
         self.get_logger().info(
-            f"closed {self.config.bag}: {sum(self.counts.values())} messages, "
+            f"closed {self.bag}: {sum(self.counts.values())} messages, "
             f"{sum(self.errors.values())} errors"
         )
         super().destroy_node()

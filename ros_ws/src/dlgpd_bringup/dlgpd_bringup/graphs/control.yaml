@@ -37,4 +37,4 @@ nodes:
     package: recording
     executable: recorder
     parameters:
-      bag: bags/control
+      bag: bags/control-{time}
