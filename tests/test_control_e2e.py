@@ -245,20 +245,26 @@ def test_killed_gp_dynamics_is_respawned_while_the_planner_holds_zero(
     os.killpg(gp.pid, signal.SIGKILL)
     killed = time.monotonic()
     deadline = killed + 60
-    while not any(p[0] > killed and p[2] == "zero" for p in client.plan_log):
+
+    def first(after: float, method: str, evidence_id: str | None = None):
+        return next(
+            (
+                p
+                for p in list(client.plan_log)
+                if p[0] > after and p[2] == method and evidence_id in (None, p[3])
+            ),
+            None,
+        )
+
+    while first(killed, "zero") is None:
         assert time.monotonic() < deadline, "planner never held zero"
         time.sleep(0.05)
-    while not any(
-        p[0] > killed and p[2] == "cem" and p[3] == evidence
-        for p in client.plan_log
-        if any(q[2] == "zero" and q[0] < p[0] for q in client.plan_log if q[0] > killed)
-    ):
+    first_zero = first(killed, "zero")[0]
+    while first(first_zero, "cem", evidence) is None:  # planning again on the same evidence
         assert time.monotonic() < deadline, node_log(launcher, "gp_dynamics")
         time.sleep(0.1)
-    after = [p for p in client.plan_log if p[0] > killed]
-    zeros = [p for p in after if p[2] == "zero"]
-    assert zeros and all(p[4] == 0.0 for p in zeros)
-    first_zero = zeros[0][0]
+    zeros = [p for p in client.plan_log if p[0] > killed and p[2] == "zero"]
+    assert all(p[4] == 0.0 for p in zeros)
     assert first_zero - killed < 3.0  # dynamics_timeout 1 s plus a control step
     assert launcher.child("gp_dynamics").process.pid != gp.pid
     assert "commanding zero effort: gp_dynamics silent" in node_log(launcher, "planner")

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dlgpd_bringup.evaluation import SUCCESS_REWARD, SUCCESS_WINDOW
+from dlgpd_bringup.evaluation import SwingupScore
 from dlgpd_bringup.explore import _check_alive, with_parameters
 from dlgpd_bringup.graphs import graph_path
 from dlgpd_bringup.launcher import Launcher, load_graph
@@ -35,7 +35,7 @@ def prepare_environment() -> None:
 
 
 @dataclasses.dataclass
-class EpisodeRecord:
+class EpisodeRecord(SwingupScore):
     episode: int
     seed: int
     variant: str
@@ -45,15 +45,6 @@ class EpisodeRecord:
     command_timeouts: int
     zero_plans: int
     evidence_ids: list[str]
-
-    @property
-    def total(self) -> float:
-        return float(np.sum(self.rewards))
-
-    @property
-    def success(self) -> bool:
-        tail = self.rewards[-SUCCESS_WINDOW:]
-        return len(tail) == SUCCESS_WINDOW and all(r > SUCCESS_REWARD for r in tail)
 
 
 def _percentiles(values: list[float]) -> dict:

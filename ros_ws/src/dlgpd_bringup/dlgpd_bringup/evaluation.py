@@ -25,11 +25,10 @@ SUCCESS_WINDOW = 25
 SUCCESS_REWARD = -1.0
 
 
-@dataclass
-class Trial:
-    seed: int
-    rewards: list[float] = field(default_factory=list)
-    plan_ms: list[float] = field(default_factory=list)
+class SwingupScore:
+    """Return and success of a swing-up trial from its ``rewards`` (offline and live trials)."""
+
+    rewards: list[float]
 
     @property
     def total(self) -> float:
@@ -39,6 +38,13 @@ class Trial:
     def success(self) -> bool:
         tail = self.rewards[-SUCCESS_WINDOW:]
         return len(tail) == SUCCESS_WINDOW and all(r > SUCCESS_REWARD for r in tail)
+
+
+@dataclass
+class Trial(SwingupScore):
+    seed: int
+    rewards: list[float] = field(default_factory=list)
+    plan_ms: list[float] = field(default_factory=list)
 
 
 def objective_factory(
