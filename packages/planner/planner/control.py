@@ -23,6 +23,7 @@ from planner.cem import CEM, CEMConfig
 class Snapshot:
     evidence_id: str
     fused: FusedMean
+    checkpoint_id: str = ""  # the model whose latent space the GPs live in
 
 
 @dataclass
@@ -74,7 +75,10 @@ class Controller:
         self.counters["zero_" + reason.split(" ")[0]] += 1
         return Decision(np.zeros(self.action_dim), "zero", reason=reason)
 
-    def act(self, latent: np.ndarray, episode: int, step: int, now: float) -> Decision:
+    def act(
+        self, latent: np.ndarray, episode: int, step: int, now: float, model_id: str = ""
+    ) -> Decision:
+        """One decision; ``model_id`` is the encoder's checkpoint (checked when both are known)."""
         if not np.all(np.isfinite(latent)):
             self.counters["latents_nonfinite"] += 1
             return self.zero("non-finite latent")
@@ -82,6 +86,11 @@ class Controller:
         if problem:
             return self.zero(problem)
         snapshot = self.snapshot  # the single evidence version of this plan
+        if model_id and snapshot.checkpoint_id and model_id != snapshot.checkpoint_id:
+            self.counters["latents_other_model"] += 1
+            return self.zero(
+                f"latent from model {model_id}, dynamics of model {snapshot.checkpoint_id}"
+            )
         if latent.shape[0] != snapshot.fused.latent_dim:
             self.counters["latents_wrong_size"] += 1
             return self.zero(

@@ -120,7 +120,8 @@ class Planner(Node):
         fused.rollout_returns(
             torch.zeros(fused.latent_dim), torch.zeros(8, 4, self.config.action_dim)
         )
-        self.controller.on_snapshot(self._Snapshot(msg.evidence_id, fused), time.monotonic())
+        snapshot = self._Snapshot(msg.evidence_id, fused, msg.checkpoint_id)
+        self.controller.on_snapshot(snapshot, time.monotonic())
         self.get_logger().info(f"dynamics snapshot {msg.evidence_id} ({msg.posterior}) in use")
 
     def _on_evidence(self, msg: EvidenceInfo) -> None:
@@ -130,7 +131,9 @@ class Planner(Node):
         start = time.perf_counter()
         self._last_latent, self._last_header, self._timed_out = time.monotonic(), msg.header, False
         latent = np.asarray(msg.mean, dtype=np.float64)
-        decision = self.controller.act(latent, int(msg.episode), int(msg.step), time.monotonic())
+        decision = self.controller.act(
+            latent, int(msg.episode), int(msg.step), time.monotonic(), msg.model_id
+        )
         self._report(decision.reason)
         self._publish(
             decision.action,

@@ -53,6 +53,15 @@ def test_nonfinite_and_wrong_size_latents_give_zero():
     assert c.counters["latents_nonfinite"] == 1 and c.counters["latents_wrong_size"] == 1
 
 
+def test_latents_of_another_model_give_zero():
+    c = Controller(CEM_SMALL, 1, dynamics_timeout=1.0)
+    c.on_snapshot(Snapshot("ev1", fused(0.0), checkpoint_id="modelA"), 0.0)
+    c.on_heartbeat("ev1", 0.0)
+    d = c.act(np.zeros(3), 0, 0, 0.1, model_id="modelB")
+    assert d.method == "zero" and "modelB" in d.reason and "modelA" in d.reason
+    assert c.act(np.zeros(3), 0, 0, 0.1, model_id="modelA").method == "cem"
+
+
 def test_each_plan_uses_the_snapshot_in_force_when_it_started():
     c = Controller(CEM_SMALL, 1, dynamics_timeout=10.0)
     c.on_snapshot(Snapshot("old", fused(0.0)), 0.0)
