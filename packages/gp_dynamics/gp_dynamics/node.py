@@ -10,13 +10,14 @@ import time
 
 import torch
 from builtin_interfaces.msg import Time
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray
 from dlgpd_interfaces.msg import DynamicsSnapshot, EvidenceInfo
 from dlgpd_interfaces.srv import SwapEvidence
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
+from dlgpd_common.diagnostics import ERROR, OK, publish_counters
 from dlgpd_common.ros_params import declare_config
 from dlgpd_common.spin import spin_node
 from gp_dynamics.model import load_model
@@ -135,18 +136,14 @@ class GPDynamicsNode(Node):
 
     def _publish_diagnostics(self) -> None:
         version = self.store.current
-        values = [KeyValue(key=k, value=str(v)) for k, v in self.counters.items()]
-        values.append(KeyValue(key="evidence_id", value=version.evidence_id if version else ""))
-        status = DiagnosticStatus(
-            level=DiagnosticStatus.OK if version else DiagnosticStatus.ERROR,
-            name=f"{self.get_fully_qualified_name()}: counters",
-            message=f"evidence {version.evidence_id}" if version else "no evidence in force",
-            hardware_id=self.loaded.checkpoint_id,
-            values=values,
+        publish_counters(
+            self,
+            self.diag_pub,
+            self.counters | {"evidence_id": version.evidence_id if version else ""},
+            OK if version else ERROR,
+            f"evidence {version.evidence_id}" if version else "no evidence in force",
+            self.loaded.checkpoint_id,
         )
-        msg = DiagnosticArray(status=[status])
-        msg.header.stamp = self.get_clock().now().to_msg()
-        self.diag_pub.publish(msg)
 
 
 def main(args=None) -> None:

@@ -5,12 +5,13 @@ from __future__ import annotations
 import time
 
 import torch
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray
 from dlgpd_interfaces.msg import Latent, StepInfo
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image
 
+from dlgpd_common.diagnostics import OK, WARN, publish_counters
 from dlgpd_common.ros_params import declare_config
 from dlgpd_common.spin import spin_node
 from latent_encoder.checkpoint import load_encoder
@@ -100,25 +101,17 @@ class LatentEncoderNode(Node):
                 del self._stamps[key]
 
     def _publish_diagnostics(self) -> None:
-        counts = self.stream.counters
-        values = [KeyValue(key=k, value=str(counts[k])) for k in ("encoded", "restarts")]
-        values.append(
-            KeyValue(key="frames_without_step_info", value=str(counts["frames_without_step_info"]))
+        counts, dropped = self.stream.counters, self.stream.dropped
+        keys = ("encoded", "restarts", "frames_without_step_info")
+        values = {k: counts[k] for k in keys} | {f"dropped_{r}": dropped[r] for r in DROP_REASONS}
+        publish_counters(
+            self,
+            self.diag_pub,
+            values,
+            WARN if sum(dropped.values()) else OK,
+            f"{counts['encoded']} latents, {sum(dropped.values())} dropped",
+            self.model_id,
         )
-        values += [
-            KeyValue(key=f"dropped_{r}", value=str(self.stream.dropped[r])) for r in DROP_REASONS
-        ]
-        level = DiagnosticStatus.WARN if sum(self.stream.dropped.values()) else DiagnosticStatus.OK
-        status = DiagnosticStatus(
-            level=level,
-            name=f"{self.get_fully_qualified_name()}: counters",
-            message=f"{counts['encoded']} latents, {sum(self.stream.dropped.values())} dropped",
-            hardware_id=self.model_id,
-            values=values,
-        )
-        msg = DiagnosticArray(status=[status])
-        msg.header.stamp = self.get_clock().now().to_msg()
-        self.diag_pub.publish(msg)
 
 
 def main(args=None) -> None:

@@ -10,7 +10,7 @@ import time
 
 import numpy as np
 import torch
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray
 from dlgpd_interfaces.msg import DynamicsSnapshot, EvidenceInfo, Latent, PlanInfo
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
@@ -18,6 +18,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image
 from std_msgs.msg import Float64MultiArray
 
+from dlgpd_common.diagnostics import OK, WARN, publish_counters
 from dlgpd_common.ros_params import declare_config
 from dlgpd_common.spin import spin_node
 from planner.policies import DESCRIPTIONS, PlannerConfig, make_policy
@@ -169,18 +170,16 @@ class Planner(Node):
             self._publish(zero, "zero", self._last_header, time.perf_counter(), planned=zero)
 
     def _publish_diagnostics(self) -> None:
-        counts = self.controller.counters
         snapshot = self.controller.snapshot
-        status = DiagnosticStatus(
-            level=DiagnosticStatus.WARN if self._last_reason else DiagnosticStatus.OK,
-            name=f"{self.get_fully_qualified_name()}: counters",
-            message=self._last_reason or "planning",
-            values=[KeyValue(key=k, value=str(v)) for k, v in sorted(counts.items())]
-            + [KeyValue(key="evidence_id", value=snapshot.evidence_id if snapshot else "")],
+        values = dict(sorted(self.controller.counters.items()))
+        values["evidence_id"] = snapshot.evidence_id if snapshot else ""
+        publish_counters(
+            self,
+            self.diag_pub,
+            values,
+            WARN if self._last_reason else OK,
+            self._last_reason or "planning",
         )
-        msg = DiagnosticArray(status=[status])
-        msg.header.stamp = self.get_clock().now().to_msg()
-        self.diag_pub.publish(msg)
 
 
 def main(args=None) -> None:

@@ -7,10 +7,11 @@ import time
 from collections import Counter
 from dataclasses import dataclass
 
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
+from dlgpd_common.diagnostics import ERROR, OK, publish_counters
 from dlgpd_common.ros_params import declare_config
 from dlgpd_common.spin import spin_node
 from recording.bag import BagWriter, TopicSpec
@@ -147,18 +148,9 @@ class Recorder(Node):
         return on_message
 
     def _publish_diagnostics(self) -> None:
-        status = DiagnosticStatus(
-            level=DiagnosticStatus.ERROR if self.errors else DiagnosticStatus.OK,
-            name=f"{self.get_fully_qualified_name()}: counters",
-            message=self.bag,
-        )
-        status.values = [KeyValue(key=f"count:{t}", value=str(n)) for t, n in self.counts.items()]
-        status.values += [
-            KeyValue(key=f"errors:{t}", value=str(n)) for t, n in self.errors.items()
-        ]
-        msg = DiagnosticArray(status=[status])
-        msg.header.stamp = self.get_clock().now().to_msg()
-        self.diag_pub.publish(msg)
+        values = {f"count:{t}": n for t, n in self.counts.items()}
+        values |= {f"errors:{t}": n for t, n in self.errors.items()}
+        publish_counters(self, self.diag_pub, values, ERROR if self.errors else OK, self.bag)
 
     def destroy_node(self) -> None:
         self.writer.close()

@@ -8,7 +8,7 @@ import time
 from collections import Counter
 
 from builtin_interfaces.msg import Time
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray
 from dlgpd_interfaces.msg import StepInfo
 from dlgpd_interfaces.srv import ResetEpisode
 from rclpy.node import Node
@@ -17,6 +17,7 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image, JointState
 from std_msgs.msg import Float64MultiArray
 
+from dlgpd_common.diagnostics import ERROR, OK, publish_counters
 from dlgpd_common.ros_params import declare_config
 from dlgpd_common.spin import spin_node
 from sim_bridge import pendulum
@@ -340,12 +341,6 @@ class SimBridge(Node):
         return info
 
     def _publish_diagnostics(self) -> None:
-        status = DiagnosticStatus(
-            level=DiagnosticStatus.OK,
-            name=f"{self.get_fully_qualified_name()}: counters",
-            message=f"episode {self._episode} step {self._step_index}",
-            hardware_id="mujoco_pendulum",
-        )
         keys = (
             "frames",
             "episodes",
@@ -359,12 +354,14 @@ class SimBridge(Node):
             "resets_rejected",
             "loop_errors",
         )
-        status.values = [KeyValue(key=k, value=str(self.counters[k])) for k in keys]
-        if self.counters["loop_errors"]:
-            status.level = DiagnosticStatus.ERROR
-        msg = DiagnosticArray(status=[status])
-        msg.header.stamp = self.get_clock().now().to_msg()
-        self.diag_pub.publish(msg)
+        publish_counters(
+            self,
+            self.diag_pub,
+            {k: self.counters[k] for k in keys},
+            ERROR if self.counters["loop_errors"] else OK,
+            f"episode {self._episode} step {self._step_index}",
+            "mujoco_pendulum",
+        )
 
     def destroy_node(self) -> None:
         self._stop.set()
