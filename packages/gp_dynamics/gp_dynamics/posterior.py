@@ -172,14 +172,13 @@ def snapshot(posterior: GPPosterior) -> MeanSnapshot:
 
 
 class FusedMean:
-    """Transition and reward posterior means in one batched kernel evaluation.
+    """Transition and reward posterior means from one matrix product per query batch.
 
-    Both groups take the same query (s, a), so their kernels are stacked into one batch of
-    G = D + 1 GPs (a reward set of another size is padded with zero-weight points, which changes
-    nothing). Each GP's exponent -|u - v|^2 / 2 comes out of a single matrix product of augmented
-    vectors [u, 1, -|u|^2/2] . [v, -|v|^2/2, 1], so a query costs one bmm, one in-place exp and
-    one bmm: about half the memory passes of `GPPosterior.mean`. Results agree with it to
-    float32 rounding.
+    Both groups take the same query x = (s, a). With x_aug = [x, x*x, 1], ``proj @ x_aug`` gives
+    every GP's exponent -|x / l_g - v_gn|^2 / 2 exactly (one row per evidence or inducing point
+    of every GP), and the block-diagonal ``weights @ exp(...)`` gives the G = D + 1 means. Zero-
+    weight (padding) points of a snapshot are left out, so GPs with fewer points cost less.
+    Results agree with `GPPosterior.mean` to float32 rounding.
     """
 
     def __init__(
@@ -195,48 +194,26 @@ class FusedMean:
         self.latent_dim = transition.num_gps
         self.input_dim = din
         self.dtype = dtype
-        n = max(transition.points.shape[1], reward.points.shape[1])
-
-        def padded(s: MeanSnapshot) -> tuple[torch.Tensor, torch.Tensor]:
-            pad = n - s.points.shape[1]
-            points = torch.nn.functional.pad(s.points.double(), (0, 0, 0, pad))
-            return points, torch.nn.functional.pad(s.weights.double(), (0, pad))
-
-        tp, tw = padded(transition)
-        rp, rw = padded(reward)
-        points, weights = torch.cat([tp, rp]), torch.cat([tw, rw])  # G x N x Din, G x N
-        self.num_points = n
-        half_sq = -0.5 * points.pow(2).sum(-1, keepdim=True)  # G x N x 1
-        ones = torch.ones_like(half_sq)
-        # G x (Din + 2) x N, so that [u, 1, -|u|^2/2] @ it = u.v - |v|^2/2 - |u|^2/2
-        self._right = torch.cat([points, half_sq, ones], dim=-1).transpose(1, 2).to(dtype)
-        self._weights = weights.to(dtype).unsqueeze(-1).contiguous()  # G x N x 1
-        self._inv_lengthscale = (
-            1.0 / torch.cat([transition.lengthscale, reward.lengthscale]).double()
-        ).to(dtype)  # G x Din
         self._reward_constant = float(reward.constant.reshape(-1)[0])
-        # Rollout form: one plain matmul per step for all G GPs. With x_aug = [x, x*x, 1],
-        # proj @ x_aug gives every exponent -|x / l_g - v_gn|^2 / 2 exactly (one row per
-        # point), and the block-diagonal weights @ exp(...) give the G means. Zero-weight
-        # (padding) points are left out, so GPs with fewer points cost less.
-        inv = self._inv_lengthscale.double()  # G x Din
         rows, blocks = [], []
-        for i in range(self.latent_dim + 1):
-            keep = weights[i] != 0
-            v = points[i][keep]  # N_i x Din (scaled inputs)
-            rows.append(
-                torch.cat(
-                    [
-                        v * inv[i],  # x . v / l
-                        (-0.5 * inv[i].pow(2)).expand(v.shape[0], din),  # x * x
-                        -0.5 * v.pow(2).sum(-1, keepdim=True),  # 1
-                    ],
-                    dim=1,
+        for snap in (transition, reward):
+            inv = 1.0 / snap.lengthscale.double()  # G' x Din
+            for i in range(snap.num_gps):
+                keep = snap.weights[i] != 0
+                v = snap.points[i][keep].double()  # N_i x Din (scaled inputs)
+                rows.append(
+                    torch.cat(
+                        [
+                            v * inv[i],  # x . v / l
+                            (-0.5 * inv[i].pow(2)).expand(v.shape[0], din),  # x * x
+                            -0.5 * v.pow(2).sum(-1, keepdim=True),  # 1
+                        ],
+                        dim=1,
+                    )
                 )
-            )
-            blocks.append(weights[i][keep])
+                blocks.append(snap.weights[i][keep].double())
         self._proj_t = torch.cat(rows).to(dtype).contiguous()  # sum N_i x (2 Din + 1)
-        weights_t = torch.zeros(self.latent_dim + 1, self._proj_t.shape[0], dtype=torch.float64)
+        weights_t = torch.zeros(len(blocks), self._proj_t.shape[0], dtype=torch.float64)
         offset = 0
         for i, w in enumerate(blocks):
             weights_t[i, offset : offset + w.shape[0]] = w
@@ -273,17 +250,10 @@ class FusedMean:
     def __call__(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Queries ``M x Din`` (state then action) -> next states ``M x D``, rewards ``M``."""
         x = x.to(self.dtype)
-        u = x.unsqueeze(0) * self._inv_lengthscale.unsqueeze(1)  # G x M x Din
-        left = torch.cat(
-            [u, torch.ones_like(u[..., :1]), -0.5 * u.pow(2).sum(-1, keepdim=True)], dim=-1
-        )
-        k = torch.bmm(left, self._right)  # G x M x N exponents
-        k.clamp_(max=0.0).exp_()
-        out = torch.bmm(k, self._weights).squeeze(-1)  # G x M
+        x_aug = torch.cat([x, x * x, torch.ones_like(x[:, :1])], dim=1).T  # (2 Din + 1) x M
+        out = self._weights_t @ (self._proj_t @ x_aug).exp_()  # G x M
         d = self.latent_dim
-        next_states = out[:d].T + x[:, :d]
-        rewards = out[d] + self._reward_constant
-        return next_states, rewards
+        return out[:d].T + x[:, :d], out[d] + self._reward_constant
 
 
 def _pivoted_cholesky(scaled: torch.Tensor, outputscale: float, max_points: int, tol: float):
