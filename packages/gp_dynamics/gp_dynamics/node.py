@@ -109,7 +109,7 @@ class GPDynamicsNode(Node):
         old = self.store.current
         try:
             version = self.store.swap(
-                list(request.bag_paths), int(request.max_rollouts), request.model or "both"
+                list(request.bag_paths), int(request.max_rollouts), request.model
             )
         except SwapError as exc:
             self.counters["swaps_failed"] += 1

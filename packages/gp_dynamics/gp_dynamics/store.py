@@ -129,8 +129,6 @@ class EvidenceStore:
             pool = load_rollouts(
                 paths, resolution, 0 if seed >= 0 else max_rollouts, self.config.task
             )
-        except SwapError:
-            raise
         except Exception as exc:  # noqa: BLE001 (corrupt bags raise many types; all are refusals)
             raise SwapError(f"cannot use {[p.name for p in paths]}: {exc}") from None
         if pool.episodes == 0:

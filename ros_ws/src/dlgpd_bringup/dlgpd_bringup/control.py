@@ -29,8 +29,12 @@ from planner.policies import PlannerConfig
 DEFAULT_DOMAIN = "42"
 
 
-def prepare_environment() -> None:
+def prepare_environment(domain_id: int | None = None) -> None:
+    """Loopback discovery unless set; ``domain_id``, else $ROS_DOMAIN_ID, else 42 (as `dlgpd up`),
+    so `control`, `trials` and `swap-evidence` find each other."""
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    if domain_id is not None:
+        os.environ["ROS_DOMAIN_ID"] = str(domain_id)
     os.environ.setdefault("ROS_DOMAIN_ID", DEFAULT_DOMAIN)
 
 
@@ -348,9 +352,7 @@ def _preflight(model: str, bags: list[Path]) -> None:
 
 def control(args) -> int:
     """`dlgpd control`: the whole graph, K trials, recorded."""
-    prepare_environment()
-    if args.domain_id is not None:
-        os.environ["ROS_DOMAIN_ID"] = str(args.domain_id)
+    prepare_environment(args.domain_id)
     root = Path(args.bag_root).resolve()
     evidence = _relative_bags(args.evidence, root)
     _preflight(args.model, [root / e for e in evidence])
@@ -474,9 +476,7 @@ def control(args) -> int:
 
 def trials(args) -> int:
     """`dlgpd trials`: swing-up trials against a running control graph."""
-    prepare_environment()
-    if args.domain_id is not None:
-        os.environ["ROS_DOMAIN_ID"] = str(args.domain_id)
+    prepare_environment(args.domain_id)
     client = GraphClient(args.namespace, name="dlgpd_trials")
     try:
         client.wait_ready(args.start_timeout)
@@ -504,9 +504,7 @@ def trials(args) -> int:
 
 def swap_evidence(args) -> int:
     """`dlgpd swap-evidence`: one ~/swap_evidence call; exit 0 when the swap succeeded."""
-    prepare_environment()
-    if args.domain_id is not None:
-        os.environ["ROS_DOMAIN_ID"] = str(args.domain_id)
+    prepare_environment(args.domain_id)
     client = GraphClient(args.namespace, name="dlgpd_swap")
     try:
         response = client.swap(args.bags, args.max_rollouts, args.model, timeout=args.timeout)
