@@ -12,7 +12,10 @@ def publish_counters(
     node: Node, publisher, values: dict, level=OK, message: str = "", hardware_id: str = ""
 ) -> None:
     """Publish ``values`` (in their order, as strings) under ``"<fully qualified name>: counters"``
-    (the name `dlgpd control` and the tests look for)."""
+    (the name `dlgpd control` and the tests look for). A ``TotalNode`` adds its count of
+    callbacks that raised (``callback_errors``)."""
+    if hasattr(node, "callback_error_count"):
+        values = dict(values) | {"callback_errors": node.callback_error_count()}
     status = DiagnosticStatus(
         level=level,
         name=f"{node.get_fully_qualified_name()}: counters",

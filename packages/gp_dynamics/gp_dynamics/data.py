@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +16,7 @@ from recording.dataset import Episode, load_episodes
 
 @dataclass
 class Rollouts:
-    """E episodes of T transitions.
+    """E rollouts of T transitions (whole exploration episodes, or windows of longer ones).
 
     frames ``E x (T+2) x 3 x R x R`` float32 in [0, 1]; actions ``E x T x K``; rewards ``E x T``;
     states ``E x (T+2) x 2`` ground truth (NaN when the bag had no joint_states).
@@ -28,6 +28,8 @@ class Rollouts:
     states: torch.Tensor
     variants: list[str]
     sources: list[str]
+    dropped: dict = field(default_factory=dict)  # what windowing left out (from_episodes)
+    source_episodes: int = 0  # recorded episodes the rollouts were cut from
 
     @property
     def episodes(self) -> int:
@@ -53,6 +55,8 @@ class Rollouts:
             self.states[idx],
             [self.variants[i] for i in idx.tolist()],
             self.sources,
+            self.dropped,
+            self.source_episodes,
         )
 
 
@@ -67,20 +71,67 @@ def bag_digest(path: str | Path) -> str:
     return h.hexdigest()
 
 
-def from_episodes(episodes: list[Episode], resolution: int, sources: list[str]) -> Rollouts:
+WINDOW = 28  # transitions per training/evidence rollout: the paper's random rollouts (30 frames)
+
+
+def episode_windows(episode: Episode, window: int) -> list[slice]:
+    """Frame slices of the non-overlapping ``window``-transition pieces of an episode.
+
+    An episode of T transitions has frames i_0 .. i_{T+1}; piece k holds frames
+    [k w, k w + w + 2), i.e. transitions k w + 1 .. k w + w. Consecutive pieces share two
+    frames, so every transition of the first ``w * (T // w)`` is used exactly once; the last
+    ``T mod w`` transitions are dropped (counted by ``from_episodes``).
+    """
+    return [slice(k * window, k * window + window + 2) for k in range(episode.transitions // window)]
+
+
+def from_episodes(
+    episodes: list[Episode], resolution: int, sources: list[str], window: int = WINDOW
+) -> Rollouts:
+    """Rollouts of ``window`` transitions cut from episodes of any length (see episode_windows).
+
+    Exploration episodes of exactly ``window`` transitions are used whole; a 149-transition
+    control episode gives 5 rollouts (9 transitions dropped); episodes shorter than ``window``
+    are skipped. What was dropped is in ``Rollouts.dropped``.
+    """
+    if window < 1:
+        raise ValueError(f"window must be >= 1 transition, got {window}")
     if not episodes:
         raise BagError(f"no complete episodes in {sources}")
-    lengths = {e.transitions for e in episodes}
-    if len(lengths) != 1:
-        raise BagError(f"episodes of different lengths {sorted(lengths)} in {sources}")
-    frames = torch.stack([frames_to_tensor(e.frames, resolution) for e in episodes])
-    actions = torch.from_numpy(np.stack([e.actions for e in episodes])).float()
-    rewards = torch.from_numpy(np.stack([e.rewards for e in episodes])).float()
-    nan = np.full((episodes[0].frames.shape[0], 2), np.nan)
-    states = torch.from_numpy(
-        np.stack([e.states if e.states is not None else nan for e in episodes])
-    ).double()
-    return Rollouts(frames, actions, rewards, states, [e.variant for e in episodes], sources)
+    frames, actions, rewards, states, variants = [], [], [], [], []
+    dropped: dict[str, int] = {"short_episodes": 0, "remainder_transitions": 0}
+    for e in episodes:
+        pieces = episode_windows(e, window)
+        if not pieces:
+            dropped["short_episodes"] += 1
+            continue
+        dropped["remainder_transitions"] += e.transitions - window * len(pieces)
+        tensor = frames_to_tensor(e.frames, resolution)
+        truth = e.states if e.states is not None else np.full((e.frames.shape[0], 2), np.nan)
+        for piece in pieces:
+            acts = slice(piece.start, piece.start + window)
+            frames.append(tensor[piece])
+            actions.append(torch.from_numpy(e.actions[acts]).float())
+            rewards.append(torch.from_numpy(e.rewards[acts]).float())
+            states.append(torch.from_numpy(truth[piece]).double())
+            variants.append(e.variant)
+    if not frames:
+        raise BagError(
+            f"no episode in {sources} has {window} transitions ({dropped['short_episodes']} "
+            "shorter ones); record longer episodes or lower the window"
+        )
+    if len({a.shape[-1] for a in actions}) != 1:
+        raise BagError(f"episodes with different action sizes in {sources}")
+    return Rollouts(
+        torch.stack(frames),
+        torch.stack(actions),
+        torch.stack(rewards),
+        torch.stack(states),
+        variants,
+        sources,
+        dropped,
+        len(episodes),
+    )
 
 
 def load_rollouts(
@@ -88,20 +139,25 @@ def load_rollouts(
     resolution: int,
     max_rollouts: int = 0,
     task: str = "pendulum",
+    window: int = WINDOW,
 ) -> Rollouts:
-    """Complete episodes of ``bags`` (in order), at most ``max_rollouts`` (0 = all)."""
+    """Rollouts of ``window`` transitions from the complete episodes of ``bags`` (in order), at
+    most ``max_rollouts`` of them (0 = all). Exploration, control and labelled bags all work."""
     episodes: list[Episode] = []
+    pieces = 0
     for bag in bags:
         data = load_episodes(bag)
         for e in data.episodes:
             if e.task != task:
                 raise BagError(f"bag {bag} holds task {e.task!r}, expected {task!r}")
         episodes.extend(data.episodes)
-        if max_rollouts and len(episodes) >= max_rollouts:
+        pieces += sum(e.transitions // window for e in data.episodes)
+        if max_rollouts and pieces >= max_rollouts:
             break
-    if max_rollouts:
-        episodes = episodes[:max_rollouts]
-    return from_episodes(episodes, resolution, [str(b) for b in bags])
+    rollouts = from_episodes(episodes, resolution, [str(b) for b in bags], window)
+    if max_rollouts and rollouts.episodes > max_rollouts:
+        return rollouts.subset(list(range(max_rollouts)))
+    return rollouts
 
 
 def select_rollouts(rollouts: Rollouts, count: int, seed: int = -1) -> Rollouts:

@@ -14,12 +14,12 @@ from diagnostic_msgs.msg import DiagnosticArray
 from dlgpd_interfaces.msg import DynamicsSnapshot, EvidenceInfo
 from dlgpd_interfaces.srv import SwapEvidence
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
 from dlgpd_common.diagnostics import ERROR, OK, publish_counters
 from dlgpd_common.ros_params import declare_config
 from dlgpd_common.spin import spin_node
+from dlgpd_common.total import TotalNode
 from gp_dynamics.model import load_model
 from gp_dynamics.snapshot_msg import snapshot_msg
 from gp_dynamics.store import DESCRIPTIONS, EvidenceStore, GPDynamicsConfig, SwapError
@@ -34,7 +34,7 @@ def _time(t: float) -> Time:
     return Time(sec=sec, nanosec=int((t - sec) * 1e9))
 
 
-class GPDynamicsNode(Node):
+class GPDynamicsNode(TotalNode):
     def __init__(self) -> None:
         super().__init__("gp_dynamics")
         self.config: GPDynamicsConfig = declare_config(self, GPDynamicsConfig, DESCRIPTIONS)

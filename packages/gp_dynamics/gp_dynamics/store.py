@@ -24,8 +24,33 @@ from gp_dynamics.posterior import MeanSnapshot
 WHICH = ("both", "transition", "reward")
 
 
+MAX_BAGS = 64  # bag paths per request
+MAX_PATH_CHARS = 1024  # per bag path (Linux allows 4096 bytes in all, 255 per component)
+MAX_COMPONENT_CHARS = 255
+
+
 class SwapError(RuntimeError):
     """A swap request that cannot be served; the message says why."""
+
+
+def _short(raw: str, limit: int = 80) -> str:
+    """A path for an error message: repr, cut to ``limit`` characters."""
+    text = repr(raw)
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(raw)} characters)"
+
+
+def _check_path_text(raw) -> None:
+    """Refuse paths no bag can have, before touching the file system."""
+    if not isinstance(raw, str):
+        raise SwapError(f"bag paths must be strings, got {type(raw).__name__}")
+    if not raw or not raw.strip():
+        raise SwapError("an empty bag path was given")
+    if len(raw) > MAX_PATH_CHARS:
+        raise SwapError(f"bag path of {len(raw)} characters (at most {MAX_PATH_CHARS})")
+    if any(ord(c) < 32 or ord(c) == 127 for c in raw):
+        raise SwapError(f"bag path {_short(raw)} contains control characters (NUL, newline...)")
+    if any(len(part) > MAX_COMPONENT_CHARS for part in raw.split("/")):
+        raise SwapError(f"bag path {_short(raw)} has a name longer than {MAX_COMPONENT_CHARS}")
 
 
 @dataclass(frozen=True)
@@ -109,17 +134,24 @@ class EvidenceStore:
     def resolve(self, bag_paths: list[str] | tuple[str, ...]) -> list[Path]:
         if not bag_paths:
             raise SwapError("no bag paths given")
+        if len(bag_paths) > MAX_BAGS:
+            raise SwapError(f"at most {MAX_BAGS} bag paths per request, got {len(bag_paths)}")
         resolved = []
         for raw in bag_paths:
-            if not raw or not raw.strip():
-                raise SwapError("an empty bag path was given")
-            path = (self.bag_root / raw).resolve()
+            _check_path_text(raw)
+            try:
+                path = (self.bag_root / raw).resolve()
+            except (OSError, RuntimeError, ValueError) as exc:  # loops, odd file systems
+                raise SwapError(f"cannot resolve bag path {_short(raw)}: {exc}") from None
             if not path.is_relative_to(self.bag_root):
-                raise SwapError(f"{raw!r} is outside the bag root {self.bag_root}")
-            if not path.exists():
-                raise SwapError(f"bag {raw!r} does not exist under {self.bag_root}")
-            if not path.is_dir() or not any(path.glob("*.mcap")):
-                raise SwapError(f"{raw!r} is not a bag directory (no .mcap files)")
+                raise SwapError(f"{_short(raw)} is outside the bag root {self.bag_root}")
+            try:
+                if not path.exists():
+                    raise SwapError(f"bag {_short(raw)} does not exist under {self.bag_root}")
+                if not path.is_dir() or not any(path.glob("*.mcap")):
+                    raise SwapError(f"{_short(raw)} is not a bag directory (no .mcap files)")
+            except OSError as exc:  # permissions, names the file system refuses
+                raise SwapError(f"cannot read bag {_short(raw)}: {exc.strerror}") from None
             resolved.append(path)
         return resolved
 
@@ -146,7 +178,7 @@ class EvidenceStore:
         """Build (but do not install) a new version; raises SwapError with the reason."""
         which = which or "both"
         if which not in WHICH:
-            raise SwapError(f"model must be one of {WHICH}, got {which!r}")
+            raise SwapError(f"model must be one of {WHICH}, got {_short(which)}")
         if which != "both" and self._current is None:
             raise SwapError(f"a {which}-only swap needs evidence in force for the other model")
         started = time.monotonic()
@@ -186,7 +218,12 @@ class EvidenceStore:
         if not self._swap_lock.acquire(blocking=False):
             raise SwapError("another swap is being built; try again when it has finished")
         try:
-            version = self.prepare(bag_paths, max_rollouts, which, seed)
+            try:
+                version = self.prepare(bag_paths, max_rollouts, which, seed)
+            except SwapError:
+                raise
+            except Exception as exc:  # noqa: BLE001 (anything unforeseen is a refusal too)
+                raise SwapError(f"cannot build this evidence ({type(exc).__name__}: {exc})") from None
             self.install(version)
             return version
         finally:

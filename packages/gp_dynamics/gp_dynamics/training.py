@@ -14,8 +14,11 @@ statistics of the encoder means over the whole training set are stored in the mo
 
 from __future__ import annotations
 
+import dataclasses
+import os
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import gpytorch
 import numpy as np
@@ -141,13 +144,59 @@ def batch_loss(
     }
 
 
+STATE_FILE = "train_state.pt"
+
+
+class ResumeError(RuntimeError):
+    """A training state that cannot be resumed (missing, damaged, or from another run)."""
+
+
+def save_state(path: Path, state: dict) -> None:
+    """Write a per-epoch training state atomically (a kill mid-write keeps the previous one)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def load_state_file(path: Path, fingerprint: dict) -> dict:
+    """The saved state of a run with the same recipe and data; ResumeError otherwise."""
+    if not path.is_file():
+        raise ResumeError(f"no training state {path} to resume (was the run started with --out there?)")
+    try:
+        state = torch.load(path, weights_only=True)
+    except Exception as exc:  # noqa: BLE001 (a damaged file: say so, do not guess)
+        raise ResumeError(f"training state {path} is damaged ({exc}); start again without --resume") from None
+    if state.get("fingerprint") != fingerprint:
+        raise ResumeError(
+            f"{path} belongs to another run (recipe or data differ: saved "
+            f"{state.get('fingerprint')}, now {fingerprint}); resume with the same command"
+        )
+    return state
+
+
+def _rng_states(generator: torch.Generator) -> dict:
+    return {"generator": generator.get_state(), "torch": torch.get_rng_state()}
+
+
 def train(
     rollouts: Rollouts,
     config: TrainConfig,
     progress=None,
     log=print,
+    init: DLGPDModel | None = None,
+    state_path: Path | None = None,
+    resume: bool = False,
+    fingerprint: dict | None = None,
 ) -> tuple[DLGPDModel, list[EpochLog], dict]:
-    """Train on all but ``config.validation_episodes`` episodes; returns model, logs, validation."""
+    """Train on all but ``config.validation_episodes`` rollouts; returns model, logs, validation.
+
+    ``init``: start from this model's weights (fine-tuning; same architecture). ``state_path``:
+    write the complete training state (weights, optimiser, random generators, logs) there
+    after every epoch; with ``resume`` continue from it. A resumed run does exactly the
+    computations the uninterrupted run would have done, so it ends with the same weights
+    (on the same machine, library versions and thread count).
+    """
     torch.manual_seed(config.seed)
     np.random.seed(config.seed)
     torch.set_num_threads(config.threads)
@@ -161,28 +210,45 @@ def train(
     order = torch.randperm(rollouts.episodes, generator=generator)
     n_val = min(config.validation_episodes, max(0, rollouts.episodes - 2))
     train_set, val_set = rollouts.subset(order[n_val:]), rollouts.subset(order[:n_val])
+    per_episode = rollouts.actions.shape[1]
     model = DLGPDModel(network, rollouts.actions.shape[-1])
-    model.minimum_reward.fill_(float(train_set.rewards.min()))
-    model.reward.initialise(
-        train_set.rewards[: max(1, config.batch_transitions // 28)].reshape(-1),
-        float(train_set.rewards.min()),
-    )
+    if init is not None:
+        if init.network != network or init.action_dim != model.action_dim:
+            raise ValueError(
+                f"--init model has network {init.network.name} / action_dim {init.action_dim}, "
+                f"this run {network.name} / {model.action_dim}"
+            )
+        model.load_state_dict(init.state_dict())
+        model.minimum_reward.fill_(min(float(init.minimum_reward), float(train_set.rewards.min())))
+    else:
+        model.minimum_reward.fill_(float(train_set.rewards.min()))
+        model.reward.initialise(
+            train_set.rewards[: max(1, config.batch_transitions // per_episode)].reshape(-1),
+            float(train_set.rewards.min()),
+        )
     model.train()
     optimiser = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
-    per_episode = rollouts.actions.shape[1]
     episodes_per_batch = max(1, config.batch_transitions // per_episode)
     logs: list[EpochLog] = []
-    for epoch in range(config.epochs):
+    first_epoch = 0
+    if resume:
+        if state_path is None:
+            raise ResumeError("resume needs the training state's path")
+        state = load_state_file(state_path, fingerprint or {})
+        model.load_state_dict(state["model"])
+        optimiser.load_state_dict(state["optimiser"])
+        generator.set_state(state["rng"]["generator"])
+        torch.set_rng_state(state["rng"]["torch"])
+        logs = [EpochLog(**entry) for entry in state["logs"]]
+        first_epoch = int(state["epoch"])
+        log(f"train: resumed after epoch {first_epoch} of {config.epochs} from {state_path}")
+        for entry in logs:
+            if progress is not None:
+                progress(entry)
+    for epoch in range(first_epoch, config.epochs):
         started = time.monotonic()
         perm = torch.randperm(train_set.episodes, generator=generator)
-        sums = {
-            "loss": 0.0,
-            "reconstruction": 0.0,
-            "entropy": 0.0,
-            "transition_mll": 0.0,
-            "reward_mll": 0.0,
-            "snr": 0.0,
-        }
+        sums = dict.fromkeys(TERMS, 0.0)
         batches = 0
         for start in range(0, train_set.episodes, episodes_per_batch):
             idx = perm[start : start + episodes_per_batch]
@@ -206,27 +272,30 @@ def train(
                 sums[k] += v
             batches += 1
         entry = EpochLog(
-            epoch + 1,
-            *(
-                sums[k] / max(1, batches)
-                for k in (
-                    "loss",
-                    "reconstruction",
-                    "entropy",
-                    "transition_mll",
-                    "reward_mll",
-                    "snr",
-                )
-            ),
-            time.monotonic() - started,
+            epoch + 1, *(sums[k] / max(1, batches) for k in TERMS), time.monotonic() - started
         )
         logs.append(entry)
+        if state_path is not None:
+            save_state(
+                state_path,
+                {
+                    "epoch": epoch + 1,
+                    "model": model.state_dict(),
+                    "optimiser": optimiser.state_dict(),
+                    "rng": _rng_states(generator),
+                    "logs": [dataclasses.asdict(e) for e in logs],
+                    "fingerprint": fingerprint or {},
+                },
+            )
         if progress is not None:
             progress(entry)
     model.eval()
     finalise_normalisation(model, train_set)
     validation = validate(model, train_set, val_set, config) if n_val else {}
     return model, logs, validation
+
+
+TERMS = ("loss", "reconstruction", "entropy", "transition_mll", "reward_mll", "snr")
 
 
 @torch.no_grad()

@@ -7,13 +7,13 @@ import time
 import torch
 from diagnostic_msgs.msg import DiagnosticArray
 from dlgpd_interfaces.msg import Latent, StepInfo
-from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image
 
 from dlgpd_common.diagnostics import OK, WARN, publish_counters
 from dlgpd_common.ros_params import declare_config
 from dlgpd_common.spin import spin_node
+from dlgpd_common.total import TotalNode
 from latent_encoder.checkpoint import load_encoder
 from latent_encoder.stream import (
     DESCRIPTIONS,
@@ -28,7 +28,7 @@ def _nanoseconds(stamp) -> int:
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
-class LatentEncoderNode(Node):
+class LatentEncoderNode(TotalNode):
     def __init__(self) -> None:
         super().__init__("latent_encoder")
         self.config: EncoderConfig = declare_config(self, EncoderConfig, DESCRIPTIONS)

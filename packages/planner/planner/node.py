@@ -13,7 +13,6 @@ import torch
 from diagnostic_msgs.msg import DiagnosticArray
 from dlgpd_interfaces.msg import DynamicsSnapshot, EvidenceInfo, Latent, PlanInfo
 from rclpy.clock import Clock, ClockType
-from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image
 from std_msgs.msg import Float64MultiArray
@@ -21,6 +20,7 @@ from std_msgs.msg import Float64MultiArray
 from dlgpd_common.diagnostics import OK, WARN, publish_counters
 from dlgpd_common.ros_params import declare_config
 from dlgpd_common.spin import spin_node
+from dlgpd_common.total import TotalNode
 from planner.policies import DESCRIPTIONS, PlannerConfig, make_policy
 
 LATCHED = QoSProfile(
@@ -28,7 +28,7 @@ LATCHED = QoSProfile(
 )
 
 
-class Planner(Node):
+class Planner(TotalNode):
     def __init__(self) -> None:
         super().__init__("planner")
         self.config: PlannerConfig = declare_config(self, PlannerConfig, DESCRIPTIONS)

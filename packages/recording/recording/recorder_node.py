@@ -8,12 +8,12 @@ from collections import Counter
 from dataclasses import dataclass
 
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
 from dlgpd_common.diagnostics import ERROR, OK, publish_counters
 from dlgpd_common.ros_params import declare_config
 from dlgpd_common.spin import spin_node
+from dlgpd_common.total import TotalNode
 from recording.bag import BagWriter, TopicSpec
 
 DEFAULT_TOPICS = (
@@ -93,7 +93,7 @@ def qos_to_dict(qos) -> dict:
     }
 
 
-class Recorder(Node):
+class Recorder(TotalNode):
     def __init__(self) -> None:
         super().__init__("recorder")
         self.config: RecorderConfig = declare_config(self, RecorderConfig, DESCRIPTIONS)

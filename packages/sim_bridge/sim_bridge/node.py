@@ -11,7 +11,6 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 from dlgpd_interfaces.msg import StepInfo
 from dlgpd_interfaces.srv import ResetEpisode
-from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image, JointState
@@ -20,6 +19,7 @@ from std_msgs.msg import Float64MultiArray
 from dlgpd_common.diagnostics import ERROR, OK, publish_counters
 from dlgpd_common.ros_params import declare_config
 from dlgpd_common.spin import spin_node
+from dlgpd_common.total import TotalNode
 from sim_bridge import pendulum
 from sim_bridge.config import DESCRIPTIONS, SimConfig
 from sim_bridge.env import PendulumEnv, sanitize_effort
@@ -33,7 +33,7 @@ def stamp(t: float) -> Time:
     return Time(sec=sec, nanosec=int(round((t - sec) * 1e9)) % 1_000_000_000)
 
 
-class SimBridge(Node):
+class SimBridge(TotalNode):
     def __init__(self) -> None:
         super().__init__("sim_bridge")
         self.config: SimConfig = declare_config(self, SimConfig, DESCRIPTIONS)

@@ -261,12 +261,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     tr = sub.add_parser(
         "train",
-        help="train the DLGPD model from exploration bags",
+        help="train the DLGPD model from recorded bags",
         description="Jointly train encoder, decoder, transition and reward GPs "
-        "on the complete episodes of the bags; writes checkpoint, JSON record "
-        "and plots to --out.",
+        "on the complete episodes of the bags (exploration, control or labelled runs); "
+        "writes checkpoint, JSON record and plots to --out.",
     )
-    tr.add_argument("--bags", nargs="+", required=True, help="exploration bag directories")
+    tr.add_argument("--bags", nargs="+", required=True, help="bag directories")
     tr.add_argument("--out", required=True, help="output model folder, e.g. models/NAME")
     tr.add_argument(
         "--config",
@@ -278,7 +278,26 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--batch", type=int, default=None, help="transitions per batch")
     tr.add_argument("--lr", type=float, default=None, help="Adam learning rate")
     tr.add_argument("--seed", type=int, default=0, help="seed of initialisation and shuffling")
-    tr.add_argument("--max-rollouts", type=int, default=0, help="use at most N episodes (0 = all)")
+    tr.add_argument(
+        "--max-rollouts", type=int, default=0, help="use at most N rollouts (0 = all)"
+    )
+    tr.add_argument(
+        "--window",
+        type=int,
+        default=28,
+        help="transitions per training rollout: longer episodes (control runs) are cut into "
+        "non-overlapping windows of this many, the remainder dropped (default 28 = the "
+        "exploration episodes)",
+    )
+    tr.add_argument(
+        "--init", default=None, help="fine-tune: start from this model folder's weights"
+    )
+    tr.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue a killed run with the same command from its last per-epoch state "
+        "(--out/train_state.pt)",
+    )
     tr.add_argument("--force", action="store_true", help="overwrite an existing --out folder")
     tr.set_defaults(func=_cmd_train)
 

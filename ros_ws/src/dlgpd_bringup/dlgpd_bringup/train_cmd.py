@@ -13,7 +13,8 @@ from pathlib import Path
 import torch
 from gp_dynamics.data import bag_digest, load_rollouts
 from gp_dynamics.evidence import encode_rollouts
-from gp_dynamics.training import PRESETS, train
+from gp_dynamics.model import load_model
+from gp_dynamics.training import PRESETS, STATE_FILE, ResumeError, train
 from latent_encoder.networks import CONFIGS
 
 
@@ -103,20 +104,43 @@ def command_line(args) -> str:
         ("--batch", args.batch),
         ("--lr", args.lr),
         ("--max-rollouts", args.max_rollouts or None),
+        ("--window", args.window if args.window != 28 else None),
+        ("--init", args.init),
     ):
         if value is not None:
             parts += [flag, str(value)]
     return " ".join(parts)
 
 
-def run_training(args) -> None:
-    out = Path(args.out)
+def _prepare_out(out: Path, args) -> None:
+    """A fresh --out folder (or, with --resume, the folder of the run being continued)."""
+    if args.resume:
+        if not (out / STATE_FILE).is_file():
+            raise ResumeError(
+                f"nothing to resume in {out} (no {STATE_FILE}); run the same command without "
+                "--resume to start"
+            )
+        return
     if out.exists() and any(out.iterdir()):
+        if (out / STATE_FILE).is_file() and not args.force:
+            raise FileExistsError(
+                f"{out} holds an interrupted run; add --resume to continue it, or --force to "
+                "start over"
+            )
         if not args.force:
             raise FileExistsError(f"{out} exists; pass --force to overwrite it")
         shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+
+
+def run_training(args) -> None:
+    out = Path(args.out)
+    _prepare_out(out, args)
+    init = load_model(args.init) if args.init else None
     preset = PRESETS[args.config]
     overrides = {"seed": args.seed}
+    if init is not None:
+        overrides["network"] = init.model.network.name
     if args.epochs is not None:
         overrides["epochs"] = args.epochs
     if args.batch is not None:
@@ -126,16 +150,36 @@ def run_training(args) -> None:
     config = dataclasses.replace(preset, **overrides)
     network = CONFIGS[config.network]
     started = time.monotonic()
-    rollouts = load_rollouts(args.bags, network.resolution, args.max_rollouts)
+    rollouts = load_rollouts(args.bags, network.resolution, args.max_rollouts, window=args.window)
     load_seconds = time.monotonic() - started
+    sources = [{"path": str(b), "sha256": bag_digest(b)} for b in args.bags]
+    fingerprint = {
+        "train_config": dataclasses.asdict(config),
+        "source_bags": sources,
+        "window": args.window,
+        "max_rollouts": args.max_rollouts,
+        "init": init.checkpoint_id if init else "",
+    }
     print(
-        f"train: {rollouts.episodes} episodes / {rollouts.transitions} transitions from "
-        f"{args.bags} ({load_seconds:.1f} s to load); recipe {args.config}: {config}",
+        f"train: {rollouts.episodes} rollouts of {args.window} transitions "
+        f"({rollouts.transitions} transitions) cut from {rollouts.source_episodes} episodes of "
+        f"{args.bags} (dropped: {rollouts.dropped}; {load_seconds:.1f} s to load); recipe "
+        f"{args.config}{f', fine-tuning {args.init} ({init.checkpoint_id})' if init else ''}: "
+        f"{config}",
         file=sys.stderr,
         flush=True,
     )
     update, bar = _progress(config.epochs)
-    model, logs, validation = train(rollouts, config, progress=update)
+    model, logs, validation = train(
+        rollouts,
+        config,
+        progress=update,
+        log=lambda text: print(text, file=sys.stderr, flush=True),
+        init=init.model if init else None,
+        state_path=out / STATE_FILE,
+        resume=args.resume,
+        fingerprint=fingerprint,
+    )
     bar.close()
     seconds = time.monotonic() - started
     record = {
@@ -146,9 +190,14 @@ def run_training(args) -> None:
         "seed": args.seed,
         "duration_s": seconds,
         "load_s": load_seconds,
-        "source_bags": [{"path": str(b), "sha256": bag_digest(b)} for b in args.bags],
+        "source_bags": sources,
         "episodes": rollouts.episodes,
+        "source_episodes": rollouts.source_episodes,
+        "window": args.window,
+        "dropped": rollouts.dropped,
         "transitions": rollouts.transitions,
+        "init": {"model": str(args.init), "checkpoint_id": init.checkpoint_id} if init else None,
+        "resumed": bool(args.resume),
         "validation": validation,
         "final_epoch": dataclasses.asdict(logs[-1]) if logs else {},
         "machine": {
@@ -158,6 +207,7 @@ def run_training(args) -> None:
         },
     }
     checkpoint = model.save(out, record)
+    (out / STATE_FILE).unlink(missing_ok=True)  # the run is complete: nothing left to resume
     (out / "losses.json").write_text(json.dumps([dataclasses.asdict(e) for e in logs]))
     plot_losses(logs, out / "losses.png")
     plot_latents(
