@@ -82,7 +82,9 @@ def episode_windows(episode: Episode, window: int) -> list[slice]:
     frames, so every transition of the first ``w * (T // w)`` is used exactly once; the last
     ``T mod w`` transitions are dropped (counted by ``from_episodes``).
     """
-    return [slice(k * window, k * window + window + 2) for k in range(episode.transitions // window)]
+    return [
+        slice(k * window, k * window + window + 2) for k in range(episode.transitions // window)
+    ]
 
 
 def from_episodes(

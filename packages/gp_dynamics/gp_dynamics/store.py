@@ -223,7 +223,9 @@ class EvidenceStore:
             except SwapError:
                 raise
             except Exception as exc:  # noqa: BLE001 (anything unforeseen is a refusal too)
-                raise SwapError(f"cannot build this evidence ({type(exc).__name__}: {exc})") from None
+                raise SwapError(
+                    f"cannot build this evidence ({type(exc).__name__}: {exc})"
+                ) from None
             self.install(version)
             return version
         finally:

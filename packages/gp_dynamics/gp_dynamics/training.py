@@ -162,11 +162,15 @@ def save_state(path: Path, state: dict) -> None:
 def load_state_file(path: Path, fingerprint: dict) -> dict:
     """The saved state of a run with the same recipe and data; ResumeError otherwise."""
     if not path.is_file():
-        raise ResumeError(f"no training state {path} to resume (was the run started with --out there?)")
+        raise ResumeError(
+            f"no training state {path} to resume (was the run started with --out there?)"
+        )
     try:
         state = torch.load(path, weights_only=True)
     except Exception as exc:  # noqa: BLE001 (a damaged file: say so, do not guess)
-        raise ResumeError(f"training state {path} is damaged ({exc}); start again without --resume") from None
+        raise ResumeError(
+            f"training state {path} is damaged ({exc}); start again without --resume"
+        ) from None
     if state.get("fingerprint") != fingerprint:
         raise ResumeError(
             f"{path} belongs to another run (recipe or data differ: saved "

@@ -97,12 +97,21 @@ def test_resumed_run_ends_with_the_uninterrupted_weights(tmp_path, tiny_network)
 
     with pytest.raises(Killed):
         training.train(
-            rollouts, CONFIG, kill_after_two, lambda _: None, state_path=state,
+            rollouts,
+            CONFIG,
+            kill_after_two,
+            lambda _: None,
+            state_path=state,
             fingerprint=fingerprint,
         )
     assert torch.load(state, weights_only=True)["epoch"] == 2
     resumed, logs, _ = training.train(
-        rollouts, CONFIG, None, lambda _: None, state_path=state, resume=True,
+        rollouts,
+        CONFIG,
+        None,
+        lambda _: None,
+        state_path=state,
+        resume=True,
         fingerprint=fingerprint,
     )
     assert [e.epoch for e in logs] == [1, 2, 3, 4]

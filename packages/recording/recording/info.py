@@ -8,6 +8,7 @@ from pathlib import Path
 import yaml
 
 from recording.bag import METADATA, FileReport, read_messages, topic_specs
+from recording.bag_format import read_custom_data
 from recording.types import typestore
 
 STEP_TYPE = "dlgpd_interfaces/msg/StepInfo"
@@ -23,8 +24,11 @@ def bag_info(path: str | Path) -> dict:
     episodes: dict[str, set] = {}
     complete_episodes: dict[str, Counter] = {}
     store = typestore()
+    span: dict[int, list[int]] = {}  # file index -> [first, last] log time
     for m in read_messages(bag, reports=reports):
         counts[m.topic] += 1
+        file_span = span.setdefault(len(reports) - 1, [m.log_time, m.log_time])
+        file_span[0], file_span[1] = min(file_span[0], m.log_time), max(file_span[1], m.log_time)
         first = m.log_time if first is None else min(first, m.log_time)
         last = m.log_time if last is None else max(last, m.log_time)
         if m.msgtype == STEP_TYPE:
@@ -33,18 +37,30 @@ def bag_info(path: str | Path) -> dict:
             if msg.episode_end:
                 kind = "truncated" if msg.truncated else "complete"
                 complete_episodes.setdefault(m.topic, Counter())[kind] += 1
+    custom = read_custom_data(bag) if bag.is_dir() else {}
+    continued_at = {g for g in custom.get("dlgpd.gaps_before", "").split(",") if g}
+    files = []
+    for i, r in enumerate(reports):
+        entry = {
+            "path": Path(r.path).name,
+            "complete": r.complete,
+            "messages": r.messages,
+            **({"error": r.error} if r.error else {}),
+        }
+        if i in span:
+            entry["start_ns"], entry["end_ns"] = span[i]
+        if entry["path"] in continued_at:
+            before = [span[k][1] for k in span if k < i]
+            entry["continued_after_crash"] = True
+            if before and i in span:
+                entry["gap_s"] = (span[i][0] - max(before)) / 1e9
+        files.append(entry)
     return {
         "path": str(bag),
         "metadata": (bag / METADATA).is_file() if bag.is_dir() else False,
-        "files": [
-            {
-                "path": Path(r.path).name,
-                "complete": r.complete,
-                "messages": r.messages,
-                **({"error": r.error} if r.error else {}),
-            }
-            for r in reports
-        ],
+        "recorder_restarts": int(custom.get("dlgpd.continued", "0") or 0),
+        "repaired_files": [f for f in custom.get("dlgpd.repaired", "").split(",") if f],
+        "files": files,
         "duration_s": ((last - first) / 1e9) if first is not None else 0.0,
         "start_ns": first or 0,
         "messages": sum(counts.values()),
@@ -82,16 +98,26 @@ def format_info(info: dict) -> str:
     ]
     for f in info["files"]:
         state = "complete" if f["complete"] else f"INCOMPLETE ({f.get('error', 'no footer')})"
+        if f.get("continued_after_crash"):
+            gap = f" after a {f['gap_s']:.2f} s gap" if "gap_s" in f else ""
+            state += f"; recorder respawned{gap}"
         lines.append(f"  {f['path']:<28} {f['messages']:>8} msgs  {state}")
+    if info.get("recorder_restarts"):
+        lines.append(
+            f"Recorder:  continued after {info['recorder_restarts']} crash(es); repaired "
+            f"{', '.join(info['repaired_files']) or 'no file'} (originals kept as *.mcap.damaged)"
+        )
     lines.append("Topics:")
     width = max((len(t["name"]) for t in info["topics"]), default=10)
     for t in info["topics"]:
         qos = ",".join(sorted(set(t["qos"]))) or "-"
         lines.append(f"  {t['name']:<{width}}  {t['type']:<36} {t['count']:>8}  qos {qos}")
     for topic, ep in info["episodes"].items():
+        partial = ep["seen"] - ep["complete"] - ep["truncated"]
         lines.append(
             f"Episodes ({topic}): {ep['complete']} complete, {ep['truncated']} truncated, "
             f"{ep['seen']} seen"
+            + (f" ({partial} without end: gap or still running)" if partial > 0 else "")
         )
     return "\n".join(lines)
 

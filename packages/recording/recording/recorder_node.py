@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+import os
 import time
 from collections import Counter
 from dataclasses import dataclass
@@ -10,7 +11,7 @@ from dataclasses import dataclass
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
-from dlgpd_common.diagnostics import ERROR, OK, publish_counters
+from dlgpd_common.diagnostics import ERROR, OK, WARN, publish_counters
 from dlgpd_common.ros_params import declare_config
 from dlgpd_common.spin import spin_node
 from dlgpd_common.total import TotalNode
@@ -60,8 +61,9 @@ class RecorderConfig:
 
 
 DESCRIPTIONS = {
-    "bag": "output bag directory (must not exist or be empty); '{time}' becomes the start time, "
-    "e.g. bags/control-{time}",
+    "bag": "output bag directory (must not exist or be empty); '{time}' becomes the graph's "
+    "start time, e.g. bags/control-{time}. A respawned recorder continues this bag in a new "
+    "split file",
     "topics": "entries 'topic:pkg/msg/Type[:transient_local]'; relative names use the namespace",
     "chunk_size": "uncompressed bytes per MCAP chunk: the most a killed recorder can lose",
     "max_file_mb": "split to a new .mcap file beyond this size",
@@ -119,14 +121,25 @@ class Recorder(TotalNode):
                     message_class(parts[1]), topic, self._callback(topic), qos, raw=True
                 )
             )
-        self.bag = self.config.bag.replace("{time}", time.strftime("%Y%m%d-%H%M%S"))
+        started = os.environ.get("DLGPD_GRAPH_START") or time.strftime("%Y%m%d-%H%M%S")
+        self.bag = self.config.bag.replace("{time}", started)
+        # a respawned recorder (the launcher counts starts) continues the bag in a new file
+        self.restarts = max(0, int(os.environ.get("DLGPD_START_COUNT", "1") or 1) - 1)
         self.writer = BagWriter(
             self.bag,
             specs,
             chunk_size=self.config.chunk_size,
             max_file_bytes=int(self.config.max_file_mb * 1024 * 1024),
             max_file_seconds=self.config.max_file_seconds,
+            append=self.restarts > 0,
         )
+        if self.restarts:
+            self.get_logger().warning(
+                f"respawned (start {self.restarts + 1}): continuing {self.bag} in "
+                f"{self.writer.files[-1].path} after {len(self.writer.files) - 1} earlier "
+                f"file(s), {sum(self.writer.counts.values())} messages kept, repaired "
+                f"{self.writer.repaired or 'nothing'}"
+            )
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_timer(0.5, self._publish_diagnostics)
         self.get_logger().info(f"recording {len(specs)} topics to {self.bag}")
@@ -150,7 +163,12 @@ class Recorder(TotalNode):
     def _publish_diagnostics(self) -> None:
         values = {f"count:{t}": n for t, n in self.counts.items()}
         values |= {f"errors:{t}": n for t, n in self.errors.items()}
-        publish_counters(self, self.diag_pub, values, ERROR if self.errors else OK, self.bag)
+        values["restarts"] = self.restarts
+        level = ERROR if self.errors else WARN if self.restarts else OK
+        message = self.bag + (
+            f" (continued after {self.restarts} crash(es))" if self.restarts else ""
+        )
+        publish_counters(self, self.diag_pub, values, level, message)
 
     def destroy_node(self) -> None:
         self.writer.close()

@@ -155,3 +155,38 @@ def test_core_imports_no_ros():
         "assert 'rclpy' not in sys.modules"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_a_killed_bag_is_continued_in_a_new_split_file(tmp_path):
+    """What a respawned recorder does: repair the killed file, keep it, write the next split."""
+    bag = tmp_path / "continued"
+    chunk = 16 * 1024
+    script = WRITER_SCRIPT.format(test_dir=os.path.dirname(__file__), bag=str(bag), chunk=chunk)
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    for line in proc.stdout:
+        if int(line) >= 200:
+            proc.send_signal(signal.SIGKILL)
+            break
+    proc.wait()
+    kept = [m.log_time for m in read_messages(bag)]
+    assert kept and not (bag / "metadata.yaml").exists()
+    with pytest.raises(FileExistsError):
+        BagWriter(bag, [TopicSpec("/camera/image_raw", IMAGE)])
+    writer = BagWriter(bag, [TopicSpec("/camera/image_raw", IMAGE)], chunk_size=chunk, append=True)
+    assert writer.repaired == ["continued_0.mcap"] and writer.files[-1].path == "continued_1.mcap"
+    meta = (bag / "metadata.yaml").read_text()  # on record before anything new is written
+    assert "continued_1.mcap" in meta and "dlgpd.continued: '1'" in meta
+    new = list(range(10_000, 10_050))
+    for t in new:
+        writer.write("/camera/image_raw", image_cdr(t), log_time=t)
+    writer.close()
+    with Reader(bag) as reader:
+        assert reader.message_count == len(kept) + len(new)
+        assert [c.topic for c in reader.connections] == ["/camera/image_raw"]
+    assert [m.log_time for m in read_messages(bag)] == kept + new
+    info = bag_info(bag)
+    assert info["recorder_restarts"] == 1 and info["repaired_files"] == ["continued_0.mcap"]
+    assert [f["path"] for f in info["files"]] == ["continued_0.mcap", "continued_1.mcap"]
+    assert info["files"][1]["continued_after_crash"] and info["files"][1]["gap_s"] > 0
+    assert recover(bag).rewritten == []  # nothing left to repair; the record survives recover
+    assert bag_info(bag)["recorder_restarts"] == 1

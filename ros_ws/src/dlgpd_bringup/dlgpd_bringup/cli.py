@@ -278,9 +278,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--batch", type=int, default=None, help="transitions per batch")
     tr.add_argument("--lr", type=float, default=None, help="Adam learning rate")
     tr.add_argument("--seed", type=int, default=0, help="seed of initialisation and shuffling")
-    tr.add_argument(
-        "--max-rollouts", type=int, default=0, help="use at most N rollouts (0 = all)"
-    )
+    tr.add_argument("--max-rollouts", type=int, default=0, help="use at most N rollouts (0 = all)")
     tr.add_argument(
         "--window",
         type=int,

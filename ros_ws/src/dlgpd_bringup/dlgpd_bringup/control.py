@@ -327,6 +327,17 @@ def _write_json(path: str | None, record: dict) -> None:
         Path(path).write_text(json.dumps(record, indent=2))
 
 
+def _report_restarts(restarts: dict[str, int], bag: Path) -> None:
+    """Say which nodes died and were respawned; the trials went on without them meanwhile."""
+    for name, count in restarts.items():
+        note = f"; the bag has a gap per restart (`dlgpd bag info {bag}`)" if name == "recorder" else ""
+        print(
+            f"control: warning: {name} died and was respawned {count} time(s){note}",
+            file=sys.stderr,
+            flush=True,
+        )
+
+
 def _relative_bags(bags: list[str], root: Path) -> list[str]:
     out = []
     for b in bags:
@@ -445,6 +456,7 @@ def control(args) -> int:
                 "bag": str(bag),
             },
         )
+        record["node_restarts"] = launcher.restarts()
         lat = record["latency_ms"]
         print(
             f"mean return {record['mean_return']:.1f}, successes {record['successes']}/"
@@ -452,6 +464,7 @@ def control(args) -> int:
             f"misses {record['deadline_misses']}; bag {bag}",
             flush=True,
         )
+        _report_restarts(record["node_restarts"], bag)
         _write_json(args.json, record)
         if records and not client.wait_for_recorder():
             print("control: warning: the recorder did not confirm every latent", file=sys.stderr)

@@ -17,7 +17,9 @@ The launcher never imports rclpy. It sets ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALH
 ``ROS_DOMAIN_ID`` unless the caller's environment has them, prefixes each line of a node's
 output with its name, keeps a log file per node, respawns nodes that ask for it, and on
 ``stop()`` (Ctrl-C / SIGTERM) stops every child within ``STOP_TIMEOUT`` seconds: SIGINT, then
-SIGTERM, then SIGKILL, each to the child's whole process group.
+SIGTERM, then SIGKILL, each to the child's whole process group. Each child gets
+``DLGPD_GRAPH_START`` (the graph's start time) and ``DLGPD_START_COUNT`` (1, then 2 after a
+respawn, ...), so a respawned node can tell that it continues an earlier one's work.
 """
 
 from __future__ import annotations
@@ -38,6 +40,8 @@ import yaml
 STOP_TIMEOUT = 5.0
 DEFAULT_DOMAIN_ID = 42
 _PR_SET_PDEATHSIG = 1
+GRAPH_START_ENV = "DLGPD_GRAPH_START"  # the graph's start time, the same for every (re)spawn
+START_COUNT_ENV = "DLGPD_START_COUNT"  # 1 for a node's first process, 2 after one respawn...
 
 
 @dataclass(frozen=True)
@@ -188,6 +192,8 @@ class Launcher:
 
     def start(self) -> None:
         self.log_dir.mkdir(parents=True, exist_ok=True)
+        # one graph start time for every node and every respawn (e.g. a recorder's '{time}')
+        self.env.setdefault(GRAPH_START_ENV, time.strftime("%Y%m%d-%H%M%S"))
         for spec in self.graph.nodes:
             env = dict(self.env) | {str(k): str(v) for k, v in spec.env.items()}
             child = _Child(spec, self._command(spec), env, self.log_dir / f"{spec.name}.log")
@@ -200,7 +206,7 @@ class Launcher:
         child.starts += 1
         child.process = subprocess.Popen(
             child.command,
-            env=child.env,
+            env=child.env | {START_COUNT_ENV: str(child.starts)},
             stdin=subprocess.DEVNULL,
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
@@ -258,6 +264,10 @@ class Launcher:
             if c.spec.name == name:
                 return c
         raise KeyError(name)
+
+    def restarts(self) -> dict[str, int]:
+        """How often each node that died was started again (only nodes with restarts)."""
+        return {c.spec.name: c.starts - 1 for c in self._children if c.starts > 1}
 
     def running(self) -> list[str]:
         return [name for name, pid in self.pids().items() if pid is not None]

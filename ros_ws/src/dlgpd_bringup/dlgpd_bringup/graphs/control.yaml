@@ -36,5 +36,6 @@ nodes:
   - name: recorder
     package: recording
     executable: recorder
+    respawn: true         # a respawned recorder continues the same bag in a new split file
     parameters:
       bag: bags/control-{time}
