@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import hashlib
+import json
+import os
 from dataclasses import dataclass, field
 
 import torch
@@ -28,6 +30,8 @@ class Evidence:
     rollouts: int = 0
     checkpoint_id: str = ""
     variants: tuple[str, ...] = field(default_factory=tuple)
+    # (variant, transitions) of each rollout of the transition set, oldest first (for growth)
+    segments: tuple[tuple[str, int], ...] = ()
 
     @property
     def transitions(self) -> int:
@@ -79,4 +83,114 @@ def build_evidence(
         rollouts=transition.episodes,
         checkpoint_id=checkpoint_id,
         variants=tuple(sorted(set(transition.variants))),
+        segments=tuple((v, int(transition.actions.shape[1])) for v in transition.variants),
     )
+
+
+def grown(
+    current: Evidence,
+    parts: list[Evidence],
+    max_transitions: int,
+    checkpoint_id: str,
+) -> tuple[Evidence, int]:
+    """``current`` followed by ``parts``, then the oldest transitions dropped while there are
+    more than ``max_transitions`` (0 = no limit); returns the evidence and how many transitions
+    were dropped from the transition set. Each GP's set is bounded on its own."""
+    cat = [
+        torch.cat([getattr(e, name) for e in (current, *parts)])
+        for name in (
+            "states",
+            "actions",
+            "next_states",
+            "reward_states",
+            "reward_actions",
+            "rewards",
+        )
+    ]
+    evicted = max(0, cat[0].shape[0] - max_transitions) if max_transitions else 0
+    reward_evicted = max(0, cat[3].shape[0] - max_transitions) if max_transitions else 0
+    cat = [t[evicted:] for t in cat[:3]] + [t[reward_evicted:] for t in cat[3:]]
+    segments = [seg for e in (current, *parts) for seg in e.segments]
+    drop = evicted
+    while segments and drop >= segments[0][1]:
+        drop -= segments.pop(0)[1]
+    if segments and drop:
+        segments[0] = (segments[0][0], segments[0][1] - drop)
+    return (
+        Evidence(
+            *cat,
+            evidence_id=_digest(*cat, extra=checkpoint_id),
+            sources=tuple(dict.fromkeys(s for e in (current, *parts) for s in e.sources)),
+            rollouts=len(segments),
+            checkpoint_id=checkpoint_id,
+            variants=tuple(sorted({v for v, _ in segments})),
+            segments=tuple(segments),
+        ),
+        evicted,
+    )
+
+
+def live_evidence(episode, checkpoint_id: str, latent_dim: int, action_dim: int) -> Evidence:
+    """Evidence of one episode the graph lived through (``gp_dynamics.live.LiveEpisode``)."""
+    s, a, s2, r = episode.states, episode.actions, episode.next_states, episode.rewards
+    if s.shape[1:] != (latent_dim,) or a.shape[1:] != (action_dim,) or s2.shape != s.shape:
+        raise ValueError(
+            f"live episode {episode.episode}: states {tuple(s.shape)}, actions {tuple(a.shape)}; "
+            f"the model needs T x {latent_dim} and T x {action_dim}"
+        )
+    return Evidence(
+        states=s,
+        actions=a,
+        next_states=s2,
+        reward_states=s,
+        reward_actions=a,
+        rewards=r,
+        evidence_id=_digest(s, a, s2, r, extra=checkpoint_id),
+        sources=("live",),
+        rollouts=1,
+        checkpoint_id=checkpoint_id,
+        variants=(episode.variant,),
+        segments=((episode.variant, episode.transitions),),
+    )
+
+
+_TENSORS = ("states", "actions", "next_states", "reward_states", "reward_actions", "rewards")
+
+
+def save_evidence(evidence: Evidence, path: str) -> str:
+    """Write the evidence (tensors and bookkeeping) to a safetensors file atomically."""
+    from safetensors.torch import save_file
+
+    meta = {
+        "evidence_id": evidence.evidence_id,
+        "checkpoint_id": evidence.checkpoint_id,
+        "rollouts": str(evidence.rollouts),
+        "sources": json.dumps(list(evidence.sources)),
+        "variants": json.dumps(list(evidence.variants)),
+        "segments": json.dumps([list(s) for s in evidence.segments]),
+    }
+    tmp = path + ".tmp"
+    save_file({k: getattr(evidence, k).contiguous() for k in _TENSORS}, tmp, metadata=meta)
+    os.replace(tmp, path)
+    return path
+
+
+def load_evidence(path: str) -> Evidence:
+    """Read what ``save_evidence`` wrote; ValueError when the file is not such evidence."""
+    from safetensors import safe_open
+
+    with safe_open(path, framework="pt") as f:
+        meta = f.metadata() or {}
+        tensors = {k: f.get_tensor(k) for k in _TENSORS}
+    try:
+        return Evidence(
+            **tensors,
+            evidence_id=meta["evidence_id"],
+            sources=tuple(json.loads(meta["sources"])),
+            rollouts=int(meta["rollouts"]),
+            checkpoint_id=meta["checkpoint_id"],
+            variants=tuple(json.loads(meta["variants"])),
+            segments=tuple((str(v), int(n)) for v, n in json.loads(meta["segments"])),
+        )
+    except (KeyError, ValueError, TypeError) as exc:
+        raise ValueError(f"{path} is not saved evidence: {exc}") from None

@@ -1,17 +1,23 @@
 """gp_dynamics node: owns the evidence, publishes it as mean snapshots, serves ~/swap_evidence.
 
+It also follows ``latent`` and ``sim/step`` and collects each episode the graph completes
+(``gp_dynamics.live``); a SwapEvidence request with mode "append" and no bag paths (or the
+``grow_live`` parameter) appends those episodes to the evidence: online evidence growth.
+
 Planners evaluate the published snapshot locally (one plan = one snapshot), so prediction never
 waits for this node and continues on the old evidence while a swap is being built here.
 """
 
 from __future__ import annotations
 
+import threading
 import time
+from collections import Counter
 
 import torch
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
-from dlgpd_interfaces.msg import DynamicsSnapshot, EvidenceInfo
+from dlgpd_interfaces.msg import DynamicsSnapshot, EvidenceInfo, Latent, StepInfo
 from dlgpd_interfaces.srv import SwapEvidence
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -20,6 +26,7 @@ from dlgpd_common.diagnostics import ERROR, OK, publish_counters
 from dlgpd_common.ros_params import declare_config
 from dlgpd_common.spin import spin_node
 from dlgpd_common.total import TotalNode
+from gp_dynamics.live import EpisodeCollector
 from gp_dynamics.model import load_model
 from gp_dynamics.snapshot_msg import snapshot_msg
 from gp_dynamics.store import DESCRIPTIONS, EvidenceStore, GPDynamicsConfig, SwapError
@@ -27,6 +34,13 @@ from gp_dynamics.store import DESCRIPTIONS, EvidenceStore, GPDynamicsConfig, Swa
 LATCHED = QoSProfile(
     depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
 )
+
+
+MODES = ("replace", "append")
+
+
+def _ns(stamp) -> int:
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
 def _time(t: float) -> Time:
@@ -41,7 +55,7 @@ class GPDynamicsNode(TotalNode):
         torch.set_num_threads(self.config.threads)
         self.loaded = load_model(self.config.model)
         self.store = EvidenceStore(self.loaded, self.config)
-        self.counters = {"swaps_succeeded": 0, "swaps_failed": 0}
+        self.counters = Counter(swaps_succeeded=0, swaps_failed=0, growths=0)
         self.snapshot_pub = self.create_publisher(DynamicsSnapshot, "~/snapshot", LATCHED)
         self.evidence_pub = self.create_publisher(EvidenceInfo, "~/evidence", LATCHED)
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
@@ -60,12 +74,19 @@ class GPDynamicsNode(TotalNode):
                 f"gp_dynamics: no evidence in force ({exc}); planners hold zero effort until a "
                 "~/swap_evidence call succeeds"
             )
-        self.create_service(
-            SwapEvidence,
-            "~/swap_evidence",
-            self._on_swap,
-            callback_group=MutuallyExclusiveCallbackGroup(),
+        model = self.loaded.model
+        self.collector = EpisodeCollector(
+            model.latent_dim, model.action_dim, self.loaded.checkpoint_id, self.config.task
         )
+        self._collector_lock = threading.Lock()
+        deep = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+        self.create_subscription(Latent, "latent", self._on_latent, deep)
+        self.create_subscription(StepInfo, "sim/step", self._on_step, deep)
+        building = MutuallyExclusiveCallbackGroup()  # swaps and growth, one at a time
+        self.create_service(
+            SwapEvidence, "~/swap_evidence", self._on_swap, callback_group=building
+        )
+        self.create_timer(0.5, self._grow_live, callback_group=building)
         periodic = MutuallyExclusiveCallbackGroup()
         self.create_timer(self.config.heartbeat_period, self._heartbeat, callback_group=periodic)
         self.create_timer(1.0, self._publish_diagnostics, callback_group=periodic)
@@ -104,22 +125,34 @@ class GPDynamicsNode(TotalNode):
         if version is not None:
             self.evidence_pub.publish(self._evidence_info(version))
 
+    def _refusal(self, response, started: float, reason: str, old):
+        self.counters["swaps_failed"] += 1
+        response.success = False
+        response.message = (
+            f"{reason}; evidence {old.evidence_id if old else 'none'} stays in force"
+        )
+        response.evidence_id = old.evidence_id if old else ""
+        response.transitions = old.evidence.transitions if old else 0
+        response.seconds = time.monotonic() - started
+        self.get_logger().warning(response.message)
+        return response
+
     def _on_swap(self, request: SwapEvidence.Request, response: SwapEvidence.Response):
         started = time.monotonic()
         old = self.store.current
+        mode = request.mode or "replace"
+        if mode not in MODES:
+            return self._refusal(
+                response, started, f"mode must be one of {MODES}, got {request.mode[:40]!r}", old
+            )
+        if mode == "append":
+            return self._grow(list(request.bag_paths), int(request.max_rollouts), response)
         try:
             version = self.store.swap(
                 list(request.bag_paths), int(request.max_rollouts), request.model
             )
         except SwapError as exc:
-            self.counters["swaps_failed"] += 1
-            response.success = False
-            response.message = f"swap refused: {exc}; evidence {old.evidence_id if old else 'none'} stays in force"
-            response.evidence_id = old.evidence_id if old else ""
-            response.transitions = old.evidence.transitions if old else 0
-            response.seconds = time.monotonic() - started
-            self.get_logger().warning(response.message)
-            return response
+            return self._refusal(response, started, f"swap refused: {exc}", old)
         self._publish(version)
         self.counters["swaps_succeeded"] += 1
         response.success = True
@@ -134,12 +167,76 @@ class GPDynamicsNode(TotalNode):
         self.get_logger().info(f"swap: {response.message} in {response.seconds:.2f} s")
         return response
 
+    def _grow(self, bag_paths: list[str], max_rollouts: int, response=None):
+        """Append bags' rollouts, or (no bags) the live episodes collected since last time."""
+        started = time.monotonic()
+        old = self.store.current
+        with self._collector_lock:
+            live = [] if bag_paths else self.collector.take()
+        try:
+            version, appended, evicted = self.store.grow(bag_paths, max_rollouts, live)
+        except SwapError as exc:
+            with self._collector_lock:
+                self.collector.put_back(live)
+            if response is None:
+                self.get_logger().warning(f"growth failed: {exc}", throttle_duration_sec=10.0)
+                return None
+            return self._refusal(response, started, f"growth refused: {exc}", old)
+        self._publish(version)
+        self.counters["growths"] += 1
+        self.counters["live_episodes_appended"] += len(live)
+        self.counters["transitions_evicted"] += evicted
+        e = version.evidence
+        message = (
+            f"evidence {e.evidence_id} in force: appended {appended} rollout(s) "
+            f"({'live episodes ' + ','.join(str(x.episode) for x in live) if live else bag_paths}), "
+            f"evicted {evicted} oldest transitions; now {e.rollouts} rollouts, {e.transitions} "
+            f"transitions of {list(e.variants)} (was {old.evidence_id if old else 'none'})"
+        )
+        self.get_logger().info(f"growth: {message} in {time.monotonic() - started:.2f} s")
+        if response is None:
+            return None
+        response.success = True
+        response.evidence_id = e.evidence_id
+        response.transitions = e.transitions
+        response.seconds = time.monotonic() - started
+        response.message = message
+        return response
+
+    def _grow_live(self) -> None:
+        if self.config.grow_live and self.collector.pending:
+            self._grow([], 0)
+
+    def _on_latent(self, msg: Latent) -> None:
+        with self._collector_lock:
+            self.collector.on_latent(_ns(msg.header.stamp), msg.mean, msg.model_id)
+
+    def _on_step(self, msg: StepInfo) -> None:
+        with self._collector_lock:
+            self.collector.on_step(
+                _ns(msg.header.stamp),
+                int(msg.episode),
+                int(msg.step),
+                msg.effort,
+                float(msg.reward),
+                bool(msg.episode_end),
+                bool(msg.truncated),
+                msg.task,
+                msg.variant,
+            )
+
     def _publish_diagnostics(self) -> None:
         version = self.store.current
         publish_counters(
             self,
             self.diag_pub,
-            self.counters | {"evidence_id": version.evidence_id if version else ""},
+            self.counters
+            | {f"live_{k}": v for k, v in sorted(self.collector.counters.items())}
+            | {
+                "live_episodes_pending": self.collector.pending,
+                "evidence_transitions": version.evidence.transitions if version else 0,
+                "evidence_id": version.evidence_id if version else "",
+            },
             OK if version else ERROR,
             f"evidence {version.evidence_id}" if version else "no evidence in force",
             self.loaded.checkpoint_id,

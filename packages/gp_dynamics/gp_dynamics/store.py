@@ -17,7 +17,16 @@ from pathlib import Path
 import torch
 
 from gp_dynamics.data import Rollouts, load_rollouts, select_rollouts
-from gp_dynamics.evidence import Evidence, _digest, build_evidence
+from gp_dynamics.evidence import (
+    Evidence,
+    _digest,
+    build_evidence,
+    grown,
+    live_evidence,
+    load_evidence,
+    save_evidence,
+)
+from gp_dynamics.live import LiveEpisode
 from gp_dynamics.model import POSTERIORS, LoadedModel, mean_snapshots
 from gp_dynamics.posterior import MeanSnapshot
 
@@ -68,6 +77,8 @@ class GPDynamicsConfig:
     threads: int = 1
     heartbeat_period: float = 0.5
     state_file: str = ""
+    max_evidence_transitions: int = 5600
+    grow_live: bool = False
 
     def __post_init__(self) -> None:
         if not self.evidence:
@@ -80,6 +91,11 @@ class GPDynamicsConfig:
             raise ValueError(f"inducing_points must be >= 1, got {self.inducing_points}")
         if self.threads < 1:
             raise ValueError(f"threads must be >= 1, got {self.threads}")
+        if self.max_evidence_transitions < 0:
+            raise ValueError(
+                f"max_evidence_transitions must be >= 0 (0 = no limit), got "
+                f"{self.max_evidence_transitions}"
+            )
         if not self.heartbeat_period > 0:
             raise ValueError(f"heartbeat_period must be > 0 s, got {self.heartbeat_period}")
 
@@ -99,6 +115,11 @@ DESCRIPTIONS = {
     "silent gp_dynamics as gone)",
     "state_file": "JSON file that remembers the last successful swap, so a restarted node "
     "comes back with it ('' = start from the parameters every time)",
+    "grow_live": "append every episode the graph completes to the evidence as soon as it is "
+    "complete (else only on a SwapEvidence request with mode 'append' and no bag paths)",
+    "max_evidence_transitions": "growth (SwapEvidence mode 'append') keeps at most this many "
+    "transitions per GP, dropping the oldest first (the start or swapped evidence before any "
+    "appended episode); 0 = no limit. 5600 = 200 rollouts, the largest evidence in make bench",
 }
 
 
@@ -113,6 +134,7 @@ class EvidenceVersion:
     max_rollouts: int
     seconds: float
     installed: float
+    grown: bool = False  # holds live episodes (restored from the state file's evidence copy)
 
     @property
     def evidence_id(self) -> str:
@@ -189,24 +211,104 @@ class EvidenceStore:
             new = build_evidence(model, rollouts, checkpoint_id=checkpoint)
             if which != "both":
                 new = _combine(self._current.evidence, new, which, checkpoint)
+        rel = tuple(str(p.relative_to(self.bag_root)) for p in paths)
+        return self._conditioned(new, rel, max_rollouts, started)
+
+    def _conditioned(
+        self,
+        evidence: Evidence,
+        bag_paths: tuple[str, ...],
+        max_rollouts: int,
+        started: float,
+        grown: bool = False,
+    ) -> EvidenceVersion:
+        """The snapshots of ``evidence`` as a version ready to install; SwapError if unusable."""
+        with torch.no_grad():
             try:
                 transition, reward = mean_snapshots(
-                    model, new, self.config.posterior, self.config.inducing_points
+                    self.loaded.model, evidence, self.config.posterior, self.config.inducing_points
                 )
             except Exception as exc:  # noqa: BLE001 (e.g. a factorisation that fails)
                 raise SwapError(f"cannot condition the GPs on this evidence: {exc}") from None
         for snap in (transition, reward):
             if not (torch.isfinite(snap.weights).all() and torch.isfinite(snap.points).all()):
                 raise SwapError("the evidence gives non-finite GP weights; not installed")
-        rel = tuple(str(p.relative_to(self.bag_root)) for p in paths)
         return EvidenceVersion(
-            new, transition, reward, rel, max_rollouts, time.monotonic() - started, time.time()
+            evidence,
+            transition,
+            reward,
+            bag_paths,
+            max_rollouts,
+            time.monotonic() - started,
+            time.time(),
+            grown,
         )
+
+    def prepare_growth(
+        self,
+        bag_paths: list[str] | tuple[str, ...] = (),
+        max_rollouts: int = 0,
+        live: list[LiveEpisode] | tuple[LiveEpisode, ...] = (),
+    ) -> tuple[EvidenceVersion, int, int]:
+        """The current evidence plus the rollouts of ``bag_paths`` and the ``live`` episodes,
+        bounded by ``max_evidence_transitions`` (oldest transitions leave first). Returns the
+        version (not installed), the rollouts appended and the transitions evicted."""
+        current = self._current
+        if current is None:
+            raise SwapError("growing needs evidence in force; swap some in first")
+        started = time.monotonic()
+        model, checkpoint = self.loaded.model, self.loaded.checkpoint_id
+        parts, rel = [], ()
+        if bag_paths:
+            paths = self.resolve(bag_paths)
+            rollouts = self._load(paths, max_rollouts, -1)
+            with torch.no_grad():
+                parts.append(build_evidence(model, rollouts, checkpoint_id=checkpoint))
+            rel = tuple(str(p.relative_to(self.bag_root)) for p in paths)
+        for episode in live:
+            if episode.task != self.config.task:
+                raise SwapError(f"live episode {episode.episode} is of task {episode.task!r}")
+            parts.append(live_evidence(episode, checkpoint, model.latent_dim, model.action_dim))
+        if not parts:
+            raise SwapError(
+                "nothing to append: no bag given and no complete episode has been recorded "
+                "since the last growth"
+            )
+        evidence, evicted = grown(
+            current.evidence, parts, self.config.max_evidence_transitions, checkpoint
+        )
+        sources = tuple(dict.fromkeys(current.bag_paths + rel + (("live",) if live else ())))
+        version = self._conditioned(evidence, sources, 0, started, grown=True)
+        return version, sum(p.rollouts for p in parts), evicted
+
+    def grow(
+        self, bag_paths=(), max_rollouts: int = 0, live=()
+    ) -> tuple[EvidenceVersion, int, int]:
+        """Build and install a grown version (see prepare_growth), atomically like a swap."""
+        if not self._swap_lock.acquire(blocking=False):
+            raise SwapError("another swap is being built; try again when it has finished")
+        try:
+            try:
+                version, appended, evicted = self.prepare_growth(bag_paths, max_rollouts, live)
+            except SwapError:
+                raise
+            except Exception as exc:  # noqa: BLE001 (anything unforeseen is a refusal too)
+                raise SwapError(
+                    f"cannot grow the evidence ({type(exc).__name__}: {exc})"
+                ) from None
+            self.install(version)
+            return version, appended, evicted
+        finally:
+            self._swap_lock.release()
 
     def install(self, version: EvidenceVersion) -> None:
         self._current = version  # one reference: readers see the old or the new, never a mix
         if self.config.state_file:
             state = {"bag_paths": list(version.bag_paths), "max_rollouts": version.max_rollouts}
+            if version.grown:  # live episodes are in no bag: keep the evidence itself
+                state["evidence_file"] = save_evidence(
+                    version.evidence, self.config.state_file + ".evidence.safetensors"
+                )
             tmp = Path(self.config.state_file + ".tmp")
             tmp.parent.mkdir(parents=True, exist_ok=True)
             tmp.write_text(json.dumps(state))
@@ -237,14 +339,30 @@ class EvidenceStore:
         if c.state_file and Path(c.state_file).is_file():
             try:
                 state = json.loads(Path(c.state_file).read_text())
+                if "evidence_file" in state:
+                    version = self._restore_grown(state)
+                    return version, f"restored the grown evidence from {state['evidence_file']}"
                 version = self.swap(state["bag_paths"], int(state["max_rollouts"]))
                 return version, f"restored the last swap from {c.state_file}"
-            except (SwapError, KeyError, ValueError, TypeError) as exc:
+            except (SwapError, KeyError, ValueError, TypeError, OSError) as exc:
                 note = f"ignored {c.state_file} ({exc}); "
         else:
             note = ""
         version = self.swap(list(c.evidence), c.max_rollouts, "both", c.evidence_seed)
         return version, note + "evidence from the parameters"
+
+    def _restore_grown(self, state: dict) -> EvidenceVersion:
+        evidence = load_evidence(state["evidence_file"])
+        if evidence.checkpoint_id != self.loaded.checkpoint_id:
+            raise SwapError(
+                f"saved evidence is of model {evidence.checkpoint_id}, "
+                f"not {self.loaded.checkpoint_id}"
+            )
+        version = self._conditioned(
+            evidence, tuple(state["bag_paths"]), 0, time.monotonic(), grown=True
+        )
+        self._current = version
+        return version
 
 
 def _combine(current: Evidence, new: Evidence, which: str, checkpoint: str) -> Evidence:
@@ -258,4 +376,5 @@ def _combine(current: Evidence, new: Evidence, which: str, checkpoint: str) -> E
         rollouts=t.rollouts,
         checkpoint_id=checkpoint,
         variants=t.variants,
+        segments=t.segments,
     )

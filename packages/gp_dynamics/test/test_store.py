@@ -41,6 +41,10 @@ def test_swaps_fail_cleanly_and_keep_the_old_evidence(loaded, evidence_bags, tmp
         "empty": (["empty"], "no camera/image_raw topic"),
         "task": (["cartpole"], "task 'cartpole'"),
         "none": ([], "no bag paths"),
+        "long": (["x" * 100_000], "100000 characters"),
+        "nul": (["explore_standard\x00"], "control characters"),
+        "component": (["a" * 300], "name longer than 255"),
+        "many": (["explore_standard"] * 65, "at most 64 bag paths"),
     }
     for name, (paths, reason) in cases.items():
         with pytest.raises(SwapError, match=reason):
@@ -48,6 +52,8 @@ def test_swaps_fail_cleanly_and_keep_the_old_evidence(loaded, evidence_bags, tmp
         assert store.current.evidence_id == old, name
     with pytest.raises(SwapError, match="model must be one of"):
         store.swap(["explore_mass_1.5"], 4, "dynamics")
+    with pytest.raises(SwapError, match="bag paths must be strings"):
+        store.swap([None], 4)
 
 
 def test_partial_swap_keeps_the_other_model_and_state_file_restores(
