@@ -169,3 +169,59 @@ def empty_bag(target: Path) -> Path:
     if not target.exists():
         BagWriter(target, [TopicSpec("/sim/step", "dlgpd_interfaces/msg/StepInfo")]).close()
     return target
+
+
+MODEL = str(REPO / "models" / "pendulum")
+
+
+def control_nodes(
+    root, mode="lockstep", frames=121, evidence="explore_standard", rollouts=8, **planner
+) -> list[dict]:
+    """The control graph (sim, encoder, gp_dynamics, planner) for tests, light CEM settings."""
+    return [
+        {
+            "name": "sim_bridge",
+            "package": "sim_bridge",
+            "executable": "sim_bridge",
+            "parameters": {
+                "mode": mode,
+                "initial_state": "swingup",
+                "episode_frames": frames,
+                "max_episodes": 1,
+                "autostart": False,
+                "command_timeout": 2.0,
+            },
+        },
+        {
+            "name": "latent_encoder",
+            "package": "latent_encoder",
+            "executable": "latent_encoder",
+            "parameters": {"model": MODEL},
+        },
+        {
+            "name": "gp_dynamics",
+            "package": "gp_dynamics",
+            "executable": "gp_dynamics",
+            "respawn": True,
+            "respawn_delay": 0.5,
+            "parameters": {
+                "model": MODEL,
+                "bag_root": str(root),
+                "evidence": [evidence],
+                "max_rollouts": rollouts,
+            },
+        },
+        {
+            "name": "planner",
+            "package": "planner",
+            "executable": "planner",
+            "parameters": {
+                "policy": "cem",
+                "candidates": 100,
+                "elites": 10,
+                "iterations": 3,
+                "horizon": 20,
+            }
+            | planner,
+        },
+    ]

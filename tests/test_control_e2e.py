@@ -11,60 +11,10 @@ import time
 
 import pytest
 
-from conftest import REPO, empty_bag, node_log, other_task_bag
+from conftest import REPO, control_nodes, empty_bag, node_log, other_task_bag
 
 MODEL = str(REPO / "models" / "pendulum")
 pytestmark = pytest.mark.slow
-
-
-def control_nodes(root, mode="lockstep", frames=121, **planner) -> list[dict]:
-    return [
-        {
-            "name": "sim_bridge",
-            "package": "sim_bridge",
-            "executable": "sim_bridge",
-            "parameters": {
-                "mode": mode,
-                "initial_state": "swingup",
-                "episode_frames": frames,
-                "max_episodes": 1,
-                "autostart": False,
-                "command_timeout": 2.0,
-            },
-        },
-        {
-            "name": "latent_encoder",
-            "package": "latent_encoder",
-            "executable": "latent_encoder",
-            "parameters": {"model": MODEL},
-        },
-        {
-            "name": "gp_dynamics",
-            "package": "gp_dynamics",
-            "executable": "gp_dynamics",
-            "respawn": True,
-            "respawn_delay": 0.5,
-            "parameters": {
-                "model": MODEL,
-                "bag_root": str(root),
-                "evidence": ["explore_standard"],
-                "max_rollouts": 8,
-            },
-        },
-        {
-            "name": "planner",
-            "package": "planner",
-            "executable": "planner",
-            "parameters": {
-                "policy": "cem",
-                "candidates": 100,
-                "elites": 10,
-                "iterations": 3,
-                "horizon": 20,
-            }
-            | planner,
-        },
-    ]
 
 
 @pytest.fixture

@@ -37,6 +37,13 @@ def declare_config(node: Node, config_cls: type[T], descriptions: dict[str, str]
 
     def on_set(params: list) -> SetParametersResult:
         names = {f.name for f in dataclasses.fields(config_cls)}
+        unknown = [
+            p.name for p in params if p.name not in names and not node.has_parameter(p.name)
+        ]
+        if unknown:
+            return SetParametersResult(
+                successful=False, reason=f"unknown parameter(s) {[n[:40] for n in unknown]}"
+            )
         updated = dict(values)
         for p in params:
             if p.name in names:

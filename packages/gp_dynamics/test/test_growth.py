@@ -55,7 +55,9 @@ def test_live_episodes_equal_the_recorded_evidence(loaded, evidence_bags):
     recorded = build_evidence(model, rollouts)
     states = torch.cat([e.states for e in live])
     assert torch.allclose(states, recorded.states, atol=1e-6)
-    assert torch.allclose(torch.cat([e.next_states for e in live]), recorded.next_states, atol=1e-6)
+    assert torch.allclose(
+        torch.cat([e.next_states for e in live]), recorded.next_states, atol=1e-6
+    )
     assert torch.equal(torch.cat([e.actions for e in live]), recorded.actions)
     assert torch.equal(torch.cat([e.rewards for e in live]), recorded.rewards)
 

@@ -23,6 +23,9 @@ from dlgpd_common.spin import spin_node
 from dlgpd_common.total import TotalNode
 from planner.policies import DESCRIPTIONS, PlannerConfig, make_policy
 
+MAX_LATENT_DIM = 64
+MAX_SNAPSHOT_POINTS = 100_000  # per GP group; the shipped evidence has at most ~6000
+
 LATCHED = QoSProfile(
     depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
 )
@@ -108,14 +111,45 @@ class Planner(TotalNode):
             f"{c.warm_start}, dynamics from {c.dynamics}, {c.threads} thread(s)"
         )
 
+    def _snapshot_problem(self, msg: DynamicsSnapshot) -> str:
+        """Why a snapshot cannot be planned on ('' if it can): sizes, values, dimensions."""
+        k = self.config.action_dim
+        if msg.action_dim != k:
+            return f"action_dim {msg.action_dim}, this planner commands {k}"
+        d = int(msg.latent_dim)
+        if not 1 <= d <= MAX_LATENT_DIM:
+            return f"latent_dim {d} outside 1..{MAX_LATENT_DIM}"
+        for name, gp, groups in (("transition", msg.transition, d), ("reward", msg.reward, 1)):
+            if gp.num_gps != groups or gp.input_dim != d + k:
+                return (
+                    f"{name} GPs {gp.num_gps} x input {gp.input_dim}, expected {groups} x {d + k}"
+                )
+            if gp.num_points > MAX_SNAPSHOT_POINTS:
+                return f"{name} has {gp.num_points} points (at most {MAX_SNAPSHOT_POINTS})"
+            for field in ("lengthscale", "points", "weights", "constant"):
+                values = np.asarray(getattr(gp, field), dtype=np.float64)
+                if not np.isfinite(values).all():
+                    return f"{name}.{field} holds non-finite values"
+            if not (np.asarray(gp.lengthscale) > 0).all():
+                return f"{name}.lengthscale must be > 0"
+        return ""
+
     def _on_snapshot(self, msg: DynamicsSnapshot) -> None:
+        problem = self._snapshot_problem(msg)
         try:
-            fused = self._FusedMean(
-                self._msg_to_means(msg.transition), self._msg_to_means(msg.reward)
-            )
-        except ValueError as exc:
+            if not problem:
+                fused = self._FusedMean(
+                    self._msg_to_means(msg.transition), self._msg_to_means(msg.reward)
+                )
+        except (ValueError, RuntimeError, IndexError) as exc:
+            problem = str(exc)
+        if problem:
             self.controller.counters["snapshots_rejected"] += 1
-            self.get_logger().error(f"rejected a dynamics snapshot ({exc}); keeping the old one")
+            self.get_logger().error(
+                f"rejected a dynamics snapshot {msg.evidence_id[:40]!r} ({problem}); keeping "
+                "the old one",
+                throttle_duration_sec=5.0,
+            )
             return
         # one throw-away rollout: allocations and caches warm before the first real deadline
         fused.rollout_returns(

@@ -176,6 +176,19 @@ def _add_control_parsers(sub) -> None:
     co.add_argument("--log-dir", default=None, help="per-node logs (default bags/logs/BAGNAME)")
     co.add_argument("--start-timeout", type=float, default=120.0, help="seconds to get ready")
     co.add_argument("--serve", action="store_true", help="keep the graph running after the trials")
+    co.add_argument(
+        "--grow-evidence",
+        action="store_true",
+        help="after each trial, append the episode just lived through to the GP evidence "
+        "(online growth; the next trial plans on it)",
+    )
+    co.add_argument(
+        "--max-evidence-transitions",
+        type=int,
+        default=None,
+        help="gp_dynamics keeps at most this many evidence transitions when growing (oldest "
+        "leave first; default 5600)",
+    )
     co.add_argument("--verbose", action="store_true", help="show the nodes' output")
     _graph_client_args(co)
     co.set_defaults(func=_cmd_control)

@@ -49,6 +49,7 @@ class EpisodeRecord(SwingupScore):
     command_timeouts: int
     zero_plans: int
     evidence_ids: list[str]
+    growth: str = ""
 
 
 def _percentiles(values: list[float]) -> dict:
@@ -269,6 +270,20 @@ class GraphClient:
         )
         return self._call(self.swap_client, request, timeout)
 
+    def grow_live(self, attempts: int = 10) -> str:
+        """Append the episode just completed to the evidence (SwapEvidence mode "append").
+
+        gp_dynamics completes an episode once the encoder's latent of its last frame has
+        arrived, a moment after the episode's end: retry briefly while it has none."""
+        for _ in range(attempts):
+            request = self.SwapEvidence.Request(bag_paths=[], mode="append")
+            response = self._call(self.swap_client, request, 120.0)
+            if response.success or "nothing to append" not in response.message:
+                break
+            time.sleep(0.1)
+        state = "ok" if response.success else "FAILED"
+        return f"{state} ({response.seconds:.2f} s): {response.message}"
+
     def close(self) -> None:
         self._running = False
         self._thread.join(timeout=1.0)
@@ -302,6 +317,7 @@ def summary(records: list[EpisodeRecord], extra: dict) -> dict:
                 "command_timeouts": r.command_timeouts,
                 "zero_plans": r.zero_plans,
                 "evidence_ids": r.evidence_ids,
+                **({"growth": r.growth} if r.growth else {}),
             }
             for r in records
         ],
@@ -312,12 +328,17 @@ def summary(records: list[EpisodeRecord], extra: dict) -> dict:
     } | extra
 
 
-def run_trials(client: GraphClient, episodes: int, seed: int, variant: str, alive) -> list:
+def run_trials(
+    client: GraphClient, episodes: int, seed: int, variant: str, alive, grow: bool = False
+) -> list:
     records = []
     for k in range(episodes):
         record = client.run_episode(seed + k, variant, alive=alive)
         records.append(record)
         print_episode(k, record)
+        if grow:
+            record.growth = client.grow_live()
+            print(f"    growth: {record.growth}", flush=True)
     return records
 
 
@@ -330,7 +351,11 @@ def _write_json(path: str | None, record: dict) -> None:
 def _report_restarts(restarts: dict[str, int], bag: Path) -> None:
     """Say which nodes died and were respawned; the trials went on without them meanwhile."""
     for name, count in restarts.items():
-        note = f"; the bag has a gap per restart (`dlgpd bag info {bag}`)" if name == "recorder" else ""
+        note = (
+            f"; the bag has a gap per restart (`dlgpd bag info {bag}`)"
+            if name == "recorder"
+            else ""
+        )
         print(
             f"control: warning: {name} died and was respawned {count} time(s){note}",
             file=sys.stderr,
@@ -402,7 +427,12 @@ def control(args) -> int:
                 "evidence_seed": args.evidence_seed,
                 "posterior": args.posterior,
                 "state_file": str(log_dir / "gp_dynamics_state.json"),
-            },
+            }
+            | (
+                {"max_evidence_transitions": args.max_evidence_transitions}
+                if args.max_evidence_transitions is not None
+                else {}
+            ),
             "planner": planner,
             "recorder": {"bag": str(bag)},
         },
@@ -436,7 +466,9 @@ def control(args) -> int:
             f"{ev.transitions} transitions, {ev.posterior} posterior)",
             flush=True,
         )
-        records = run_trials(client, args.episodes, args.seed, args.variant, alive)
+        records = run_trials(
+            client, args.episodes, args.seed, args.variant, alive, grow=args.grow_evidence
+        )
         record = summary(
             records,
             {
@@ -453,6 +485,7 @@ def control(args) -> int:
                 "planner": planner_config,
                 "cem": dataclasses.asdict(PlannerConfig(**planner_config).cem()),
                 "posterior": args.posterior,
+                "grow_evidence": bool(args.grow_evidence),
                 "bag": str(bag),
             },
         )
