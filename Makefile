@@ -4,7 +4,7 @@ ROOT := $(abspath $(dir $(lastword $(MAKEFILE_LIST))))
 ENV := source $(ROOT)/tools/env.sh &&
 PYTEST_ARGS ?=
 
-.PHONY: setup demo test test-fast bench lint clean
+.PHONY: setup demo test test-fast bench soak lint clean
 
 setup:
 	@$(ROOT)/tools/setup.sh
@@ -20,6 +20,9 @@ test-fast: setup
 
 bench: setup
 	@$(ENV) cd $(ROOT) && python bench/run.py
+
+soak: setup
+	@$(ENV) cd $(ROOT) && python bench/soak.py $(SOAK_ARGS)
 
 lint: setup
 	@$(ENV) cd $(ROOT) && ruff check . && ruff format --check .
