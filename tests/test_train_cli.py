@@ -66,3 +66,88 @@ def test_tiny_train_and_evaluate_end_to_end(tmp_path, ros_domain):
     data = json.loads(report.read_text())
     assert len(data["episodes"]) == 1 and len(data["episodes"][0]["rewards"]) == 10
     assert data["successes"] in (0, 1) and data["mean_return"] == data["episodes"][0]["return"]
+
+
+@pytest.mark.slow
+def test_train_on_control_and_exploration_bags_then_kill_and_resume(tmp_path, ros_domain):
+    """A control run (149-transition episodes) trains together with exploration episodes; a
+    run killed after an epoch and resumed ends with the uninterrupted run's checkpoint."""
+    import os
+    import signal
+    import time
+
+    explore_bag, control_bag = tmp_path / "explore", tmp_path / "control"
+    assert dlgpd("explore", "--episodes", "6", "--bag", explore_bag, "--seed", "5").returncode == 0
+    run = dlgpd(
+        "control",
+        "--evidence",
+        explore_bag,
+        "--bag-root",
+        tmp_path,
+        "--max-rollouts",
+        "6",
+        "--episodes",
+        "1",
+        "--steps",
+        "60",
+        "--candidates",
+        "50",
+        "--iterations",
+        "2",
+        "--bag",
+        control_bag,
+    )
+    assert run.returncode == 0, run.stdout + run.stderr
+    common = ["--bags", explore_bag, control_bag, "--epochs", "4", "--batch", "112", "--seed", "3"]
+    whole = tmp_path / "whole"
+    result = dlgpd("train", *common, "--out", whole)
+    assert result.returncode == 0, result.stderr[-2000:]
+    record = json.loads((whole / "model.json").read_text())
+    # 6 exploration episodes (28 transitions) + one control episode of 59 -> 2 windows
+    assert record["episodes"] == 8 and record["source_episodes"] == 7
+    assert record["dropped"] == {"short_episodes": 0, "remainder_transitions": 3}
+    assert not (whole / "train_state.pt").exists()
+
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen(
+        [str(REPO / "dlgpd"), "train", *map(str, common), "--out", str(killed)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    state = killed / "train_state.pt"
+    deadline = time.monotonic() + 300
+    while not state.exists():
+        assert proc.poll() is None and time.monotonic() < deadline
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (killed / "model.json").exists()
+    refused = dlgpd("train", *common, "--out", killed)
+    assert refused.returncode == 2 and "add --resume" in refused.stderr
+    resumed = dlgpd("train", *common, "--out", killed, "--resume")
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert "resumed after epoch" in resumed.stderr
+    again = json.loads((killed / "model.json").read_text())
+    assert again["checkpoint_id"] == record["checkpoint_id"] and again["resumed"]
+    other = dlgpd("train", *common[:-1], "4", "--out", killed, "--resume")
+    assert other.returncode == 2 and "nothing to resume" in other.stderr
+
+    tuned = tmp_path / "tuned"
+    result = dlgpd(
+        "train",
+        "--bags",
+        control_bag,
+        "--epochs",
+        "1",
+        "--batch",
+        "56",
+        "--out",
+        tuned,
+        "--init",
+        whole,
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
+    record = json.loads((tuned / "model.json").read_text())
+    assert record["init"]["checkpoint_id"] == again["checkpoint_id"]
+    assert "--init" in record["command"]

@@ -236,6 +236,7 @@ class GPDynamicsNode(TotalNode):
                 "live_episodes_pending": self.collector.pending,
                 "evidence_transitions": version.evidence.transitions if version else 0,
                 "evidence_id": version.evidence_id if version else "",
+                "state_file_error": self.store.state_error,
             },
             OK if version else ERROR,
             f"evidence {version.evidence_id}" if version else "no evidence in force",

@@ -147,6 +147,7 @@ class EvidenceStore:
         self.bag_root = Path(config.bag_root).resolve()
         self._current: EvidenceVersion | None = None
         self._swap_lock = threading.Lock()  # one swap at a time
+        self.state_error = ""  # why the last version could not be remembered in state_file
 
     @property
     def current(self) -> EvidenceVersion | None:
@@ -285,25 +286,31 @@ class EvidenceStore:
         self, bag_paths=(), max_rollouts: int = 0, live=()
     ) -> tuple[EvidenceVersion, int, int]:
         """Build and install a grown version (see prepare_growth), atomically like a swap."""
+        return self._build_and_install(
+            lambda: self.prepare_growth(bag_paths, max_rollouts, live), "grow the evidence"
+        )
+
+    def _build_and_install(self, build, what: str):
+        """One build at a time; anything unforeseen while building is a refusal too."""
         if not self._swap_lock.acquire(blocking=False):
             raise SwapError("another swap is being built; try again when it has finished")
         try:
             try:
-                version, appended, evicted = self.prepare_growth(bag_paths, max_rollouts, live)
+                result = build()
             except SwapError:
                 raise
-            except Exception as exc:  # noqa: BLE001 (anything unforeseen is a refusal too)
-                raise SwapError(
-                    f"cannot grow the evidence ({type(exc).__name__}: {exc})"
-                ) from None
-            self.install(version)
-            return version, appended, evicted
+            except Exception as exc:  # noqa: BLE001
+                raise SwapError(f"cannot {what} ({type(exc).__name__}: {exc})") from None
+            self.install(result[0] if isinstance(result, tuple) else result)
+            return result
         finally:
             self._swap_lock.release()
 
     def install(self, version: EvidenceVersion) -> None:
         self._current = version  # one reference: readers see the old or the new, never a mix
-        if self.config.state_file:
+        if not self.config.state_file:
+            return
+        try:
             state = {"bag_paths": list(version.bag_paths), "max_rollouts": version.max_rollouts}
             if version.grown:  # live episodes are in no bag: keep the evidence itself
                 state["evidence_file"] = save_evidence(
@@ -313,25 +320,17 @@ class EvidenceStore:
             tmp.parent.mkdir(parents=True, exist_ok=True)
             tmp.write_text(json.dumps(state))
             tmp.replace(self.config.state_file)
+            self.state_error = ""
+        except OSError as exc:  # the version is in force; only its memory across respawns failed
+            self.state_error = f"cannot write {self.config.state_file}: {exc}"
 
     def swap(
         self, bag_paths, max_rollouts: int = 0, which: str = "both", seed: int = -1
     ) -> EvidenceVersion:
-        if not self._swap_lock.acquire(blocking=False):
-            raise SwapError("another swap is being built; try again when it has finished")
-        try:
-            try:
-                version = self.prepare(bag_paths, max_rollouts, which, seed)
-            except SwapError:
-                raise
-            except Exception as exc:  # noqa: BLE001 (anything unforeseen is a refusal too)
-                raise SwapError(
-                    f"cannot build this evidence ({type(exc).__name__}: {exc})"
-                ) from None
-            self.install(version)
-            return version
-        finally:
-            self._swap_lock.release()
+        """Build and install a version from bags (see prepare)."""
+        return self._build_and_install(
+            lambda: self.prepare(bag_paths, max_rollouts, which, seed), "build this evidence"
+        )
 
     def start(self) -> tuple[EvidenceVersion, str]:
         """The evidence at start: the remembered swap if there is a usable one, else the params."""

@@ -73,7 +73,9 @@ class GraphClient:
         self.context = rclpy.Context()
         ros_args = ["--ros-args", "-r", f"__ns:=/{namespace.strip('/')}"] if namespace else []
         rclpy.init(args=["dlgpd"] + ros_args, context=self.context)
-        self.node = rclpy.create_node(name, context=self.context)
+        from dlgpd_common.total import TotalNode
+
+        self.node = TotalNode(name, context=self.context)
         self._lock = threading.Lock()
         self.steps: dict[int, list] = defaultdict(list)  # episode -> StepInfo
         self.ended: set[int] = set()

@@ -64,7 +64,9 @@ class _Monitor:
         rclpy.init(
             args=["--ros-args", "-r", f"__ns:=/{namespace.strip('/')}"] if namespace else None
         )
-        self.node = rclpy.create_node("dlgpd_explore")
+        from dlgpd_common.total import TotalNode
+
+        self.node = TotalNode("dlgpd_explore")
         self.steps = 0
         self.complete = 0
         self.truncated = 0
