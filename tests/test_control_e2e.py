@@ -218,3 +218,57 @@ def test_killed_gp_dynamics_is_respawned_while_the_planner_holds_zero(
     assert first_zero - killed < 3.0  # dynamics_timeout 1 s plus a control step
     assert launcher.child("gp_dynamics").process.pid != gp.pid
     assert "commanding zero effort: gp_dynamics silent" in node_log(launcher, "planner")
+
+
+def test_planner_method_switch_while_running_and_a_bad_value_is_refused(
+    evidence_bags, run_graph, client
+):
+    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+
+    launcher = run_graph(control_nodes(evidence_bags["root"], frames=161))
+    client.wait_ready(90.0)
+    set_params = client.node.create_client(SetParameters, "planner/set_parameters")
+
+    def set_method(value: str):
+        value = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=value)
+        request = SetParameters.Request(parameters=[Parameter(name="method", value=value)])
+        return client._call(set_params, request, 10.0).results[0]
+
+    def methods():
+        with client._lock:
+            return [(p[0], p[2]) for p in client.plan_log]
+
+    runner = threading.Thread(target=lambda: client.run_episode(11), daemon=True)
+    runner.start()
+    deadline = time.monotonic() + 60
+    while sum(1 for _, m in methods() if m == "cem") < 20:
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    refused = set_method("mppi")
+    assert not refused.successful and "method must be one of" in refused.reason
+    answer = set_method("ilqr")
+    assert answer.successful, answer.reason
+    switched = time.monotonic()
+    while sum(1 for t, m in methods() if t > switched and m == "ilqr") < 10:
+        assert time.monotonic() < deadline + 60, node_log(launcher, "planner")
+        time.sleep(0.05)
+    after = [m for t, m in methods() if t > switched + 0.2]
+    assert after and set(after) <= {"ilqr"}, set(after)  # from the next plan on, only ilqr
+    assert set_method("cem_ilqr").successful
+    runner.join(timeout=120)
+    text = node_log(launcher, "planner")
+    assert "method cem -> ilqr" in text and "method ilqr -> cem_ilqr" in text
+    fixed = client._call(
+        set_params,
+        SetParameters.Request(
+            parameters=[
+                Parameter(
+                    name="horizon",
+                    value=ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=5),
+                )
+            ]
+        ),
+        10.0,
+    ).results[0]
+    assert not fixed.successful and "read at start-up" in fixed.reason

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from typing import Any, TypeVar
 
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
@@ -11,13 +12,21 @@ from rclpy.node import Node
 T = TypeVar("T")
 
 
-def declare_config(node: Node, config_cls: type[T], descriptions: dict[str, str]) -> T:
+def declare_config(
+    node: Node,
+    config_cls: type[T],
+    descriptions: dict[str, str],
+    dynamic: dict[str, Callable[[Any], None]] | None = None,
+) -> T:
     """Declare one parameter per dataclass field (default = field default), validate, freeze.
 
     Invalid values raise ``ValueError`` with the dataclass's reason, so a node fails at start-up
     with a clear message. Later ``set_parameters`` calls are validated the same way and, since
-    the config is read once, rejected with a reason that says so.
+    the config is read once, rejected with a reason that says so - except the ``dynamic`` ones:
+    a valid new value is handed to its callback (which may still refuse it by raising
+    ``ValueError``) and takes effect while the node runs.
     """
+    dynamic = dynamic or {}
     values: dict[str, Any] = {}
     for field in dataclasses.fields(config_cls):
         default = field.default
@@ -52,10 +61,20 @@ def declare_config(node: Node, config_cls: type[T], descriptions: dict[str, str]
             config_cls(**updated)
         except (TypeError, ValueError) as exc:
             return SetParametersResult(successful=False, reason=str(exc))
-        if any(p.name in names for p in params):
+        fixed = [p.name for p in params if p.name in names and p.name not in dynamic]
+        if fixed:
             return SetParametersResult(
-                successful=False, reason="parameters are read at start-up; restart the node"
+                successful=False,
+                reason=f"{fixed} are read at start-up; restart the node"
+                + (f" (changeable while running: {sorted(dynamic)})" if dynamic else ""),
             )
+        for p in params:
+            if p.name in dynamic:
+                try:
+                    dynamic[p.name](p.value)
+                except ValueError as exc:
+                    return SetParametersResult(successful=False, reason=str(exc))
+                values[p.name] = p.value
         return SetParametersResult(successful=True)
 
     node.add_on_set_parameters_callback(on_set)

@@ -247,6 +247,57 @@ class FusedMean:
             buf[:d] += out[:d]
         return total + horizon * self._reward_constant
 
+    @property
+    def reward_constant(self) -> float:
+        return self._reward_constant
+
+    def projection(self) -> tuple:
+        """The projection ``N x (2 Din + 1)`` and block weights ``G x N`` as float64 numpy
+        arrays: mean(x) = weights @ exp(projection @ [x, x * x, 1]) (+ prior)."""
+        return self._proj_t.double().numpy().copy(), self._weights_t.double().numpy().copy()
+
+    def expansion(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Closed-form derivatives of the means at queries ``M x Din`` (state then action), in
+        float64: next states ``M x D``, rewards ``M``, transition Jacobians ``M x D x Din``
+        (identity prior included), reward gradients ``M x Din`` and Hessians ``M x Din x Din``.
+
+        Each exponent is e_n(x) = a_n . x + b_n . (x * x) + c_n (the rows of the projection), so
+        d exp(e_n) / dx = exp(e_n) (a_n + 2 b_n * x) and the second derivative adds
+        exp(e_n) 2 diag(b_n).
+        """
+        if not hasattr(self, "_proj64"):
+            self._prepare_expansion()
+        x = x.double()
+        din, d = self.input_dim, self.latent_dim
+        x_aug = torch.cat([x, x * x, torch.ones_like(x[:, :1])], dim=1).T
+        kernel = (self._proj64 @ x_aug).exp_()  # N x M
+        weighted = self._weights64.unsqueeze(1) * kernel.T.unsqueeze(0)  # G x M x N
+        out = weighted.sum(-1)  # G x M
+        # sum_n w_n k_n (a_n + 2 b_n * x) with a, b the linear and quadratic rows
+        jac = (weighted @ self._lin) + 2.0 * (weighted @ self._quad) * x.unsqueeze(0)
+        jac = jac.permute(1, 0, 2)  # M x G x Din
+        transition = jac[:, :d].clone()
+        transition[:, :, :d] += torch.eye(d, dtype=torch.float64)
+        r = weighted[d]  # M x N
+        # sum_n r_n (a + 2 b x)(a + 2 b x)^T + 2 diag(sum_n r_n b_n), expanded in products
+        aa, ab, bb = (r @ t for t in self._pairs)  # M x Din*Din each
+        aa, ab, bb = (t.reshape(-1, din, din) for t in (aa, ab, bb))
+        xi, xj = x.unsqueeze(2), x.unsqueeze(1)
+        hessian = aa + 2.0 * ab * xj + 2.0 * ab.mT * xi + 4.0 * bb * xi * xj
+        hessian += torch.diag_embed(2.0 * (r @ self._quad))
+        return out[:d].T + x[:, :d], out[d] + self._reward_constant, transition, jac[:, d], hessian
+
+    def _prepare_expansion(self) -> None:
+        din = self.input_dim
+        self._proj64, self._weights64 = self._proj_t.double(), self._weights_t.double()
+        self._lin = self._proj64[:, :din].contiguous()  # N x Din
+        self._quad = self._proj64[:, din : 2 * din].contiguous()
+        a, b = self._lin, self._quad
+        self._pairs = tuple(
+            (u.unsqueeze(2) * v.unsqueeze(1)).reshape(-1, din * din)
+            for u, v in ((a, a), (a, b), (b, b))
+        )
+
     def __call__(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Queries ``M x Din`` (state then action) -> next states ``M x D``, rewards ``M``."""
         x = x.to(self.dtype)

@@ -65,6 +65,11 @@ class CEM:
         self._previous = None
         self._kept = None
 
+    def remember(self, actions: torch.Tensor) -> None:
+        """Warm-start the next plan from ``actions`` ``H x K`` (a plan another method made)."""
+        self._previous = actions.detach().float().clone()
+        self._kept = None
+
     def _noise(self, n: int, h: int, k: int) -> torch.Tensor:
         """Unit-variance sampling noise ``n x h x k``; temporally correlated ("colored", power
         ~ 1/f^beta, as in iCEM) when ``noise_beta`` > 0, white otherwise."""

@@ -13,10 +13,11 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from gp_dynamics.objective import make_mean_objective
 from gp_dynamics.posterior import FusedMean
 
-from planner.cem import CEM, CEMConfig
+from planner.cem import CEMConfig
+from planner.ilqr import ILQRConfig
+from planner.methods import METHODS, MethodPlanner
 
 
 @dataclass(frozen=True)
@@ -29,7 +30,7 @@ class Snapshot:
 @dataclass
 class Decision:
     action: np.ndarray
-    method: str  # "cem" or "zero"
+    method: str  # "cem", "ilqr", "cem_ilqr" or "zero"
     evidence_id: str = ""
     predicted_return: float = float("nan")
     planned: np.ndarray | None = None  # H x K
@@ -44,8 +45,16 @@ class Controller:
         dynamics_timeout: float,
         seed: int = 0,
         plan_budget: float = 0.0,
+        method: str = "cem",
+        ilqr: ILQRConfig | None = None,
     ) -> None:
-        self.cem = CEM(cem, action_dim, seed)
+        ilqr = ilqr or ILQRConfig(
+            horizon=cem.horizon, action_low=cem.action_low, action_high=cem.action_high
+        )
+        self.planner = MethodPlanner(cem, ilqr, action_dim, seed)
+        self.cem = self.planner.cem
+        self.method = ""
+        self.set_method(method)
         self.plan_budget = plan_budget or None
         self.action_dim = action_dim
         self.dynamics_timeout = dynamics_timeout
@@ -53,6 +62,12 @@ class Controller:
         self._heartbeat: tuple[str, float] | None = None
         self._episode: int | None = None
         self.counters: Counter[str] = Counter()
+
+    def set_method(self, method: str) -> None:
+        """Switch the planning method; takes effect on the next plan (ValueError if unknown)."""
+        if method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+        self.method = method
 
     def on_snapshot(self, snapshot: Snapshot, now: float) -> None:
         if self.snapshot is None or snapshot.evidence_id != self.snapshot.evidence_id:
@@ -97,14 +112,20 @@ class Controller:
                 f"latent of size {latent.shape[0]}, dynamics expect {snapshot.fused.latent_dim}"
             )
         if step == 0 or episode != self._episode:
-            self.cem.reset()
+            self.planner.reset()
         self._episode = episode
+        method = self.method  # one method per plan, even if a switch arrives meanwhile
         with torch.no_grad():
-            objective = make_mean_objective(snapshot.fused, torch.from_numpy(latent))
-            plan = self.cem.plan(objective, self.plan_budget)
-        self.counters["plans_cut_by_budget"] = self.cem.budget_stops
-        actions = plan.actions.double().numpy()
+            plan = self.planner.plan(method, snapshot.fused, latent, self.plan_budget)
+        self.counters["plans_cut_by_budget"] = (
+            self.planner.cem.budget_stops + self.planner.ilqr.budget_stops
+        )
         self.counters["plans"] += 1
+        self.counters[f"plans_{method}"] += 1
         return Decision(
-            actions[0].copy(), "cem", snapshot.evidence_id, plan.predicted_return, actions
+            plan.actions[0].copy(),
+            method,
+            snapshot.evidence_id,
+            plan.predicted_return,
+            plan.actions,
         )

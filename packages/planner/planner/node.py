@@ -34,7 +34,10 @@ LATCHED = QoSProfile(
 class Planner(TotalNode):
     def __init__(self) -> None:
         super().__init__("planner")
-        self.config: PlannerConfig = declare_config(self, PlannerConfig, DESCRIPTIONS)
+        self.controller = None
+        self.config: PlannerConfig = declare_config(
+            self, PlannerConfig, DESCRIPTIONS, dynamic={"method": self._set_method}
+        )
         qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
         self.command_pub = self.create_publisher(
             Float64MultiArray, "effort_controller/commands", qos
@@ -84,7 +87,7 @@ class Planner(TotalNode):
         torch.set_num_threads(c.threads)
         self._FusedMean, self._msg_to_means, self._Snapshot = FusedMean, msg_to_means, Snapshot
         self.controller = Controller(
-            c.cem(), c.action_dim, c.dynamics_timeout, c.seed, c.plan_budget
+            c.cem(), c.action_dim, c.dynamics_timeout, c.seed, c.plan_budget, c.method, c.ilqr()
         )
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._last_latent: float | None = None
@@ -107,7 +110,8 @@ class Planner(TotalNode):
         self.create_timer(0.05, self._check_latent_timeout, clock=self._steady)
         self.create_timer(1.0, self._publish_diagnostics)
         self.get_logger().info(
-            f"planner: CEM {c.candidates} x {c.iterations}, horizon {c.horizon}, warm start "
+            f"planner: method {c.method}; CEM {c.candidates} x {c.iterations}, iLQR "
+            f"{c.ilqr_iterations} iterations, horizon {c.horizon}, warm start "
             f"{c.warm_start}, dynamics from {c.dynamics}, {c.threads} thread(s)"
         )
 
@@ -133,6 +137,14 @@ class Planner(TotalNode):
             if not (np.asarray(gp.lengthscale) > 0).all():
                 return f"{name}.lengthscale must be > 0"
         return ""
+
+    def _set_method(self, method) -> None:
+        """Parameter callback: switch the method from the next plan on (ValueError refuses)."""
+        if self.controller is None:
+            raise ValueError("this planner runs a model-free policy; method needs policy cem")
+        old = self.controller.method
+        self.controller.set_method(str(method))
+        self.get_logger().info(f"method {old} -> {method}, from the next plan on")
 
     def _on_snapshot(self, msg: DynamicsSnapshot) -> None:
         problem = self._snapshot_problem(msg)

@@ -26,6 +26,8 @@ class PlannerConfig:
     min_std: float = 0.01
     warm_start: bool = True
     dynamics: str = "gp_dynamics"
+    method: str = "cem"
+    ilqr_iterations: int = 3
     plan_budget: float = 0.035
     latent_timeout: float = 0.25
     dynamics_timeout: float = 1.5
@@ -46,8 +48,25 @@ class PlannerConfig:
             raise ValueError(f"plan_budget must be >= 0 s, got {self.plan_budget}")
         if self.threads < 1:
             raise ValueError(f"threads must be >= 1, got {self.threads}")
+        from planner.methods import METHODS
+
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+        if self.ilqr_iterations < 1:
+            raise ValueError(f"ilqr_iterations must be >= 1, got {self.ilqr_iterations}")
         if self.policy == "cem":
             self.cem()  # validates the CEM settings
+
+    def ilqr(self):
+        from planner.ilqr import ILQRConfig
+
+        return ILQRConfig(
+            horizon=self.horizon,
+            iterations=self.ilqr_iterations,
+            action_low=self.action_low,
+            action_high=self.action_high,
+            warm_start=self.warm_start,
+        )
 
     def cem(self):
         from planner.cem import CEMConfig
@@ -77,6 +96,10 @@ DESCRIPTIONS = {
     "min_std": "cem: stop early when the first action's elite std is at most this",
     "warm_start": "cem: start from the previous plan shifted by one step",
     "dynamics": "cem: name of the gp_dynamics node whose ~/snapshot and ~/evidence are used",
+    "method": "cem: the planning method on the GP snapshot, cem | ilqr | cem_ilqr (CEM "
+    "proposes, iLQR refines); changeable while the node runs (ros2 param set /planner method "
+    "ilqr), effective from the next plan",
+    "ilqr_iterations": "ilqr, cem_ilqr: at most this many iLQR iterations per control step",
     "plan_budget": "cem: seconds of planning per control step; CEM stops early rather than "
     "overrun it (0 = always run every iteration)",
     "latent_timeout": "cem: seconds without a latent after which zero effort is commanded",

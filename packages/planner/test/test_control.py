@@ -104,3 +104,44 @@ def test_cores_import_no_ros():
         "assert not {'rclpy', 'dlgpd_interfaces'} & set(sys.modules), 'a core imported ROS'"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_every_method_plans_within_bounds_and_a_switch_takes_effect_next_plan():
+    import pytest
+
+    c = Controller(CEM_SMALL, 1, dynamics_timeout=1.0, method="ilqr")
+    c.on_snapshot(Snapshot("ev1", fused(0.0)), 0.0)
+    c.on_heartbeat("ev1", 0.0)
+    for step, method in enumerate(("ilqr", "cem_ilqr", "cem")):
+        c.set_method(method)
+        d = c.act(np.zeros(3), 0, step, 0.1)
+        assert d.method == method and d.planned.shape == (5, 1)
+        assert np.all(np.abs(d.planned) <= 2.0) and np.isfinite(d.predicted_return)
+    with pytest.raises(ValueError, match="method must be one of"):
+        c.set_method("mppi")
+    assert c.method == "cem"
+    assert c.counters["plans_ilqr"] == c.counters["plans_cem_ilqr"] == c.counters["plans_cem"] == 1
+
+
+def test_ilqr_on_gp_means_uses_exact_jacobians():
+    """The closed-form derivatives of the fused means agree with finite differences."""
+    from gp_dynamics.objective import MeanModel
+
+    f = fused(0.3)
+    x = torch.tensor([[0.2, -0.4, 0.1, 0.5], [1.0, 0.3, -0.2, -1.5]], dtype=torch.float64)
+    nxt, reward, jac, grad, hessian = f.expansion(x)
+    eps = 1e-6
+    for i in range(4):
+        dx = torch.zeros_like(x)
+        dx[:, i] = eps
+        up, down = f.expansion(x + dx), f.expansion(x - dx)
+        assert torch.allclose((up[0] - down[0]) / (2 * eps), jac[:, :, i], atol=1e-6)
+        assert torch.allclose((up[1] - down[1]) / (2 * eps), grad[:, i], atol=1e-6)
+        assert torch.allclose((up[3] - down[3]) / (2 * eps), hessian[:, :, i], atol=1e-5)
+    model = MeanModel(f)
+    step_next, cost = model.step(x[0, :3].numpy(), x[0, 3:].numpy())
+    assert np.allclose(step_next, nxt[0].numpy(), atol=1e-5)
+    assert abs(cost + float(reward[0])) < 1e-5
+    q = model.linearize(np.stack([x[0, :3].numpy()] * 2), x[:1, 3:].numpy())
+    h = np.block([[q.lxx[0], q.lux[0].T], [q.lux[0], q.luu[0]]])
+    assert np.all(np.linalg.eigvalsh(h) >= 1e-4 - 1e-9)  # positive definite cost model

@@ -172,6 +172,13 @@ def _add_control_parsers(sub) -> None:
     co.add_argument("--candidates", type=int, default=None, help="override CEM candidates")
     co.add_argument("--iterations", type=int, default=None, help="override CEM iterations")
     co.add_argument("--threads", type=int, default=1, help="planner torch threads")
+    co.add_argument(
+        "--method",
+        default=None,
+        choices=["cem", "ilqr", "cem_ilqr"],
+        help="the planner's method at start (changeable while running: planner parameter "
+        "'method')",
+    )
     co.add_argument("--graph", default="control", help="graph YAML (default: the shipped one)")
     co.add_argument("--log-dir", default=None, help="per-node logs (default bags/logs/BAGNAME)")
     co.add_argument("--start-timeout", type=float, default=120.0, help="seconds to get ready")
@@ -358,6 +365,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="at most N inducing points per GP for --posterior sparse (gp_dynamics default)",
     )
     ev.add_argument("--steps", type=int, default=150, help="planned steps per trial")
+    ev.add_argument(
+        "--method",
+        default="cem",
+        choices=["cem", "ilqr", "cem_ilqr"],
+        help="planning method (cem_ilqr: CEM proposes, iLQR refines)",
+    )
+    ev.add_argument("--ilqr-iterations", type=int, default=3, help="iLQR iterations per step")
     ev.add_argument("--json", default=None, help="write the per-episode record here")
     ev.set_defaults(func=_cmd_evaluate)
     _add_control_parsers(sub)

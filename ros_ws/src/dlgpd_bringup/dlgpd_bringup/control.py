@@ -406,6 +406,7 @@ def control(args) -> int:
             ("horizon", args.horizon),
             ("candidates", args.candidates),
             ("iterations", args.iterations),
+            ("method", args.method),
         )
         if v is not None
     }

@@ -59,7 +59,8 @@ def run_evaluation(args) -> int:
     print(
         f"evaluate: model {args.model} ({loaded.checkpoint_id}), evidence {evidence.rollouts} "
         f"rollouts / {evidence.transitions} transitions of {list(evidence.variants)} "
-        f"(id {evidence.evidence_id}), variant {args.variant}, CEM {config.candidates} x "
+        f"(id {evidence.evidence_id}), variant {args.variant}, method {args.method}, CEM "
+        f"{config.candidates} x "
         f"{config.iterations} h{config.horizon}, {args.posterior} posterior"
         + (f" ({args.inducing_points} inducing points)" if args.posterior == "sparse" else ""),
         flush=True,
@@ -68,7 +69,15 @@ def run_evaluation(args) -> int:
     for k in range(args.episodes):
         started = time.monotonic()
         trial = run_trial(
-            loaded, dynamics, config, args.variant, args.seed + k, args.steps, args.reward_samples
+            loaded,
+            dynamics,
+            config,
+            args.variant,
+            args.seed + k,
+            args.steps,
+            args.reward_samples,
+            args.method,
+            args.ilqr_iterations,
         )
         trials.append(trial)
         print(
@@ -89,6 +98,8 @@ def run_evaluation(args) -> int:
         },
         "variant": args.variant,
         "cem": dataclasses.asdict(config),
+        "method": args.method,
+        "ilqr_iterations": args.ilqr_iterations,
         "reward_samples": args.reward_samples,
         "posterior": args.posterior,
         "inducing_points": args.inducing_points if args.posterior == "sparse" else None,

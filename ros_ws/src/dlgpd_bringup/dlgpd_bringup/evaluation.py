@@ -18,6 +18,8 @@ from gp_dynamics.posterior import FusedMean
 from latent_encoder.preprocess import FrameStacker
 
 from planner.cem import CEM, CEMConfig
+from planner.ilqr import ILQRConfig
+from planner.methods import MethodPlanner
 from sim_bridge.env import PendulumEnv
 
 TRIAL_STEPS = 150
@@ -66,14 +68,29 @@ def run_trial(
     seed: int,
     steps: int = TRIAL_STEPS,
     reward_samples: int = 0,
+    method: str = "cem",
+    ilqr_iterations: int = 3,
 ) -> Trial:
-    """One swing-up from theta = pi +- 0.05, theta_dot = +-0.05 (seeded), ``steps`` planned steps."""
+    """One swing-up from theta = pi +- 0.05, theta_dot = +-0.05 (seeded), ``steps`` planned steps.
+
+    ``method`` cem | ilqr | cem_ilqr (``planner.methods``; ilqr needs a FusedMean snapshot)."""
     model = loaded.model
     env = PendulumEnv(variant, image_size=64, seed=seed)
     env.reset("swingup")
     stacker = FrameStacker(model.network.resolution)
     cem = CEM(cem_config, model.action_dim, seed=seed)
     make = objective_factory(dynamics, reward_samples, seed)
+    planner = None
+    if method != "cem":
+        if not isinstance(dynamics, FusedMean):
+            raise ValueError(f"method {method} plans on a mean snapshot (no --reward-samples)")
+        ilqr = ILQRConfig(
+            horizon=cem_config.horizon,
+            iterations=ilqr_iterations,
+            action_low=cem_config.action_low,
+            action_high=cem_config.action_high,
+        )
+        planner = MethodPlanner(cem_config, ilqr, model.action_dim, seed=seed)
     trial = Trial(seed)
     try:
         for _ in range(steps):
@@ -81,9 +98,12 @@ def run_trial(
             started = time.perf_counter()
             with torch.no_grad():
                 latent = model.encode_mean(obs[None])[0]
-                plan = cem.plan(make(latent))
+                if planner is None:
+                    actions = cem.plan(make(latent)).actions
+                else:
+                    actions = planner.plan(method, dynamics, latent.double().numpy()).actions
             trial.plan_ms.append((time.perf_counter() - started) * 1e3)
-            action = float(plan.actions[0, 0])
+            action = float(actions[0, 0])
             trial.rewards.append(env.step(action).reward)
     finally:
         env.close()

@@ -1,0 +1,94 @@
+"""The planning methods on one GP snapshot: ``cem``, ``ilqr`` and ``cem_ilqr`` (no ROS).
+
+* ``cem``: the cross-entropy method on the mean rollout objective (``planner.cem``).
+* ``ilqr``: box-constrained iLQR on the GP means with closed-form Jacobians and the reward
+  GP's gradient and Hessian (``planner.ilqr``, ``gp_dynamics.objective.MeanModel``).
+* ``cem_ilqr``: CEM proposes (``cem_share`` of the budget), iLQR refines its mean plan; the
+  better of the two by the same objective is executed.
+
+Every method returns the plan ``H x K`` and its predicted return (sum of mean rewards).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from gp_dynamics.objective import MeanModel, make_mean_objective
+from gp_dynamics.posterior import FusedMean
+
+from planner.cem import CEM, CEMConfig
+from planner.ilqr import ILQR, ILQRConfig
+
+METHODS = ("cem", "ilqr", "cem_ilqr")
+
+
+@dataclass
+class Plan:
+    actions: np.ndarray  # H x K
+    predicted_return: float
+    method: str
+
+
+class MethodPlanner:
+    """Stateful (warm starts) planner that runs the method asked for on each call."""
+
+    def __init__(
+        self,
+        cem: CEMConfig,
+        ilqr: ILQRConfig,
+        action_dim: int,
+        seed: int = 0,
+        cem_share: float = 0.6,
+    ) -> None:
+        if not 0 < cem_share < 1:
+            raise ValueError(f"cem_share must be in (0, 1), got {cem_share}")
+        self.cem = CEM(cem, action_dim, seed)
+        self.ilqr = ILQR(ilqr, action_dim)
+        self.cem_share = cem_share
+        self._models: dict[int, MeanModel] = {}
+
+    def reset(self) -> None:
+        self.cem.reset()
+        self.ilqr.reset()
+
+    def _model(self, fused: FusedMean) -> MeanModel:
+        model = self._models.get(id(fused))
+        if model is None or model.fused is not fused:
+            self._models = {id(fused): MeanModel(fused)}  # one snapshot at a time
+            model = self._models[id(fused)]
+        return model
+
+    def plan(
+        self, method: str, fused: FusedMean, latent: np.ndarray, budget: float | None = None
+    ) -> Plan:
+        if method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+        started = time.perf_counter()
+        start = torch.as_tensor(latent, dtype=torch.float64)
+        if method == "ilqr":
+            result = self.ilqr.plan(self._model(fused), start.numpy(), budget)
+            self.cem.remember(torch.from_numpy(result.actions))  # keep CEM warm too
+            return Plan(result.actions, -result.cost, method)
+        objective = make_mean_objective(fused, start)
+        cem_budget = (
+            None if budget is None else budget * (self.cem_share if method != "cem" else 1)
+        )
+        proposal = self.cem.plan(objective, cem_budget)
+        if method == "cem":
+            return Plan(proposal.actions.double().numpy(), proposal.predicted_return, method)
+        remaining = None if budget is None else max(1e-3, budget - (time.perf_counter() - started))
+        refined = self.ilqr.plan(
+            self._model(fused), start.numpy(), remaining, proposal.actions.double().numpy()
+        )
+        candidates = torch.stack(
+            [proposal.actions.float(), torch.from_numpy(refined.actions).float()]
+        )
+        returns = objective(candidates)
+        best = int(torch.argmax(returns))
+        actions = candidates[best].double().numpy()
+        self.cem.remember(candidates[best])  # both warm-start from the executed plan
+        self.ilqr.remember(actions)
+        return Plan(actions, float(returns[best]), method)

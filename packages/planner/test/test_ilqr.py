@@ -1,0 +1,161 @@
+"""iLQR core: equals Riccati LQR on a linear-quadratic problem, respects the box, swings up the
+true pendulum from its analytic Jacobians; the box QP against brute force."""
+
+import math
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from planner.ilqr import ILQR, Expansion, ILQRConfig, box_qp
+
+
+class LinearQuadratic:
+    """x' = A x + B u, cost 0.5 x'Qx + 0.5 u'Ru per step (no terminal cost)."""
+
+    def __init__(self, a, b, q, r):
+        self.a, self.b, self.q, self.r = (t.numpy() for t in (a, b, q, r))
+
+    def step(self, x, u):
+        return self.a @ x + self.b @ u, float(0.5 * x @ self.q @ x + 0.5 * u @ self.r @ u)
+
+    def linearize(self, states, actions):
+        h, d, k = actions.shape[0], self.a.shape[0], self.b.shape[1]
+        return Expansion(
+            np.broadcast_to(self.a, (h, d, d)),
+            np.broadcast_to(self.b, (h, d, k)),
+            states[:-1] @ self.q,
+            actions @ self.r,
+            np.broadcast_to(self.q, (h, d, d)),
+            np.broadcast_to(self.r, (h, k, k)),
+            np.zeros((h, k, d)),
+        )
+
+
+def riccati(a, b, q, r, x0, horizon):
+    """Finite-horizon discrete LQR by the Riccati recursion (P_H = 0), rolled out from x0."""
+    p = torch.zeros_like(q)
+    gains = []
+    for _ in range(horizon):
+        k = torch.linalg.solve(r + b.T @ p @ b, b.T @ p @ a)
+        p = q + a.T @ p @ (a - b @ k)
+        gains.append(k)
+    gains.reverse()
+    x, actions = x0, []
+    for k in gains:
+        u = -k @ x
+        actions.append(u)
+        x = a @ x + b @ u
+    return torch.stack(actions)
+
+
+def test_ilqr_equals_riccati_lqr_on_a_linear_quadratic_problem():
+    g = torch.Generator().manual_seed(0)
+    d, k, h = 4, 2, 25
+    a = torch.eye(d, dtype=torch.float64) + 0.1 * torch.randn(
+        d, d, generator=g, dtype=torch.float64
+    )
+    b = torch.randn(d, k, generator=g, dtype=torch.float64)
+    m = torch.randn(d, d, generator=g, dtype=torch.float64)
+    q, r = m @ m.T + 0.1 * torch.eye(d, dtype=torch.float64), torch.diag(torch.tensor([0.5, 2.0]))
+    r = r.double()
+    x0 = torch.randn(d, generator=g, dtype=torch.float64)
+    config = ILQRConfig(horizon=h, iterations=5, action_low=-1e6, action_high=1e6, mu_init=1e-8)
+    result = ILQR(config, k).plan(LinearQuadratic(a, b, q, r), x0.numpy())
+    expected = riccati(a, b, q, r, x0, h).numpy()
+    assert np.abs(result.actions - expected).max() <= 1e-6
+
+
+def test_box_qp_matches_brute_force_and_reports_the_free_set():
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        m = rng.normal(size=(2, 2))
+        hessian = m @ m.T + 0.2 * np.eye(2)
+        gradient = rng.normal(size=2) * 3
+        lower, upper = np.array([-1.0, -0.5]), np.array([1.0, 0.5])
+        x, free = box_qp(hessian, gradient, lower, upper)
+        grid = np.stack(np.meshgrid(np.linspace(-1, 1, 401), np.linspace(-0.5, 0.5, 201)), -1)
+        grid = grid.reshape(-1, 2)
+        values = 0.5 * np.einsum("ni,ij,nj->n", grid, hessian, grid) + grid @ gradient
+        best = values.min()
+        found = float(0.5 * x @ hessian @ x + gradient @ x)
+        assert found <= best + 1e-9
+        assert np.all(x >= lower) and np.all(x <= upper)
+        at_bound = (x <= lower + 1e-12) | (x >= upper - 1e-12)
+        assert np.all(free | at_bound)
+    assert (
+        box_qp(
+            -np.eye(2),
+            np.ones(2),
+            -np.ones(2),
+            np.ones(2),
+        )
+        is None
+    )
+
+
+G, L, M, DT = 10.0, 1.0, 1.0, 0.05
+
+
+def wrap(th):
+    return (th + math.pi) % (2 * math.pi) - math.pi
+
+
+class TruePendulum:
+    """gym's Pendulum with analytic Jacobians (velocity clip ignored in the derivatives) and
+    the exact gradient/Hessian of its cost on the wrapped angle."""
+
+    def step(self, x, u):
+        th, thdot, a = float(x[0]), float(x[1]), float(u[0])
+        cost = wrap(th) ** 2 + 0.1 * thdot**2 + 0.001 * a**2
+        acc = 3 * G / (2 * L) * math.sin(th) + 3.0 / (M * L**2) * a
+        thdot2 = min(8.0, max(-8.0, thdot + acc * DT))
+        return np.array([th + thdot2 * DT, thdot2]), cost
+
+    def linearize(self, states, actions):
+        h = actions.shape[0]
+        c = 3 * G / (2 * L) * np.cos(states[:-1, 0]) * DT
+        b = 3.0 / (M * L**2) * DT
+        fx = np.zeros((h, 2, 2))
+        fx[:, 1, 0], fx[:, 1, 1] = c, 1.0
+        fx[:, 0, 0], fx[:, 0, 1] = 1.0 + c * DT, DT
+        fu = np.zeros((h, 2, 1))
+        fu[:, 1, 0], fu[:, 0, 0] = b, b * DT
+        wrapped = (states[:-1, 0] + np.pi) % (2 * np.pi) - np.pi
+        return Expansion(
+            fx,
+            fu,
+            np.stack([2 * wrapped, 0.2 * states[:-1, 1]], 1),
+            0.002 * actions,
+            np.broadcast_to(np.diag([2.0, 0.2]), (h, 2, 2)),
+            np.full((h, 1, 1), 0.002),
+            np.zeros((h, 1, 2)),
+        )
+
+
+@pytest.mark.parametrize("start", [(math.pi, 0.0), (-math.pi + 0.05, -0.05)])
+def test_ilqr_swings_up_the_true_pendulum_within_its_torque_limit(start):
+    model = TruePendulum()
+    planner = ILQR(ILQRConfig(horizon=30, iterations=3), 1)
+    x = np.array(start)
+    rewards, actions = [], []
+    for _ in range(150):
+        # the first plan starts from a push along the motion (from exactly upside-down at rest
+        # the gradient is zero; against the motion iLQR settles in a local optimum)
+        push = np.full((30, 1), 0.5 if start[1] >= 0 else -0.5)
+        plan = planner.plan(model, x, actions=None if actions else push)
+        u = plan.actions[0]
+        actions.append(float(u[0]))
+        x, cost = model.step(x, u)
+        rewards.append(-cost)
+    assert max(abs(a) for a in actions) <= 2.0
+    assert all(r > -1 for r in rewards[-25:]), f"return {sum(rewards):.1f}"
+    assert sum(rewards) > -450  # perfect-model yardstick (DESIGN.md): -306 to -398
+
+
+def test_core_imports_no_ros():
+    import subprocess
+
+    code = "import sys, planner.ilqr; assert 'rclpy' not in sys.modules"
+    subprocess.run([sys.executable, "-c", code], check=True)
