@@ -8,7 +8,10 @@
   per episode and returns for 25..200 evidence rollouts; evidence swap time through the
   service for 50 and 200 rollouts; ROS-free plan time of the sparse and exact posteriors.
 
-Usage: python bench/run.py [explore] [render] [recorder] [train] [control]   (default: all)
+- methods: ROS-free ms per plan of cem, ilqr and cem_ilqr (live settings, 50 rollouts).
+
+Usage: python bench/run.py [explore] [render] [recorder] [train] [control] [methods]
+(default: all)
 """
 
 from __future__ import annotations
@@ -288,6 +291,45 @@ print(json.dumps(out))
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
+def bench_methods(rollouts: int = 50, plans: int = 40) -> dict:
+    """ROS-free: ms per plan of each planning method (live settings, sparse means, 1 thread),
+    with the live 35 ms budget and without one, from encoded evidence states."""
+    code = f"""
+import json, time, torch, numpy as np
+from gp_dynamics.data import load_rollouts, select_rollouts
+from gp_dynamics.evidence import build_evidence
+from gp_dynamics.model import load_model, mean_snapshots
+from gp_dynamics.posterior import FusedMean
+from planner.methods import METHODS, MethodPlanner
+from planner.policies import PlannerConfig
+torch.set_num_threads(1)
+loaded = load_model("models/pendulum"); m = loaded.model
+pool = load_rollouts(["bags/pendulum_evidence"], m.network.resolution)
+ev = build_evidence(m, select_rollouts(pool, {rollouts}, 0), checkpoint_id=loaded.checkpoint_id)
+fused = FusedMean(*mean_snapshots(m, ev, "sparse"))
+config = PlannerConfig(policy="cem")
+out = {{}}
+for budget in (config.plan_budget, None):
+    for method in METHODS:
+        planner = MethodPlanner(config.cem(), config.ilqr(), 1, seed=0)
+        times = []
+        for k in range({plans}):  # consecutive states of evidence rollouts, warm-started
+            if k % 28 == 0:
+                planner.reset()
+            t = time.perf_counter()
+            planner.plan(method, fused, ev.states[k].double().numpy(), budget)
+            times.append(1e3 * (time.perf_counter() - t))
+        key = f"{{method}}_{{'budget' if budget else 'unbounded'}}"
+        out[key] = {{"p50_ms": float(np.percentile(times, 50)),
+                     "p95_ms": float(np.percentile(times, 95))}}
+print(json.dumps(out))
+"""
+    proc = subprocess.run(
+        [sys.executable, "-c", code], check=True, capture_output=True, text=True, cwd=REPO
+    )
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
 def bench_control(sizes=(25, 50, 100, 200), episodes: int = 3) -> dict:
     """Real-time control latency and deadline misses against evidence size; swap times."""
     subprocess.run([str(REPO / "tools" / "make_bags.sh")], check=True)
@@ -380,7 +422,7 @@ def bench_control(sizes=(25, 50, 100, 200), episodes: int = 3) -> dict:
 
 
 def main(argv: list[str]) -> int:
-    wanted = argv or ["explore", "render", "recorder", "train", "control"]
+    wanted = argv or ["explore", "render", "recorder", "train", "control", "methods"]
     results = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
     results["machine"] = {
         "cpus": os.cpu_count(),
@@ -395,6 +437,7 @@ def main(argv: list[str]) -> int:
             "recorder": bench_recorder,
             "train": bench_train,
             "control": bench_control,
+            "methods": bench_methods,
         }[name]()
         print(json.dumps(results[name], indent=2), flush=True)
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
