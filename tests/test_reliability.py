@@ -56,7 +56,7 @@ def reliability_root(evidence_bags):
 def graph(root, bag, chunk: int = 256 * 1024, frames: int = 151) -> list[dict]:
     nodes = control_nodes(root, frames=frames, evidence="explore_50", rollouts=50, **LIVE_CEM)
     for node in nodes:
-        node["respawn"] = node["name"] != "sim_bridge"  # as the shipped control graph
+        node["respawn"] = True  # as the shipped control graph
         node["respawn_delay"] = 0.5
     nodes.append(
         {
@@ -434,7 +434,27 @@ def test_every_node_killed_mid_episode_is_respawned_and_control_resumes(
         assert runner.is_alive(), f"the episode ended before control came back after {name}"
     runner.join(timeout=300)
     record = result["ep"]
-    assert len(record.rewards) == 999
+    assert len(record.rewards) == 999 and not record.lost
+    # the sim (the robot) dies mid-episode: that episode is lost, the next one is controlled
+    runner = threading.Thread(target=lambda: result.update(lost=client.run_episode(8)))
+    runner.start()
+    control_back(client, time.monotonic())
+    sim = launcher.child("sim_bridge")
+    old_pid = sim.process.pid
+    os.killpg(old_pid, signal.SIGKILL)
+    killed = time.monotonic()
+    while not (sim.process.pid != old_pid and sim.process.poll() is None):
+        assert time.monotonic() - killed < 10, "sim_bridge not respawned"
+        time.sleep(0.01)
+    kills["sim_bridge"] = {"at": killed, "respawn_s": time.monotonic() - killed}
+    runner.join(timeout=60)
+    assert "sim_bridge restarted" in result["lost"].lost, result["lost"]
+    after_sim = client.run_episode(9)
+    assert len(after_sim.rewards) == 999 and not after_sim.lost
+    assert sum(1 for p in plans(client) if p[0] > killed and p[2] == "cem") >= 900
+    kills["sim_bridge"]["control_back_s"] = (
+        min(p[0] for p in plans(client) if p[0] > killed and p[2] == "cem") - killed
+    )
     print({n: {k: round(v, 2) for k, v in d.items() if k != "at"} for n, d in kills.items()})
     assert all(k["respawn_s"] <= 2.0 for k in kills.values()), kills
     assert launcher.restarts() == {n: 1 for n in kills}

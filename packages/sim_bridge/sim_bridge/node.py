@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 import threading
 import time
 from collections import Counter
@@ -24,6 +25,8 @@ from sim_bridge import pendulum
 from sim_bridge.config import DESCRIPTIONS, SimConfig
 from sim_bridge.env import PendulumEnv, sanitize_effort
 
+RESPAWN_EPISODES = 1_000_000
+RESPAWN_STEPS = 100_000_000
 JOINT_NAME = "hinge"
 FRAME_ID = "camera"
 
@@ -48,6 +51,13 @@ class SimBridge(TotalNode):
         self._sim_step = 0  # global step count; sim time = _sim_step * dt, monotonic over episodes
         self._stop = threading.Event()
         self._held_command = 0.0  # realtime: zero-order hold of the last command
+        # A respawned sim (the launcher counts starts) must never reuse an episode id or a
+        # stamp of its predecessor: it numbers episodes from (starts - 1) * RESPAWN_EPISODES and
+        # runs its clock from (starts - 1) * RESPAWN_STEPS steps (~58 days of sim time apart).
+        self.starts = max(1, int(os.environ.get("DLGPD_START_COUNT", "1") or 1))
+        if self.starts > 1:
+            self._episode = (self.starts - 1) * RESPAWN_EPISODES - 1
+            self._sim_step = (self.starts - 1) * RESPAWN_STEPS
 
         # Deep reliable history: a subscriber that lags for a moment (the recorder compressing a
         # chunk) catches up instead of losing samples that keep-last 10 would overwrite.
@@ -66,6 +76,11 @@ class SimBridge(TotalNode):
         self._camera_info = self._make_camera_info()
         self._thread = threading.Thread(target=self._run, name="sim_loop", daemon=True)
         self._thread.start()
+        if self.starts > 1:
+            self.get_logger().warning(
+                f"respawned (start {self.starts}): episodes from {self._episode + 1}, sim time "
+                f"from {self._sim_step * pendulum.DT:.0f} s; the episode that was running is lost"
+            )
         self.get_logger().info(
             f"sim_bridge: {self.config.mode}, variant {self.config.variant}, "
             f"{self.config.episode_frames} frames/episode, max_episodes {self.config.max_episodes}"
@@ -357,7 +372,7 @@ class SimBridge(TotalNode):
         publish_counters(
             self,
             self.diag_pub,
-            {k: self.counters[k] for k in keys},
+            {k: self.counters[k] for k in keys} | {"starts": self.starts},
             ERROR if self.counters["loop_errors"] else OK,
             f"episode {self._episode} step {self._step_index}",
             "mujoco_pendulum",

@@ -50,6 +50,11 @@ class EpisodeRecord(SwingupScore):
     zero_plans: int
     evidence_ids: list[str]
     growth: str = ""
+    lost: str = ""  # why the episode ended without its end (e.g. the sim restarted)
+
+    @property
+    def success(self) -> bool:
+        return not self.lost and SwingupScore.success.fget(self)
 
 
 def _percentiles(values: list[float]) -> dict:
@@ -214,14 +219,20 @@ class GraphClient:
             raise RuntimeError(f"sim_bridge refused the reset: {response.message}")
         episode = int(response.episode)
         deadline = time.monotonic() + timeout
+        lost = ""
         while episode not in self.ended:
             alive()
             if time.monotonic() > deadline:
                 raise TimeoutError(f"episode {episode} did not end within {timeout:.0f} s")
+            with self._lock:
+                starts = self.diag.get("sim_bridge", {}).get("starts")
+            if starts is not None and starts != before.get("starts", starts):
+                lost = f"sim_bridge restarted (start {starts}) during the episode"
+                break
             time.sleep(0.01)
         ended_at = time.monotonic()
         with self._lock:
-            infos = list(self.steps.pop(episode))
+            infos = list(self.steps.pop(episode, []))
         after = self.fresh_diag("sim_bridge", after=ended_at)
         stamps = [self._ns(s.header.stamp) for s in infos if len(s.effort)]
         latency, zeros, ids = [], 0, []
@@ -251,6 +262,7 @@ class GraphClient:
             command_timeouts=delta("command_timeouts"),
             zero_plans=zeros,
             evidence_ids=ids,
+            lost=lost,
         )
 
     def wait_for_recorder(self, timeout: float = 10.0) -> bool:
@@ -299,7 +311,7 @@ def print_episode(k: int, r: EpisodeRecord) -> None:
         f"  episode {k} (seed {r.seed}, {r.variant}): return {r.total:9.1f}  success "
         f"{str(r.success):5}  latency p50 {lat['p50']:.1f} ms p95 {lat['p95']:.1f} ms  "
         f"deadline misses {r.deadline_misses}  zero plans {r.zero_plans}  evidence "
-        f"{','.join(r.evidence_ids) or '-'}",
+        f"{','.join(r.evidence_ids) or '-'}" + (f"  LOST: {r.lost}" if r.lost else ""),
         flush=True,
     )
 
@@ -320,6 +332,7 @@ def summary(records: list[EpisodeRecord], extra: dict) -> dict:
                 "zero_plans": r.zero_plans,
                 "evidence_ids": r.evidence_ids,
                 **({"growth": r.growth} if r.growth else {}),
+                **({"lost": r.lost} if r.lost else {}),
             }
             for r in records
         ],

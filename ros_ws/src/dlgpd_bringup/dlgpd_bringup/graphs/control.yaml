@@ -5,6 +5,7 @@ nodes:
   - name: sim_bridge
     package: sim_bridge
     executable: sim_bridge
+    respawn: true         # a respawned sim numbers episodes and runs its clock past the old one
     parameters:
       mode: lockstep
       initial_state: swingup
