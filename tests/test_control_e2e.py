@@ -250,7 +250,7 @@ def test_planner_method_switch_while_running_and_a_bad_value_is_refused(
     answer = set_method("ilqr")
     assert answer.successful, answer.reason
     switched = time.monotonic()
-    while sum(1 for t, m in methods() if t > switched and m == "ilqr") < 10:
+    while sum(1 for t, m in methods() if t > switched + 0.2) < 10:
         assert time.monotonic() < deadline + 60, node_log(launcher, "planner")
         time.sleep(0.05)
     after = [m for t, m in methods() if t > switched + 0.2]

@@ -369,20 +369,28 @@ def test_hostile_client_kills_no_node_and_a_trial_still_succeeds(
 
 # -- SIGKILL each node ------------------------------------------------------------------------
 def control_back(client, killed: float, timeout: float = 60.0) -> float:
-    """When CEM control resumed after a kill: the first CEM plan after the last disruption (a
-    zero plan, or a gap of > 0.3 s between plans), once 20 CEM plans in a row followed it."""
+    """When CEM control resumed after a kill: the start of the first run of >= 20 consecutive
+    CEM plans (no zero plan, no gap > 0.3 s) that is still going 2.5 s after the kill (a run
+    that ends earlier is the planner finishing on stale dynamics, not a recovery)."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         log = [p for p in plans(client) if p[0] > killed - 0.2]
-        resume = 0
-        for i in range(1, len(log)):
-            if log[i][2] != "cem" or log[i][0] - log[i - 1][0] > 0.3:
-                resume = i + 1 if log[i][2] != "cem" else i
-        steady = log[resume:]
-        if time.monotonic() - killed > 2.5 and len(steady) >= 20 and steady[0][2] == "cem":
-            return steady[0][0]
+        start = None
+        for i, p in enumerate(log):
+            broken = p[2] != "cem" or (i and p[0] - log[i - 1][0] > 0.3)
+            if broken:
+                start = i if p[2] == "cem" else None
+            elif start is None:
+                start = i
+            if start is not None and i - start + 1 >= 20 and p[0] > killed + 2.5:
+                return log[start][0]
         time.sleep(0.1)
-    raise TimeoutError(f"CEM control did not resume within {timeout} s of the kill")
+    log = [p for p in plans(client) if p[0] > killed - 0.2]
+    gaps = [b[0] - a[0] for a, b in zip(log, log[1:], strict=False)]
+    raise TimeoutError(
+        f"CEM control did not resume within {timeout} s of the kill: {len(log)} plans since, "
+        f"methods {sorted({p[2] for p in log})}, largest gap {max(gaps, default=0):.2f} s"
+    )
 
 
 def test_every_node_killed_mid_episode_is_respawned_and_control_resumes(

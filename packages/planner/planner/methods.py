@@ -21,8 +21,7 @@ from gp_dynamics.posterior import FusedMean
 
 from planner.cem import CEM, CEMConfig
 from planner.ilqr import ILQR, ILQRConfig
-
-METHODS = ("cem", "ilqr", "cem_ilqr")
+from planner.policies import METHODS  # noqa: F401 (re-exported: one list of methods)
 
 
 @dataclass

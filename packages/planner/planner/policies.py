@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 POLICIES = ("random", "zero", "cem")
+METHODS = ("cem", "ilqr", "cem_ilqr")  # planning methods of policy cem (planner.methods)
 
 
 @dataclass(frozen=True)
@@ -48,8 +49,6 @@ class PlannerConfig:
             raise ValueError(f"plan_budget must be >= 0 s, got {self.plan_budget}")
         if self.threads < 1:
             raise ValueError(f"threads must be >= 1, got {self.threads}")
-        from planner.methods import METHODS
-
         if self.method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
         if self.ilqr_iterations < 1:
