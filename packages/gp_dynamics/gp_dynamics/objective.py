@@ -8,9 +8,7 @@ averaged over samples of the predicted state drawn from the transition GPs' pred
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
 
-import numpy as np
 import torch
 
 from gp_dynamics.model import Dynamics
@@ -63,58 +61,3 @@ def make_mean_objective(
         return fused.rollout_returns(start[0], actions)
 
     return objective
-
-
-@dataclass
-class Quadratisation:
-    """Along H steps (numpy float64): dynamics Jacobians ``fx`` H x D x D, ``fu`` H x D x K;
-    cost gradients ``lx`` H x D, ``lu`` H x K; cost Hessians ``lxx``, ``luu`` H x K x K,
-    ``lux`` H x K x D (what ``planner.ilqr`` reads)."""
-
-    fx: np.ndarray
-    fu: np.ndarray
-    lx: np.ndarray
-    lu: np.ndarray
-    lxx: np.ndarray
-    luu: np.ndarray
-    lux: np.ndarray
-
-
-class MeanModel:
-    """The GP means of one snapshot as an iLQR model (``planner.ilqr``): cost = -reward.
-
-    ``step`` evaluates the fused means of one query in numpy (a few microseconds, where a torch
-    call costs tens); ``linearize`` gives the closed-form transition Jacobians and the reward's
-    gradient and Hessian (``FusedMean.expansion``); the cost Hessian of each step (state and
-    action jointly) is made positive definite by clipping its eigenvalues at ``min_curvature``.
-    """
-
-    def __init__(self, fused: FusedMean, min_curvature: float = 1e-4) -> None:
-        self.fused, self.min_curvature = fused, min_curvature
-        self.latent_dim = fused.latent_dim
-        self._proj, self._weights = fused.projection()
-        self._constant = fused.reward_constant
-
-    def step(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, float]:
-        q = np.concatenate([x, u])
-        out = self._weights @ np.exp(self._proj @ np.concatenate([q, q * q, [1.0]]))
-        d = self.latent_dim
-        return x + out[:d], -(float(out[d]) + self._constant)
-
-    def linearize(self, states: np.ndarray, actions: np.ndarray) -> Quadratisation:
-        d = self.latent_dim
-        query = torch.from_numpy(np.concatenate([states[:-1], actions], axis=1))
-        _, _, jac, grad, hessian = (t.numpy() for t in self.fused.expansion(query))
-        values, vectors = np.linalg.eigh(-hessian)  # the cost's Hessian
-        cost_h = (vectors * np.maximum(values, self.min_curvature)[:, None, :]) @ np.swapaxes(
-            vectors, 1, 2
-        )
-        return Quadratisation(
-            fx=jac[:, :, :d],
-            fu=jac[:, :, d:],
-            lx=-grad[:, :d],
-            lu=-grad[:, d:],
-            lxx=cost_h[:, :d, :d],
-            luu=cost_h[:, d:, d:],
-            lux=cost_h[:, d:, :d],
-        )

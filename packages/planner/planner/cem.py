@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import torch
 
+from planner.budget import overruns
+
 
 @dataclass(frozen=True)
 class CEMConfig:
@@ -121,11 +123,9 @@ class CEM:
             best_return = float(returns[top].mean())
             if float(std[0].max()) <= c.min_std:
                 break
-            if budget is not None:
-                elapsed = time.perf_counter() - started
-                if elapsed * (iteration + 1) / iteration > budget:
-                    self.budget_stops += 1
-                    break
+            if overruns(started, iteration, budget):
+                self.budget_stops += 1
+                break
         self._previous = mean
         self._kept = kept
         return CEMResult(mean, best_return, iterations)

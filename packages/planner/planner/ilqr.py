@@ -6,7 +6,7 @@ Knows nothing of GPs or ROS: the optimiser sees a ``model`` with two methods,
   and the cost of (x, u) (a float),
 * ``linearize(states, actions)``: the dynamics Jacobians and a quadratic model of the cost
   along that trajectory (positive semi-definite cost Hessians), as an object with the fields of
-  ``Expansion`` (``gp_dynamics.objective.MeanModel`` gives them for the GP means),
+  ``Expansion`` (``planner.gp_model.MeanModel`` gives them for the GP means),
 
 and minimises the summed cost over ``H`` steps under the box ``action_low <= u <= action_high``.
 All arrays are numpy float64 (at these sizes - a few states, one to a few actions, 30 steps -
@@ -23,6 +23,8 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+
+from planner.budget import overruns
 
 
 @dataclass(frozen=True)
@@ -264,10 +266,8 @@ class ILQR:
                 self.mu = max(self.mu / c.mu_factor, c.mu_min)
                 if change < c.tolerance:
                     break
-            if budget is not None:
-                elapsed = time.perf_counter() - started
-                if elapsed * (iteration + 1) / iteration > budget:
-                    self.budget_stops += 1
-                    break
+            if overruns(started, iteration, budget):
+                self.budget_stops += 1
+                break
         self._previous = actions.copy()
         return ILQRResult(actions, cost, iterations, accepted)

@@ -2,7 +2,7 @@
 
 * ``cem``: the cross-entropy method on the mean rollout objective (``planner.cem``).
 * ``ilqr``: box-constrained iLQR on the GP means with closed-form Jacobians and the reward
-  GP's gradient and Hessian (``planner.ilqr``, ``gp_dynamics.objective.MeanModel``).
+  GP's gradient and Hessian (``planner.ilqr``, ``planner.gp_model.MeanModel``).
 * ``cem_ilqr``: CEM proposes (``cem_share`` of the budget), iLQR refines its mean plan; the
   better of the two by the same objective is executed.
 
@@ -16,10 +16,11 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from gp_dynamics.objective import MeanModel, make_mean_objective
+from gp_dynamics.objective import make_mean_objective
 from gp_dynamics.posterior import FusedMean
 
 from planner.cem import CEM, CEMConfig
+from planner.gp_model import MeanModel
 from planner.ilqr import ILQR, ILQRConfig
 from planner.policies import METHODS  # noqa: F401 (re-exported: one list of methods)
 
@@ -47,18 +48,16 @@ class MethodPlanner:
         self.cem = CEM(cem, action_dim, seed)
         self.ilqr = ILQR(ilqr, action_dim)
         self.cem_share = cem_share
-        self._models: dict[int, MeanModel] = {}
+        self._mean_model: MeanModel | None = None  # of the snapshot planned on last
 
     def reset(self) -> None:
         self.cem.reset()
         self.ilqr.reset()
 
     def _model(self, fused: FusedMean) -> MeanModel:
-        model = self._models.get(id(fused))
-        if model is None or model.fused is not fused:
-            self._models = {id(fused): MeanModel(fused)}  # one snapshot at a time
-            model = self._models[id(fused)]
-        return model
+        if self._mean_model is None or self._mean_model.fused is not fused:
+            self._mean_model = MeanModel(fused)  # one snapshot at a time
+        return self._mean_model
 
     def plan(
         self, method: str, fused: FusedMean, latent: np.ndarray, budget: float | None = None

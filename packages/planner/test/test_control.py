@@ -125,7 +125,7 @@ def test_every_method_plans_within_bounds_and_a_switch_takes_effect_next_plan():
 
 def test_ilqr_on_gp_means_uses_exact_jacobians():
     """The closed-form derivatives of the fused means agree with finite differences."""
-    from gp_dynamics.objective import MeanModel
+    from planner.gp_model import MeanModel
 
     f = fused(0.3)
     x = torch.tensor([[0.2, -0.4, 0.1, 0.5], [1.0, 0.3, -0.2, -1.5]], dtype=torch.float64)

@@ -1,0 +1,49 @@
+"""The GP means of one snapshot as an iLQR model (``planner.ilqr``), without ROS."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from gp_dynamics.posterior import FusedMean
+
+from planner.ilqr import Expansion
+
+
+class MeanModel:
+    """The GP means of one snapshot as an iLQR model (``planner.ilqr``): cost = -reward.
+
+    ``step`` evaluates the fused means of one query in numpy (a few microseconds, where a torch
+    call costs tens); ``linearize`` gives the closed-form transition Jacobians and the reward's
+    gradient and Hessian (``FusedMean.expansion``); the cost Hessian of each step (state and
+    action jointly) is made positive definite by clipping its eigenvalues at ``min_curvature``.
+    """
+
+    def __init__(self, fused: FusedMean, min_curvature: float = 1e-4) -> None:
+        self.fused, self.min_curvature = fused, min_curvature
+        self.latent_dim = fused.latent_dim
+        self._proj, self._weights = fused.projection()
+        self._constant = fused.reward_constant
+
+    def step(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, float]:
+        q = np.concatenate([x, u])
+        out = self._weights @ np.exp(self._proj @ np.concatenate([q, q * q, [1.0]]))
+        d = self.latent_dim
+        return x + out[:d], -(float(out[d]) + self._constant)
+
+    def linearize(self, states: np.ndarray, actions: np.ndarray) -> Expansion:
+        d = self.latent_dim
+        query = torch.from_numpy(np.concatenate([states[:-1], actions], axis=1))
+        _, _, jac, grad, hessian = (t.numpy() for t in self.fused.expansion(query))
+        values, vectors = np.linalg.eigh(-hessian)  # the cost's Hessian
+        cost_h = (vectors * np.maximum(values, self.min_curvature)[:, None, :]) @ np.swapaxes(
+            vectors, 1, 2
+        )
+        return Expansion(
+            fx=jac[:, :, :d],
+            fu=jac[:, :, d:],
+            lx=-grad[:, :d],
+            lu=-grad[:, d:],
+            lxx=cost_h[:, :d, :d],
+            luu=cost_h[:, d:, d:],
+            lux=cost_h[:, d:, :d],
+        )
