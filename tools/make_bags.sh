@@ -7,3 +7,8 @@ explore pendulum_train     500 1 standard         # training data (paper: 500 ra
 explore pendulum_evidence  200 2 standard         # separate evidence pool for evaluation
 explore pendulum_mass_1.5   50 3 mass_1.5         # transfer: heavier pole
 explore pendulum_inverted   50 4 inverted_action  # transfer: inverted motor
+# transfer matrix (tools/eval_transfer_live.sh): fresh pools per variant, seeds used nowhere else
+explore transfer_standard         100 11 standard
+explore transfer_mass_0.2         100 12 mass_0.2
+explore transfer_mass_1.5         100 13 mass_1.5
+explore transfer_inverted_action  100 14 inverted_action

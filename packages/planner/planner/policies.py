@@ -21,11 +21,16 @@ class PlannerConfig:
     action_high: float = 2.0
     # cem: plans on the snapshot published by the gp_dynamics node
     horizon: int = 30
-    candidates: int = 300
-    elites: int = 30
-    iterations: int = 5
+    # iCEM-style: few candidates, many iterations, kept elites, smooth noise. On this 2-core
+    # machine one 300-candidate iteration costs ~18 ms, so 300 x 5 ran 1 iteration in the 35 ms
+    # budget; 100 x 10 runs ~4 (README, "Planner").
+    candidates: int = 100
+    elites: int = 10
+    iterations: int = 10
     min_std: float = 0.01
     warm_start: bool = True
+    keep_elites: int = 5
+    noise_beta: float = 2.0
     dynamics: str = "gp_dynamics"
     method: str = "cem"
     ilqr_iterations: int = 3
@@ -77,6 +82,8 @@ class PlannerConfig:
             iterations=self.iterations,
             min_std=self.min_std,
             warm_start=self.warm_start,
+            keep_elites=self.keep_elites,
+            noise_beta=self.noise_beta,
             action_low=self.action_low,
             action_high=self.action_high,
         )
@@ -94,6 +101,10 @@ DESCRIPTIONS = {
     "iterations": "cem: at most this many iterations per control step",
     "min_std": "cem: stop early when the first action's elite std is at most this",
     "warm_start": "cem: start from the previous plan shifted by one step",
+    "keep_elites": "cem: the best this many sequences of an iteration join the next one's "
+    "samples (and, shifted, the next control step's first iteration), as in iCEM",
+    "noise_beta": "cem: exponent of the sampling noise's 1/f^beta power spectrum (0: white; 2: "
+    "smooth, temporally correlated action sequences, as in iCEM)",
     "dynamics": "cem: name of the gp_dynamics node whose ~/snapshot and ~/evidence are used",
     "method": "cem: the planning method on the GP snapshot, cem | ilqr | cem_ilqr (CEM "
     "proposes, iLQR refines); changeable while the node runs (ros2 param set /planner method "

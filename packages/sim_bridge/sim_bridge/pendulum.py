@@ -78,6 +78,25 @@ def reference_step(
     return theta + new_dot * DT, new_dot
 
 
+def rollout_returns(
+    theta: float, theta_dot: float, efforts: np.ndarray, variant: Variant
+) -> np.ndarray:
+    """Returns of ``N`` effort sequences ``N x H`` (raw commands) from one state under the true
+    dynamics: ``reference_step`` and ``reward`` vectorised over candidates (a perfect model)."""
+    efforts = np.asarray(efforts, dtype=np.float64)
+    th = np.full(efforts.shape[0], float(theta))
+    dot = np.full(efforts.shape[0], float(theta_dot))
+    total = np.zeros(efforts.shape[0])
+    for t in range(efforts.shape[1]):
+        u = np.clip(variant.action_sign * efforts[:, t], -MAX_TORQUE, MAX_TORQUE)
+        wrapped = angle_normalize(th)
+        total -= wrapped * wrapped + 0.1 * dot * dot + 0.001 * u * u
+        acc = 3 * GRAVITY / (2 * LENGTH) * np.sin(th) + 3.0 / (variant.mass * LENGTH**2) * u
+        dot = np.clip(dot + acc * DT, -MAX_SPEED, MAX_SPEED)
+        th = th + dot * DT
+    return total
+
+
 def mjcf(variant: Variant, image_size: int = 64) -> str:
     """MJCF of the pendulum: hinge about y at the origin, rod pointing up (+z) at angle 0."""
     m = variant.mass

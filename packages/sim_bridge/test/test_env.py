@@ -33,6 +33,21 @@ def test_mujoco_follows_gym_equations(variant):
     assert env.time == pytest.approx(200 * pendulum.DT)
 
 
+@pytest.mark.parametrize("variant", sorted(pendulum.VARIANTS))
+def test_vectorised_rollout_returns_equal_mujoco_episodes(variant):
+    """The perfect model of the yardstick planner is the simulator, candidate by candidate."""
+    rng = np.random.default_rng(5)
+    efforts = rng.uniform(-3.0, 3.0, size=(4, 40))  # beyond the torque limit too
+    start = (2.5, -6.0)
+    returns = pendulum.rollout_returns(*start, efforts, pendulum.get_variant(variant))
+    for row, expected in zip(efforts, returns, strict=True):
+        env = PendulumEnv(variant)
+        env.reset(start)
+        total = sum(env.step(sanitize_effort([u])[0]).reward for u in row)
+        assert total == pytest.approx(expected, abs=1e-6)
+    assert len(set(np.round(returns, 6))) == 4
+
+
 def test_velocity_clip_matches_gym():
     env = PendulumEnv("mass_0.2")
     env.reset((0.0, 7.9))

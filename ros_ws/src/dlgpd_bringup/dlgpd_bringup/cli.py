@@ -113,6 +113,12 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return run_evaluation(args)
 
 
+def _cmd_yardstick(args: argparse.Namespace) -> int:
+    from dlgpd_bringup.yardstick import run_yardstick
+
+    return run_yardstick(args)
+
+
 def _cmd_control(args: argparse.Namespace) -> int:
     from dlgpd_bringup.control import control
 
@@ -341,7 +347,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--cem",
         default="paper",
         choices=["paper", "fast"],
-        help="paper: 1000 x 30 iterations, horizon 20; fast: 300 x 5, horizon 30, warm start",
+        help="paper: 1000 x 30 iterations, horizon 20; fast: the live planner's CEM (planner "
+        "defaults: 100 x <= 10, horizon 30, warm start, kept elites, smooth noise)",
     )
     ev.add_argument("--candidates", type=int, default=None, help="override CEM candidates")
     ev.add_argument("--iterations", type=int, default=None, help="override CEM iterations")
@@ -372,8 +379,35 @@ def build_parser() -> argparse.ArgumentParser:
         help="planning method (cem_ilqr: CEM proposes, iLQR refines)",
     )
     ev.add_argument("--ilqr-iterations", type=int, default=3, help="iLQR iterations per step")
+    ev.add_argument(
+        "--plan-budget",
+        type=float,
+        default=None,
+        help="seconds per plan, cut as the live planner cuts it (0: none; default: the live "
+        "planner's with --cem fast, none with --cem paper)",
+    )
     ev.add_argument("--json", default=None, help="write the per-episode record here")
     ev.set_defaults(func=_cmd_evaluate)
+    ys = sub.add_parser(
+        "yardstick",
+        help="swing-up trials planned on the true dynamics (perfect-model CEM)",
+        description="The yardstick of every learned-model result: the same CEM, start states "
+        "and score as `dlgpd evaluate`, planning on the simulator's own equations.",
+    )
+    ys.add_argument("--variant", nargs="+", default=["standard"], help="pendulum variants")
+    ys.add_argument("--episodes", type=int, default=9, help="trials per variant")
+    ys.add_argument("--seed", type=int, default=0, help="start-state seed of the first trial")
+    ys.add_argument(
+        "--cem",
+        default="fast",
+        choices=["paper", "fast"],
+        help="fast: the live planner's CEM (100 x 10, horizon 30; no time budget: the perfect "
+        "model is cheap); paper: 1000 x 30, horizon 20",
+    )
+    ys.add_argument("--horizon", type=int, default=None, help="override the planning horizon")
+    ys.add_argument("--steps", type=int, default=150, help="planned steps per trial")
+    ys.add_argument("--json", default=None, help="write the per-variant record here")
+    ys.set_defaults(func=_cmd_yardstick)
     _add_control_parsers(sub)
 
     bag = sub.add_parser(

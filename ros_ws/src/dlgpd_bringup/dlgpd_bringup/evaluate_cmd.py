@@ -17,12 +17,14 @@ from gp_dynamics.store import GPDynamicsConfig
 
 from dlgpd_bringup.evaluation import run_trial, summary
 from planner.cem import CEMConfig
+from planner.policies import PlannerConfig
 
 CEM_PRESETS = {
     "paper": CEMConfig(),
-    # 300 x 5 with a shifted warm start; horizon 30, because with horizon 20 the learned model
-    # let 3 of 9 trials settle into holding the pole at ~160 degrees (return ~ -1140).
-    "fast": CEMConfig(horizon=30, candidates=300, elites=30, iterations=5, warm_start=True),
+    # the live planner's CEM (planner defaults: one source of truth); horizon 30, because with
+    # horizon 20 the learned model let 3 of 9 trials settle into holding the pole at ~160
+    # degrees (return ~ -1140).
+    "fast": PlannerConfig(policy="cem").cem(),
 }
 
 
@@ -56,12 +58,16 @@ def run_evaluation(args) -> int:
             *mean_snapshots(model, evidence, args.posterior, args.inducing_points)
         )
     config = cem_config(args)
+    if args.plan_budget is None:
+        args.plan_budget = PlannerConfig.plan_budget if args.cem == "fast" else 0.0
     print(
         f"evaluate: model {args.model} ({loaded.checkpoint_id}), evidence {evidence.rollouts} "
         f"rollouts / {evidence.transitions} transitions of {list(evidence.variants)} "
         f"(id {evidence.evidence_id}), variant {args.variant}, method {args.method}, CEM "
         f"{config.candidates} x "
-        f"{config.iterations} h{config.horizon}, {args.posterior} posterior"
+        f"{config.iterations} h{config.horizon}"
+        + (f" (budget {args.plan_budget * 1e3:.0f} ms)" if args.plan_budget else "")
+        + f", {args.posterior} posterior"
         + (f" ({args.inducing_points} inducing points)" if args.posterior == "sparse" else ""),
         flush=True,
     )
@@ -78,6 +84,7 @@ def run_evaluation(args) -> int:
             args.reward_samples,
             args.method,
             args.ilqr_iterations,
+            args.plan_budget or None,
         )
         trials.append(trial)
         print(
@@ -100,6 +107,7 @@ def run_evaluation(args) -> int:
         "cem": dataclasses.asdict(config),
         "method": args.method,
         "ilqr_iterations": args.ilqr_iterations,
+        "plan_budget": args.plan_budget or None,
         "reward_samples": args.reward_samples,
         "posterior": args.posterior,
         "inducing_points": args.inducing_points if args.posterior == "sparse" else None,

@@ -70,10 +70,12 @@ def run_trial(
     reward_samples: int = 0,
     method: str = "cem",
     ilqr_iterations: int = 3,
+    plan_budget: float | None = None,
 ) -> Trial:
     """One swing-up from theta = pi +- 0.05, theta_dot = +-0.05 (seeded), ``steps`` planned steps.
 
-    ``method`` cem | ilqr | cem_ilqr (``planner.methods``; ilqr needs a FusedMean snapshot)."""
+    ``method`` cem | ilqr | cem_ilqr (``planner.methods``; ilqr needs a FusedMean snapshot);
+    ``plan_budget`` (seconds) cuts each plan as the live planner's anytime budget does."""
     model = loaded.model
     env = PendulumEnv(variant, image_size=64, seed=seed)
     env.reset("swingup")
@@ -99,9 +101,11 @@ def run_trial(
             with torch.no_grad():
                 latent = model.encode_mean(obs[None])[0]
                 if planner is None:
-                    actions = cem.plan(make(latent)).actions
+                    actions = cem.plan(make(latent), plan_budget).actions
                 else:
-                    actions = planner.plan(method, dynamics, latent.double().numpy()).actions
+                    actions = planner.plan(
+                        method, dynamics, latent.double().numpy(), plan_budget
+                    ).actions
             trial.plan_ms.append((time.perf_counter() - started) * 1e3)
             action = float(actions[0, 0])
             trial.rewards.append(env.step(action).reward)
