@@ -217,6 +217,7 @@ def control_nodes(
             "executable": "planner",
             "parameters": {
                 "policy": "cem",
+                "method": "cem",
                 "candidates": 100,
                 "elites": 10,
                 "iterations": 3,

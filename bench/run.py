@@ -330,6 +330,45 @@ print(json.dumps(out))
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
+def _control_run(tmp: Path, name: str, extra: list[str], episodes: int, env: dict) -> dict:
+    """One `dlgpd control --realtime` run (evidence draw 0, start seeds 0..episodes-1)."""
+    out = tmp / f"control_{name}.json"
+    subprocess.run(
+        [str(REPO / "dlgpd"), "control", "--realtime", "--episodes", str(episodes)]
+        + ["--evidence-seed", "0", "--bag", str(tmp / f"bag_{name}"), "--json", str(out)]
+        + extra,
+        check=True,
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=REPO,
+    )
+    return json.loads(out.read_text())
+
+
+def bench_live_methods(episodes: int = 3) -> dict:
+    """Real-time control latency, deadline misses and returns of each planning method (50
+    rollouts of standard evidence, the live graph at 20 Hz)."""
+    from planner.policies import METHODS
+
+    subprocess.run([str(REPO / "tools" / "make_bags.sh")], check=True)
+    tmp = Path(tempfile.mkdtemp(prefix="dlgpd-methods-"))
+    env = os.environ | {"ROS_DOMAIN_ID": "232"}
+    out = {}
+    for method in METHODS:
+        r = _control_run(tmp, method, ["--max-rollouts", "50", "--method", method], episodes, env)
+        out[method] = {
+            "latency_ms": r["latency_ms"],
+            "deadline_misses": r["deadline_misses"],
+            "mean_return": r["mean_return"],
+            "successes": r["successes"],
+            "episodes": episodes,
+        }
+        print(f"  {method}: {out[method]}", flush=True)
+    shutil.rmtree(tmp, ignore_errors=True)
+    return out | {"target": "p95 <= 40 ms for every method, ilqr <= 15 ms, no missed deadlines"}
+
+
 def bench_control(sizes=(25, 50, 100, 200), episodes: int = 3) -> dict:
     """Real-time control latency and deadline misses against evidence size; swap times."""
     subprocess.run([str(REPO / "tools" / "make_bags.sh")], check=True)
@@ -337,30 +376,7 @@ def bench_control(sizes=(25, 50, 100, 200), episodes: int = 3) -> dict:
     env = os.environ | {"ROS_DOMAIN_ID": "231"}
     curve = {}
     for n in sizes:
-        out = tmp / f"control_{n}.json"
-        subprocess.run(
-            [
-                str(REPO / "dlgpd"),
-                "control",
-                "--realtime",
-                "--episodes",
-                str(episodes),
-                "--max-rollouts",
-                str(n),
-                "--evidence-seed",
-                "0",
-                "--bag",
-                str(tmp / f"bag_{n}"),
-                "--json",
-                str(out),
-            ],
-            check=True,
-            capture_output=True,
-            text=True,
-            env=env,
-            cwd=REPO,
-        )
-        r = json.loads(out.read_text())
+        r = _control_run(tmp, f"{n}", ["--max-rollouts", str(n)], episodes, env)
         curve[str(n)] = {
             "latency_ms": r["latency_ms"],
             "deadline_misses_per_episode": r["deadline_misses"] / episodes,
@@ -422,7 +438,15 @@ def bench_control(sizes=(25, 50, 100, 200), episodes: int = 3) -> dict:
 
 
 def main(argv: list[str]) -> int:
-    wanted = argv or ["explore", "render", "recorder", "train", "control", "methods"]
+    wanted = argv or [
+        "explore",
+        "render",
+        "recorder",
+        "train",
+        "control",
+        "methods",
+        "live_methods",
+    ]
     results = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
     results["machine"] = {
         "cpus": os.cpu_count(),
@@ -438,6 +462,7 @@ def main(argv: list[str]) -> int:
             "train": bench_train,
             "control": bench_control,
             "methods": bench_methods,
+            "live_methods": bench_live_methods,
         }[name]()
         print(json.dumps(results[name], indent=2), flush=True)
     RESULTS.parent.mkdir(parents=True, exist_ok=True)

@@ -75,8 +75,9 @@ def test_control_cli_runs_a_recorded_lockstep_episode(evidence_bags, tmp_path, r
             plans.append(store.deserialize_cdr(m.data, m.msgtype))
     assert counts["/camera/image_raw"] == 31 and counts["/latent"] == 31
     assert counts["/gp_dynamics/snapshot"] == 1
-    cem = [p for p in plans if p.method == "cem"]
-    assert len(cem) >= 30 and {p.evidence_id for p in cem} == set(episode["evidence_ids"])
+    planned = [p for p in plans if p.method == "cem_ilqr"]  # the planner's default method
+    assert len(planned) >= 30
+    assert {p.evidence_id for p in planned} == set(episode["evidence_ids"])
 
 
 def test_swap_during_an_episode_and_failed_swaps(evidence_bags, run_graph, client, tmp_path):

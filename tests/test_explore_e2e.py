@@ -1,6 +1,7 @@
 """End to end: `dlgpd explore` through separate processes gives a complete, exact bag."""
 
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -120,3 +121,40 @@ def test_bag_info_reports_episodes(explore_bag):
     assert result.returncode == 0, result.stderr
     assert "3 complete, 0 truncated" in result.stdout
     assert "/camera/image_raw" in result.stdout and "sensor_msgs/msg/Image" in result.stdout
+
+
+def test_the_same_seed_records_the_same_episodes_under_cpu_load(explore_bag, tmp_path):
+    """Exploration data is a pure function of its seed: the actions come from (seed, frame
+    stamp), and a lockstep sim waits (publishing a frame again) instead of stepping on zero."""
+    burners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(3)]
+    try:
+        again = tmp_path / "explore3_loaded"
+        result = subprocess.run(
+            [
+                str(REPO / "dlgpd"),
+                "explore",
+                "--episodes",
+                "3",
+                "--bag",
+                str(again),
+                "--seed",
+                "7",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+    finally:
+        for burner in burners:
+            burner.kill()
+            burner.wait()
+    assert result.returncode == 0, result.stdout + result.stderr
+    first, second = load_episodes(explore_bag), load_episodes(again)
+    assert len(first.episodes) == len(second.episodes) == 3
+    for a, b in zip(first.episodes, second.episodes, strict=True):
+        np.testing.assert_array_equal(a.frames, b.frames)
+        np.testing.assert_array_equal(a.first_action, b.first_action)
+        np.testing.assert_array_equal(a.actions, b.actions)
+        np.testing.assert_array_equal(a.rewards, b.rewards)
+        np.testing.assert_array_equal(a.stamps, b.stamps)
+        np.testing.assert_array_equal(a.states, b.states)

@@ -21,7 +21,7 @@ from conftest import REPO, control_nodes
 pytestmark = pytest.mark.slow
 
 TRIAL_SEEDS = (1, 2, 3)
-LIVE_CEM = {"candidates": 300, "elites": 30, "iterations": 5, "horizon": 30}
+LIVE_CEM = {"candidates": 100, "elites": 10, "iterations": 10, "horizon": 30}  # planner defaults
 NODES = ("sim_bridge", "latent_encoder", "gp_dynamics", "planner", "recorder")
 
 

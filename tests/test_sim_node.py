@@ -121,3 +121,19 @@ def test_bad_reset_requests_fail_cleanly(sim):
     assert next(s for s in sim.steps if s.episode == 1).variant == "mass_1.5"
     sim.probe.wait_for(lambda: sim.diag.get("resets_rejected", 0) == 4, 5, "diagnostics")
     assert sim.launcher.running() == ["sim_bridge"]
+
+
+def test_lockstep_publishes_an_unanswered_frame_again_and_never_steps_on_zero(
+    run_graph, ros_probe
+):
+    probe = SimProbe(ros_probe)
+    sim = dict(SIM, parameters=dict(SIM["parameters"], command_timeout=0.3))
+    launcher = run_graph([sim])
+    ros_probe.wait_for(lambda: len(probe.frames) >= 3, 30, "the first frame, published again")
+    assert not probe.steps, "the sim stepped without a command"
+    stamps = {(f.header.stamp.sec, f.header.stamp.nanosec) for f in probe.frames}
+    assert len(stamps) == 1 and len({bytes(f.data) for f in probe.frames}) == 1
+    step = probe.send_and_step([0.7])
+    assert list(step.effort) == [0.7] and step.step == 0
+    ros_probe.wait_for(lambda: probe.diag.get("command_timeouts", 0) >= 2, 5, "diagnostics")
+    assert "publishing it again" in node_log(launcher, "sim_bridge")

@@ -23,11 +23,13 @@ class MeanModel:
         self.latent_dim = fused.latent_dim
         self._proj, self._weights = fused.projection()
         self._constant = fused.reward_constant
+        self._query = np.ones(2 * fused.input_dim + 1)  # [x, u, (x, u)^2, 1], reused by step
 
     def step(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, float]:
-        q = np.concatenate([x, u])
-        out = self._weights @ np.exp(self._proj @ np.concatenate([q, q * q, [1.0]]))
-        d = self.latent_dim
+        d, din, q = self.latent_dim, self.fused.input_dim, self._query
+        q[:d], q[d:din] = x, u
+        np.multiply(q[:din], q[:din], out=q[din : 2 * din])
+        out = self._weights @ np.exp(self._proj @ q)
         return x + out[:d], -(float(out[d]) + self._constant)
 
     def linearize(self, states: np.ndarray, actions: np.ndarray) -> Expansion:

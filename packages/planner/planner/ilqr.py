@@ -160,26 +160,39 @@ class ILQR:
         return actions
 
     def _backward(self, e: Expansion, actions: np.ndarray, mu: float):
-        """Gains ``k`` H x K, ``K`` H x K x D and the expected reduction terms, or None."""
+        """Gains ``k`` H x K, ``K`` H x K x D and the expected reduction terms, or None.
+
+        One step of the recursion works on z = (x, u) jointly: with J = [fx fu] and the cost's
+        gradient and Hessian in z, Q = l_zz + J' Vxx J and q = l_z + J' Vx are two products;
+        the Levenberg-Marquardt term mu fu' J (precomputed for all steps) regularises the u rows.
+        """
         c = self.config
         h, d = e.fx.shape[0], e.fx.shape[1]
+        jac = np.concatenate([e.fx, e.fu], axis=2)  # H x D x (D + K)
+        grad = np.concatenate([e.lx, e.lu], axis=1)  # H x (D + K)
+        hess = np.concatenate(
+            [
+                np.concatenate([e.lxx, np.swapaxes(e.lux, 1, 2)], axis=2),
+                np.concatenate([e.lux, e.luu], axis=2),
+            ],
+            axis=1,
+        )  # H x (D + K) x (D + K)
+        reg = mu * (np.swapaxes(e.fu, 1, 2) @ jac)  # H x K x (D + K)
+        jac_t = np.swapaxes(jac, 1, 2)
         k_ff = np.zeros_like(actions)
         k_fb = np.zeros((h, self.action_dim, d))
         vx = np.zeros(d)
         vxx = np.zeros((d, d))
-        eye = np.eye(d)
         dv1 = dv2 = 0.0
         lower = np.full(self.action_dim, c.action_low)
         upper = np.full(self.action_dim, c.action_high)
         for t in range(h - 1, -1, -1):
-            fx, fu = e.fx[t], e.fu[t]
-            qx = e.lx[t] + fx.T @ vx
-            qu = e.lu[t] + fu.T @ vx
-            qxx = e.lxx[t] + fx.T @ vxx @ fx
-            vreg = vxx + mu * eye
-            quu = e.luu[t] + fu.T @ vreg @ fu
-            qux = e.lux[t] + fu.T @ vreg @ fx
-            quu = 0.5 * (quu + quu.T)
+            q = grad[t] + jac_t[t] @ vx
+            big_q = hess[t] + jac_t[t] @ (vxx @ jac[t])
+            qx, qu = q[:d], q[d:]
+            qxx = big_q[:d, :d]
+            qux = big_q[d:, :d] + reg[t, :, :d]
+            quu = big_q[d:, d:] + reg[t, :, d:]
             solved = box_qp(
                 quu, qu, lower - actions[t], upper - actions[t], k_ff[min(t + 1, h - 1)]
             )
@@ -193,10 +206,11 @@ class ILQR:
                 if free.any():
                     gain[free] = -np.linalg.solve(quu[np.ix_(free, free)], qux[free])
             k_ff[t], k_fb[t] = kt, gain
+            quu_k = quu @ kt
             dv1 += float(kt @ qu)
-            dv2 += float(0.5 * kt @ quu @ kt)
-            vx = qx + gain.T @ quu @ kt + gain.T @ qu + qux.T @ kt
-            vxx = qxx + gain.T @ quu @ gain + gain.T @ qux + qux.T @ gain
+            dv2 += float(0.5 * kt @ quu_k)
+            vx = qx + gain.T @ (quu_k + qu) + qux.T @ kt
+            vxx = qxx + gain.T @ (quu @ gain + qux) + qux.T @ gain
             vxx = 0.5 * (vxx + vxx.T)
         return k_ff, k_fb, dv1, dv2
 
@@ -217,7 +231,7 @@ class ILQR:
         new_states[0], total = x0, 0.0
         for t in range(actions.shape[0]):
             u = actions[t] + alpha * k_ff[t] + k_fb[t] @ (new_states[t] - states[t])
-            new_actions[t] = np.clip(u, c.action_low, c.action_high)
+            new_actions[t] = np.minimum(np.maximum(u, c.action_low), c.action_high)
             nxt, cost = model.step(new_states[t], new_actions[t])
             new_states[t + 1], total = nxt, total + float(cost)
         return new_states, new_actions, total

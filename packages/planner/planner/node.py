@@ -54,7 +54,10 @@ class Planner(TotalNode):
     # -- model-free policies ----------------------------------------------------------------
     def _on_image(self, msg: Image) -> None:
         start = time.perf_counter()
-        action = self.policy.act()
+        stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        if stamp_ns < 0:
+            raise ValueError(f"frame stamp before time zero ({stamp_ns} ns)")  # counted, dropped
+        action = self.policy.act(stamp_ns)
         self._publish(action, self.policy.name, msg.header, start, planned=action)
 
     def _publish(

@@ -32,8 +32,8 @@ class PlannerConfig:
     keep_elites: int = 5
     noise_beta: float = 2.0
     dynamics: str = "gp_dynamics"
-    method: str = "cem"
-    ilqr_iterations: int = 3
+    method: str = "cem_ilqr"  # CEM proposes, iLQR refines (README, "Planning methods")
+    ilqr_iterations: int = 2
     plan_budget: float = 0.035
     latent_timeout: float = 0.25
     dynamics_timeout: float = 1.5
@@ -91,7 +91,8 @@ class PlannerConfig:
 
 DESCRIPTIONS = {
     "policy": f"one of {POLICIES}",
-    "seed": "seed of the random policy (same seed, same action sequence)",
+    "seed": "seed of the random policy: the action for a frame is drawn from (seed, the frame's "
+    "stamp), so the same seed and sim clock give the same actions",
     "action_dim": "number of actuated joints",
     "action_low": "lower torque limit (N m)",
     "action_high": "upper torque limit (N m)",
@@ -120,17 +121,19 @@ DESCRIPTIONS = {
 
 
 class RandomPolicy:
-    """Actions ~ U(low, high), i.i.d. per step, from a seeded generator."""
+    """Actions ~ U(low, high), i.i.d. per frame: a pure function of the seed and the frame's
+    stamp (not of a stream position), so a lost, late or repeated frame changes no other
+    action, and a recording is a function of its seed whatever the machine load."""
 
     name = "random"
 
     def __init__(self, config: PlannerConfig) -> None:
         self._config = config
-        self._rng = np.random.default_rng(config.seed)
 
-    def act(self) -> np.ndarray:
+    def act(self, stamp_ns: int = 0) -> np.ndarray:
         c = self._config
-        return self._rng.uniform(c.action_low, c.action_high, size=c.action_dim)
+        rng = np.random.default_rng([c.seed, int(stamp_ns)])
+        return rng.uniform(c.action_low, c.action_high, size=c.action_dim)
 
 
 class ZeroPolicy:
@@ -141,7 +144,7 @@ class ZeroPolicy:
     def __init__(self, config: PlannerConfig) -> None:
         self._dim = config.action_dim
 
-    def act(self) -> np.ndarray:
+    def act(self, stamp_ns: int = 0) -> np.ndarray:
         return np.zeros(self._dim)
 
 

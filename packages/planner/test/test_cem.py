@@ -46,14 +46,19 @@ def test_bad_cem_settings_are_rejected():
         CEMConfig(candidates=10, elites=20)
 
 
-def test_random_policy_is_seeded_and_bounded():
-    a = [make_policy(PlannerConfig(seed=4)).act() for _ in range(1)]
+def test_random_policy_is_a_function_of_seed_and_frame_stamp():
+    stamps = [50_000_000 * k for k in range(200)]
     p1, p2 = make_policy(PlannerConfig(seed=4)), make_policy(PlannerConfig(seed=4))
-    seq1 = np.array([p1.act() for _ in range(100)])
-    seq2 = np.array([p2.act() for _ in range(100)])
+    seq1 = np.array([p1.act(t) for t in stamps])
+    seq2 = np.array([p2.act(t) for t in reversed(stamps)])[::-1]  # any order, same actions
     np.testing.assert_array_equal(seq1, seq2)
-    assert np.all(np.abs(seq1) <= 2.0) and seq1.std() > 0.9 and a
-    assert np.all(make_policy(PlannerConfig(policy="zero")).act() == 0)
+    np.testing.assert_array_equal(p1.act(stamps[7]), seq1[7])  # a repeated frame: same action
+    assert np.all(np.abs(seq1) <= 2.0) and seq1.std() > 0.9
+    other = np.array([make_policy(PlannerConfig(seed=5)).act(t) for t in stamps])
+    assert not np.allclose(other, seq1)
+    wide = make_policy(PlannerConfig(seed=4, action_dim=3)).act(stamps[3])
+    assert wide.shape == (3,) and len(set(wide)) == 3
+    assert np.all(make_policy(PlannerConfig(policy="zero")).act(stamps[1]) == 0)
 
 
 def test_core_imports_no_ros():

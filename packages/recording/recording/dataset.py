@@ -125,6 +125,11 @@ def load_episodes(path: str | Path, namespace: str | None = None) -> Dataset:
                 continue
             t = _stamp_ns(msg.header)
             if t in frames:
+                # a lockstep sim publishes a frame again when no command answered it: the
+                # same pixels, harmless; different pixels under one stamp are ambiguous
+                if np.array_equal(frames[t], image):
+                    dataset.skipped["repeated_frames"] += 1
+                    continue
                 ambiguous.add(t)
             frames[t] = image
         elif m.topic == topics[STEP_TOPIC]:

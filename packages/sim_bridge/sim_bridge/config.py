@@ -62,7 +62,8 @@ DESCRIPTIONS: dict[str, str] = {
     "max_episodes": "stop stepping after this many episodes (0 = run until shut down)",
     "initial_state": "random: exploration U(-pi,pi) x U(-8,8); swingup: pi+-0.05, +-0.05",
     "seed": "seed of the initial-state sampler",
-    "command_timeout": "lockstep: seconds to wait for a command before applying zero (counted)",
+    "command_timeout": "lockstep: seconds without a command after which the frame is published "
+    "again (counted as command_timeouts); lockstep never applies an effort it was not sent",
     "autostart": "start the first episode at once; false: stay idle until a ~/reset call",
     "wait_for_subscribers": "before the first frame, wait for this many image subscribers "
     "(and, in lockstep, one command publisher)",

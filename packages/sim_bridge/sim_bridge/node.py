@@ -244,6 +244,21 @@ class SimBridge(TotalNode):
             self._take_command()  # a stale command never answers a new frame
             self._publish_frame()
             command, reset_pending = self._await_command()
+            while command is None and not reset_pending and not self._episode_over():
+                if self._stop.is_set():
+                    return
+                # Lockstep has no deadline: never step on an effort nobody sent. The frame may
+                # have been lost (a subscriber still matching at start-up) or the controller
+                # is restarting: publish the same frame again (same state, same stamp).
+                self.counters["command_timeouts"] += 1
+                if self.counters["command_timeouts"] == 1:
+                    self.get_logger().warning(
+                        f"no command {self.config.command_timeout} s after frame "
+                        f"{self._step_index} of episode {self._episode}; publishing it again "
+                        "(lockstep waits; further ones are only counted in /diagnostics)"
+                    )
+                self._publish_frame()
+                command, reset_pending = self._await_command()
             if self._stop.is_set():
                 return
             if self._episode_over():
@@ -256,9 +271,6 @@ class SimBridge(TotalNode):
                 if not self._finish_or_next(truncated=True):
                     return
                 continue
-            if command is None:
-                self.counters["command_timeouts"] += 1
-                command = 0.0
             self._apply(command)
 
     def _run_realtime(self) -> None:

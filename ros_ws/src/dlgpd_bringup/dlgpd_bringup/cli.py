@@ -182,8 +182,8 @@ def _add_control_parsers(sub) -> None:
         "--method",
         default=None,
         choices=["cem", "ilqr", "cem_ilqr"],
-        help="the planner's method at start (changeable while running: planner parameter "
-        "'method')",
+        help="the planner's method at start (default cem_ilqr; changeable while running: "
+        "planner parameter 'method')",
     )
     co.add_argument("--graph", default="control", help="graph YAML (default: the shipped one)")
     co.add_argument("--log-dir", default=None, help="per-node logs (default bags/logs/BAGNAME)")
@@ -374,11 +374,16 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--steps", type=int, default=150, help="planned steps per trial")
     ev.add_argument(
         "--method",
-        default="cem",
+        default=None,
         choices=["cem", "ilqr", "cem_ilqr"],
-        help="planning method (cem_ilqr: CEM proposes, iLQR refines)",
+        help="planning method (cem_ilqr: CEM proposes, iLQR refines; default: the planner's)",
     )
-    ev.add_argument("--ilqr-iterations", type=int, default=3, help="iLQR iterations per step")
+    ev.add_argument(
+        "--ilqr-iterations",
+        type=int,
+        default=None,
+        help="iLQR iterations per step (default: the planner's)",
+    )
     ev.add_argument(
         "--plan-budget",
         type=float,

@@ -58,6 +58,10 @@ def run_evaluation(args) -> int:
             *mean_snapshots(model, evidence, args.posterior, args.inducing_points)
         )
     config = cem_config(args)
+    if args.method is None:  # iLQR needs the mean snapshot, not sampled rewards
+        args.method = "cem" if args.reward_samples else PlannerConfig.method
+    if args.ilqr_iterations is None:
+        args.ilqr_iterations = PlannerConfig.ilqr_iterations
     if args.plan_budget is None:
         args.plan_budget = PlannerConfig.plan_budget if args.cem == "fast" else 0.0
     print(

@@ -20,6 +20,7 @@ from latent_encoder.preprocess import FrameStacker
 from planner.cem import CEM, CEMConfig
 from planner.ilqr import ILQRConfig
 from planner.methods import MethodPlanner
+from planner.policies import PlannerConfig
 from sim_bridge.env import PendulumEnv
 
 TRIAL_STEPS = 150
@@ -69,7 +70,7 @@ def run_trial(
     steps: int = TRIAL_STEPS,
     reward_samples: int = 0,
     method: str = "cem",
-    ilqr_iterations: int = 3,
+    ilqr_iterations: int = PlannerConfig.ilqr_iterations,
     plan_budget: float | None = None,
 ) -> Trial:
     """One swing-up from theta = pi +- 0.05, theta_dot = +-0.05 (seeded), ``steps`` planned steps.

@@ -1,0 +1,50 @@
+"""The perfect-model yardstick: CEM on the simulator's equations solves every variant, and the
+command writes what it prints."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from dlgpd_bringup.evaluate_cmd import CEM_PRESETS
+from dlgpd_bringup.yardstick import perfect_trial
+from planner.policies import PlannerConfig
+
+
+def test_fast_preset_is_the_live_planners_cem():
+    assert CEM_PRESETS["fast"] == PlannerConfig(policy="cem").cem()
+
+
+@pytest.mark.parametrize("variant", ["mass_1.5", "inverted_action"])
+def test_perfect_model_swings_up_changed_pendulums(variant):
+    trial = perfect_trial(CEM_PRESETS["fast"], variant, seed=0)
+    assert trial.success, trial.total
+    # hanging still from the bottom scores about -1480; a swing-up stays far above it
+    assert trial.total > -700
+
+
+def test_yardstick_command_writes_its_record(tmp_path):
+    out = tmp_path / "y.json"
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "dlgpd_bringup.cli",
+            "yardstick",
+            "--variant",
+            "mass_0.2",
+            "--episodes",
+            "1",
+            "--steps",
+            "30",
+            "--json",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    record = json.loads(out.read_text())["mass_0.2"]
+    assert len(record["episodes"]) == 1 and f"{record['mean_return']:8.1f}" in proc.stdout
