@@ -293,7 +293,7 @@ print(json.dumps(out))
 
 def bench_methods(rollouts: int = 50, plans: int = 40) -> dict:
     """ROS-free: ms per plan of each planning method (live settings, sparse means, 1 thread),
-    with the live 35 ms budget and without one, from encoded evidence states."""
+    with the live budget (planner default) and without one, from encoded evidence states."""
     code = f"""
 import json, time, torch, numpy as np
 from gp_dynamics.data import load_rollouts, select_rollouts

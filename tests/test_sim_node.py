@@ -4,13 +4,13 @@ import math
 
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
-from dlgpd_interfaces.msg import StepInfo
+from dlgpd_interfaces.msg import Latent, StepInfo
 from dlgpd_interfaces.srv import ResetEpisode
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import Float64MultiArray
 
-from conftest import node_log
+from conftest import MODEL, node_log
 
 QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
 SIM = {
@@ -137,3 +137,26 @@ def test_lockstep_publishes_an_unanswered_frame_again_and_never_steps_on_zero(
     assert list(step.effort) == [0.7] and step.step == 0
     ros_probe.wait_for(lambda: probe.diag.get("command_timeouts", 0) >= 2, 5, "diagnostics")
     assert "publishing it again" in node_log(launcher, "sim_bridge")
+
+
+def test_a_repeated_frame_gets_its_latent_again(run_graph, ros_probe):
+    """Lockstep control survives a lost answer: the sim repeats the frame, the encoder repeats
+    the frame's latent (instead of dropping the duplicate), so a planner can answer it."""
+    probe = SimProbe(ros_probe)
+    latents = []
+    ros_probe.node.create_subscription(Latent, "latent", latents.append, QOS)
+    sim = dict(SIM, parameters=dict(SIM["parameters"], command_timeout=0.5))
+    encoder = {
+        "name": "latent_encoder",
+        "package": "latent_encoder",
+        "executable": "latent_encoder",
+        "parameters": {"model": MODEL},
+    }
+    sim["parameters"]["wait_for_subscribers"] = 2
+    run_graph([encoder, sim])
+    ros_probe.wait_for(lambda: len(latents) >= 3, 60, "the first latent, published again")
+    stamps = {(m.header.stamp.sec, m.header.stamp.nanosec) for m in latents}
+    assert len(stamps) == 1 and len({tuple(m.mean) for m in latents}) == 1
+    assert latents[0].episode == 0 and latents[0].step == 0
+    probe.send_and_step([0.3])
+    ros_probe.wait_for(lambda: any(m.step == 1 for m in latents), 10, "the next latent")

@@ -16,10 +16,11 @@ mkdir -p "$out"
 for pool in standard $variants; do
   [ -f "bags/transfer_$pool/metadata.yaml" ] || { echo "missing bags/transfer_$pool: run tools/make_bags.sh" >&2; exit 2; }
 done
-# shellcheck disable=SC2086
-./dlgpd yardstick --variant $variants --episodes 3 --seed 0 --cem fast --json "$out/perfect_fast.json"
-# shellcheck disable=SC2086
-./dlgpd yardstick --variant $variants --episodes 3 --seed 0 --cem paper --json "$out/perfect_paper.json"
+for cem in fast paper; do  # perfect-model yardsticks on the same start seeds (kept if present)
+  # shellcheck disable=SC2086
+  [ -f "$out/perfect_$cem.json" ] || ./dlgpd yardstick --variant $variants --episodes 3 --seed 0 \
+    --cem "$cem" --json "$out/perfect_$cem.json"
+done
 for variant in $variants; do
   for evidence in matching standard; do
     pool="$variant"; [ "$evidence" = standard ] && pool=standard

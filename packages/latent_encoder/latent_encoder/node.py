@@ -37,6 +37,7 @@ class LatentEncoderNode(TotalNode):
         self.model_id = encoder.checkpoint_id
         self.stream = LatentStream(encoder, self.config)
         self._stamps: dict[int, object] = {}
+        self._last: tuple[int, Latent] | None = None  # (frame stamp, latent) published last
         qos = QoSProfile(depth=self.config.qos_depth, reliability=ReliabilityPolicy.RELIABLE)
         self.latent_pub = self.create_publisher(Latent, "latent", qos)
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
@@ -67,6 +68,11 @@ class LatentEncoderNode(TotalNode):
         out, reason = self.stream.push_frame(frame, time.monotonic())
         if self.stream.waiting and self.config.step_wait > 0 and self._poll.is_canceled():
             self._poll.reset()
+        if reason == "stamp" and self._last is not None and self._last[0] == stamp:
+            # a lockstep sim publishes a frame again when nobody answered it: answer it again
+            self.stream.counters["republished"] += 1
+            self.latent_pub.publish(self._last[1])
+            return
         if reason is not None:
             self._stamps.pop(stamp, None)
             if self.stream.dropped[reason] == 1:
@@ -96,13 +102,14 @@ class LatentEncoderNode(TotalNode):
             if header is not None:
                 msg.header = header
             self.latent_pub.publish(msg)
+            self._last = (latent.stamp, msg)
         if len(self._stamps) > 100:  # headers of frames that never produced a latent
             for key in sorted(self._stamps)[:-10]:
                 del self._stamps[key]
 
     def _publish_diagnostics(self) -> None:
         counts, dropped = self.stream.counters, self.stream.dropped
-        keys = ("encoded", "restarts", "frames_without_step_info")
+        keys = ("encoded", "restarts", "frames_without_step_info", "republished")
         values = {k: counts[k] for k in keys} | {f"dropped_{r}": dropped[r] for r in DROP_REASONS}
         publish_counters(
             self,

@@ -23,7 +23,7 @@ class PlannerConfig:
     horizon: int = 30
     # iCEM-style: few candidates, many iterations, kept elites, smooth noise. On this 2-core
     # machine one 300-candidate iteration costs ~18 ms, so 300 x 5 ran 1 iteration in the 35 ms
-    # budget; 100 x 10 runs ~4 (README, "Planner").
+    # budget; 100 candidates cost ~8 ms per iteration (README, "Planning methods").
     candidates: int = 100
     elites: int = 10
     iterations: int = 10
@@ -34,7 +34,7 @@ class PlannerConfig:
     dynamics: str = "gp_dynamics"
     method: str = "cem_ilqr"  # CEM proposes, iLQR refines (README, "Planning methods")
     ilqr_iterations: int = 2
-    plan_budget: float = 0.035
+    plan_budget: float = 0.030  # 20 Hz: 50 ms per step, ~5 ms transport and encoding
     latent_timeout: float = 0.25
     dynamics_timeout: float = 1.5
     threads: int = 1

@@ -390,12 +390,16 @@ def _relative_bags(bags: list[str], root: Path) -> list[str]:
 
 def _preflight(model: str, bags: list[Path]) -> None:
     """Fail in a second, not after the start timeout, when a node could only crash-loop."""
+    from gp_dynamics.fitness import unfit_warning
     from latent_encoder.checkpoint import CheckpointError, read_checkpoint
 
     try:
-        read_checkpoint(model)
+        record, _ = read_checkpoint(model)
     except CheckpointError as exc:
         raise SystemExit(f"dlgpd control: {exc}") from None
+    warning = unfit_warning(record, model)
+    if warning:
+        print(f"dlgpd control: {warning}", file=sys.stderr, flush=True)
     for bag in bags:
         if not bag.is_dir() or not any(bag.glob("*.mcap")):
             raise SystemExit(f"dlgpd control: evidence bag {bag} does not exist or has no .mcap")

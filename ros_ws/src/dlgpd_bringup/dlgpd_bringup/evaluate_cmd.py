@@ -5,12 +5,14 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import sys
 import time
 from pathlib import Path
 
 import torch
 from gp_dynamics.data import load_rollouts, select_rollouts
 from gp_dynamics.evidence import build_evidence
+from gp_dynamics.fitness import unfit_warning
 from gp_dynamics.model import Dynamics, load_model, mean_snapshots
 from gp_dynamics.posterior import FusedMean
 from gp_dynamics.store import GPDynamicsConfig
@@ -45,6 +47,9 @@ def run_evaluation(args) -> int:
         args.inducing_points = GPDynamicsConfig.inducing_points  # the live graph's default
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
     loaded = load_model(args.model)
+    warning = unfit_warning(loaded.record, args.model)
+    if warning:
+        print(f"evaluate: {warning}", file=sys.stderr, flush=True)
     model = loaded.model
     pool = load_rollouts(args.evidence, model.network.resolution)
     chosen = select_rollouts(pool, args.max_rollouts, args.evidence_seed)

@@ -13,6 +13,7 @@ from pathlib import Path
 import torch
 from gp_dynamics.data import bag_digest, load_rollouts
 from gp_dynamics.evidence import encode_rollouts
+from gp_dynamics.fitness import verdict
 from gp_dynamics.model import load_model
 from gp_dynamics.training import PRESETS, STATE_FILE, ResumeError, train
 from latent_encoder.networks import CONFIGS
@@ -199,6 +200,7 @@ def run_training(args) -> None:
         "init": {"model": str(args.init), "checkpoint_id": init.checkpoint_id} if init else None,
         "resumed": bool(args.resume),
         "validation": validation,
+        "fitness": verdict(validation).as_dict(),
         "final_epoch": dataclasses.asdict(logs[-1]) if logs else {},
         "machine": {
             "threads": torch.get_num_threads(),
@@ -223,3 +225,6 @@ def run_training(args) -> None:
             f"{val['image_mae'][0]:.4f} h{val['horizon']} {val['image_mae'][-1]:.4f}; "
             f"one-step reward RMSE {val['reward_rmse_one_step']:.3f}"
         )
+    judged = verdict(validation)
+    print(f"train: model judged {judged.summary()}")
+    print(f"  (rule: {judged.rule})")
