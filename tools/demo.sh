@@ -1,13 +1,14 @@
 #!/usr/bin/env bash
 # make demo: the transfer story on the shipped model, through the live ROS 2 graph in real time.
-#  1. record standard evidence; start the control graph (sim, encoder, gp_dynamics, CEM planner,
+#  1. record standard evidence; start the control graph (sim, encoder, gp_dynamics, CEM+iLQR planner,
 #     recorder) at 20 Hz and swing up the standard pendulum;
-#  2. switch the sim to a changed pole (DEMO_VARIANT, default mass_1.5): the controller struggles;
+#  2. switch the sim to a changed system (DEMO_VARIANT, default inverted_action: an inverted
+#     motor; mass_1.5 for a heavier pole): the controller struggles;
 #  3. record an exploration bag on the changed system and swap the GP evidence with one service
 #     call while the graph keeps running; 4. swing up the changed pendulum again.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-variant="${DEMO_VARIANT:-mass_1.5}"
+variant="${DEMO_VARIANT:-inverted_action}"
 run="demo-$(date +%Y%m%d-%H%M%S)"
 dir="bags/$run"
 export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-$((60 + $$ % 40))}"

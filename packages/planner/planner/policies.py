@@ -34,7 +34,7 @@ class PlannerConfig:
     dynamics: str = "gp_dynamics"
     method: str = "cem_ilqr"  # CEM proposes, iLQR refines (README, "Planning methods")
     ilqr_iterations: int = 2
-    plan_budget: float = 0.030  # 20 Hz: 50 ms per step, ~5 ms transport and encoding
+    plan_budget: float = 0.035  # 20 Hz: 50 ms per step, ~5 ms transport and encoding
     latent_timeout: float = 0.25
     dynamics_timeout: float = 1.5
     threads: int = 1

@@ -43,7 +43,7 @@ def perfect_trial(config: CEMConfig, variant: str, seed: int, steps: int = TRIAL
             started = time.perf_counter()
             actions = cem.plan(_true_objective(env.state(), truth)).actions
             trial.plan_ms.append((time.perf_counter() - started) * 1e3)
-            trial.rewards.append(env.step(float(np.clip(actions[0, 0], -2, 2))).reward)
+            trial.rewards.append(env.step(float(np.clip(float(actions[0, 0]), -2.0, 2.0))).reward)
     finally:
         env.close()
     return trial
