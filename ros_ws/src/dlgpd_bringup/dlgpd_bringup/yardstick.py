@@ -13,14 +13,13 @@ import json
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from dlgpd_bringup.evaluate_cmd import CEM_PRESETS
 from dlgpd_bringup.evaluation import TRIAL_STEPS, Trial, summary
 from planner.cem import CEM, CEMConfig
 from sim_bridge import pendulum
-from sim_bridge.env import PendulumEnv
+from sim_bridge.env import PendulumEnv, sanitize_effort
 
 
 def _true_objective(state: tuple[float, float], truth: pendulum.Variant):
@@ -43,7 +42,8 @@ def perfect_trial(config: CEMConfig, variant: str, seed: int, steps: int = TRIAL
             started = time.perf_counter()
             actions = cem.plan(_true_objective(env.state(), truth)).actions
             trial.plan_ms.append((time.perf_counter() - started) * 1e3)
-            trial.rewards.append(env.step(float(np.clip(float(actions[0, 0]), -2.0, 2.0))).reward)
+            effort, _ = sanitize_effort(actions[0].double().numpy())  # as the sim node does
+            trial.rewards.append(env.step(effort).reward)
     finally:
         env.close()
     return trial
