@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from conftest import REPO, control_nodes
+from dlgpd_common.stamps import stamp_ns
 
 pytestmark = pytest.mark.slow
 
@@ -415,7 +416,7 @@ def test_every_node_killed_mid_episode_is_respawned_and_control_resumes(
 
     def on_image(msg):
         with lock:
-            image_times.append((client._ns(msg.header.stamp), time.monotonic()))
+            image_times.append((stamp_ns(msg.header.stamp), time.monotonic()))
 
     client.node.create_subscription(
         Image,
@@ -476,7 +477,7 @@ def test_every_node_killed_mid_episode_is_respawned_and_control_resumes(
         assert reader.message_count == sum(f["messages"] for f in info["files"])
     store = typestore()
     stamps = {
-        client._ns(store.deserialize_cdr(m.data, m.msgtype).header.stamp)
+        stamp_ns(store.deserialize_cdr(m.data, m.msgtype).header.stamp)
         for m in read_messages(bag, topics={"/camera/image_raw"})
     }
     killed_at = kills["recorder"]["at"]

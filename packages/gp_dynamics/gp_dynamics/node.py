@@ -25,6 +25,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from dlgpd_common.diagnostics import ERROR, OK, publish_counters
 from dlgpd_common.ros_params import declare_config
 from dlgpd_common.spin import spin_node
+from dlgpd_common.stamps import stamp_ns
 from dlgpd_common.total import TotalNode
 from gp_dynamics.live import EpisodeCollector
 from gp_dynamics.model import load_model
@@ -37,10 +38,6 @@ LATCHED = QoSProfile(
 
 
 MODES = ("replace", "append")
-
-
-def _ns(stamp) -> int:
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
 def _time(t: float) -> Time:
@@ -209,12 +206,12 @@ class GPDynamicsNode(TotalNode):
 
     def _on_latent(self, msg: Latent) -> None:
         with self._collector_lock:
-            self.collector.on_latent(_ns(msg.header.stamp), msg.mean, msg.model_id)
+            self.collector.on_latent(stamp_ns(msg.header.stamp), msg.mean, msg.model_id)
 
     def _on_step(self, msg: StepInfo) -> None:
         with self._collector_lock:
             self.collector.on_step(
-                _ns(msg.header.stamp),
+                stamp_ns(msg.header.stamp),
                 int(msg.episode),
                 int(msg.step),
                 msg.effort,

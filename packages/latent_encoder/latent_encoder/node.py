@@ -13,6 +13,7 @@ from sensor_msgs.msg import Image
 from dlgpd_common.diagnostics import OK, WARN, publish_counters
 from dlgpd_common.ros_params import declare_config
 from dlgpd_common.spin import spin_node
+from dlgpd_common.stamps import stamp_ns
 from dlgpd_common.total import TotalNode
 from latent_encoder.checkpoint import load_encoder
 from latent_encoder.stream import (
@@ -22,10 +23,6 @@ from latent_encoder.stream import (
     Frame,
     LatentStream,
 )
-
-
-def _nanoseconds(stamp) -> int:
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
 class LatentEncoderNode(TotalNode):
@@ -57,12 +54,12 @@ class LatentEncoderNode(TotalNode):
     def _on_step(self, msg: StepInfo) -> None:
         self._emit(
             self.stream.push_step(
-                _nanoseconds(msg.header.stamp), int(msg.episode), int(msg.step), msg.episode_end
+                stamp_ns(msg.header.stamp), int(msg.episode), int(msg.step), msg.episode_end
             )
         )
 
     def _on_image(self, msg: Image) -> None:
-        stamp = _nanoseconds(msg.header.stamp)
+        stamp = stamp_ns(msg.header.stamp)
         frame = Frame(stamp, msg.encoding, msg.height, msg.width, msg.step, bytes(msg.data))
         self._stamps[stamp] = msg.header
         out, reason = self.stream.push_frame(frame, time.monotonic())

@@ -20,6 +20,7 @@ from std_msgs.msg import Float64MultiArray
 from dlgpd_common.diagnostics import OK, WARN, publish_counters
 from dlgpd_common.ros_params import declare_config
 from dlgpd_common.spin import spin_node
+from dlgpd_common.stamps import stamp_ns
 from dlgpd_common.total import TotalNode
 from planner.policies import DESCRIPTIONS, PlannerConfig, make_policy
 
@@ -54,10 +55,10 @@ class Planner(TotalNode):
     # -- model-free policies ----------------------------------------------------------------
     def _on_image(self, msg: Image) -> None:
         start = time.perf_counter()
-        stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-        if stamp_ns < 0:
-            raise ValueError(f"frame stamp before time zero ({stamp_ns} ns)")  # counted, dropped
-        action = self.policy.act(stamp_ns)
+        ns = stamp_ns(msg.header.stamp)
+        if ns < 0:
+            raise ValueError(f"frame stamp before time zero ({ns} ns)")  # counted, dropped
+        action = self.policy.act(ns)
         self._publish(action, self.policy.name, msg.header, start, planned=action)
 
     def _publish(

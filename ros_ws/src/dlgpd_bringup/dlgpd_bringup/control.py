@@ -24,6 +24,7 @@ from dlgpd_bringup.evaluation import SwingupScore
 from dlgpd_bringup.explore import _check_alive, with_parameters
 from dlgpd_bringup.graphs import graph_path
 from dlgpd_bringup.launcher import Launcher, load_graph
+from dlgpd_common.stamps import stamp_ns
 from planner.policies import PlannerConfig
 
 DEFAULT_DOMAIN = "42"
@@ -117,16 +118,12 @@ class GraphClient:
         while self._running:
             self.executor.spin_once(timeout_sec=0.05)
 
-    @staticmethod
-    def _ns(stamp) -> int:
-        return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
-
     def _on_image(self, msg) -> None:
         with self._lock:
-            self.image_arrival[self._ns(msg.header.stamp)] = time.monotonic()
+            self.image_arrival[stamp_ns(msg.header.stamp)] = time.monotonic()
 
     def _on_plan(self, msg) -> None:
-        now, stamp = time.monotonic(), self._ns(msg.header.stamp)
+        now, stamp = time.monotonic(), stamp_ns(msg.header.stamp)
         first = msg.planned_actions[0] if len(msg.planned_actions) else float("nan")
         with self._lock:
             # the first answer per frame (a later latent-timeout zero reuses the last stamp)
@@ -234,7 +231,7 @@ class GraphClient:
         with self._lock:
             infos = list(self.steps.pop(episode, []))
         after = self.fresh_diag("sim_bridge", after=ended_at)
-        stamps = [self._ns(s.header.stamp) for s in infos if len(s.effort)]
+        stamps = [stamp_ns(s.header.stamp) for s in infos if len(s.effort)]
         latency, zeros, ids = [], 0, []
         time.sleep(0.05)  # the PlanInfo of the last frame
         with self._lock:
