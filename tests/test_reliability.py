@@ -16,7 +16,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import REPO, control_nodes
+from conftest import REPO, control_nodes, node_log
 from dlgpd_common.stamps import stamp_ns
 
 pytestmark = pytest.mark.slow
@@ -468,11 +468,11 @@ def test_every_node_killed_mid_episode_is_respawned_and_control_resumes(
     assert all(k["respawn_s"] <= 2.0 for k in kills.values()), kills
     assert launcher.restarts() == {n: 1 for n in kills}
     client.wait_for_recorder()
-    launcher.stop()
+    codes = launcher.stop()
     # the bag: the killed recorder's file repaired and kept, the respawned one's continues it
     info = bag_info(bag)
     assert info["recorder_restarts"] == 1 and len(info["files"]) >= 2, info["files"]
-    assert recover(bag).rewritten == []
+    assert recover(bag).rewritten == [], (codes, node_log(launcher, "recorder")[-3000:])
     with Reader(bag) as reader:
         assert reader.message_count == sum(f["messages"] for f in info["files"])
     store = typestore()
