@@ -146,3 +146,63 @@ def test_init_fine_tunes_from_the_given_weights(tiny_network):
     training.CONFIGS["fast"] = NetworkConfig("wider", 16, (8, 16), 3, (16, 8))
     with pytest.raises(ValueError, match="--init model has network"):
         training.train(rollouts, one_epoch, init=base)
+
+
+SELECTING = training.TrainConfig(**{**CONFIG.__dict__, "select_every": 1, "select_from": 0.0})
+
+
+def test_selection_keeps_the_best_validated_checkpoint_and_trains_as_without(tiny_network):
+    rollouts = fake(episodes=8)
+    plain, plain_logs, _ = training.train(rollouts, CONFIG, log=lambda _: None)
+    chosen, logs, validation = training.train(rollouts, SELECTING, log=lambda _: None)
+    # validating draws no random numbers: the run trains exactly as without selection
+    assert [e.loss for e in logs] == [e.loss for e in plain_logs]
+    picked = validation["selection"]
+    scores = {c["epoch"]: c["latent_rmse"] for c in picked["checkpoints"]}
+    assert sorted(scores) == [1, 2, 3, 4] and picked["from_epoch"] == 1
+    assert picked["chosen_epoch"] == min(scores, key=scores.get)
+    # the returned weights are the chosen epoch's: their validation is that epoch's score
+    assert validation["latent_rmse"][-1] == pytest.approx(min(scores.values()), rel=1e-6)
+    same = all(
+        torch.equal(a, b)
+        for a, b in zip(plain.state_dict().values(), chosen.state_dict().values(), strict=True)
+    )
+    assert same == (picked["chosen_epoch"] == 4)
+    # three start points per held-out episode (first step, last with a full horizon, between)
+    assert validation["start_steps"] == [0, 2, 4]  # 7 observations, horizon 2
+
+
+def test_resume_keeps_the_selection(tmp_path, tiny_network):
+    rollouts = fake(episodes=8)
+    whole, _, whole_val = training.train(rollouts, SELECTING, log=lambda _: None)
+    state = tmp_path / "train_state.pt"
+
+    def kill_after_two(entry) -> None:
+        if entry.epoch == 2:
+            raise Killed
+
+    with pytest.raises(Killed):
+        training.train(rollouts, SELECTING, kill_after_two, lambda _: None, state_path=state)
+    resumed, _, val = training.train(
+        rollouts, SELECTING, None, lambda _: None, state_path=state, resume=True
+    )
+    assert val["selection"] == whole_val["selection"]
+    for a, b in zip(whole.state_dict().values(), resumed.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+
+
+def test_learning_rate_schedule_and_selection_epochs():
+    config = training.TrainConfig(epochs=11, learning_rate=1e-2, final_learning_rate=1e-3)
+    rates = [config.learning_rate_at(e) for e in range(11)]
+    assert rates[0] == pytest.approx(1e-2) and rates[-1] == pytest.approx(1e-3)
+    assert rates[5] == pytest.approx(5.5e-3)  # half way down the half cosine
+    assert all(a > b for a, b in zip(rates[:-1], rates[1:], strict=True))
+    assert training.TrainConfig(epochs=5).learning_rate_at(3) == 3e-3  # constant by default
+    every = training.TrainConfig(epochs=250, select_every=10, select_from=0.4)
+    assert [e for e in range(1, 251) if every.selects_at(e)] == list(range(100, 251, 10))
+    odd = training.TrainConfig(epochs=25, select_every=10, select_from=0.5)
+    assert [e for e in range(1, 26) if odd.selects_at(e)] == [20, 25]  # the last epoch too
+    assert not any(training.TrainConfig(epochs=5).selects_at(e) for e in range(1, 6))
+    for bad in ({"final_learning_rate": 0.0}, {"select_every": -1}, {"select_from": 1.5}):
+        with pytest.raises(ValueError):
+            training.TrainConfig(**bad)

@@ -303,6 +303,20 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--epochs", type=int, default=None, help="override the recipe's epochs")
     tr.add_argument("--batch", type=int, default=None, help="transitions per batch")
     tr.add_argument("--lr", type=float, default=None, help="Adam learning rate")
+    tr.add_argument(
+        "--final-lr",
+        type=float,
+        default=None,
+        help="decay the learning rate along a half cosine to this at the last epoch "
+        "(default: the recipe's)",
+    )
+    tr.add_argument(
+        "--select-every",
+        type=int,
+        default=None,
+        help="validate every N epochs (open-loop latent RMSE, held-out episodes) and keep "
+        "the best checkpoint; 0 keeps the last epoch (default: the recipe's)",
+    )
     tr.add_argument("--seed", type=int, default=0, help="seed of initialisation and shuffling")
     tr.add_argument("--max-rollouts", type=int, default=0, help="use at most N rollouts (0 = all)")
     tr.add_argument(

@@ -104,6 +104,8 @@ def command_line(args) -> str:
         ("--epochs", args.epochs),
         ("--batch", args.batch),
         ("--lr", args.lr),
+        ("--final-lr", args.final_lr),
+        ("--select-every", args.select_every),
         ("--max-rollouts", args.max_rollouts or None),
         ("--window", args.window if args.window != 28 else None),
         ("--init", args.init),
@@ -148,6 +150,10 @@ def run_training(args) -> None:
         overrides["batch_transitions"] = args.batch
     if args.lr is not None:
         overrides["learning_rate"] = args.lr
+    if args.final_lr is not None:
+        overrides["final_learning_rate"] = args.final_lr
+    if args.select_every is not None:
+        overrides["select_every"] = args.select_every
     config = dataclasses.replace(preset, **overrides)
     network = CONFIGS[config.network]
     started = time.monotonic()
@@ -225,6 +231,13 @@ def run_training(args) -> None:
             f"{val['image_mae'][0]:.4f} h{val['horizon']} {val['image_mae'][-1]:.4f}; "
             f"one-step reward RMSE {val['reward_rmse_one_step']:.3f}"
         )
+        chosen = val.get("selection")
+        if chosen:
+            print(
+                f"  checkpoint of epoch {chosen['chosen_epoch']} kept: the lowest open-loop "
+                f"latent RMSE of {len(chosen['checkpoints'])} validated every "
+                f"{chosen['every']} epochs from epoch {chosen['from_epoch']}"
+            )
     judged = verdict(validation)
     print(f"train: model judged {judged.summary()}")
     print(f"  (rule: {judged.rule})")
