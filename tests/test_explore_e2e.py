@@ -158,3 +158,52 @@ def test_the_same_seed_records_the_same_episodes_under_cpu_load(explore_bag, tmp
         np.testing.assert_array_equal(a.rewards, b.rewards)
         np.testing.assert_array_equal(a.stamps, b.stamps)
         np.testing.assert_array_equal(a.states, b.states)
+
+
+def _process_with(argument: str) -> int:
+    """The pid of the process whose command line contains ``argument``."""
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+            except OSError:
+                continue
+            if argument in cmdline:
+                return int(entry.name)
+    raise LookupError(argument)
+
+
+def test_a_stalled_recorder_paces_the_lockstep_sim_and_loses_nothing(tmp_path):
+    """The recorder frozen for 8 s (~2400 frames of an unpaced lockstep run, beyond every queue
+    depth): the sim holds its frames until the recorder catches up; the bag is complete."""
+    import os
+    import signal
+
+    bag = tmp_path / "stalled"
+    params = str(tmp_path / "logs" / "stalled" / "recorder.params.yaml")
+    run = subprocess.Popen(
+        [str(REPO / "dlgpd"), "explore", "--episodes", "150", "--bag", str(bag), "--seed", "9"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 90
+        while sum(f.stat().st_size for f in bag.glob("*.mcap")) < 1_000_000:
+            assert run.poll() is None, run.stdout.read()
+            assert time.monotonic() < deadline, "the bag did not grow"
+            time.sleep(0.05)
+        recorder = _process_with(params)
+        os.kill(recorder, signal.SIGSTOP)
+        time.sleep(8.0)
+        os.kill(recorder, signal.SIGCONT)
+        out, _ = run.communicate(timeout=180)
+    finally:
+        run.kill()
+    assert run.returncode == 0, out
+    assert "150 episodes, 4200 transitions" in out and "warning" not in out, out
+    sim_log = (tmp_path / "logs" / "stalled" / "sim_bridge.log").read_text()
+    assert "waiting for the recorder" in sim_log
+    dataset = load_episodes(bag)
+    assert len(dataset.episodes) == 150 and not dataset.skipped
+    assert all(len(e.frames) == 30 for e in dataset.episodes)

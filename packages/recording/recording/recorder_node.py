@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import importlib
 import os
+import struct
 import time
 from collections import Counter
 from dataclasses import dataclass
 
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import Header
 
 from dlgpd_common.diagnostics import ERROR, OK, WARN, publish_counters
 from dlgpd_common.ros_params import declare_config
@@ -40,6 +42,7 @@ class RecorderConfig:
     max_file_mb: float = 64.0
     max_file_seconds: float = 0.0
     depth: int = 1000
+    progress_of: str = "camera/image_raw"
 
     def __post_init__(self) -> None:
         if not self.bag:
@@ -69,7 +72,17 @@ DESCRIPTIONS = {
     "max_file_mb": "split to a new .mcap file beyond this size",
     "max_file_seconds": "split to a new .mcap file after this many seconds (0 = never)",
     "depth": "subscription queue depth (reliable, keep-last)",
+    "progress_of": "after each message of this topic is written, its header stamp is published "
+    "on ~/progress (std_msgs/Header; a lockstep sim_bridge waits on it) ('' = no progress)",
 }
+
+
+def header_stamp(data: bytes) -> tuple[int, int]:
+    """(sec, nanosec) of a serialized stamped message: its CDR starts with the encapsulation
+    (byte 1: 1 = little endian) and then the std_msgs/Header's stamp."""
+    if len(data) < 12:
+        raise ValueError(f"{len(data)} bytes are too short for a stamped message")
+    return struct.unpack_from("<iI" if data[1] & 1 else ">iI", data, 4)
 
 
 def message_class(msgtype: str):
@@ -141,6 +154,12 @@ class Recorder(TotalNode):
                 f"{self.writer.repaired or 'nothing'}"
             )
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.progress_topic = (
+            self.resolve_topic_name(self.config.progress_of) if self.config.progress_of else ""
+        )
+        self.progress_pub = self.create_publisher(
+            Header, "~/progress", QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
+        )
         self.create_timer(0.5, self._publish_diagnostics)
         self.get_logger().info(f"recording {len(specs)} topics to {self.bag}")
 
@@ -153,12 +172,21 @@ class Recorder(TotalNode):
                     self.writer.set_offered_qos(topic, [qos_to_dict(i.qos_profile) for i in infos])
                 self.writer.write(topic, data, time.time_ns())
                 self.counts[topic] += 1
+                if topic == self.progress_topic:
+                    self._publish_progress(topic, data)
             except Exception as exc:  # noqa: BLE001 (log, count, keep recording)
                 self.errors[topic] += 1
                 if self.errors[topic] == 1:
                     self.get_logger().error(f"cannot record a message on {topic}: {exc!r}")
 
         return on_message
+
+    def _publish_progress(self, topic: str, data: bytes) -> None:
+        """Announce the header stamp of the message just written (read from its raw CDR)."""
+        sec, nanosec = header_stamp(data)
+        msg = Header(frame_id=topic)
+        msg.stamp.sec, msg.stamp.nanosec = sec, nanosec
+        self.progress_pub.publish(msg)
 
     def _publish_diagnostics(self) -> None:
         values = {f"count:{t}": n for t, n in self.counts.items()}

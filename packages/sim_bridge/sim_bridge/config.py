@@ -27,6 +27,7 @@ class SimConfig:
     start_timeout: float = 30.0
     realtime_factor: float = 1.0
     qos_depth: int = 1000
+    recorder_lag_max: int = 0
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -50,6 +51,8 @@ class SimConfig:
             raise ValueError(f"start_timeout must be > 0 s, got {self.start_timeout}")
         if self.qos_depth < 1:
             raise ValueError(f"qos_depth must be >= 1, got {self.qos_depth}")
+        if self.recorder_lag_max < 0:
+            raise ValueError(f"recorder_lag_max must be >= 0, got {self.recorder_lag_max}")
         if not self.realtime_factor > 0:
             raise ValueError(f"realtime_factor must be > 0, got {self.realtime_factor}")
 
@@ -71,6 +74,9 @@ DESCRIPTIONS: dict[str, str] = {
     "realtime_factor": "realtime: wall-clock speed-up (1.0 = 20 Hz for dt = 0.05)",
     "qos_depth": "history depth of the reliable publishers (a lagging subscriber loses nothing "
     "until it is this many messages behind)",
+    "recorder_lag_max": "lockstep: hold the next frame while the recorder (recorder/progress) "
+    "is more than this many frames behind, so a slow recorder loses nothing; keep it well "
+    "below the queue depths (0 = do not wait for a recorder)",
 }
 
 assert set(DESCRIPTIONS) == {f.name for f in fields(SimConfig)}

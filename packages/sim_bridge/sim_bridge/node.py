@@ -15,7 +15,7 @@ from dlgpd_interfaces.srv import ResetEpisode
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image, JointState
-from std_msgs.msg import Float64MultiArray
+from std_msgs.msg import Float64MultiArray, Header
 
 from dlgpd_common.diagnostics import ERROR, OK, publish_counters
 from dlgpd_common.ros_params import declare_config
@@ -72,6 +72,16 @@ class SimBridge(TotalNode):
             Float64MultiArray, "effort_controller/commands", self._on_command, qos
         )
         self.create_service(ResetEpisode, "~/reset", self._on_reset)
+        # lockstep pacing by the recorder: the sim step of the newest recorded frame
+        self._recorded_step: int | None = None
+        self._recorded_event = threading.Event()
+        if self.config.recorder_lag_max:
+            self.create_subscription(
+                Header,
+                "recorder/progress",
+                self._on_recorder_progress,
+                QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE),
+            )
         self.create_timer(1.0, self._publish_diagnostics)
         self._camera_info = self._make_camera_info()
         self._thread = threading.Thread(target=self._run, name="sim_loop", daemon=True)
@@ -102,6 +112,36 @@ class SimBridge(TotalNode):
         with self._lock:
             self._latest_command = effort
         self._command_event.set()
+
+    def _on_recorder_progress(self, msg: Header) -> None:
+        step = round((msg.stamp.sec + msg.stamp.nanosec * 1e-9) / pendulum.DT)
+        with self._lock:
+            if self._recorded_step is None or step > self._recorded_step:
+                self._recorded_step = step
+        self._recorded_event.set()
+
+    def _await_recorder(self) -> None:
+        """Lockstep: hold the next frame while the recorder is too far behind (no deadline)."""
+        limit = self.config.recorder_lag_max
+        if not limit or self.config.mode != "lockstep":
+            return
+        waited, warned = time.monotonic(), False
+        while not self._stop.is_set():
+            with self._lock:
+                if self._recorded_step is None:
+                    self._recorded_step = self._sim_step - 1  # nothing published yet
+                lag = self._sim_step - self._recorded_step
+                self._recorded_event.clear()
+            if lag <= limit:
+                return
+            self.counters["recorder_waits"] += 1
+            if not warned and time.monotonic() - waited > 5.0:
+                warned = True
+                self.get_logger().warning(
+                    f"waiting for the recorder: {lag} frames behind (recorder_lag_max {limit}); "
+                    "lockstep holds the next frame until it catches up"
+                )
+            self._recorded_event.wait(0.5)
 
     def _on_reset(self, request: ResetEpisode.Request, response: ResetEpisode.Response):
         try:
@@ -241,6 +281,7 @@ class SimBridge(TotalNode):
 
     def _run_lockstep(self) -> None:
         while not self._stop.is_set():
+            self._await_recorder()
             self._take_command()  # a stale command never answers a new frame
             self._publish_frame()
             command, reset_pending = self._await_command()
@@ -380,6 +421,7 @@ class SimBridge(TotalNode):
             "sim_overruns",
             "resets_rejected",
             "loop_errors",
+            "recorder_waits",
         )
         publish_counters(
             self,

@@ -264,15 +264,22 @@ def _sim_idle(monitor: _Monitor) -> bool:
     return monitor.sim_counters.get("frames", -2) == before
 
 
-def _wait_for_recorder(monitor: _Monitor, steps: int, timeout: float) -> None:
-    """Wait until the recorder reports as many frames and steps as the sim published."""
-    deadline = time.monotonic() + timeout
+def _wait_for_recorder(monitor: _Monitor, steps: int, timeout: float) -> int:
+    """Wait until the recorder reports as many frames and steps as the sim published, as long
+    as its counts still grow (at most ``timeout`` s without progress); returns how many
+    frames or steps it is missing (0 = all recorded)."""
     step_topic, image_topic = monitor.topic("sim/step"), monitor.topic("camera/image_raw")
+    deadline, last = time.monotonic() + timeout, None
+    missing = steps
     while time.monotonic() < deadline:
         counts = dict(monitor.recorder_counts)
-        if counts.get(step_topic, 0) >= steps and counts.get(image_topic, 0) >= steps:
-            return
+        missing = max(0, steps - min(counts.get(step_topic, 0), counts.get(image_topic, 0)))
+        if not missing:
+            return 0
+        if counts != last:
+            deadline, last = time.monotonic() + timeout, counts
         time.sleep(0.05)
     print(
         f"warning: recorder reported {monitor.recorder_counts} of {steps} steps", file=sys.stderr
     )
+    return missing

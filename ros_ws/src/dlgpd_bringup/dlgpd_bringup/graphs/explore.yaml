@@ -10,6 +10,7 @@ nodes:
       episode_frames: 30
       autostart: false
       command_timeout: 2.0
+      recorder_lag_max: 200  # a slow (loaded) recorder paces the sim instead of losing frames
   - name: planner
     package: planner
     executable: planner
