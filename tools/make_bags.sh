@@ -12,3 +12,7 @@ explore transfer_standard         100 11 standard
 explore transfer_mass_0.2         100 12 mass_0.2
 explore transfer_mass_1.5         100 13 mass_1.5
 explore transfer_inverted_action  100 14 inverted_action
+# training-recipe study (tools/recipe_study.sh): fresh training draws, seeds used nowhere else
+explore train_s21 500 21 standard
+explore train_s31 500 31 standard
+explore train_s32 500 32 standard

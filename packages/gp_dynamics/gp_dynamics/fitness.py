@@ -1,11 +1,13 @@
 """Is a trained model fit for control? A verdict from held-out data alone (no simulator).
 
 ``dlgpd train`` holds out whole episodes and rolls the transition GPs' mean forward open loop
-from each episode's first encoded observation with the recorded actions (``training.validate``).
-A model whose latent prediction drifts within a planning-relevant horizon misleads the planner
-whatever the optimiser: the one bad retrained model of issue 15 drifted to a normalised latent
-RMSE of 0.446 at 10 steps, where models that control (shipped: 0.061; the seed-1 retrain that the
-paper's CEM swings up: 0.087) stay below 0.1. The rule uses only images, actions and rewards of
+from three encoded observations of each (its first step, the last that leaves a full horizon,
+and between) with the recorded actions (``training.validate``). A model whose latent
+prediction drifts within a planning-relevant horizon misleads the planner whatever the
+optimiser: the bad retrained models of issue 15 drifted to a normalised latent RMSE of 0.446
+(first steps only) and 0.314 (three starts; 0/9 swing-ups) at 10 steps, where models that
+control (shipped: 0.061 first steps, 0.075 three starts; the seed-1 retrain that the paper's
+CEM swings up: 0.087) stay below 0.1. The rule uses only images, actions and rewards of
 held-out episodes, so it applies to a real robot's recordings as well.
 """
 

@@ -36,14 +36,18 @@ def _progress(total: int):
     return update, bar
 
 
-def plot_losses(logs, path: Path) -> None:
+def plot_losses(logs, path: Path, selection: dict | None = None) -> None:
+    """Loss terms per epoch; with checkpoint selection a fourth panel: the validated
+    checkpoints' open-loop latent RMSE, the kept one marked, the verdict's threshold dashed."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from gp_dynamics.fitness import MAX_LATENT_RMSE
 
     epochs = [e.epoch for e in logs]
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    panels = 4 if selection else 3
+    fig, axes = plt.subplots(1, panels, figsize=(4.4 * panels, 3.6))
     axes[0].plot(epochs, [e.loss for e in logs])
     axes[0].set(title="total loss", xlabel="epoch", yscale="log")
     axes[1].plot(epochs, [e.reconstruction for e in logs])
@@ -52,6 +56,14 @@ def plot_losses(logs, path: Path) -> None:
     axes[2].plot(epochs, [e.reward_mll for e in logs], label="reward MLL")
     axes[2].set(title="GP marginal log-likelihood / point", xlabel="epoch")
     axes[2].legend()
+    if selection:
+        points = selection["checkpoints"]
+        axes[3].plot([p["epoch"] for p in points], [p["latent_rmse"] for p in points], "o-")
+        kept = next(p for p in points if p["epoch"] == selection["chosen_epoch"])
+        axes[3].plot([kept["epoch"]], [kept["latent_rmse"]], "r*", markersize=14, label="kept")
+        axes[3].axhline(MAX_LATENT_RMSE, color="k", linestyle="--", label="fitness limit")
+        axes[3].set(title="held-out open-loop latent RMSE", xlabel="epoch", yscale="log")
+        axes[3].legend()
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -217,7 +229,7 @@ def run_training(args) -> None:
     checkpoint = model.save(out, record)
     (out / STATE_FILE).unlink(missing_ok=True)  # the run is complete: nothing left to resume
     (out / "losses.json").write_text(json.dumps([dataclasses.asdict(e) for e in logs]))
-    plot_losses(logs, out / "losses.png")
+    plot_losses(logs, out / "losses.png", (validation or {}).get("selection"))
     plot_latents(
         model, rollouts.subset(list(range(min(100, rollouts.episodes)))), out / "latents.png"
     )
