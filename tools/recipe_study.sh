@@ -11,8 +11,8 @@ cd "$(dirname "$0")/.."
 out="$1"; bags="$2"; seeds="$3"; shift 3
 budget="${BUDGET:-0}"
 mkdir -p "$out/models" "$out/eval"
-for bag in $bags; do
-  for seed in $seeds; do
+for seed in $seeds; do  # every bag's seed 0 first: a stopped study still covers every bag
+  for bag in $bags; do
     run="$(basename "$bag")_seed$seed"
     model="$out/models/$run"
     if [ ! -f "$model/model.json" ]; then
