@@ -86,6 +86,31 @@ def _cmd_bag_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bag_play(args: argparse.Namespace) -> int:
+    from dlgpd_bringup.play_cmd import run_play
+
+    return run_play(args)
+
+
+def _cmd_bag_diff(args: argparse.Namespace) -> int:
+    from recording.diff import diff_topic
+
+    report = diff_topic(args.a, args.b, args.topic)
+    print(
+        f"diff {report.topic}: {report.count_a} messages in A, {report.count_b} in B, "
+        f"{report.matched} matched by stamp, {report.only_a} only in A, {report.only_b} only in B"
+        + (f", repeated stamps {dict(report.duplicates)} (last kept)" if report.duplicates else "")
+    )
+    for name, worst in report.max_abs.items():
+        if not name.startswith("header."):
+            print(f"  {name}: max |A - B| = {worst:.3g}")
+    for name, count in {**report.unequal, **report.shape_mismatch}.items():
+        print(f"  {name}: differs in {count} messages")
+    same = report.same(args.tolerance, tuple(args.ignore))
+    print(f"diff: {'same' if same else 'DIFFERENT'} (tolerance {args.tolerance})")
+    return 0 if same else 1
+
+
 def _cmd_bag_recover(args: argparse.Namespace) -> int:
     from recording.bag import recover
 
@@ -450,6 +475,54 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rec.add_argument("bag", help="bag directory")
     rec.set_defaults(func=_cmd_bag_recover)
+    pl = bag_sub.add_parser(
+        "play",
+        help="publish a bag's messages into a running graph",
+        description="Publish the bag's messages (raw CDR, not re-serialised) with their "
+        "recorded QoS and timing. Split and recovered bags play whole; a damaged file plays "
+        "up to its damage. Ctrl-C stops. Uses ROS_DOMAIN_ID (default 42, as `dlgpd up`).",
+    )
+    pl.add_argument("bag", help="bag directory")
+    pl.add_argument("--rate", type=float, default=1.0, help="speed factor (2 = twice as fast)")
+    pl.add_argument("--loop", action="store_true", help="start again at the end, until Ctrl-C")
+    pl.add_argument("--topics", nargs="+", default=None, help="play only these topics")
+    pl.add_argument(
+        "--remap", nargs="+", default=None, metavar="OLD:=NEW", help="publish OLD as NEW"
+    )
+    pl.add_argument(
+        "--start-offset", type=float, default=0.0, help="skip this many seconds of the bag"
+    )
+    pl.add_argument(
+        "--clock",
+        type=float,
+        nargs="?",
+        const=40.0,
+        default=None,
+        metavar="HZ",
+        help="publish /clock from the bag's time (default 40 Hz) for use_sim_time nodes",
+    )
+    pl.add_argument(
+        "--delay", type=float, default=1.0, help="seconds for discovery before the first message"
+    )
+    pl.add_argument("--domain-id", type=int, default=None, help="ROS domain (default 42)")
+    pl.set_defaults(func=_cmd_bag_play)
+    df = bag_sub.add_parser(
+        "diff",
+        help="compare one topic of two bags, matched by header stamp",
+        description="Match the topic's messages of bags A and B by header stamp and report "
+        "the largest absolute difference of each numeric field and how many other fields "
+        "differ; exit 0 when every message matches within --tolerance.",
+    )
+    df.add_argument("a", help="bag directory A")
+    df.add_argument("b", help="bag directory B")
+    df.add_argument("--topic", required=True, help="topic, e.g. latent")
+    df.add_argument(
+        "--tolerance", type=float, default=0.0, help="allowed |A - B| of numeric fields"
+    )
+    df.add_argument(
+        "--ignore", nargs="+", default=(), help="fields left out of the verdict, e.g. model_id"
+    )
+    df.set_defaults(func=_cmd_bag_diff)
     return parser
 
 

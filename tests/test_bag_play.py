@@ -1,0 +1,153 @@
+"""`dlgpd bag play` end to end: a recorded lockstep control run replayed into a fresh encoder."""
+
+import re
+import shutil
+import subprocess
+import time
+
+import pytest
+
+from conftest import MODEL, REPO
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def control_bag(evidence_bags, tmp_path_factory):
+    """A recorded 60-step lockstep control trial (sim, encoder, gp_dynamics, planner)."""
+    root = evidence_bags["root"]
+    out = tmp_path_factory.mktemp("played")
+    bag = out / "control"
+    proc = subprocess.run(
+        [
+            str(REPO / "dlgpd"),
+            "control",
+            "--evidence",
+            str(root / "explore_standard"),
+            "--bag-root",
+            str(root),
+            "--max-rollouts",
+            "8",
+            "--episodes",
+            "1",
+            "--steps",
+            "60",
+            "--candidates",
+            "100",
+            "--iterations",
+            "3",
+            "--bag",
+            str(bag),
+            "--json",
+            str(out / "run.json"),
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return bag
+
+
+def play(bag, domain, *extra, timeout=120):
+    proc = subprocess.run(
+        [str(REPO / "dlgpd"), "bag", "play", str(bag), "--domain-id", str(domain), *extra],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return proc
+
+
+def test_replayed_frames_give_the_recorded_latents(
+    control_bag, run_graph, ros_probe, ros_domain, tmp_path
+):
+    from dlgpd_interfaces.msg import Latent
+
+    from recording.diff import diff_topic
+
+    replay = tmp_path / "replay"
+    launcher = run_graph(
+        [
+            {
+                "name": "latent_encoder",
+                "package": "latent_encoder",
+                "executable": "latent_encoder",
+                "parameters": {"model": MODEL},
+            },
+            {
+                "name": "recorder",
+                "package": "recording",
+                "executable": "recorder",
+                "parameters": {
+                    "bag": str(replay),
+                    "topics": ["latent:dlgpd_interfaces/msg/Latent"],
+                },
+            },
+        ]
+    )
+    latents = []
+    node = ros_probe.node
+    node.create_subscription(Latent, "/latent", latents.append, 100)
+    ros_probe.wait_for(
+        lambda: (
+            node.count_subscribers("/camera/image_raw") >= 1
+            and node.count_subscribers("/latent") >= 2
+            and node.count_publishers("/latent") >= 1
+        ),
+        60,
+        "the encoder and the recorder",
+    )
+    # the sim is absent: its frames and steps come from the bag, nothing else
+    play(control_bag, ros_domain, "--topics", "camera/image_raw", "sim/step")
+    ros_probe.wait_for(lambda: len(latents) >= 61, 30, "61 latents")
+    time.sleep(1.0)  # the recorder's copy of the last one
+    launcher.stop()
+    report = diff_topic(control_bag, replay, "latent")
+    assert report.count_a == 61 and report.matched == 61, report
+    assert report.only_a == 0 and report.only_b == 0
+    assert report.max_abs["mean"] <= 1e-6 and report.max_abs["std"] <= 1e-6, report.max_abs
+    assert report.same(1e-6), report
+    cli = subprocess.run(
+        [
+            str(REPO / "dlgpd"),
+            "bag",
+            "diff",
+            str(control_bag),
+            str(replay),
+            "--topic",
+            "latent",
+            "--tolerance",
+            "1e-6",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert cli.returncode == 0 and "61 matched by stamp" in cli.stdout, cli.stdout + cli.stderr
+
+
+def wall_seconds(proc) -> float:
+    return float(re.search(r"messages on \d+ topics in ([0-9.]+) s", proc.stdout).group(1))
+
+
+def test_rate_two_halves_the_wall_time_and_a_truncated_bag_plays_to_its_damage(
+    control_bag, ros_domain, tmp_path
+):
+    topics = ("--topics", "camera/image_raw", "sim/step", "joint_states")
+    once = wall_seconds(play(control_bag, ros_domain, *topics))
+    twice = wall_seconds(play(control_bag, ros_domain, *topics, "--rate", "2"))
+    assert once > 1.0
+    assert twice == pytest.approx(once / 2, rel=0.10), (once, twice)
+    damaged = tmp_path / "damaged"
+    shutil.copytree(control_bag, damaged)
+    (file,) = damaged.glob("*.mcap")
+    data = file.read_bytes()
+    file.write_bytes(data[: len(data) * 2 // 3])
+    proc = play(damaged, ros_domain, "--rate", "4")
+    assert "is damaged" in proc.stderr and "bag recover" in proc.stderr, proc.stderr
+    played = int(re.search(r"played its (\d+) readable messages", proc.stderr).group(1))
+    assert played > 0
