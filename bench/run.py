@@ -9,6 +9,7 @@
   service for 50 and 200 rollouts; ROS-free plan time of the sparse and exact posteriors.
 
 - methods: ROS-free ms per plan of cem, ilqr and cem_ilqr (live settings, 50 rollouts).
+- play: `dlgpd bag play` arrival-time error p95 at rate 1 and the highest sustained image rate.
 
 Usage: python bench/run.py [explore] [render] [recorder] [train] [control] [methods]
 (default: all)
@@ -437,6 +438,106 @@ def bench_control(sizes=(25, 50, 100, 200), episodes: int = 3) -> dict:
     }
 
 
+def bench_play(seconds: float = 20.0, rates=(1, 5, 10, 25, 50, 100, 200)) -> dict:
+    """`dlgpd bag play` timing fidelity: inter-message interval error at rate 1 (64x64 images
+    at 20 Hz, received by a subscriber in this process) and the highest rate it sustains (>= 95% of the
+    requested message rate, nothing lost)."""
+    import io
+    import threading
+
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import Image
+
+    from dlgpd_bringup.play_cmd import play
+    from recording.bag import BagWriter, TopicSpec, qos_dict
+    from recording.play import PlayOptions
+    from recording.types import typestore
+
+    domain = 97
+    os.environ["ROS_DOMAIN_ID"] = str(domain)
+    tmp = Path(tempfile.mkdtemp(prefix="bench_play_"))
+    store = typestore()
+    ImageT, Header, Time = (
+        store.types[k]
+        for k in ("sensor_msgs/msg/Image", "std_msgs/msg/Header", "builtin_interfaces/msg/Time")
+    )
+    rng = np.random.default_rng(0)
+    frames = int(seconds * 20)
+    bag = tmp / "images"
+    spec = TopicSpec("/camera/image_raw", "sensor_msgs/msg/Image", (qos_dict(depth=1000),))
+    with BagWriter(bag, [spec]) as writer:
+        for k in range(frames):
+            msg = ImageT(
+                header=Header(
+                    stamp=Time(sec=k // 20, nanosec=(k % 20) * 50_000_000), frame_id="c"
+                ),
+                height=64,
+                width=64,
+                encoding="rgb8",
+                is_bigendian=0,
+                step=192,
+                data=rng.integers(0, 256, 64 * 64 * 3, dtype=np.uint8),
+            )
+            writer.write(spec.name, store.serialize_cdr(msg, spec.msgtype), k * 50_000_000)
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=domain)
+    node = rclpy.create_node("bench_play_listener", context=context)
+    arrivals: list[float] = []
+    node.create_subscription(
+        Image,
+        "/camera/image_raw",
+        lambda _msg: arrivals.append(time.perf_counter()),
+        QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE),
+    )
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    running = True
+
+    def spin():
+        while running:
+            executor.spin_once(timeout_sec=0.05)
+
+    thread = threading.Thread(target=spin, daemon=True)
+    thread.start()
+    result: dict = {"frames": frames, "frame_rate_hz": 20}
+    try:
+        for rate in rates:
+            arrivals.clear()
+            played = play(bag, PlayOptions(rate=float(rate)), delay=3.0, out=io.StringIO())
+            time.sleep(1.0)
+            received = len(arrivals)
+            requested = 20.0 * rate
+            achieved = frames / played.wall_seconds
+            entry = {
+                "requested_msgs_s": requested,
+                "achieved_msgs_s": round(achieved, 1),
+                "received": received,
+                "publish_lateness_p95_ms": round(played.lateness_p95(), 2),
+            }
+            if rate == 1 and received == frames:
+                # inter-message timing: received intervals against the recorded 50 ms
+                error = np.diff(np.asarray(arrivals)) - 0.05
+                entry["interval_error_p95_ms"] = round(
+                    float(np.percentile(np.abs(error), 95)) * 1e3, 2
+                )
+                result["timing_error_p95_ms_rate1"] = entry["interval_error_p95_ms"]
+            result[f"rate_{rate}"] = entry
+            sustained = received == frames and achieved >= 0.95 * requested
+            if sustained:
+                result["max_sustained_image_msgs_s"] = requested
+            else:
+                break
+    finally:
+        running = False
+        thread.join(timeout=2)
+        node.destroy_node()
+        context.try_shutdown()
+        shutil.rmtree(tmp, ignore_errors=True)
+    return result
+
+
 def main(argv: list[str]) -> int:
     wanted = argv or [
         "explore",
@@ -446,6 +547,7 @@ def main(argv: list[str]) -> int:
         "control",
         "methods",
         "live_methods",
+        "play",
     ]
     results = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
     results["machine"] = {
@@ -463,6 +565,7 @@ def main(argv: list[str]) -> int:
             "control": bench_control,
             "methods": bench_methods,
             "live_methods": bench_live_methods,
+            "play": bench_play,
         }[name]()
         print(json.dumps(results[name], indent=2), flush=True)
     RESULTS.parent.mkdir(parents=True, exist_ok=True)

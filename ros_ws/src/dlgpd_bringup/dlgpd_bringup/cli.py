@@ -502,7 +502,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="publish /clock from the bag's time (default 40 Hz) for use_sim_time nodes",
     )
     pl.add_argument(
-        "--delay", type=float, default=1.0, help="seconds for discovery before the first message"
+        "--delay", type=float, default=2.0, help="seconds for discovery before the first message"
     )
     pl.add_argument("--domain-id", type=int, default=None, help="ROS domain (default 42)")
     pl.set_defaults(func=_cmd_bag_play)

@@ -14,6 +14,7 @@ from recording.bag_format import TopicSpec
 from recording.play import CLOCK_TOPIC, Playback, PlayOptions
 
 PROGRESS_PERIOD = 0.5  # s between progress lines on a terminal (10 s in a log)
+ACK_TIMEOUT = 5.0  # s to wait, after the last message, for reliable subscribers to have all
 
 
 def qos_profile(spec: TopicSpec):
@@ -76,7 +77,7 @@ class _Progress:
 def play(
     bag: str | Path,
     options: PlayOptions,
-    delay: float = 1.0,
+    delay: float = 2.0,
     clock_hz: float = 40.0,
     out=sys.stderr,
 ) -> PlayResult:
@@ -86,6 +87,7 @@ def play(
     Ctrl-C (or SIGTERM, raised as KeyboardInterrupt by the CLI) stops it; the result says so.
     """
     import rclpy
+    from rclpy.duration import Duration
     from rosgraph_msgs.msg import Clock
 
     from recording.recorder_node import message_class
@@ -148,6 +150,14 @@ def play(
             result.interrupted = True
         result.wall_seconds = time.monotonic() - start
         result.reports = list(playback.reports)
+        # reliable readers still receiving: the last messages must not die with the node
+        for publisher in publishers.values():
+            if not publisher.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT)):
+                print(
+                    f"play: warning: {publisher.topic_name}: not every subscriber acknowledged "
+                    f"the last messages within {ACK_TIMEOUT} s",
+                    file=out,
+                )
         progress.show(result, result.wall_seconds, log_time, final=True)
     finally:
         node.destroy_node()
