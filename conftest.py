@@ -174,6 +174,33 @@ def empty_bag(target: Path) -> Path:
 MODEL = str(REPO / "models" / "pendulum")
 
 
+def control_command(root, bag, json_path, steps: int) -> list[str]:
+    """`dlgpd control`: one lockstep trial of ``steps`` steps on the small test evidence, light
+    CEM settings, recorded to ``bag``."""
+    return [
+        str(REPO / "dlgpd"),
+        "control",
+        "--evidence",
+        str(root / "explore_standard"),
+        "--bag-root",
+        str(root),
+        "--max-rollouts",
+        "8",
+        "--episodes",
+        "1",
+        "--steps",
+        str(steps),
+        "--candidates",
+        "100",
+        "--iterations",
+        "3",
+        "--bag",
+        str(bag),
+        "--json",
+        str(json_path),
+    ]
+
+
 def control_nodes(
     root, mode="lockstep", frames=121, evidence="explore_standard", rollouts=8, **planner
 ) -> list[dict]:

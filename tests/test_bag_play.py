@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from conftest import MODEL, REPO
+from conftest import MODEL, REPO, control_command
 
 pytestmark = pytest.mark.slow
 
@@ -19,28 +19,7 @@ def control_bag(evidence_bags, tmp_path_factory):
     out = tmp_path_factory.mktemp("played")
     bag = out / "control"
     proc = subprocess.run(
-        [
-            str(REPO / "dlgpd"),
-            "control",
-            "--evidence",
-            str(root / "explore_standard"),
-            "--bag-root",
-            str(root),
-            "--max-rollouts",
-            "8",
-            "--episodes",
-            "1",
-            "--steps",
-            "60",
-            "--candidates",
-            "100",
-            "--iterations",
-            "3",
-            "--bag",
-            str(bag),
-            "--json",
-            str(out / "run.json"),
-        ],
+        control_command(root, bag, out / "run.json", 60),
         cwd=REPO,
         capture_output=True,
         text=True,

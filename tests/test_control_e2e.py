@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from conftest import REPO, control_nodes, empty_bag, node_log, other_task_bag
+from conftest import REPO, control_command, control_nodes, empty_bag, node_log, other_task_bag
 
 MODEL = str(REPO / "models" / "pendulum")
 pytestmark = pytest.mark.slow
@@ -30,28 +30,7 @@ def test_control_cli_runs_a_recorded_lockstep_episode(evidence_bags, tmp_path, r
     root = evidence_bags["root"]
     out, bag = tmp_path / "run.json", tmp_path / "bag"
     proc = subprocess.run(
-        [
-            str(REPO / "dlgpd"),
-            "control",
-            "--evidence",
-            str(root / "explore_standard"),
-            "--bag-root",
-            str(root),
-            "--max-rollouts",
-            "8",
-            "--episodes",
-            "1",
-            "--steps",
-            "30",
-            "--candidates",
-            "100",
-            "--iterations",
-            "3",
-            "--bag",
-            str(bag),
-            "--json",
-            str(out),
-        ],
+        control_command(root, bag, out, 30),
         cwd=REPO,
         capture_output=True,
         text=True,
