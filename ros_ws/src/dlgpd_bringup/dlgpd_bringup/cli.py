@@ -86,6 +86,20 @@ def _cmd_bag_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_label(args: argparse.Namespace) -> int:
+    from dlgpd_bringup.control import prepare_environment
+    from dlgpd_bringup.launcher import find_executable
+
+    prepare_environment(args.domain_id)
+    exe = find_executable("labeler", "labeler", dict(os.environ))
+    command = [exe, "--ros-args", "-p", f"mode:={args.mode}", "-p", f"last_n:={args.last_n}"]
+    command += ["-p", f"window:={args.window}"]
+    if args.namespace:
+        command += ["-r", f"__ns:=/{args.namespace.strip('/')}"]
+    os.execv(exe, command)  # this terminal becomes the labeller's
+    return 0
+
+
 def _cmd_bag_play(args: argparse.Namespace) -> int:
     from dlgpd_bringup.play_cmd import run_play
 
@@ -453,6 +467,26 @@ def build_parser() -> argparse.ArgumentParser:
     ys.add_argument("--json", default=None, help="write the per-variant record here")
     ys.set_defaults(func=_cmd_yardstick)
     _add_control_parsers(sub)
+
+    lab = sub.add_parser(
+        "label",
+        help="label a running graph's episodes from this terminal (SOLAR sparse labels)",
+        description="The keyboard labeller in this terminal: s or space = solved, f = failed, "
+        "u = undo, q = quit. Publishes labeler/sparse_reward (dlgpd_interfaces/SparseLabel) "
+        "for the graph on ROS_DOMAIN_ID (default 42, as `dlgpd up` and `dlgpd control`).",
+    )
+    lab.add_argument(
+        "--mode",
+        choices=["episode", "frame"],
+        default="episode",
+        help="episode: the last --last-n frames of each episode get 1 if solved was pressed "
+        "during it, else 0 (SOLAR); frame: frames within --window s after a press",
+    )
+    lab.add_argument("--last-n", type=int, default=5, help="episode mode: frames labelled")
+    lab.add_argument("--window", type=float, default=0.5, help="frame mode: seconds per press")
+    lab.add_argument("--namespace", default="", help="the graph's namespace")
+    lab.add_argument("--domain-id", type=int, default=None, help="ROS domain (default 42)")
+    lab.set_defaults(func=_cmd_label)
 
     bag = sub.add_parser(
         "bag", help="inspect and repair bags", description="Inspect and repair rosbag2 MCAP bags."

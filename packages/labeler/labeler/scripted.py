@@ -1,0 +1,76 @@
+"""A scripted labeller that stands in for a person (experiments, CI), ROS-free.
+
+It watches the ground truth (``joint_states``: angle and angular velocity) and presses "solved"
+when the pendulum is up and nearly still: ``|wrap(theta)| <= angle`` and ``|theta_dot| <=
+velocity`` (defaults 0.3 rad = 17 degrees and 1.5 rad/s; a trial that ends in the evaluation's
+success band, reward > -1 over its last 25 steps, is inside it). Like a person it reacts late
+(``delay`` seconds after seeing it) and sometimes gets it wrong: each label it sends is flipped
+with probability ``flip_rate`` (seeded). In ``episode`` mode it presses once per episode, at the
+first solved frame; in ``frame`` mode on every solved frame.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from labeler.core import SOLVED, Label
+
+
+@dataclass(frozen=True)
+class ScriptedConfig:
+    angle: float = 0.3
+    velocity: float = 1.5
+    delay: float = 0.2
+    flip_rate: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not (self.angle > 0 and self.velocity > 0):
+            raise ValueError("angle and velocity thresholds must be > 0")
+        if self.delay < 0:
+            raise ValueError(f"delay must be >= 0 s, got {self.delay}")
+        if not 0.0 <= self.flip_rate <= 1.0:
+            raise ValueError(f"flip_rate must be in [0, 1], got {self.flip_rate}")
+
+
+def is_solved(theta: float, theta_dot: float, config: ScriptedConfig) -> bool:
+    upright = abs((theta + math.pi) % (2 * math.pi) - math.pi)
+    return upright <= config.angle and abs(theta_dot) <= config.velocity
+
+
+class ScriptedJudge:
+    """Turns ground-truth states into delayed presses and flips labels at the configured rate."""
+
+    def __init__(self, config: ScriptedConfig, mode: str) -> None:
+        self.config, self.mode = config, mode
+        self._rng = np.random.default_rng(config.seed)
+        self._scheduled: list[float] = []  # press times (seconds)
+        self._pressed_episode: int | None = None
+        self.flipped = 0
+
+    def on_state(self, episode: int | None, theta: float, theta_dot: float, now: float) -> None:
+        if episode is None or not is_solved(theta, theta_dot, self.config):
+            return
+        if self.mode == "episode":
+            if self._pressed_episode == episode:
+                return
+            self._pressed_episode = episode
+        self._scheduled.append(now + self.config.delay)
+
+    def due(self, now: float) -> list[str]:
+        """The presses whose reaction time has come."""
+        ready = [t for t in self._scheduled if t <= now]
+        self._scheduled = [t for t in self._scheduled if t > now]
+        return [SOLVED] * len(ready)
+
+    def flip(self, labels: list[Label]) -> list[Label]:
+        out = []
+        for label in labels:
+            if self._rng.random() < self.config.flip_rate:
+                label = Label(label.stamp_ns, 1 - label.label, label.episode)
+                self.flipped += 1
+            out.append(label)
+        return out

@@ -1,0 +1,20 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>labeler</name>
+  <version>0.1.0</version>
+  <description>Sparse success labels (SOLAR): a keyboard node for a person watching, and a scripted judge.</description>
+  <maintainer email="dlgpd-dev@example.com">DLGPD developers</maintainer>
+  <license>Apache-2.0</license>
+  <exec_depend>rclpy</exec_depend>
+  <exec_depend>sensor_msgs</exec_depend>
+  <exec_depend>std_msgs</exec_depend>
+  <exec_depend>diagnostic_msgs</exec_depend>
+  <exec_depend>dlgpd_interfaces</exec_depend>
+  <exec_depend>dlgpd_common</exec_depend>
+  <exec_depend>sim_bridge</exec_depend>
+  <test_depend>python3-pytest</test_depend>
+  <export>
+    <build_type>ament_python</build_type>
+  </export>
+</package>

@@ -1,0 +1,193 @@
+"""The keyboard labeller through a real pseudo-terminal: keys -> SparseLabel, undo, refusals,
+the terminal's mode restored after SIGTERM, and a clear refusal without a terminal."""
+
+import os
+import pty
+import select
+import signal
+import subprocess
+import termios
+import time
+
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from dlgpd_interfaces.msg import SparseLabel, StepInfo
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+from conftest import REPO
+
+pytestmark = pytest.mark.slow
+EXE = REPO / "ros_ws" / "install" / "labeler" / "lib" / "labeler" / "labeler"
+QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+
+
+class PtyNode:
+    """The labeler with a pty as its controlling terminal (pty.fork: setsid + the slave)."""
+
+    def __init__(self, *params: str) -> None:
+        args = [str(EXE), "--ros-args"] + [x for p in params for x in ("-p", p)]
+        self.pid, self.master = pty.fork()
+        if self.pid == 0:  # the child: its controlling terminal is the pty
+            os.execv(args[0], args)
+        self.output = b""
+
+    def read(self, seconds: float = 0.2) -> str:
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            ready = select.select([self.master], [], [], 0.05)[0]
+            if ready:
+                try:
+                    self.output += os.read(self.master, 4096)
+                except OSError:
+                    break
+        return self.output.decode(errors="replace")
+
+    def wait_for(self, text: str, timeout: float = 30.0) -> None:
+        deadline = time.monotonic() + timeout
+        while text not in self.read(0.1):
+            assert time.monotonic() < deadline, f"no {text!r} in {self.output[-2000:]!r}"
+
+    def type(self, keys: str) -> None:
+        os.write(self.master, keys.encode())
+
+    def lflag(self) -> int:
+        return termios.tcgetattr(self.master)[3]
+
+    def stop(self, sig=signal.SIGTERM) -> int:
+        os.kill(self.pid, sig)
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            self.read(0.05)
+            pid, status = os.waitpid(self.pid, os.WNOHANG)
+            if pid:
+                return os.waitstatus_to_exitcode(status)
+        os.kill(self.pid, signal.SIGKILL)
+        os.waitpid(self.pid, 0)
+        raise AssertionError("the labeler did not stop within 10 s")
+
+
+class FakeSim:
+    def __init__(self, probe) -> None:
+        self.probe = probe
+        self.pub = probe.node.create_publisher(StepInfo, "sim/step", QOS)
+        self.labels: list = []
+        self.diag: dict = {}
+        probe.node.create_subscription(
+            SparseLabel, "labeler/sparse_reward", self.labels.append, QOS
+        )
+        probe.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 10)
+
+    def _on_diag(self, msg) -> None:
+        for status in msg.status:
+            if "labeler" in status.name:
+                self.diag = {kv.key: kv.value for kv in status.values}
+
+    def step(self, episode: int, k: int, end: bool = False) -> None:
+        msg = StepInfo(episode=episode, step=k, episode_end=end, task="pendulum")
+        msg.header.stamp.sec, msg.header.stamp.nanosec = (
+            episode * 100 + k // 20,
+            (k % 20) * 50_000_000,
+        )
+        self.pub.publish(msg)
+        time.sleep(0.01)
+
+    def episode(self, episode: int, frames: int = 30, before=None) -> None:
+        for k in range(frames):
+            if before and k in before:
+                before[k]()
+                time.sleep(0.15)  # the node reads keys every 20 ms
+            self.step(episode, k, end=k == frames - 1)
+
+    def wait_labels(self, n: int) -> list:
+        self.probe.wait_for(lambda: len(self.labels) >= n, 10, f"{n} labels")
+        time.sleep(0.2)
+        return list(self.labels)
+
+
+def stamps(episode, frames):
+    return [(episode * 100 + k // 20, (k % 20) * 50_000_000) for k in frames]
+
+
+def start(ros_probe, *params) -> tuple[PtyNode, FakeSim]:
+    sim = FakeSim(ros_probe)
+    node = PtyNode(*params)
+    node.wait_for("sent 0")
+    ros_probe.wait_for(
+        lambda: (
+            ros_probe.node.count_publishers("labeler/sparse_reward") >= 1
+            and sim.pub.get_subscription_count() >= 1
+        ),
+        30,
+        "the labeler",
+    )
+    time.sleep(0.5)
+    return node, sim
+
+
+def test_episode_mode_keys_undo_refusals_and_the_terminal_restored(ros_probe):
+    node, sim = start(ros_probe, "mode:=episode")
+    try:
+        assert not node.lflag() & termios.ICANON and not node.lflag() & termios.ECHO
+        node.type("f")  # no episode in progress yet: refused, counted
+        node.wait_for("no episode running")
+        sim.episode(0, before={10: lambda: node.type("s")})
+        labels = sim.wait_labels(5)
+        assert [(m.label, m.episode, m.source) for m in labels] == [(1, 0, "keyboard")] * 5
+        got = [(m.header.stamp.sec, m.header.stamp.nanosec) for m in labels]
+        assert got == stamps(0, range(25, 30))
+        sim.episode(1, before={5: lambda: node.type("s"), 8: lambda: node.type("u")})
+        assert [m.label for m in sim.wait_labels(10)[5:]] == [0] * 5
+        sim.step(2, 7)
+        sim.step(2, 3)  # the step index went backwards: malformed, counted
+        ros_probe.wait_for(lambda: int(sim.diag.get("steps_rejected", 0)) >= 1, 5, "diagnostics")
+        assert int(sim.diag["presses_without_episode"]) == 1
+        assert "ep 2 step 7" in node.read(0.3)
+    finally:
+        code = node.stop(signal.SIGTERM)
+    assert code == 0
+    assert node.lflag() & termios.ICANON and node.lflag() & termios.ECHO, "terminal restored"
+
+
+def test_frame_mode_labels_the_frames_after_a_press(ros_probe):
+    node, sim = start(ros_probe, "mode:=frame", "window:=0.2")
+    try:
+        sim.episode(0, before={12: lambda: node.type("s")})
+        labels = sim.wait_labels(1)
+        assert labels and {m.label for m in labels} == {1}
+        # the press came before frame 12: the frames published within 0.2 s after it
+        frames = [
+            m.header.stamp.nanosec // 50_000_000 + 20 * (m.header.stamp.sec % 100) for m in labels
+        ]
+        assert (
+            frames[0] == 12 and frames == list(range(12, 12 + len(frames))) and len(frames) <= 20
+        )
+        node.type("q")  # q quits cleanly too
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            node.read(0.05)
+            pid, status = os.waitpid(node.pid, os.WNOHANG)
+            if pid:
+                assert os.waitstatus_to_exitcode(status) == 0
+                break
+        else:
+            raise AssertionError("q did not stop the labeler")
+    finally:
+        try:
+            os.kill(node.pid, signal.SIGKILL)
+            os.waitpid(node.pid, 0)
+        except (ProcessLookupError, ChildProcessError):
+            pass
+
+
+def test_without_a_terminal_it_refuses_with_a_reason(ros_domain):
+    proc = subprocess.run(
+        [str(EXE)],
+        stdin=subprocess.DEVNULL,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        start_new_session=True,  # no controlling terminal, as under `dlgpd up`
+    )
+    assert proc.returncode == 2
+    assert "no controlling terminal" in proc.stderr and "dlgpd label" in proc.stderr
+    assert "Traceback" not in proc.stderr
