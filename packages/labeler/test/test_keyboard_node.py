@@ -191,3 +191,65 @@ def test_without_a_terminal_it_refuses_with_a_reason(ros_domain):
     assert proc.returncode == 2
     assert "no controlling terminal" in proc.stderr and "dlgpd label" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_scripted_labels_are_recorded_and_joined_to_their_frames(run_graph, tmp_path):
+    """sim (lockstep) + random planner + scripted labeller (episode mode) + recorder: each
+    episode's last five frames carry its label in the dataset, and bag info counts them."""
+    from recording.dataset import load_episodes
+    from recording.info import bag_info
+
+    bag = tmp_path / "labelled"
+    launcher = run_graph(
+        [
+            {
+                "name": "labeler",
+                "package": "labeler",
+                "executable": "labeler",
+                "parameters": {"source": "scripted", "mode": "episode", "flip_rate": 0.0},
+            },
+            {
+                "name": "recorder",
+                "package": "recording",
+                "executable": "recorder",
+                "parameters": {"bag": str(bag)},
+            },
+            {
+                "name": "planner",
+                "package": "planner",
+                "executable": "planner",
+                "parameters": {"policy": "random"},
+            },
+            {
+                "name": "sim_bridge",
+                "package": "sim_bridge",
+                "executable": "sim_bridge",
+                "parameters": {
+                    "mode": "lockstep",
+                    "episode_frames": 30,
+                    "max_episodes": 8,
+                    "wait_for_subscribers": 1,
+                    "start_timeout": 60.0,
+                    "seed": 5,
+                },
+            },
+        ]
+    )
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        if "finished 8 episode(s)" in (launcher.log_dir / "sim_bridge.log").read_text():
+            break
+        time.sleep(0.2)
+    time.sleep(2.0)  # the last labels reach the recorder
+    launcher.stop()
+    dataset = load_episodes(bag)
+    assert len(dataset.episodes) == 8
+    labelled = [e for e in dataset.episodes if (e.labels >= 0).any()]
+    assert len(labelled) >= 7  # the labeller may join during the first episode
+    for e in labelled:
+        marks = e.labels
+        assert (marks[-5:] >= 0).all() and (marks[:-5] == -1).all()
+        assert len(set(marks[-5:].tolist())) == 1  # one label per episode
+    info = bag_info(bag)
+    (counts,) = info["labels"].values()
+    assert counts.get("solved", 0) + counts.get("failed", 0) == 5 * len(labelled)

@@ -9,7 +9,7 @@ applied between i_0 and i_1 has no observation before it; it is kept as ``first_
 from __future__ import annotations
 
 from collections import Counter, defaultdict
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +20,8 @@ from recording.types import typestore
 IMAGE_TOPIC = "camera/image_raw"
 STEP_TOPIC = "sim/step"
 JOINT_TOPIC = "joint_states"
+LABEL_TOPIC = "labeler/sparse_reward"
+UNLABELLED = -1
 REQUIRED = (IMAGE_TOPIC, STEP_TOPIC)
 
 
@@ -35,6 +37,9 @@ class Episode:
             (evaluation and plots only), or None when the bag has no joint_states.
         stamps: int64 ``T+2`` sim time of each frame in ns.
         first_action: float64 ``K``, a_0.
+        labels: int8 ``T+2``, the sparse success label of each frame from
+            ``labeler/sparse_reward`` (1 solved, 0 failed, -1 unlabelled; the newest label of a
+            frame counts), or None when the bag has no label topic.
     """
 
     bag: str
@@ -47,6 +52,7 @@ class Episode:
     states: np.ndarray | None
     stamps: np.ndarray
     first_action: np.ndarray
+    labels: np.ndarray | None = None
 
     @property
     def transitions(self) -> int:
@@ -104,13 +110,15 @@ def load_episodes(path: str | Path, namespace: str | None = None) -> Dataset:
             )
         topics[suffix] = full
     joints = _resolve(names, JOINT_TOPIC, namespace)
+    label_topic = _resolve(names, LABEL_TOPIC, namespace)
+    labels: dict[int, int] = {}
     store = typestore()
     frames: dict[int, np.ndarray] = {}
     states: dict[int, tuple[float, float]] = {}
     steps: dict[int, list] = defaultdict(list)
     dataset = Dataset()
     ambiguous: set[int] = set()
-    wanted = set(topics.values()) | ({joints} if joints else set())
+    wanted = set(topics.values()) | {t for t in (joints, label_topic) if t}
     for m in read_messages(path, topics=wanted):
         try:
             msg = store.deserialize_cdr(m.data, m.msgtype)
@@ -136,6 +144,11 @@ def load_episodes(path: str | Path, namespace: str | None = None) -> Dataset:
             steps[int(msg.episode)].append(msg)
         elif m.topic == joints and len(msg.position) and len(msg.velocity):
             states[_stamp_ns(msg.header)] = (float(msg.position[0]), float(msg.velocity[0]))
+        elif m.topic == label_topic:
+            if int(msg.label) not in (0, 1):
+                dataset.skipped["malformed_labels"] += 1
+                continue
+            labels[_stamp_ns(msg.header)] = int(msg.label)
     for episode_id in sorted(steps):
         stamps = {_stamp_ns(s.header) for s in steps[episode_id]}
         if stamps & ambiguous:
@@ -145,7 +158,12 @@ def load_episodes(path: str | Path, namespace: str | None = None) -> Dataset:
         if isinstance(episode, str):
             dataset.skipped[episode] += 1
         else:
+            if label_topic:
+                marks = [labels.pop(int(t), UNLABELLED) for t in episode.stamps]
+                episode = replace(episode, labels=np.asarray(marks, dtype=np.int8))
             dataset.episodes.append(episode)
+    if labels:  # labels of frames outside every complete episode
+        dataset.skipped["labels_without_frame"] += len(labels)
     return dataset
 
 

@@ -12,6 +12,7 @@ from recording.bag_format import read_custom_data
 from recording.types import typestore
 
 STEP_TYPE = "dlgpd_interfaces/msg/StepInfo"
+LABEL_TYPE = "dlgpd_interfaces/msg/SparseLabel"
 
 
 def bag_info(path: str | Path) -> dict:
@@ -24,6 +25,7 @@ def bag_info(path: str | Path) -> dict:
     episodes: dict[str, set] = {}
     complete_episodes: dict[str, Counter] = {}
     store = typestore()
+    labels: dict[str, Counter] = {}  # label topic -> {"solved", "failed"} counts
     span: dict[int, list[int]] = {}  # file index -> [first, last] log time
     for m in read_messages(bag, reports=reports):
         counts[m.topic] += 1
@@ -31,6 +33,10 @@ def bag_info(path: str | Path) -> dict:
         file_span[0], file_span[1] = min(file_span[0], m.log_time), max(file_span[1], m.log_time)
         first = m.log_time if first is None else min(first, m.log_time)
         last = m.log_time if last is None else max(last, m.log_time)
+        if m.msgtype == LABEL_TYPE:
+            msg = store.deserialize_cdr(m.data, m.msgtype)
+            kind = {1: "solved", 0: "failed"}.get(int(msg.label), "malformed")
+            labels.setdefault(m.topic, Counter())[kind] += 1
         if m.msgtype == STEP_TYPE:
             msg = store.deserialize_cdr(m.data, m.msgtype)
             episodes.setdefault(m.topic, set()).add(int(msg.episode))
@@ -84,6 +90,7 @@ def bag_info(path: str | Path) -> dict:
             }
             for topic, ids in episodes.items()
         },
+        "labels": {topic: dict(c) for topic, c in labels.items()},
     }
 
 
@@ -118,6 +125,11 @@ def format_info(info: dict) -> str:
             f"Episodes ({topic}): {ep['complete']} complete, {ep['truncated']} truncated, "
             f"{ep['seen']} seen"
             + (f" ({partial} without end: gap or still running)" if partial > 0 else "")
+        )
+    for topic, count in info.get("labels", {}).items():
+        lines.append(
+            f"Labels ({topic}): {count.get('solved', 0)} solved, {count.get('failed', 0)} failed"
+            + (f", {count['malformed']} malformed" if count.get("malformed") else "")
         )
     return "\n".join(lines)
 
