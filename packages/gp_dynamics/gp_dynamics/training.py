@@ -46,6 +46,8 @@ class TrainConfig:
     validated (open-loop latent RMSE at ``validation_horizon`` on the held-out episodes, the
     number the fitness verdict judges) and the best such checkpoint is the one kept (0: the
     last epoch's weights, whatever they predict).
+    ``candidates``: train that many initialisations for ``candidate_epochs`` epochs each and
+    continue the one that predicts best (see ``train``).
     """
 
     network: str = "fast"
@@ -61,6 +63,8 @@ class TrainConfig:
     final_learning_rate: float | None = None
     select_every: int = 0
     select_from: float = 0.4
+    candidates: int = 1
+    candidate_epochs: int = 30
 
     def __post_init__(self) -> None:
         if self.network not in CONFIGS:
@@ -74,6 +78,11 @@ class TrainConfig:
             raise ValueError(f"final_learning_rate must be > 0, got {self.final_learning_rate}")
         if self.select_every < 0:
             raise ValueError(f"select_every must be >= 0, got {self.select_every}")
+        if self.candidates < 1 or self.candidate_epochs < 1:
+            raise ValueError(
+                f"candidates and candidate_epochs must be >= 1, got {self.candidates}, "
+                f"{self.candidate_epochs}"
+            )
         if not 0.0 <= self.select_from <= 1.0:
             raise ValueError(f"select_from must be in [0, 1], got {self.select_from}")
 
@@ -215,6 +224,66 @@ def _rng_states(generator: torch.Generator) -> dict:
     return {"generator": generator.get_state(), "torch": torch.get_rng_state()}
 
 
+def _fresh_model(network, action_dim, train_set, per_episode, config, init) -> DLGPDModel:
+    """A model initialised from the global torch RNG (or ``init``'s weights), in train mode."""
+    model = DLGPDModel(network, action_dim)
+    if init is not None:
+        if init.network != network or init.action_dim != model.action_dim:
+            raise ValueError(
+                f"--init model has network {init.network.name} / action_dim {init.action_dim}, "
+                f"this run {network.name} / {model.action_dim}"
+            )
+        model.load_state_dict(init.state_dict())
+        model.minimum_reward.fill_(min(float(init.minimum_reward), float(train_set.rewards.min())))
+    else:
+        model.minimum_reward.fill_(float(train_set.rewards.min()))
+        model.reward.initialise(
+            train_set.rewards[: max(1, config.batch_transitions // per_episode)].reshape(-1),
+            float(train_set.rewards.min()),
+        )
+    model.train()
+    return model
+
+
+def _train_epoch(model, optimiser, generator, train_set: Rollouts, config, epoch: int) -> EpochLog:
+    started = time.monotonic()
+    for group in optimiser.param_groups:
+        group["lr"] = config.learning_rate_at(epoch)
+    per_episode = train_set.actions.shape[1]
+    episodes_per_batch = max(1, config.batch_transitions // per_episode)
+    perm = torch.randperm(train_set.episodes, generator=generator)
+    sums = dict.fromkeys(TERMS, 0.0)
+    batches = 0
+    for start in range(0, train_set.episodes, episodes_per_batch):
+        idx = perm[start : start + episodes_per_batch]
+        if len(idx) < max(2, episodes_per_batch // 2):
+            continue  # a tiny remainder batch makes a poor GP subset
+        obs = train_set.observations(idx)
+        loss, terms = batch_loss(
+            model, obs, train_set.actions[idx], train_set.rewards[idx], config.transition_weight
+        )
+        optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        optimiser.step()
+        enforce_noise_floor(model.transition)
+        enforce_noise_floor(model.reward)
+        sums["loss"] += loss.item()
+        for k, v in terms.items():
+            sums[k] += v
+        batches += 1
+    return EpochLog(
+        epoch + 1, *(sums[k] / max(1, batches) for k in TERMS), time.monotonic() - started
+    )
+
+
+def candidate_seed(seed: int, index: int) -> int:
+    """The seed of candidate ``index`` (0 is the run's own seed)."""
+    return seed + CANDIDATE_SEED_STRIDE * index
+
+
+CANDIDATE_SEED_STRIDE = 1000
+
+
 def train(
     rollouts: Rollouts,
     config: TrainConfig,
@@ -232,6 +301,11 @@ def train(
     after every epoch; with ``resume`` continue from it. A resumed run does exactly the
     computations the uninterrupted run would have done, so it ends with the same weights
     (on the same machine, library versions and thread count).
+
+    With ``config.candidates`` > 1, that many initialisations (seeds ``seed``, ``seed + 1000``,
+    ...) first train ``candidate_epochs`` epochs each; the one with the lowest held-out
+    open-loop latent RMSE continues to ``epochs`` (the others are dropped). A run killed during
+    this phase cannot be resumed (its state is written from the first epoch after it).
     """
     torch.manual_seed(config.seed)
     np.random.seed(config.seed)
@@ -247,27 +321,13 @@ def train(
     n_val = min(config.validation_episodes, max(0, rollouts.episodes - 2))
     train_set, val_set = rollouts.subset(order[n_val:]), rollouts.subset(order[:n_val])
     per_episode = rollouts.actions.shape[1]
-    model = DLGPDModel(network, rollouts.actions.shape[-1])
-    if init is not None:
-        if init.network != network or init.action_dim != model.action_dim:
-            raise ValueError(
-                f"--init model has network {init.network.name} / action_dim {init.action_dim}, "
-                f"this run {network.name} / {model.action_dim}"
-            )
-        model.load_state_dict(init.state_dict())
-        model.minimum_reward.fill_(min(float(init.minimum_reward), float(train_set.rewards.min())))
-    else:
-        model.minimum_reward.fill_(float(train_set.rewards.min()))
-        model.reward.initialise(
-            train_set.rewards[: max(1, config.batch_transitions // per_episode)].reshape(-1),
-            float(train_set.rewards.min()),
-        )
-    model.train()
+    action_dim = rollouts.actions.shape[-1]
+    model = _fresh_model(network, action_dim, train_set, per_episode, config, init)
     optimiser = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
-    episodes_per_batch = max(1, config.batch_transitions // per_episode)
     logs: list[EpochLog] = []
     selection: list[dict] = []  # the validated checkpoints: epoch and score
     best: dict | None = None  # the best of them: {"epoch", "score", "model"}
+    candidates: list[dict] = []  # the candidate phase: seed and score of each
     first_epoch = 0
     if resume:
         if state_path is None:
@@ -280,42 +340,55 @@ def train(
         logs = [EpochLog(**entry) for entry in state["logs"]]
         selection = state.get("selection", [])
         best = state.get("best")
+        candidates = state.get("candidates", [])
         first_epoch = int(state["epoch"])
         log(f"train: resumed after epoch {first_epoch} of {config.epochs} from {state_path}")
         for entry in logs:
             if progress is not None:
                 progress(entry)
-    for epoch in range(first_epoch, config.epochs):
-        started = time.monotonic()
-        for group in optimiser.param_groups:
-            group["lr"] = config.learning_rate_at(epoch)
-        perm = torch.randperm(train_set.episodes, generator=generator)
-        sums = dict.fromkeys(TERMS, 0.0)
-        batches = 0
-        for start in range(0, train_set.episodes, episodes_per_batch):
-            idx = perm[start : start + episodes_per_batch]
-            if len(idx) < max(2, episodes_per_batch // 2):
-                continue  # a tiny remainder batch makes a poor GP subset
-            obs = train_set.observations(idx)
-            loss, terms = batch_loss(
-                model,
-                obs,
-                train_set.actions[idx],
-                train_set.rewards[idx],
-                config.transition_weight,
+    elif config.candidates > 1 and n_val:
+        warm = min(config.candidate_epochs, config.epochs)
+        kept = None
+        for index in range(config.candidates):
+            seed = candidate_seed(config.seed, index)
+            if index:  # candidate 0 is the run as it would be without candidates
+                torch.manual_seed(seed)
+                generator = torch.Generator().manual_seed(seed)
+                model = _fresh_model(network, action_dim, train_set, per_episode, config, init)
+                optimiser = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
+            own_logs = [
+                _train_epoch(model, optimiser, generator, train_set, config, e)
+                for e in range(warm)
+            ]
+            score = checkpoint_score(model, train_set, val_set, config)
+            candidates.append({"seed": seed, "epochs": warm, **score})
+            log(
+                f"train: candidate {index + 1}/{config.candidates} (seed {seed}) after {warm} "
+                f"epochs: open-loop latent RMSE h{config.validation_horizon} "
+                f"{score['latent_rmse']:.3f}"
             )
-            optimiser.zero_grad(set_to_none=True)
-            loss.backward()
-            optimiser.step()
-            enforce_noise_floor(model.transition)
-            enforce_noise_floor(model.reward)
-            sums["loss"] += loss.item()
-            for k, v in terms.items():
-                sums[k] += v
-            batches += 1
-        entry = EpochLog(
-            epoch + 1, *(sums[k] / max(1, batches) for k in TERMS), time.monotonic() - started
+            if kept is None or score["latent_rmse"] < kept["score"]:
+                kept = {
+                    "score": score["latent_rmse"],
+                    "model": model,
+                    "optimiser": optimiser,
+                    "generator": generator,
+                    "torch": torch.get_rng_state(),
+                    "logs": own_logs,
+                    "index": index,
+                }
+        model, optimiser, generator = kept["model"], kept["optimiser"], kept["generator"]
+        torch.set_rng_state(kept["torch"])
+        logs = kept["logs"]
+        for entry in logs:
+            if progress is not None:
+                progress(entry)
+        first_epoch = warm
+        log(
+            f"train: kept candidate {kept['index'] + 1} (seed {candidates[kept['index']]['seed']})"
         )
+    for epoch in range(first_epoch, config.epochs):
+        entry = _train_epoch(model, optimiser, generator, train_set, config, epoch)
         logs.append(entry)
         if n_val and config.selects_at(epoch + 1):
             score = checkpoint_score(model, train_set, val_set, config)
@@ -341,6 +414,7 @@ def train(
                     "logs": [dataclasses.asdict(e) for e in logs],
                     "selection": selection,
                     "best": best,
+                    "candidates": candidates,
                     "fingerprint": fingerprint or {},
                 },
             )
@@ -358,6 +432,8 @@ def train(
             "chosen_epoch": best["epoch"],
             "checkpoints": selection,
         }
+    if candidates:
+        validation["candidates"] = candidates
     return model, logs, validation
 
 

@@ -206,3 +206,27 @@ def test_learning_rate_schedule_and_selection_epochs():
     for bad in ({"final_learning_rate": 0.0}, {"select_every": -1}, {"select_from": 1.5}):
         with pytest.raises(ValueError):
             training.TrainConfig(**bad)
+
+
+def test_candidates_continue_the_best_initialisation(tiny_network):
+    rollouts = fake(episodes=8)
+    plain, plain_logs, _ = training.train(rollouts, CONFIG, log=lambda _: None)
+    config = training.TrainConfig(**{**CONFIG.__dict__, "candidates": 3, "candidate_epochs": 2})
+    said = []
+    model, logs, validation = training.train(rollouts, config, log=said.append)
+    seeds = [c["seed"] for c in validation["candidates"]]
+    assert seeds == [0, 1000, 2000] and all(c["epochs"] == 2 for c in validation["candidates"])
+    scores = [c["latent_rmse"] for c in validation["candidates"]]
+    kept = scores.index(min(scores))
+    assert f"kept candidate {kept + 1}" in " ".join(said)
+    assert [e.epoch for e in logs] == [1, 2, 3, 4]
+    same = all(
+        torch.equal(a, b)
+        for a, b in zip(plain.state_dict().values(), model.state_dict().values(), strict=True)
+    )
+    # candidate 0 is the run without candidates: kept, it ends with the same weights
+    assert same == (kept == 0)
+    if kept == 0:
+        assert [e.loss for e in logs] == [e.loss for e in plain_logs]
+    with pytest.raises(ValueError, match="candidates"):
+        training.TrainConfig(candidates=0)

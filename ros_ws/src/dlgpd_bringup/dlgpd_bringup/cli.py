@@ -350,6 +350,14 @@ def build_parser() -> argparse.ArgumentParser:
         "(default: the recipe's)",
     )
     tr.add_argument(
+        "--candidates",
+        type=int,
+        default=None,
+        help="train N initialisations (seeds S, S+1000, ...) for --candidate-epochs each and "
+        "continue the one with the lowest held-out open-loop error (default: the recipe's)",
+    )
+    tr.add_argument("--candidate-epochs", type=int, default=None, help="epochs of each candidate")
+    tr.add_argument(
         "--select-every",
         type=int,
         default=None,

@@ -118,6 +118,8 @@ def command_line(args) -> str:
         ("--lr", args.lr),
         ("--final-lr", args.final_lr),
         ("--select-every", args.select_every),
+        ("--candidates", args.candidates),
+        ("--candidate-epochs", args.candidate_epochs),
         ("--max-rollouts", args.max_rollouts or None),
         ("--window", args.window if args.window != 28 else None),
         ("--init", args.init),
@@ -166,6 +168,10 @@ def run_training(args) -> None:
         overrides["final_learning_rate"] = args.final_lr
     if args.select_every is not None:
         overrides["select_every"] = args.select_every
+    if args.candidates is not None:
+        overrides["candidates"] = args.candidates
+    if args.candidate_epochs is not None:
+        overrides["candidate_epochs"] = args.candidate_epochs
     config = dataclasses.replace(preset, **overrides)
     network = CONFIGS[config.network]
     started = time.monotonic()
@@ -243,6 +249,11 @@ def run_training(args) -> None:
             f"{val['image_mae'][0]:.4f} h{val['horizon']} {val['image_mae'][-1]:.4f}; "
             f"one-step reward RMSE {val['reward_rmse_one_step']:.3f}"
         )
+        for c in val.get("candidates", []):
+            print(
+                f"  candidate seed {c['seed']} after {c['epochs']} epochs: open-loop latent "
+                f"RMSE {c['latent_rmse']:.3f}"
+            )
         chosen = val.get("selection")
         if chosen:
             print(
