@@ -94,14 +94,20 @@ class LabelerNode(TotalNode):
             + (" - keys: s/space solved, f failed, u undo, q quit" if self.terminal else "")
         )
 
+    def _label_time(self, stamp: int) -> float:
+        """The labeller's clock: the sim's (frame stamps) for the scripted judge, the wall
+        clock for a person."""
+        return stamp / 1e9 if self.judge is not None else time.monotonic()
+
     def _on_step(self, msg: StepInfo) -> None:
+        stamp = stamp_ns(msg.header.stamp)
+        now = self._label_time(stamp)
+        if self.judge is not None:
+            for kind in self.judge.due(now, self.labeler.episode):
+                self._press(kind, now)
         try:
             self.labeler.on_step(
-                int(msg.episode),
-                int(msg.step),
-                stamp_ns(msg.header.stamp),
-                bool(msg.episode_end),
-                time.monotonic(),
+                int(msg.episode), int(msg.step), stamp, bool(msg.episode_end), now
             )
         except ValueError as exc:
             self.labeler.counters["steps_rejected"] += 1
@@ -116,30 +122,30 @@ class LabelerNode(TotalNode):
             self.labeler.counters["joint_states_rejected"] += 1
             return
         self.judge.on_state(
-            self.labeler.episode, float(msg.position[0]), float(msg.velocity[0]), time.monotonic()
+            self.labeler.episode,
+            float(msg.position[0]),
+            float(msg.velocity[0]),
+            self._label_time(stamp_ns(msg.header.stamp)),
         )
 
     def _tick(self) -> None:
+        if self.terminal is None:
+            return  # the scripted judge runs on the sim's clock, in _on_step
         now = time.monotonic()
-        if self.judge is not None:
-            for kind in self.judge.due(now):
-                self._press(kind, now)
-        if self.terminal is not None:
-            for key in self.terminal.read_keys():
-                if key in ("q", "Q"):
-                    self.get_logger().info("q pressed: stopping")
-                    self.terminal.restore()
-                    self.context.try_shutdown()  # spin ends after this callback
-                    return
-                kind = KEYS.get(key.lower())
-                if kind is None:
-                    self.labeler.counters["unknown_keys"] += 1
-                    continue
-                self._press(kind, now)
+        for key in self.terminal.read_keys():
+            if key in ("q", "Q"):
+                self.get_logger().info("q pressed: stopping")
+                self.terminal.restore()
+                self.context.try_shutdown()  # spin ends after this callback
+                return
+            kind = KEYS.get(key.lower())
+            if kind is None:
+                self.labeler.counters["unknown_keys"] += 1
+                continue
+            self._press(kind, now)
         self.labeler.flush(now)
         self._send()
-        if self.terminal is not None:
-            self.terminal.status(self.labeler.status())
+        self.terminal.status(self.labeler.status())
 
     def _press(self, kind: str, now: float) -> None:
         before = self.labeler.counters["presses_without_episode"]
@@ -161,6 +167,7 @@ class LabelerNode(TotalNode):
         values = {"labels_sent": self.labeler.sent} | dict(self.labeler.counters)
         if self.judge is not None:
             values["labels_flipped"] = self.judge.flipped
+            values["presses_late"] = self.judge.late
         problems = sum(
             self.labeler.counters[k]
             for k in ("steps_rejected", "presses_without_episode", "joint_states_rejected")

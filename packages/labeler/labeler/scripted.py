@@ -6,7 +6,9 @@ velocity`` (defaults 0.3 rad = 17 degrees and 1.5 rad/s; a trial that ends in th
 success band, reward > -1 over its last 25 steps, is inside it). Like a person it reacts late
 (``delay`` seconds after seeing it) and sometimes gets it wrong: each label it sends is flipped
 with probability ``flip_rate`` (seeded). In ``episode`` mode it presses once per episode, at the
-first solved frame; in ``frame`` mode on every solved frame.
+first solved frame; in ``frame`` mode on every solved frame. Its clock is the sim's (frame
+stamps), so its delay means the same in a lockstep recording as in a live 20 Hz run; a press
+due after its episode ended is dropped, as a person's would be.
 """
 
 from __future__ import annotations
@@ -47,7 +49,8 @@ class ScriptedJudge:
     def __init__(self, config: ScriptedConfig, mode: str) -> None:
         self.config, self.mode = config, mode
         self._rng = np.random.default_rng(config.seed)
-        self._scheduled: list[float] = []  # press times (seconds)
+        self._scheduled: list[tuple[float, int]] = []  # (press time in s, its episode)
+        self.late = 0  # presses that came after their episode had ended (dropped)
         self._pressed_episode: int | None = None
         self.flipped = 0
 
@@ -58,13 +61,15 @@ class ScriptedJudge:
             if self._pressed_episode == episode:
                 return
             self._pressed_episode = episode
-        self._scheduled.append(now + self.config.delay)
+        self._scheduled.append((now + self.config.delay, episode))
 
-    def due(self, now: float) -> list[str]:
-        """The presses whose reaction time has come."""
-        ready = [t for t in self._scheduled if t <= now]
-        self._scheduled = [t for t in self._scheduled if t > now]
-        return [SOLVED] * len(ready)
+    def due(self, now: float, episode: int | None) -> list[str]:
+        """The presses whose reaction time has come, for ``episode`` (the one in progress); a
+        press meant for an episode that has ended is dropped and counted in ``late``."""
+        ready = [e for t, e in self._scheduled if t <= now]
+        self._scheduled = [(t, e) for t, e in self._scheduled if t > now]
+        self.late += sum(1 for e in ready if e != episode)
+        return [SOLVED] * sum(1 for e in ready if e == episode)
 
     def flip(self, labels: list[Label]) -> list[Label]:
         out = []

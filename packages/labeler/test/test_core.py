@@ -82,13 +82,16 @@ def test_scripted_judge_presses_late_once_per_episode_and_flips_at_its_rate():
     judge = ScriptedJudge(config, "episode")
     judge.on_state(0, 0.1, 0.0, now=1.0)
     judge.on_state(0, 0.05, 0.0, now=1.05)  # same episode: no second press
-    assert judge.due(1.1) == [] and judge.due(1.25) == [SOLVED] and judge.due(9.0) == []
+    assert judge.due(1.1, 0) == [] and judge.due(1.25, 0) == [SOLVED]
+    assert judge.due(9.0, 0) == []
     judge.on_state(None, 0.0, 0.0, now=2.0)  # no episode in progress: nothing
-    assert judge.due(9.0) == []
+    assert judge.due(9.0, 0) == []
+    judge.on_state(1, 0.0, 0.0, now=3.0)
+    assert judge.due(3.3, 2) == [] and judge.late == 1  # its episode ended first: dropped
     frame_judge = ScriptedJudge(config, "frame")
     for k in range(4):
         frame_judge.on_state(1, 0.0, 0.0, now=k * 0.05)
-    assert len(frame_judge.due(0.5)) == 4
+    assert len(frame_judge.due(0.5, 1)) == 4
     labeler = Labeler(LabelConfig("episode", last_n=5))
     sent = []
     for episode in range(400):

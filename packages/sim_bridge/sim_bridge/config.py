@@ -7,7 +7,7 @@ from dataclasses import dataclass, fields
 from sim_bridge import pendulum
 
 MODES = ("lockstep", "realtime")
-INITIAL_STATES = ("random", "swingup")
+INITIAL_STATES = ("random", "swingup", "goal")
 
 
 @dataclass(frozen=True)
@@ -63,7 +63,8 @@ DESCRIPTIONS: dict[str, str] = {
     "image_size": "square camera image size in pixels",
     "episode_frames": "frames per episode (30 frames = 28 usable transitions)",
     "max_episodes": "stop stepping after this many episodes (0 = run until shut down)",
-    "initial_state": "random: exploration U(-pi,pi) x U(-8,8); swingup: pi+-0.05, +-0.05",
+    "initial_state": "random: exploration U(-pi,pi) x U(-8,8); swingup: pi+-0.05, +-0.05; "
+    "goal: 0+-0.1, +-0.5 (near the solved state: goal images)",
     "seed": "seed of the initial-state sampler",
     "command_timeout": "lockstep: seconds without a command after which the frame is published "
     "again (counted as command_timeouts); lockstep never applies an effort it was not sent",

@@ -102,7 +102,8 @@ class PendulumEnv:
         """Start an episode.
 
         ``initial``: "random" (theta ~ U(-pi, pi), theta_dot ~ U(-8, 8): exploration),
-        "swingup" (theta = pi +- 0.05, theta_dot = +-0.05: control trials) or a state.
+        "swingup" (theta = pi +- 0.05, theta_dot = +-0.05: control trials), "goal" (theta =
+        0 +- 0.1, theta_dot = +-0.5: near the solved state, for goal images) or a state.
         """
         if isinstance(initial, str):
             if initial == "random":
@@ -111,9 +112,12 @@ class PendulumEnv:
             elif initial == "swingup":
                 theta = math.pi + self._rng.uniform(-0.05, 0.05)
                 theta_dot = self._rng.uniform(-0.05, 0.05)
+            elif initial == "goal":
+                theta = self._rng.uniform(-0.1, 0.1)
+                theta_dot = self._rng.uniform(-0.5, 0.5)
             else:
                 raise ValueError(
-                    f"initial must be 'random', 'swingup' or a state, got {initial!r}"
+                    f"initial must be 'random', 'swingup', 'goal' or a state, got {initial!r}"
                 )
         else:
             theta, theta_dot = (float(x) for x in initial)

@@ -86,6 +86,12 @@ def _cmd_bag_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_train_reward(args: argparse.Namespace) -> int:
+    from dlgpd_bringup.reward_cmd import run_train_reward
+
+    return run_train_reward(args)
+
+
 def _cmd_label(args: argparse.Namespace) -> int:
     from dlgpd_bringup.control import prepare_environment
     from dlgpd_bringup.launcher import find_executable
@@ -475,6 +481,19 @@ def build_parser() -> argparse.ArgumentParser:
     ys.add_argument("--json", default=None, help="write the per-variant record here")
     ys.set_defaults(func=_cmd_yardstick)
     _add_control_parsers(sub)
+
+    rw = sub.add_parser(
+        "train-reward",
+        help="fit SOLAR's success model to labelled bags (adds success.json to the model)",
+        description="Logistic regression with a quadratic cost on the frozen encoder's latents "
+        "and the actions, fitted to the bags' labeler/sparse_reward labels (1 solved, 0 "
+        "failed); writes MODEL/success.json with its provenance and a held-out check.",
+    )
+    rw.add_argument("--model", required=True, help="model folder (its encoder is used frozen)")
+    rw.add_argument("--bags", nargs="+", required=True, help="labelled bags")
+    rw.add_argument("--l2", type=float, default=1e-2, help="L2 penalty per label")
+    rw.add_argument("--seed", type=int, default=0, help="seed of the held-out split")
+    rw.set_defaults(func=_cmd_train_reward)
 
     lab = sub.add_parser(
         "label",

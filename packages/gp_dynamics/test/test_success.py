@@ -1,0 +1,51 @@
+"""SOLAR's success model: logistic regression with a quadratic cost, any latent/action size."""
+
+import json
+
+import numpy as np
+import pytest
+from gp_dynamics.success import SuccessModel, fit_success, quadratic_features
+
+
+@pytest.mark.parametrize("latent_dim, action_dim", [(3, 1), (5, 2)])
+def test_a_quadratic_success_region_is_learned_from_noisy_labels(latent_dim, action_dim):
+    rng = np.random.default_rng(0)
+    goal = rng.normal(size=latent_dim)
+
+    def truth(s, a):
+        return (((s - goal) ** 2).sum(1) + 0.1 * (a**2).sum(1)) < latent_dim
+
+    s = goal + rng.normal(size=(4000, latent_dim)) * 1.2
+    a = rng.uniform(-2, 2, size=(4000, action_dim))
+    y = truth(s, a).astype(float)
+    flips = rng.random(len(y)) < 0.1  # a labeller wrong one time in ten
+    y[flips] = 1 - y[flips]
+    model = fit_success(s[:3000], a[:3000], y[:3000])
+    # ranking of held-out states (AUC against the true, unflipped success)
+    score = model.logits(s[3000:], a[3000:])
+    true = truth(s[3000:], a[3000:])
+    ranks = np.argsort(np.argsort(score)) + 1
+    auc = (ranks[true].sum() - true.sum() * (true.sum() + 1) / 2) / (true.sum() * (~true).sum())
+    assert auc > 0.95, auc
+    # the most likely state is the goal (the fitted C is a bowl around it)
+    assert model.logits(goal[None], np.zeros((1, action_dim)))[0] > np.percentile(score, 99)
+    reward = model.log_probability(s[3000:], a[3000:])
+    assert (reward <= 0).all() and np.isfinite(reward).all()
+    # the reward ranks states by closeness to the goal even where success is unlikely
+    far, farther = goal + 4.0, goal + 8.0
+    zero = np.zeros((1, action_dim))
+    assert model.log_probability(far[None], zero) > model.log_probability(farther[None], zero)
+    again = SuccessModel.from_dict(json.loads(json.dumps(model.to_dict())))
+    assert np.allclose(again.logits(s[:5], a[:5]), model.logits(s[:5], a[:5]))
+    with pytest.raises(ValueError, match="expected latent"):
+        model.logits(s[:2, :-1], a[:2])
+
+
+def test_refusals_and_features():
+    assert quadratic_features(np.array([[1.0, 2.0]])).tolist() == [[1.0, 2.0, 1.0, 2.0, 4.0]]
+    with pytest.raises(ValueError, match="both labels"):
+        fit_success(np.zeros((4, 3)), np.zeros((4, 1)), np.ones(4))
+    with pytest.raises(ValueError, match="0 or 1"):
+        fit_success(np.zeros((2, 3)), np.zeros((2, 1)), np.array([0, 2]))
+    with pytest.raises(ValueError, match="one row per label"):
+        fit_success(np.zeros((3, 3)), np.zeros((2, 1)), np.array([0, 1]))
