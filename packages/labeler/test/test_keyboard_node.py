@@ -4,6 +4,7 @@ the terminal's mode restored after SIGTERM, and a clear refusal without a termin
 import os
 import pty
 import select
+import shutil
 import signal
 import subprocess
 import termios
@@ -253,3 +254,88 @@ def test_scripted_labels_are_recorded_and_joined_to_their_frames(run_graph, tmp_
     info = bag_info(bag)
     (counts,) = info["labels"].values()
     assert counts.get("solved", 0) + counts.get("failed", 0) == 5 * len(labelled)
+
+
+def labelled_run(run_graph, bag, initial_state, mode, episodes=8, seed=5):
+    launcher = run_graph(
+        [
+            {
+                "name": "labeler",
+                "package": "labeler",
+                "executable": "labeler",
+                "parameters": {"source": "scripted", "mode": mode, "delay": 0.0, "window": 0.001},
+            },
+            {
+                "name": "recorder",
+                "package": "recording",
+                "executable": "recorder",
+                "parameters": {"bag": str(bag)},
+            },
+            {
+                "name": "planner",
+                "package": "planner",
+                "executable": "planner",
+                "parameters": {"policy": "random", "seed": seed},
+            },
+            {
+                "name": "sim_bridge",
+                "package": "sim_bridge",
+                "executable": "sim_bridge",
+                "parameters": {
+                    "mode": "lockstep",
+                    "episode_frames": 30,
+                    "max_episodes": episodes,
+                    "wait_for_subscribers": 1,
+                    "start_timeout": 60.0,
+                    "initial_state": initial_state,
+                    "seed": seed,
+                },
+            },
+        ]
+    )
+    deadline = time.monotonic() + 120
+    while (
+        f"finished {episodes} episode(s)" not in (launcher.log_dir / "sim_bridge.log").read_text()
+    ):
+        assert time.monotonic() < deadline, "the sim did not finish"
+        time.sleep(0.2)
+    time.sleep(2.0)
+    launcher.stop()
+    return launcher
+
+
+def test_train_reward_learns_success_from_goal_and_exploration_labels(run_graph, tmp_path):
+    """Goal-state episodes labelled frame by frame (solved frames: 1) and exploration episodes
+    labelled by SOLAR's episode rule (mostly 0): the success model ranks held-out frames."""
+    import json
+
+    from conftest import MODEL
+
+    goal, explore = tmp_path / "goal", tmp_path / "explore"
+    labelled_run(run_graph, goal, "goal", "frame")
+    labelled_run(run_graph, explore, "random", "episode", episodes=16, seed=6)
+    model = tmp_path / "model"
+    shutil.copytree(MODEL, model)
+    proc = subprocess.run(
+        [
+            str(REPO / "dlgpd"),
+            "train-reward",
+            "--model",
+            str(model),
+            "--bags",
+            str(goal),
+            str(explore),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    record = json.loads((model / "success.json").read_text())
+    assert record["labels"]["solved"] >= 20 and record["labels"]["failed"] >= 40, record["labels"]
+    assert record["held_out"]["auc"] > 0.8, record["held_out"]
+    assert (
+        record["model_checkpoint_id"]
+        == json.loads((model / "model.json").read_text())["checkpoint_id"]
+    )
+    assert "held-out AUC" in proc.stdout
