@@ -81,7 +81,15 @@ def test_replayed_frames_give_the_recorded_latents(
         "the encoder and the recorder",
     )
     # the sim is absent: its frames and steps come from the bag, nothing else
-    play(control_bag, ros_domain, "--topics", "camera/image_raw", "sim/step")
+    play(
+        control_bag,
+        ros_domain,
+        "--topics",
+        "camera/image_raw",
+        "sim/step",
+        "--wait-for-subscribers",
+        "1",
+    )
     ros_probe.wait_for(lambda: len(latents) >= 61, 30, "61 latents")
     time.sleep(1.0)  # the recorder's copy of the last one
     launcher.stop()

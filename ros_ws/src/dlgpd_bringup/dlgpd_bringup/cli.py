@@ -565,6 +565,13 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument(
         "--delay", type=float, default=2.0, help="seconds for discovery before the first message"
     )
+    pl.add_argument(
+        "--wait-for-subscribers",
+        type=int,
+        default=0,
+        metavar="N",
+        help="first wait (up to 60 s) until every played topic has N subscribers",
+    )
     pl.add_argument("--domain-id", type=int, default=None, help="ROS domain (default 42)")
     pl.set_defaults(func=_cmd_bag_play)
     df = bag_sub.add_parser(

@@ -80,16 +80,21 @@ def play(
     delay: float = 2.0,
     clock_hz: float = 40.0,
     out=sys.stderr,
+    wait_for_subscribers: int = 0,
+    wait_timeout: float = 60.0,
 ) -> PlayResult:
     """Publish the bag's messages (raw CDR) at their recorded times scaled by ``options.rate``.
 
     ``delay``: seconds between creating the publishers and the first message (discovery).
+    ``wait_for_subscribers``: before that, wait (at most ``wait_timeout`` s) until every played
+    topic has at least that many subscribers, so nothing is published before they listen.
     Ctrl-C (or SIGTERM, raised as KeyboardInterrupt by the CLI) stops it; the result says so.
     """
     import rclpy
     from rclpy.duration import Duration
     from rosgraph_msgs.msg import Clock
 
+    from dlgpd_common.total import TotalNode
     from recording.recorder_node import message_class
 
     playback = Playback(bag, options)
@@ -102,7 +107,7 @@ def play(
     result = PlayResult()
     context = rclpy.Context()
     rclpy.init(context=context)
-    node = rclpy.create_node("bag_player", context=context)
+    node = TotalNode("bag_player", context=context)
     try:
         publishers = {}
         for topic, spec in playback.topics.items():
@@ -118,6 +123,24 @@ def play(
         clock_pub = node.create_publisher(Clock, CLOCK_TOPIC, 10) if options.clock else None
         clock_period = 1.0 / clock_hz if clock_hz > 0 else float("inf")
         progress = _Progress(playback, out)
+        if wait_for_subscribers:
+            deadline = time.monotonic() + wait_timeout
+            while any(
+                p.get_subscription_count() < wait_for_subscribers for p in publishers.values()
+            ):
+                if time.monotonic() > deadline:
+                    lacking = [
+                        t
+                        for t, p in publishers.items()
+                        if p.get_subscription_count() < wait_for_subscribers
+                    ]
+                    print(
+                        f"play: warning: {lacking} still below {wait_for_subscribers} "
+                        f"subscriber(s) after {wait_timeout} s; playing anyway",
+                        file=out,
+                    )
+                    break
+                time.sleep(0.05)
         time.sleep(delay)
         start = time.monotonic()
         next_clock = start
@@ -178,7 +201,13 @@ def run_play(args) -> int:
         start_offset=args.start_offset,
         clock=args.clock is not None,
     )
-    result = play(args.bag, options, delay=args.delay, clock_hz=args.clock or 0.0)
+    result = play(
+        args.bag,
+        options,
+        delay=args.delay,
+        clock_hz=args.clock or 0.0,
+        wait_for_subscribers=args.wait_for_subscribers,
+    )
     for report in result.reports:
         if not report.complete:
             print(
