@@ -151,3 +151,21 @@ def labelled_latents(model, episodes) -> tuple[np.ndarray, np.ndarray, np.ndarra
     if not labels:
         raise ValueError("no labelled frame in these episodes (record labeler/sparse_reward)")
     return np.concatenate(latents), np.concatenate(actions), np.concatenate(labels)
+
+
+def quadratic_form(model: SuccessModel) -> tuple[np.ndarray, np.ndarray, float]:
+    """``(Q, q, c)`` with logit(z) = z^T Q z + q . z + c (Q symmetric), z = [latent, action]:
+    the fitted weights with the feature standardisation folded in, for planners."""
+    n = model.latent_dim + model.action_dim
+    w = model.weights / model.scale
+    c = model.bias - float(w @ model.offset)
+    q = w[:n].copy()
+    Q = np.zeros((n, n))
+    rows, cols = np.triu_indices(n)
+    for weight, i, j in zip(w[n:], rows, cols, strict=True):
+        if i == j:
+            Q[i, i] += weight
+        else:
+            Q[i, j] += weight / 2
+            Q[j, i] += weight / 2
+    return Q, q, c

@@ -304,7 +304,7 @@ def labelled_run(run_graph, bag, initial_state, mode, episodes=8, seed=5):
     return launcher
 
 
-def test_train_reward_learns_success_from_goal_and_exploration_labels(run_graph, tmp_path):
+def train_success(run_graph, tmp_path):
     """Goal-state episodes labelled frame by frame (solved frames: 1) and exploration episodes
     labelled by SOLAR's episode rule (mostly 0): the success model ranks held-out frames."""
     import json
@@ -339,3 +339,49 @@ def test_train_reward_learns_success_from_goal_and_exploration_labels(run_graph,
         == json.loads((model / "model.json").read_text())["checkpoint_id"]
     )
     assert "held-out AUC" in proc.stdout
+    return model / "success.json"
+
+
+def test_success_model_from_labels_and_the_planner_planning_on_it(
+    run_graph, evidence_bags, ros_probe, tmp_path
+):
+    """train-reward on scripted labels ranks held-out frames; with reward: labels in the live
+    graph every plan's predicted return is a sum of log probabilities (<= 0), and a planner
+    without a success model refuses to start."""
+    from dlgpd_interfaces.msg import PlanInfo
+
+    from conftest import control_nodes
+    from dlgpd_bringup.control import GraphClient
+
+    success = train_success(run_graph, tmp_path)
+    plans = []
+    ros_probe.node.create_subscription(PlanInfo, "planner/info", plans.append, QOS)
+    nodes = control_nodes(
+        evidence_bags["root"], frames=40, rollouts=8, reward="labels", success_model=str(success)
+    )
+    run_graph(nodes)
+    client = GraphClient()
+    try:
+        client.wait_ready(120.0)
+        record = client.run_episode(3)
+    finally:
+        client.close()
+    assert len(record.rewards) == 39
+    planned = [p for p in plans if p.method != "zero"]
+    assert len(planned) >= 30
+    returns = [p.predicted_return for p in planned]
+    assert all(r <= 0.0 for r in returns), returns[:5]
+    refused = subprocess.run(
+        [
+            str(REPO / "ros_ws/install/planner/lib/planner/planner"),
+            "--ros-args",
+            "-p",
+            "policy:=cem",
+            "-p",
+            "reward:=labels",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert refused.returncode != 0 and "success_model" in refused.stderr + refused.stdout

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from gp_dynamics.labelled import success_reward_np
 from gp_dynamics.posterior import FusedMean
 
 from planner.ilqr import Expansion
@@ -24,12 +25,15 @@ class MeanModel:
         self._proj, self._weights = fused.projection()
         self._constant = fused.reward_constant
         self._query = np.ones(2 * fused.input_dim + 1)  # [x, u, (x, u)^2, 1], reused by step
+        self._success = getattr(fused, "success_np", None)  # reward: labels (LabelledMean)
 
     def step(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, float]:
         d, din, q = self.latent_dim, self.fused.input_dim, self._query
         q[:d], q[d:din] = x, u
         np.multiply(q[:din], q[:din], out=q[din : 2 * din])
         out = self._weights @ np.exp(self._proj @ q)
+        if self._success is not None:
+            return x + out[:d], -success_reward_np(self._success, q[:din])
         return x + out[:d], -(float(out[d]) + self._constant)
 
     def linearize(self, states: np.ndarray, actions: np.ndarray) -> Expansion:

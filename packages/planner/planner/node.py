@@ -7,6 +7,7 @@ the gp_dynamics snapshot; without fresh latents or a live gp_dynamics it command
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -90,6 +91,9 @@ class Planner(TotalNode):
         c = self.config
         torch.set_num_threads(c.threads)
         self._FusedMean, self._msg_to_means, self._Snapshot = FusedMean, msg_to_means, Snapshot
+        self._success, self._success_checkpoint = None, ""
+        if c.reward == "labels":
+            self._load_success(c.success_model)
         self.controller = Controller(
             c.cem(), c.action_dim, c.dynamics_timeout, c.seed, c.plan_budget, c.method, c.ilqr()
         )
@@ -119,6 +123,21 @@ class Planner(TotalNode):
             f"{c.warm_start}, dynamics from {c.dynamics}, {c.threads} thread(s)"
         )
 
+    def _load_success(self, path: str) -> None:
+        """The success model of reward labels (a clear error at start-up when it is unusable)."""
+        import json
+
+        from gp_dynamics.success import SuccessModel
+
+        try:
+            record = json.loads(Path(path).read_text())
+            self._success = SuccessModel.from_dict(record["success_model"])
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise ValueError(
+                f"success_model {path!r} is not a usable success.json: {exc}"
+            ) from None
+        self._success_checkpoint = str(record.get("model_checkpoint_id", ""))
+
     def _snapshot_problem(self, msg: DynamicsSnapshot) -> str:
         """Why a snapshot cannot be planned on ('' if it can): sizes, values, dimensions."""
         k = self.config.action_dim
@@ -140,6 +159,11 @@ class Planner(TotalNode):
                     return f"{name}.{field} holds non-finite values"
             if not (np.asarray(gp.lengthscale) > 0).all():
                 return f"{name}.lengthscale must be > 0"
+        if self._success is not None and self._success_checkpoint not in ("", msg.checkpoint_id):
+            return (
+                f"the success model belongs to model {self._success_checkpoint}, the snapshot "
+                f"to {msg.checkpoint_id}"
+            )
         return ""
 
     def _set_method(self, method) -> None:
@@ -153,7 +177,15 @@ class Planner(TotalNode):
     def _on_snapshot(self, msg: DynamicsSnapshot) -> None:
         problem = self._snapshot_problem(msg)
         try:
-            if not problem:
+            if not problem and self._success is not None:
+                from gp_dynamics.labelled import LabelledMean
+
+                fused = LabelledMean(
+                    self._msg_to_means(msg.transition),
+                    self._msg_to_means(msg.reward),
+                    self._success,
+                )
+            elif not problem:
                 fused = self._FusedMean(
                     self._msg_to_means(msg.transition), self._msg_to_means(msg.reward)
                 )

@@ -1,0 +1,82 @@
+"""reward: labels - planning on the success model's log-probability over the GP transitions."""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))
+from gp_dynamics.labelled import LabelledMean  # noqa: E402
+from gp_dynamics.posterior import GPPosterior, snapshot  # noqa: E402
+from gp_dynamics.success import fit_success, quadratic_form  # noqa: E402
+from test_snapshot import _problem  # noqa: E402 (the snapshot tests' GP problem)
+
+
+def success_model(seed=0):
+    rng = np.random.default_rng(seed)
+    s = rng.normal(size=(2000, 3))
+    a = rng.uniform(-2, 2, size=(2000, 1))
+    y = ((s**2).sum(1) + 0.1 * a[:, 0] ** 2 < 1.5).astype(float)
+    return fit_success(s, a, y)
+
+
+def labelled():
+    x, nxt, reward, th, rh = _problem()
+    success = success_model()
+    mean = LabelledMean(
+        snapshot(GPPosterior(th, x, nxt.T)),
+        snapshot(GPPosterior(rh, x, reward[None])),
+        success,
+        dtype=torch.float64,
+    )
+    return mean, success
+
+
+def test_quadratic_form_equals_the_logits():
+    success = success_model()
+    Q, q, c = quadratic_form(success)
+    z = np.random.default_rng(1).normal(size=(20, 4))
+    direct = np.einsum("ni,ij,nj->n", z, Q, z) + z @ q + c
+    np.testing.assert_allclose(direct, success.logits(z[:, :3], z[:, 3:]), atol=1e-9)
+
+
+def test_rollout_scores_log_success_along_the_gp_trajectory():
+    mean, success = labelled()
+    start = torch.tensor([0.3, -0.2, 0.1], dtype=torch.float64)
+    actions = torch.rand(10, 8, 1, dtype=torch.float64) * 4 - 2
+    state, total = start.expand(10, -1), torch.zeros(10, dtype=torch.float64)
+    for t in range(8):
+        r = success.log_probability(state.numpy(), actions[:, t].numpy())
+        total += torch.from_numpy(r)
+        state, _ = mean(torch.cat([state, actions[:, t]], 1))
+    torch.testing.assert_close(mean.rollout_returns(start, actions), total, atol=1e-8, rtol=0)
+    assert mean.reward_constant == 0.0
+
+
+def test_closed_form_derivatives_match_autograd():
+    mean, _ = labelled()
+    x = torch.tensor([[0.4, -0.3, 0.2, 0.5], [1.5, 0.2, -0.7, -1.0]], dtype=torch.float64)
+    _, reward, _, grad, hessian = mean.expansion(x)
+    for i in range(len(x)):
+        xi = x[i : i + 1].clone().requires_grad_(True)
+
+        def f(v):
+            return mean.success_reward(v)[0].sum()
+
+        g = torch.autograd.functional.jacobian(f, xi)[0]
+        h = torch.autograd.functional.hessian(f, xi)[0, :, 0, :]
+        torch.testing.assert_close(grad[i], g, atol=1e-9, rtol=1e-7)
+        torch.testing.assert_close(hessian[i], h, atol=1e-9, rtol=1e-7)
+
+
+def test_ilqr_model_uses_the_success_reward():
+    from planner.gp_model import MeanModel
+
+    mean, success = labelled()
+    model = MeanModel(mean)
+    x, u = np.array([0.4, -0.3, 0.2]), np.array([0.5])
+    nxt, cost = model.step(x, u)
+    assert np.isclose(cost, -success.log_probability(x[None], u[None])[0], atol=1e-12)
+    expected, _ = mean(torch.from_numpy(np.concatenate([x, u])[None]))
+    np.testing.assert_allclose(nxt, expected[0].numpy(), atol=1e-9)
