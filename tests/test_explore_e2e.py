@@ -207,3 +207,36 @@ def test_a_stalled_recorder_paces_the_lockstep_sim_and_loses_nothing(tmp_path):
     dataset = load_episodes(bag)
     assert len(dataset.episodes) == 150 and not dataset.skipped
     assert all(len(e.frames) == 30 for e in dataset.episodes)
+
+
+def test_goal_images_are_solved_frames_labelled_one(tmp_path):
+    from labeler.scripted import ScriptedConfig, is_solved
+
+    bag = tmp_path / "goal"
+    run = subprocess.run(
+        [
+            str(REPO / "dlgpd"),
+            "explore",
+            "--episodes",
+            "3",
+            "--bag",
+            str(bag),
+            "--seed",
+            "4",
+            "--goal-images",
+            "25",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert run.returncode == 0, run.stdout + run.stderr
+    assert "goal episodes" in run.stdout
+    dataset = load_episodes(bag)
+    goal = dataset.episodes[3:]
+    assert goal and all(abs(e.states[0, 0]) <= 0.1 for e in goal)
+    labelled = [(e, k) for e in dataset.episodes for k in np.flatnonzero(e.labels >= 0)]
+    assert sum(1 for e, k in labelled if e.labels[k] == 1) >= 25
+    rule = ScriptedConfig()
+    for e, k in labelled:  # every label is a frame inside the documented solved band
+        assert e.labels[k] == 1 and is_solved(e.states[k, 0], e.states[k, 1], rule)

@@ -64,6 +64,7 @@ class Labeler:
         self.episode: int | None = None  # the episode in progress (None: none)
         self.step = 0
         self._frames: deque[int] = deque(maxlen=config.last_n)  # newest frame stamps
+        self._recent: deque[tuple[int, float]] = deque(maxlen=256)  # (stamp, time) this episode
         self._presses: list[_Press] = []  # presses of the episode in progress
         self._ready: list[Label] = []
         self.sent = 0
@@ -82,8 +83,10 @@ class Labeler:
         if self.episode is None:
             self.episode, self._presses = episode, []
             self._frames.clear()
+            self._recent.clear()
         self.step = step
         self._frames.append(stamp_ns)
+        self._recent.append((stamp_ns, now))
         if self.config.mode == "frame":
             for press in self._presses:
                 if press.kind != UNDO and now - press.time <= self.config.window:
@@ -111,7 +114,11 @@ class Labeler:
             self.counters["undone"] += 1
             self.last_event = f"undo: took back '{taken.kind}'"
             return self.last_event
-        self._presses.append(_Press(kind, now))
+        press = _Press(kind, now)
+        if self.config.mode == "frame":  # frames already seen inside the window (a press
+            # timed by the sim clock can arrive after the frame it judged)
+            press.frames = [t for t, seen in self._recent if 0 <= seen - now <= self.config.window]
+        self._presses.append(press)
         self.counters[f"pressed_{kind}"] += 1
         self.last_event = f"{kind} (episode {self.episode}, step {self.step})"
         return self.last_event
@@ -171,3 +178,4 @@ class Labeler:
             self.counters["episodes_without_end"] += 1
         self.episode, self._presses = None, []
         self._frames.clear()
+        self._recent.clear()

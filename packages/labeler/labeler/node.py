@@ -103,8 +103,8 @@ class LabelerNode(TotalNode):
         stamp = stamp_ns(msg.header.stamp)
         now = self._label_time(stamp)
         if self.judge is not None:
-            for kind in self.judge.due(now, self.labeler.episode):
-                self._press(kind, now)
+            for kind, at in self.judge.due(now, self.labeler.episode):
+                self._press(kind, at)  # timed when the judged frame was shown
         try:
             self.labeler.on_step(
                 int(msg.episode), int(msg.step), stamp, bool(msg.episode_end), now

@@ -63,13 +63,14 @@ class ScriptedJudge:
             self._pressed_episode = episode
         self._scheduled.append((now + self.config.delay, episode))
 
-    def due(self, now: float, episode: int | None) -> list[str]:
-        """The presses whose reaction time has come, for ``episode`` (the one in progress); a
-        press meant for an episode that has ended is dropped and counted in ``late``."""
-        ready = [e for t, e in self._scheduled if t <= now]
+    def due(self, now: float, episode: int | None) -> list[tuple[str, float]]:
+        """The presses (kind, press time) whose reaction time has come, for ``episode`` (the
+        one in progress); a press meant for an episode that has ended is dropped and counted
+        in ``late``."""
+        ready = [(t, e) for t, e in self._scheduled if t <= now]
         self._scheduled = [(t, e) for t, e in self._scheduled if t > now]
-        self.late += sum(1 for e in ready if e != episode)
-        return [SOLVED] * sum(1 for e in ready if e == episode)
+        self.late += sum(1 for _, e in ready if e != episode)
+        return [(SOLVED, t) for t, e in ready if e == episode]
 
     def flip(self, labels: list[Label]) -> list[Label]:
         out = []

@@ -52,6 +52,12 @@ def test_frame_mode_labels_the_frames_of_each_window_and_undo_drops_an_open_one(
     # a window still open at the episode's end closes with it
     late = run_episode(labeler, 2, 30, t0=20, presses=[(29, SOLVED)])
     assert [(x.stamp_ns, x.label) for x in late] == [(stamp(2, 29), 1)]
+    # a press timed at a frame already seen (the sim clock, delivered late) labels that frame
+    labeler.on_step(3, 0, stamp(3, 0), False, 30.0)
+    labeler.on_step(3, 1, stamp(3, 1), False, 30.05)
+    labeler.press(SOLVED, 30.0)
+    labeler.on_step(3, 2, stamp(3, 2), True, 30.10)
+    assert [(x.stamp_ns, x.label) for x in labeler.take()] == [(stamp(3, k), 1) for k in (0, 1, 2)]
 
 
 def test_presses_without_an_episode_and_bad_steps_are_refused_and_counted():
@@ -82,7 +88,7 @@ def test_scripted_judge_presses_late_once_per_episode_and_flips_at_its_rate():
     judge = ScriptedJudge(config, "episode")
     judge.on_state(0, 0.1, 0.0, now=1.0)
     judge.on_state(0, 0.05, 0.0, now=1.05)  # same episode: no second press
-    assert judge.due(1.1, 0) == [] and judge.due(1.25, 0) == [SOLVED]
+    assert judge.due(1.1, 0) == [] and judge.due(1.25, 0) == [(SOLVED, 1.2)]
     assert judge.due(9.0, 0) == []
     judge.on_state(None, 0.0, 0.0, now=2.0)  # no episode in progress: nothing
     assert judge.due(9.0, 0) == []
@@ -91,7 +97,7 @@ def test_scripted_judge_presses_late_once_per_episode_and_flips_at_its_rate():
     frame_judge = ScriptedJudge(config, "frame")
     for k in range(4):
         frame_judge.on_state(1, 0.0, 0.0, now=k * 0.05)
-    assert len(frame_judge.due(0.5, 1)) == 4
+    assert [t for _, t in frame_judge.due(0.5, 1)] == pytest.approx([0.2, 0.25, 0.3, 0.35])
     labeler = Labeler(LabelConfig("episode", last_n=5))
     sent = []
     for episode in range(400):

@@ -57,6 +57,7 @@ def _cmd_explore(args: argparse.Namespace) -> int:
         namespace=args.namespace,
         verbose=args.verbose,
         domain_id=args.domain_id,
+        goal_images=args.goal_images,
     )
     rate = result.transitions / result.seconds if result.seconds > 0 else float("nan")
     print(
@@ -64,6 +65,11 @@ def _cmd_explore(args: argparse.Namespace) -> int:
         f"{result.seconds:.2f} s ({rate:.0f} transitions/s; {result.wall_seconds:.1f} s with "
         f"start-up and shutdown), command timeouts "
         f"{result.command_timeouts}, bag {result.bag}"
+        + (
+            f"; {result.goal_episodes} goal episodes, {result.goal_images} frames labelled solved"
+            if args.goal_images
+            else ""
+        )
     )
     if args.json:
         Path(args.json).write_text(json.dumps(result.__dict__ | {"transitions_per_s": rate}))
@@ -324,6 +330,15 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="ROS_DOMAIN_ID of the exploration graph (default: a private one, 100 + pid %% 100, "
         "so it never meets a running control graph)",
+    )
+    ex.add_argument(
+        "--goal-images",
+        type=int,
+        default=0,
+        metavar="N",
+        help="SOLAR goal images: a scripted labeller labels solved frames, and after the "
+        "random episodes further ones start near the solved state until N frames are "
+        "labelled solved",
     )
     ex.add_argument("--json", default=None, help="write the run summary to this JSON file")
     ex.add_argument("--info", action="store_true", help="print `bag info` of the result")

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import random
 import sys
 import threading
 import time
 from pathlib import Path
 
 from dlgpd_bringup.graphs import graph_path
-from dlgpd_bringup.launcher import GraphSpec, Launcher, load_graph
+from dlgpd_bringup.launcher import GraphSpec, Launcher, NodeSpec, load_graph
 from sim_bridge.config import SimConfig
 
 
@@ -24,6 +25,8 @@ class ExploreResult:
     command_timeouts: int
     recorder_exit: int | None
     recorder_missing: int = 0
+    goal_episodes: int = 0  # extra episodes started near the solved state (--goal-images)
+    goal_images: int = 0  # frames the scripted labeller labelled solved
 
 
 def private_domain_id() -> int:
@@ -73,9 +76,13 @@ class _Monitor:
         self.timeouts = 0
         self.sim_counters: dict[str, int] = {}
         self.recorder_counts: dict[str, int] = {}
+        self.solved_labels = 0
         self._lock = threading.Lock()
         qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
         self.node.create_subscription(StepInfo, "sim/step", self._on_step, qos)
+        from dlgpd_interfaces.msg import SparseLabel
+
+        self.node.create_subscription(SparseLabel, "labeler/sparse_reward", self._on_label, qos)
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 50)
         self.reset = self.node.create_client(ResetEpisode, "sim_bridge/reset")
         self.ResetEpisode = ResetEpisode
@@ -98,6 +105,11 @@ class _Monitor:
                     self.truncated += 1
                 else:
                     self.complete += 1
+
+    def _on_label(self, msg) -> None:
+        if msg.label == 1:
+            with self._lock:
+                self.solved_labels += 1
 
     def _on_diag(self, msg) -> None:
         for status in msg.status:
@@ -124,8 +136,10 @@ class _Monitor:
             and self.reset.service_is_ready()
         )
 
-    def start(self, seed: int, timeout: float = 10.0) -> None:
+    def start(self, seed: int, timeout: float = 10.0, initial_state=None) -> None:
         request = self.ResetEpisode.Request(use_seed=True, seed=seed)
+        if initial_state is not None:
+            request.initial_state = [float(x) for x in initial_state]
         future = self.reset.call_async(request)
         deadline = time.monotonic() + timeout
         while not future.done():
@@ -157,8 +171,16 @@ def explore(
     timeout_per_episode: float = 60.0,
     chunk_size: int | None = None,
     domain_id: int | None = None,
+    goal_images: int = 0,
 ) -> ExploreResult:
-    """Run the exploration graph for ``episodes`` episodes; returns what was recorded."""
+    """Run the exploration graph for ``episodes`` episodes; returns what was recorded.
+
+    ``goal_images`` > 0: a scripted labeller joins the graph (frame mode, no delay: every frame
+    within its solved band is labelled 1, in every episode), and after the random episodes
+    further episodes start near the solved state (theta 0 +- 0.1, theta_dot +- 0.5, seeded)
+    until at least that many frames are labelled solved. They are ordinary 30-frame episodes
+    (the pendulum falls under the random torques), so they are valid dynamics data too.
+    """
     if episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {episodes}")
     bag_path = Path(bag).resolve()
@@ -174,6 +196,27 @@ def explore(
             "recorder": recorder,
         },
     )
+    if goal_images < 0:
+        raise ValueError(f"--goal-images must be >= 0, got {goal_images}")
+    if goal_images:
+        spec = dataclasses.replace(
+            spec,
+            nodes=list(spec.nodes)
+            + [
+                NodeSpec(
+                    name="labeler",
+                    package="labeler",
+                    executable="labeler",
+                    parameters={
+                        "source": "scripted",
+                        "mode": "frame",
+                        "delay": 0.0,
+                        "window": 0.001,
+                        "seed": seed,
+                    },
+                )
+            ],
+        )
     log_dir = log_dir or str(bag_path.parent / "logs" / f"{bag_path.name}")
     # the sim's own default when the graph file does not set it (one source of truth)
     episode_frames = int(_sim_param(spec, "episode_frames", SimConfig().episode_frames))
@@ -207,8 +250,30 @@ def explore(
                 print(f"explore: {monitor.complete}/{episodes} episodes", flush=True)
                 last_report = monitor.complete
             time.sleep(0.02)
+        goal_episodes = 0
+        if goal_images:
+            rng = random.Random(f"goal-{seed}")
+            while True:
+                time.sleep(0.2)  # the labels of the episode that just ended
+                if monitor.solved_labels >= goal_images:
+                    break
+                if goal_episodes >= goal_images:  # every goal episode labels its first frame
+                    raise RuntimeError(
+                        f"only {monitor.solved_labels} solved labels after {goal_episodes} goal "
+                        f"episodes; see {log_dir}/labeler.log"
+                    )
+                done = monitor.complete
+                state = (rng.uniform(-0.1, 0.1), rng.uniform(-0.5, 0.5))
+                monitor.start(seed + 1 + goal_episodes, initial_state=state)
+                goal_episodes += 1
+                deadline = time.monotonic() + timeout_per_episode
+                while monitor.complete <= done:
+                    _check_alive(launcher, log_dir)
+                    if time.monotonic() > deadline:
+                        raise TimeoutError(f"goal episode {goal_episodes} did not end")
+                    time.sleep(0.02)
         seconds = time.monotonic() - t0
-        frames = episodes * episode_frames
+        frames = (episodes + goal_episodes) * episode_frames
         missing = _wait_for_recorder(monitor, frames, timeout=15.0)
         timeouts = monitor.timeouts
     finally:
@@ -229,6 +294,8 @@ def explore(
         command_timeouts=timeouts,
         recorder_exit=codes.get("recorder"),
         recorder_missing=missing,
+        goal_episodes=goal_episodes,
+        goal_images=monitor.solved_labels if monitor is not None else 0,
     )
 
 
