@@ -49,8 +49,9 @@ class LabelledMean(FusedMean):
         return 0.0
 
     def _logit(self, z: torch.Tensor) -> torch.Tensor:
-        """``z`` Din x M (points as columns) -> logits M."""
-        return (z * (self._Q @ z)).sum(0) + self._q @ z + self._c
+        """``z`` Din x M (points as columns) -> logits M, in ``z``'s dtype."""
+        Q, q = (self._Q64, self._q64) if z.dtype == torch.float64 else (self._Q, self._q)
+        return (z * (Q @ z)).sum(0) + q @ z + self._c
 
     def rollout_returns(self, start: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Sum of log p(solved) along the mean trajectories (start ``D``, actions ``M x H x K``)."""

@@ -124,30 +124,37 @@ def fit_success(
     )
 
 
-def labelled_latents(model, episodes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def labelled_latents(
+    model, episodes, unlabelled_failed: bool = False
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(latents, actions, labels) of every labelled frame of ``episodes`` (recording.dataset
     Episodes with ``labels``), encoded by the frozen ``model`` (a DLGPDModel) as the live encoder
     does: frame j's observation is [i_{j-1}, i_j] (the first frame paired with itself), its
     normalised encoder mean the latent, the effort sent after it the action (none after an
-    episode's last frame: zero)."""
+    episode's last frame: zero). ``unlabelled_failed``: frames without a label (of bags that
+    record labels) count as failed - right for frame-mode labelling, where a person presses
+    only while the task is solved."""
     import torch
     from latent_encoder.preprocess import frames_to_tensor
 
     latents, actions, labels = [], [], []
     with torch.no_grad():
         for e in episodes:
-            if e.labels is None or not (e.labels >= 0).any():
+            if e.labels is None:
+                continue
+            marks = np.where(e.labels < 0, 0, e.labels) if unlabelled_failed else e.labels
+            if not (marks >= 0).any():
                 continue
             frames = frames_to_tensor(e.frames, model.network.resolution)
             previous = torch.cat([frames[:1], frames[:-1]])
             obs = torch.cat([previous, frames], dim=1)
-            marked = np.flatnonzero(e.labels >= 0)
+            marked = np.flatnonzero(marks >= 0)
             latents.append(model.encode_mean(obs[marked]).double().numpy())
             sent = np.concatenate(
                 [e.first_action[None], e.actions, np.zeros((1, e.actions.shape[1]))]
             )
             actions.append(sent[marked])
-            labels.append(e.labels[marked].astype(np.float64))
+            labels.append(marks[marked].astype(np.float64))
     if not labels:
         raise ValueError("no labelled frame in these episodes (record labeler/sparse_reward)")
     return np.concatenate(latents), np.concatenate(actions), np.concatenate(labels)

@@ -70,6 +70,34 @@ def test_closed_form_derivatives_match_autograd():
         torch.testing.assert_close(hessian[i], h, atol=1e-9, rtol=1e-7)
 
 
+def test_float32_snapshot_as_the_planner_node_builds_it():
+    from planner.methods import MethodPlanner
+
+    x, nxt, reward, th, rh = _problem()
+    mean = LabelledMean(
+        snapshot(GPPosterior(th, x, nxt.T)),
+        snapshot(GPPosterior(rh, x, reward[None])),
+        success_model(),
+    )  # float32, as the planner node's
+    x32 = torch.tensor([[0.4, -0.3, 0.2, 0.5]])
+    nxt32, r32, _, grad, hessian = mean.expansion(x32)
+    assert grad.dtype == torch.float64 and torch.isfinite(hessian).all()
+    assert mean.rollout_returns(torch.zeros(3), torch.zeros(4, 5, 1)).dtype == torch.float32
+    del nxt32, r32
+    from planner.cem import CEMConfig
+    from planner.ilqr import ILQRConfig
+
+    planner = MethodPlanner(
+        CEMConfig(horizon=6, candidates=20, elites=5, iterations=2, keep_elites=2),
+        ILQRConfig(6),
+        1,
+    )
+    for method in ("cem", "ilqr", "cem_ilqr"):  # every live method on a float32 snapshot
+        plan = planner.plan(method, mean, np.array([0.4, -0.3, 0.2]))
+        assert plan.actions.shape == (6, 1) and np.isfinite(plan.predicted_return)
+        assert plan.predicted_return <= 0.0
+
+
 def test_ilqr_model_uses_the_success_reward():
     from planner.gp_model import MeanModel
 

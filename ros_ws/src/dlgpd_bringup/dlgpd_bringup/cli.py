@@ -474,6 +474,12 @@ def build_parser() -> argparse.ArgumentParser:
         "planner's with --cem fast, none with --cem paper)",
     )
     ev.add_argument("--json", default=None, help="write the per-episode record here")
+    ev.add_argument(
+        "--success-model",
+        default=None,
+        help="plan on this success.json (reward: labels, SOLAR) instead of the reward GP; the "
+        "returns reported are still the simulator's dense reward",
+    )
     ev.set_defaults(func=_cmd_evaluate)
     ys = sub.add_parser(
         "yardstick",
@@ -508,6 +514,13 @@ def build_parser() -> argparse.ArgumentParser:
     rw.add_argument("--bags", nargs="+", required=True, help="labelled bags")
     rw.add_argument("--l2", type=float, default=1e-2, help="L2 penalty per label")
     rw.add_argument("--seed", type=int, default=0, help="seed of the held-out split")
+    rw.add_argument(
+        "--unlabelled",
+        choices=["ignore", "failed"],
+        default="ignore",
+        help="frames without a label: ignore them (episode-mode labels), or count them as "
+        "failed (frame-mode labels, e.g. explore --goal-images: solved frames are labelled)",
+    )
     rw.set_defaults(func=_cmd_train_reward)
 
     lab = sub.add_parser(

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import sys
 import time
@@ -58,6 +57,23 @@ def run_evaluation(args) -> int:
         if args.posterior != "exact":
             raise SystemExit("--reward-samples needs --posterior exact (predictive variances)")
         dynamics = Dynamics(model, evidence)
+    elif args.success_model:
+        import json
+
+        from gp_dynamics.labelled import LabelledMean
+        from gp_dynamics.success import SuccessModel
+
+        record = json.loads(Path(args.success_model).read_text())
+        if record.get("model_checkpoint_id") not in ("", loaded.checkpoint_id):
+            raise ValueError(
+                f"{args.success_model} belongs to model {record.get('model_checkpoint_id')}, "
+                f"not {loaded.checkpoint_id}"
+            )
+        dynamics = LabelledMean(
+            *mean_snapshots(model, evidence, args.posterior, args.inducing_points),
+            SuccessModel.from_dict(record["success_model"]),
+        )
+        print(f"evaluate: planning on {args.success_model} (reward: labels)", flush=True)
     else:
         dynamics = FusedMean(
             *mean_snapshots(model, evidence, args.posterior, args.inducing_points)

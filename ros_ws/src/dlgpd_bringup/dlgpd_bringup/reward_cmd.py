@@ -30,7 +30,7 @@ def run_train_reward(args) -> int:
     episodes = []
     for bag in args.bags:
         episodes += load_episodes(bag).episodes
-    s, a, y = labelled_latents(loaded.model, episodes)
+    s, a, y = labelled_latents(loaded.model, episodes, args.unlabelled == "failed")
     # held-out check: a seeded fifth of the labelled frames
     rng = np.random.default_rng(args.seed)
     test = rng.random(len(y)) < 0.2
@@ -55,11 +55,13 @@ def run_train_reward(args) -> int:
         "command": " ".join(
             ["./dlgpd", "train-reward", "--model", str(args.model), "--bags", *map(str, args.bags)]
             + (["--l2", str(args.l2)] if args.l2 != 1e-2 else [])
+            + (["--unlabelled", args.unlabelled] if args.unlabelled != "ignore" else [])
         ),
         "source_bags": [{"path": str(b), "sha256": bag_digest(b)} for b in args.bags],
         "episodes": len(episodes),
         "labels": {"solved": int(y.sum()), "failed": int(len(y) - y.sum())},
         "l2": args.l2,
+        "unlabelled": args.unlabelled,
         "held_out": held_out,
         "reward": "log p(f = 1 | s, a) (gp_dynamics.success)",
         "success_model": model.to_dict(),
