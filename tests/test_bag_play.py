@@ -138,3 +138,50 @@ def test_rate_two_halves_the_wall_time_and_a_truncated_bag_plays_to_its_damage(
     assert "is damaged" in proc.stderr and "bag recover" in proc.stderr, proc.stderr
     played = int(re.search(r"played its (\d+) readable messages", proc.stderr).group(1))
     assert played > 0
+
+
+def test_clock_loop_and_ctrl_c(control_bag, ros_probe, ros_domain):
+    """--clock publishes /clock from the bag's time (and refuses a bag that records /clock);
+    --loop plays until Ctrl-C, which stops it cleanly."""
+    import signal
+
+    from rosgraph_msgs.msg import Clock
+
+    ticks = []
+    ros_probe.node.create_subscription(Clock, "/clock", ticks.append, 100)
+    proc = subprocess.Popen(
+        [
+            str(REPO / "dlgpd"),
+            "bag",
+            "play",
+            str(control_bag),
+            "--domain-id",
+            str(ros_domain),
+            "--topics",
+            "camera/image_raw",
+            "--clock",
+            "--loop",
+            "--rate",
+            "4",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        ros_probe.wait_for(lambda: len(ticks) >= 40, 60, "40 /clock messages")
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=20)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, out + err
+    assert "stopped by Ctrl-C" in out, out
+    times = [t.clock.sec + t.clock.nanosec * 1e-9 for t in ticks[:20]]
+    assert all(b >= a for a, b in zip(times[:-1], times[1:], strict=True))  # within one loop
+    refused = subprocess.run(
+        [str(REPO / "dlgpd"), "bag", "play", str(control_bag), "--clock"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert refused.returncode != 0 and "records /clock itself" in refused.stderr
