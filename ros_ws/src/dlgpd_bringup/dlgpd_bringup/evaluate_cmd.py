@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import sys
 import time
@@ -58,8 +59,6 @@ def run_evaluation(args) -> int:
             raise SystemExit("--reward-samples needs --posterior exact (predictive variances)")
         dynamics = Dynamics(model, evidence)
     elif args.success_model:
-        import json
-
         from gp_dynamics.labelled import LabelledMean
         from gp_dynamics.success import SuccessModel
 
