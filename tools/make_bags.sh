@@ -16,3 +16,5 @@ explore transfer_inverted_action  100 14 inverted_action
 explore train_s21 500 21 standard
 explore train_s31 500 31 standard
 explore train_s32 500 32 standard
+# SOLAR labels (README "Sparse labels"): exploration + goal images labelled by the scripted judge
+[ -f bags/labels_s51/metadata.yaml ] || ./dlgpd explore --bag bags/labels_s51 --episodes 200 --seed 51 --goal-images 200
