@@ -29,6 +29,7 @@ from torch.nn import functional as F
 
 from gp_dynamics.data import Rollouts
 from gp_dynamics.evidence import build_evidence, encode_rollouts
+from gp_dynamics.fitness import MAX_IMAGE_MAE, MAX_LATENT_RMSE
 from gp_dynamics.gps import enforce_noise_floor, snr_penalty
 from gp_dynamics.model import DLGPDModel, Dynamics
 
@@ -43,9 +44,10 @@ class TrainConfig:
     ``final_learning_rate``: the learning rate decays along a half cosine from
     ``learning_rate`` at the first epoch to this at the last (None: constant).
     ``select_every``: every that many epochs from ``select_from`` x ``epochs`` on, the model is
-    validated (open-loop latent RMSE at ``validation_horizon`` on the held-out episodes, the
-    number the fitness verdict judges) and the best such checkpoint is the one kept (0: the
-    last epoch's weights, whatever they predict).
+    validated (open-loop latent RMSE and image MAE at ``validation_horizon`` on the held-out
+    episodes, the numbers the fitness verdict judges) and the checkpoint with the best
+    verdict margin (the larger of the two over its threshold) is the one kept (0: the last
+    epoch's weights, whatever they predict).
     ``candidates``: train that many initialisations for ``candidate_epochs`` epochs each and
     continue the one that predicts best (see ``train``).
     """
@@ -367,9 +369,9 @@ def train(
                 f"epochs: open-loop latent RMSE h{config.validation_horizon} "
                 f"{score['latent_rmse']:.3f}"
             )
-            if kept is None or score["latent_rmse"] < kept["score"]:
+            if kept is None or score["margin"] < kept["score"]:
                 kept = {
-                    "score": score["latent_rmse"],
+                    "score": score["margin"],
                     "model": model,
                     "optimiser": optimiser,
                     "generator": generator,
@@ -393,15 +395,17 @@ def train(
         if n_val and config.selects_at(epoch + 1):
             score = checkpoint_score(model, train_set, val_set, config)
             selection.append({"epoch": epoch + 1, **score})
-            if best is None or score["latent_rmse"] < best["score"]:
+            if best is None or score["margin"] < best["score"]:
                 best = {
                     "epoch": epoch + 1,
-                    "score": score["latent_rmse"],
+                    "score": score["margin"],
                     "model": {k: v.detach().clone() for k, v in model.state_dict().items()},
                 }
             log(
                 f"train: epoch {epoch + 1} open-loop latent RMSE h{config.validation_horizon} "
-                f"{score['latent_rmse']:.3f} (best {best['score']:.3f} at epoch {best['epoch']})"
+                f"{score['latent_rmse']:.3f}, image MAE {score['image_mae']:.4f}: verdict margin "
+                f"{score['margin']:.2f} (best {best['score']:.2f} at epoch {best['epoch']}; <= 1 "
+                "is fit)"
             )
         if state_path is not None:
             save_state(
@@ -443,13 +447,17 @@ def checkpoint_score(
 ) -> dict:
     """The selection score of the weights as they are now: the held-out validation's open-loop
     latent RMSE and image MAE at the validation horizon (the numbers the fitness verdict
-    judges). Leaves the model in training mode; draws no random numbers, so a run with
+    judges) and ``margin``, the larger of each over its verdict threshold (lower is better). Leaves the model in training mode; draws no random numbers, so a run with
     selection trains exactly as one without."""
     model.eval()
     finalise_normalisation(model, train_set)
     v = validate(model, train_set, val_set, config)
     model.train()
-    return {"latent_rmse": v["latent_rmse"][-1], "image_mae": v["image_mae"][-1]}
+    latent, image = v["latent_rmse"][-1], v["image_mae"][-1]
+    # the verdict's worst normalised number (<= 1: fit), so the kept checkpoint is the one the
+    # verdict likes best
+    margin = max(latent / MAX_LATENT_RMSE, image / MAX_IMAGE_MAE)
+    return {"latent_rmse": latent, "image_mae": image, "margin": margin}
 
 
 TERMS = ("loss", "reconstruction", "entropy", "transition_mll", "reward_mll", "snr")

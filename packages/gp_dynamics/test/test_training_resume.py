@@ -158,11 +158,15 @@ def test_selection_keeps_the_best_validated_checkpoint_and_trains_as_without(tin
     # validating draws no random numbers: the run trains exactly as without selection
     assert [e.loss for e in logs] == [e.loss for e in plain_logs]
     picked = validation["selection"]
-    scores = {c["epoch"]: c["latent_rmse"] for c in picked["checkpoints"]}
+    scores = {c["epoch"]: c["margin"] for c in picked["checkpoints"]}
     assert sorted(scores) == [1, 2, 3, 4] and picked["from_epoch"] == 1
-    assert picked["chosen_epoch"] == min(scores, key=scores.get)
-    # the returned weights are the chosen epoch's: their validation is that epoch's score
-    assert validation["latent_rmse"][-1] == pytest.approx(min(scores.values()), rel=1e-6)
+    epoch = picked["chosen_epoch"]
+    assert epoch == min(scores, key=scores.get)  # the verdict's best margin
+    for c in picked["checkpoints"]:  # margin: the worse of the two numbers over its limit
+        assert c["margin"] == pytest.approx(max(c["latent_rmse"] / 0.2, c["image_mae"] / 0.02))
+    # the returned weights are the chosen epoch's: their validation is that epoch's
+    latent = next(c["latent_rmse"] for c in picked["checkpoints"] if c["epoch"] == epoch)
+    assert validation["latent_rmse"][-1] == pytest.approx(latent, rel=1e-6)
     same = all(
         torch.equal(a, b)
         for a, b in zip(plain.state_dict().values(), chosen.state_dict().values(), strict=True)
@@ -216,7 +220,7 @@ def test_candidates_continue_the_best_initialisation(tiny_network):
     model, logs, validation = training.train(rollouts, config, log=said.append)
     seeds = [c["seed"] for c in validation["candidates"]]
     assert seeds == [0, 1000, 2000] and all(c["epochs"] == 2 for c in validation["candidates"])
-    scores = [c["latent_rmse"] for c in validation["candidates"]]
+    scores = [c["margin"] for c in validation["candidates"]]
     kept = scores.index(min(scores))
     assert f"kept candidate {kept + 1}" in " ".join(said)
     assert [e.epoch for e in logs] == [1, 2, 3, 4]

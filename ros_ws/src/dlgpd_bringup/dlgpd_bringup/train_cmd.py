@@ -257,8 +257,9 @@ def run_training(args) -> None:
         chosen = val.get("selection")
         if chosen:
             print(
-                f"  checkpoint of epoch {chosen['chosen_epoch']} kept: the lowest open-loop "
-                f"latent RMSE of {len(chosen['checkpoints'])} validated every "
+                f"  checkpoint of epoch {chosen['chosen_epoch']} kept: the best verdict margin "
+                f"(held-out latent RMSE and image MAE over their limits) of "
+                f"{len(chosen['checkpoints'])} validated every "
                 f"{chosen['every']} epochs from epoch {chosen['from_epoch']}"
             )
     judged = verdict(validation)
