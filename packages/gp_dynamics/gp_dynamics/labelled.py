@@ -53,25 +53,9 @@ class LabelledMean(FusedMean):
         Q, q = (self._Q64, self._q64) if z.dtype == torch.float64 else (self._Q, self._q)
         return (z * (Q @ z)).sum(0) + q @ z + self._c
 
-    def rollout_returns(self, start: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """Sum of log p(solved) along the mean trajectories (start ``D``, actions ``M x H x K``)."""
-        m, horizon, _ = actions.shape
-        d, din = self.latent_dim, self.input_dim
-        actions_t = actions.to(self.dtype).permute(1, 2, 0)  # H x K x M
-        buf = torch.empty(2 * din + 1, m, dtype=self.dtype)
-        buf[:d] = start.to(self.dtype).reshape(d, 1)
-        buf[2 * din] = 1.0
-        kernel = torch.empty(self._proj_t.shape[0], m, dtype=self.dtype)
-        out = torch.empty(d + 1, m, dtype=self.dtype)
-        total = torch.zeros(m, dtype=self.dtype)
-        for t in range(horizon):
-            buf[d:din] = actions_t[t]
-            total -= torch.nn.functional.softplus(-self._logit(buf[:din]))
-            torch.mul(buf[:din], buf[:din], out=buf[din : 2 * din])
-            torch.mm(self._proj_t, buf, out=kernel)
-            torch.mm(self._weights_t, kernel.exp_(), out=out)
-            buf[:d] += out[:d]
-        return total
+    def _step_reward(self, query: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+        """log p(solved) at the step's (state, action): the reward GP's row is not used."""
+        return -torch.nn.functional.softplus(-self._logit(query))
 
     def success_reward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Reward, gradient ``M x Din`` and Hessian ``M x Din x Din`` at queries ``M x Din``."""

@@ -243,9 +243,14 @@ class FusedMean:
             torch.mul(buf[:din], buf[:din], out=buf[din : 2 * din])
             torch.mm(self._proj_t, buf, out=kernel)
             torch.mm(self._weights_t, kernel.exp_(), out=out)  # G x M
-            total += out[d]
+            total += self._step_reward(buf[:din], out)
             buf[:d] += out[:d]
-        return total + horizon * self._reward_constant
+        return total + horizon * self.reward_constant
+
+    def _step_reward(self, query: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+        """The reward row of one rollout step: ``query`` Din x M (state, action) and the fused
+        means ``out`` G x M at it (the reward GP's, without its constant)."""
+        return out[self.latent_dim]
 
     @property
     def reward_constant(self) -> float:
