@@ -201,48 +201,7 @@ def test_scripted_labels_are_recorded_and_joined_to_their_frames(run_graph, tmp_
     from recording.info import bag_info
 
     bag = tmp_path / "labelled"
-    launcher = run_graph(
-        [
-            {
-                "name": "labeler",
-                "package": "labeler",
-                "executable": "labeler",
-                "parameters": {"source": "scripted", "mode": "episode", "flip_rate": 0.0},
-            },
-            {
-                "name": "recorder",
-                "package": "recording",
-                "executable": "recorder",
-                "parameters": {"bag": str(bag)},
-            },
-            {
-                "name": "planner",
-                "package": "planner",
-                "executable": "planner",
-                "parameters": {"policy": "random"},
-            },
-            {
-                "name": "sim_bridge",
-                "package": "sim_bridge",
-                "executable": "sim_bridge",
-                "parameters": {
-                    "mode": "lockstep",
-                    "episode_frames": 30,
-                    "max_episodes": 8,
-                    "wait_for_subscribers": 1,
-                    "start_timeout": 60.0,
-                    "seed": 5,
-                },
-            },
-        ]
-    )
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline:
-        if "finished 8 episode(s)" in (launcher.log_dir / "sim_bridge.log").read_text():
-            break
-        time.sleep(0.2)
-    time.sleep(2.0)  # the last labels reach the recorder
-    launcher.stop()
+    labelled_run(run_graph, bag, "random", "episode")
     dataset = load_episodes(bag)
     assert len(dataset.episodes) == 8
     labelled = [e for e in dataset.episodes if (e.labels >= 0).any()]
