@@ -1,8 +1,10 @@
 """End to end: `dlgpd explore` through separate processes gives a complete, exact bag."""
 
+import re
 import subprocess
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +35,7 @@ def explore_bag(tmp_path_factory):
     assert result.returncode == 0, result.stdout + result.stderr
     assert "3 episodes, 84 transitions" in result.stdout
     assert time.monotonic() - started < 120
+    (bag.parent / "explore.out").write_text(result.stdout)
     return bag
 
 
@@ -69,7 +72,14 @@ def test_mcap_library_reads_every_message(explore_bag):
 
 def test_dataset_shapes_and_rewards_match_ground_truth(explore_bag):
     dataset = load_episodes(explore_bag)
-    assert len(dataset.episodes) == 3 and not dataset.skipped
+    # Under load a frame can go unanswered for command_timeout (e.g. the policy's subscription
+    # still matching at start-up): lockstep then publishes the same frame again, which the
+    # loader skips as a repeat. Nothing else may be skipped, and every repeat is one timeout.
+    timeouts = re.search(
+        r"command timeouts (\d+)", (explore_bag.parent / "explore.out").read_text()
+    )
+    assert len(dataset.episodes) == 3
+    assert dataset.skipped == Counter(repeated_frames=int(timeouts[1]))
     store = typestore()
     with Reader(explore_bag) as reader:
         conns = [c for c in reader.connections if c.topic == "/effort_controller/commands"]
