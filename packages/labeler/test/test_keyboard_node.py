@@ -9,6 +9,7 @@ import signal
 import subprocess
 import termios
 import time
+from collections import Counter
 
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
@@ -194,18 +195,18 @@ def test_without_a_terminal_it_refuses_with_a_reason(ros_domain):
     assert "Traceback" not in proc.stderr
 
 
-def test_scripted_labels_are_recorded_and_joined_to_their_frames(run_graph, tmp_path):
+def test_scripted_labels_are_recorded_and_joined_to_their_frames(run_graph, ros_probe, tmp_path):
     """sim (lockstep) + random planner + scripted labeller (episode mode) + recorder: each
     episode's last five frames carry its label in the dataset, and bag info counts them."""
     from recording.dataset import load_episodes
     from recording.info import bag_info
 
     bag = tmp_path / "labelled"
-    labelled_run(run_graph, bag, "random", "episode")
+    labelled_run(run_graph, ros_probe, bag, "random", "episode")
     dataset = load_episodes(bag)
     assert len(dataset.episodes) == 8
     labelled = [e for e in dataset.episodes if (e.labels >= 0).any()]
-    assert len(labelled) >= 7  # the labeller may join during the first episode
+    assert len(labelled) == 8
     for e in labelled:
         marks = e.labels
         assert (marks[-5:] >= 0).all() and (marks[:-5] == -1).all()
@@ -215,7 +216,11 @@ def test_scripted_labels_are_recorded_and_joined_to_their_frames(run_graph, tmp_
     assert counts.get("solved", 0) + counts.get("failed", 0) == 5 * len(labelled)
 
 
-def labelled_run(run_graph, bag, initial_state, mode, episodes=8, seed=5):
+def labelled_run(run_graph, probe, bag, initial_state, mode, episodes=8, seed=5):
+    """Scripted labels on a random-policy lockstep run, recorded. The sim idles until the
+    probe sees the labeller and the recorder on the graph (a late joiner misses labels)."""
+    from dlgpd_interfaces.srv import ResetEpisode
+
     launcher = run_graph(
         [
             {
@@ -244,14 +249,31 @@ def labelled_run(run_graph, bag, initial_state, mode, episodes=8, seed=5):
                     "mode": "lockstep",
                     "episode_frames": 30,
                     "max_episodes": episodes,
-                    "wait_for_subscribers": 1,
+                    "wait_for_subscribers": 2,
                     "start_timeout": 60.0,
                     "initial_state": initial_state,
-                    "seed": seed,
+                    "autostart": False,
                 },
             },
         ]
     )
+    reset = probe.node.create_client(ResetEpisode, "sim_bridge/reset")
+    node = probe.node
+    probe.wait_for(
+        lambda: (
+            reset.service_is_ready()
+            and node.count_subscribers("/sim/step") >= 2  # labeller, recorder
+            and node.count_subscribers("/joint_states") >= 2
+            and node.count_subscribers("/labeler/sparse_reward") >= 1  # recorder
+            and node.count_subscribers("/camera/image_raw") >= 2  # planner, recorder
+            and node.count_publishers("/effort_controller/commands") >= 1
+        ),
+        60.0,
+        "the labelling graph",
+    )
+    time.sleep(1.0)  # seen from the probe; let the nodes' own endpoints match too
+    response = probe.call(reset, ResetEpisode.Request(use_seed=True, seed=seed))
+    assert response.success, response.message
     deadline = time.monotonic() + 120
     while (
         f"finished {episodes} episode(s)" not in (launcher.log_dir / "sim_bridge.log").read_text()
@@ -263,7 +285,7 @@ def labelled_run(run_graph, bag, initial_state, mode, episodes=8, seed=5):
     return launcher
 
 
-def train_success(run_graph, tmp_path):
+def train_success(run_graph, probe, tmp_path):
     """Goal-state episodes labelled frame by frame (solved frames: 1) and exploration episodes
     labelled by SOLAR's episode rule (mostly 0): the success model ranks held-out frames."""
     import json
@@ -271,8 +293,8 @@ def train_success(run_graph, tmp_path):
     from conftest import MODEL
 
     goal, explore = tmp_path / "goal", tmp_path / "explore"
-    labelled_run(run_graph, goal, "goal", "frame")
-    labelled_run(run_graph, explore, "random", "episode", episodes=16, seed=6)
+    labelled_run(run_graph, probe, goal, "goal", "frame")
+    labelled_run(run_graph, probe, explore, "random", "episode", episodes=16, seed=6)
     model = tmp_path / "model"
     shutil.copytree(MODEL, model)
     proc = subprocess.run(
@@ -312,9 +334,9 @@ def test_success_model_from_labels_and_the_planner_planning_on_it(
     from conftest import control_nodes
     from dlgpd_bringup.control import GraphClient
 
-    success = train_success(run_graph, tmp_path)
+    success = train_success(run_graph, ros_probe, tmp_path)
     plans = []
-    ros_probe.node.create_subscription(PlanInfo, "planner/info", plans.append, QOS)
+    info = ros_probe.node.create_subscription(PlanInfo, "planner/info", plans.append, QOS)
     nodes = control_nodes(
         evidence_bags["root"], frames=40, rollouts=8, reward="labels", success_model=str(success)
     )
@@ -322,12 +344,14 @@ def test_success_model_from_labels_and_the_planner_planning_on_it(
     client = GraphClient()
     try:
         client.wait_ready(120.0)
+        # every plan of the episode is counted: the probe's reader matched the planner's writer
+        ros_probe.wait_for(lambda: info.get_publisher_count() >= 1, 30.0, "planner/info")
         record = client.run_episode(3)
     finally:
         client.close()
     assert len(record.rewards) == 39
     planned = [p for p in plans if p.method != "zero"]
-    assert len(planned) >= 30
+    assert len(planned) >= 30, (len(plans), Counter(p.method for p in plans))
     returns = [p.predicted_return for p in planned]
     assert all(r <= 0.0 for r in returns), returns[:5]
     refused = subprocess.run(
