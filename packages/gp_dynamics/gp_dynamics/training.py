@@ -48,6 +48,10 @@ class TrainConfig:
     episodes, the numbers the fitness verdict judges) and the checkpoint with the best
     verdict margin (the larger of the two over its threshold) is the one kept (0: the last
     epoch's weights, whatever they predict).
+    ``transition_warmup``: the transition-GP weight rises linearly from
+    ``transition_weight / transition_warmup`` at the first epoch to ``transition_weight`` at epoch
+    ``transition_warmup`` (0: the full weight from the start), so the reconstruction shapes the
+    latent space before the GP term pulls on it.
     ``candidates``: train that many initialisations for ``candidate_epochs`` epochs each and
     continue the one that predicts best (see ``train``).
     """
@@ -67,6 +71,7 @@ class TrainConfig:
     select_from: float = 0.4
     candidates: int = 1
     candidate_epochs: int = 30
+    transition_warmup: int = 0
 
     def __post_init__(self) -> None:
         if self.network not in CONFIGS:
@@ -78,6 +83,8 @@ class TrainConfig:
             raise ValueError(f"learning_rate must be > 0, got {self.learning_rate}")
         if self.final_learning_rate is not None and not self.final_learning_rate > 0:
             raise ValueError(f"final_learning_rate must be > 0, got {self.final_learning_rate}")
+        if self.transition_warmup < 0:
+            raise ValueError(f"transition_warmup must be >= 0, got {self.transition_warmup}")
         if self.select_every < 0:
             raise ValueError(f"select_every must be >= 0, got {self.select_every}")
         if self.candidates < 1 or self.candidate_epochs < 1:
@@ -95,6 +102,12 @@ class TrainConfig:
         progress = epoch / (self.epochs - 1)
         span = self.learning_rate - self.final_learning_rate
         return self.final_learning_rate + 0.5 * span * (1.0 + math.cos(math.pi * progress))
+
+    def transition_weight_at(self, epoch: int) -> float:
+        """The transition-GP weight of ``epoch`` (0-based)."""
+        if not self.transition_warmup:
+            return self.transition_weight
+        return self.transition_weight * min(1.0, (epoch + 1) / self.transition_warmup)
 
     def selects_at(self, epoch: int) -> bool:
         """Whether the model is validated for checkpoint selection after ``epoch`` (1-based)."""
@@ -262,7 +275,11 @@ def _train_epoch(model, optimiser, generator, train_set: Rollouts, config, epoch
             continue  # a tiny remainder batch makes a poor GP subset
         obs = train_set.observations(idx)
         loss, terms = batch_loss(
-            model, obs, train_set.actions[idx], train_set.rewards[idx], config.transition_weight
+            model,
+            obs,
+            train_set.actions[idx],
+            train_set.rewards[idx],
+            config.transition_weight_at(epoch),
         )
         optimiser.zero_grad(set_to_none=True)
         loss.backward()

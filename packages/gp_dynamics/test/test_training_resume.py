@@ -207,9 +207,28 @@ def test_learning_rate_schedule_and_selection_epochs():
     odd = training.TrainConfig(epochs=25, select_every=10, select_from=0.5)
     assert [e for e in range(1, 26) if odd.selects_at(e)] == [20, 25]  # the last epoch too
     assert not any(training.TrainConfig(epochs=5).selects_at(e) for e in range(1, 6))
-    for bad in ({"final_learning_rate": 0.0}, {"select_every": -1}, {"select_from": 1.5}):
+    ramp = training.TrainConfig(transition_weight=20.0, transition_warmup=4)
+    assert [ramp.transition_weight_at(e) for e in range(6)] == [5.0, 10.0, 15.0, 20.0, 20.0, 20.0]
+    assert training.TrainConfig().transition_weight_at(0) == 20.0  # full weight by default
+    for bad in (
+        {"final_learning_rate": 0.0},
+        {"select_every": -1},
+        {"select_from": 1.5},
+        {"transition_warmup": -1},
+    ):
         with pytest.raises(ValueError):
             training.TrainConfig(**bad)
+
+
+def test_the_transition_warmup_weights_the_gp_term_of_the_early_epochs(tiny_network):
+    rollouts = fake()
+    _, plain, _ = training.train(rollouts, CONFIG, log=lambda _: None)
+    one = training.TrainConfig(**{**CONFIG.__dict__, "transition_warmup": 1})
+    _, same, _ = training.train(rollouts, one, log=lambda _: None)
+    assert [e.loss for e in same] == [e.loss for e in plain]  # a one-epoch ramp is no ramp
+    ramp = training.TrainConfig(**{**CONFIG.__dict__, "transition_warmup": 3})
+    _, ramped, _ = training.train(rollouts, ramp, log=lambda _: None)
+    assert ramped[0].loss != plain[0].loss and ramped[-1].loss != plain[-1].loss
 
 
 def test_candidates_continue_the_best_initialisation(tiny_network):

@@ -371,6 +371,14 @@ def build_parser() -> argparse.ArgumentParser:
         "(default: the recipe's)",
     )
     tr.add_argument(
+        "--transition-warmup",
+        type=int,
+        default=None,
+        metavar="EPOCHS",
+        help="raise the transition-GP weight linearly to its full value over the first EPOCHS "
+        "epochs (default: the recipe's)",
+    )
+    tr.add_argument(
         "--candidates",
         type=int,
         default=None,

@@ -118,6 +118,7 @@ def command_line(args) -> str:
         ("--lr", args.lr),
         ("--final-lr", args.final_lr),
         ("--select-every", args.select_every),
+        ("--transition-warmup", args.transition_warmup),
         ("--candidates", args.candidates),
         ("--candidate-epochs", args.candidate_epochs),
         ("--max-rollouts", args.max_rollouts or None),
@@ -168,6 +169,8 @@ def run_training(args) -> None:
         overrides["final_learning_rate"] = args.final_lr
     if args.select_every is not None:
         overrides["select_every"] = args.select_every
+    if args.transition_warmup is not None:
+        overrides["transition_warmup"] = args.transition_warmup
     if args.candidates is not None:
         overrides["candidates"] = args.candidates
     if args.candidate_epochs is not None:
