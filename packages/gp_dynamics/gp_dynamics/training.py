@@ -24,7 +24,7 @@ from pathlib import Path
 import gpytorch
 import numpy as np
 import torch
-from latent_encoder.networks import CONFIGS
+from latent_encoder.networks import CONFIGS, NetworkConfig
 from torch.nn import functional as F
 
 from gp_dynamics.data import Rollouts
@@ -52,6 +52,7 @@ class TrainConfig:
     ``transition_weight / transition_warmup`` at the first epoch to ``transition_weight`` at epoch
     ``transition_warmup`` (0: the full weight from the start), so the reconstruction shapes the
     latent space before the GP term pulls on it.
+    ``latent_dim``: the latent size (0: the network's, 3 for ``fast`` and ``paper``).
     ``candidates``: train that many initialisations for ``candidate_epochs`` epochs each and
     continue the one that predicts best (see ``train``).
     """
@@ -72,6 +73,7 @@ class TrainConfig:
     candidates: int = 1
     candidate_epochs: int = 30
     transition_warmup: int = 0
+    latent_dim: int = 0
 
     def __post_init__(self) -> None:
         if self.network not in CONFIGS:
@@ -83,6 +85,8 @@ class TrainConfig:
             raise ValueError(f"learning_rate must be > 0, got {self.learning_rate}")
         if self.final_learning_rate is not None and not self.final_learning_rate > 0:
             raise ValueError(f"final_learning_rate must be > 0, got {self.final_learning_rate}")
+        if self.latent_dim < 0:
+            raise ValueError(f"latent_dim must be >= 0 (0: the network's), got {self.latent_dim}")
         if self.transition_warmup < 0:
             raise ValueError(f"transition_warmup must be >= 0, got {self.transition_warmup}")
         if self.select_every < 0:
@@ -102,6 +106,13 @@ class TrainConfig:
         progress = epoch / (self.epochs - 1)
         span = self.learning_rate - self.final_learning_rate
         return self.final_learning_rate + 0.5 * span * (1.0 + math.cos(math.pi * progress))
+
+    def network_config(self) -> NetworkConfig:
+        """The architecture: the named network, with ``latent_dim`` when set (0: its own)."""
+        network = CONFIGS[self.network]
+        if self.latent_dim:
+            network = dataclasses.replace(network, latent_dim=self.latent_dim)
+        return network
 
     def transition_weight_at(self, epoch: int) -> float:
         """The transition-GP weight of ``epoch`` (0-based)."""
@@ -329,7 +340,7 @@ def train(
     torch.manual_seed(config.seed)
     np.random.seed(config.seed)
     torch.set_num_threads(config.threads)
-    network = CONFIGS[config.network]
+    network = config.network_config()
     if rollouts.frames.shape[-1] != network.resolution:
         raise ValueError(
             f"rollouts are at {rollouts.frames.shape[-1]} px, the {network.name} network needs "

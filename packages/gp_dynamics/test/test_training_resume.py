@@ -215,6 +215,7 @@ def test_learning_rate_schedule_and_selection_epochs():
         {"select_every": -1},
         {"select_from": 1.5},
         {"transition_warmup": -1},
+        {"latent_dim": -1},
     ):
         with pytest.raises(ValueError):
             training.TrainConfig(**bad)
@@ -229,6 +230,16 @@ def test_the_transition_warmup_weights_the_gp_term_of_the_early_epochs(tiny_netw
     ramp = training.TrainConfig(**{**CONFIG.__dict__, "transition_warmup": 3})
     _, ramped, _ = training.train(rollouts, ramp, log=lambda _: None)
     assert ramped[0].loss != plain[0].loss and ramped[-1].loss != plain[-1].loss
+
+
+def test_a_latent_size_other_than_the_networks(tiny_network):
+    wide = training.TrainConfig(**{**CONFIG.__dict__, "latent_dim": 5})
+    assert wide.network_config().latent_dim == 5 and CONFIG.network_config().latent_dim == 3
+    model, _, validation = training.train(fake(), wide, log=lambda _: None)
+    assert model.latent_dim == 5
+    assert model.transition_hyper().lengthscale.shape == (5, 5 + 1)  # G x (latent + action)
+    assert len(validation["latent_rmse"]) == CONFIG.validation_horizon
+    assert all(np.isfinite(validation["latent_rmse"]))
 
 
 def test_candidates_continue_the_best_initialisation(tiny_network):

@@ -371,6 +371,13 @@ def build_parser() -> argparse.ArgumentParser:
         "(default: the recipe's)",
     )
     tr.add_argument(
+        "--latent-dim",
+        type=int,
+        default=None,
+        metavar="D",
+        help="latent size (default: the network's, 3); the planner and GPs follow the model",
+    )
+    tr.add_argument(
         "--transition-warmup",
         type=int,
         default=None,

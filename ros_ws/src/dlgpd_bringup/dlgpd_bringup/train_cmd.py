@@ -16,7 +16,6 @@ from gp_dynamics.evidence import encode_rollouts
 from gp_dynamics.fitness import verdict
 from gp_dynamics.model import load_model
 from gp_dynamics.training import PRESETS, STATE_FILE, ResumeError, train
-from latent_encoder.networks import CONFIGS
 
 
 def _progress(total: int):
@@ -119,6 +118,7 @@ def command_line(args) -> str:
         ("--final-lr", args.final_lr),
         ("--select-every", args.select_every),
         ("--transition-warmup", args.transition_warmup),
+        ("--latent-dim", args.latent_dim),
         ("--candidates", args.candidates),
         ("--candidate-epochs", args.candidate_epochs),
         ("--max-rollouts", args.max_rollouts or None),
@@ -159,6 +159,14 @@ def run_training(args) -> None:
     overrides = {"seed": args.seed}
     if init is not None:
         overrides["network"] = init.model.network.name
+        overrides["latent_dim"] = init.model.latent_dim
+        if args.latent_dim not in (None, init.model.latent_dim):
+            raise ValueError(
+                f"--latent-dim {args.latent_dim} does not fit --init {args.init} "
+                f"(latent size {init.model.latent_dim})"
+            )
+    elif args.latent_dim is not None:
+        overrides["latent_dim"] = args.latent_dim
     if args.epochs is not None:
         overrides["epochs"] = args.epochs
     if args.batch is not None:
@@ -176,7 +184,7 @@ def run_training(args) -> None:
     if args.candidate_epochs is not None:
         overrides["candidate_epochs"] = args.candidate_epochs
     config = dataclasses.replace(preset, **overrides)
-    network = CONFIGS[config.network]
+    network = config.network_config()
     started = time.monotonic()
     rollouts = load_rollouts(args.bags, network.resolution, args.max_rollouts, window=args.window)
     load_seconds = time.monotonic() - started
