@@ -79,6 +79,10 @@ def plot_latents(model, rollouts, path: Path) -> None:
     s, _, _, _ = encode_rollouts(model, rollouts)
     states = rollouts.states[:, 1:-1].reshape(-1, 2).numpy()
     s = s.numpy()
+    projected = s.shape[1] > 3
+    if projected:  # the three principal directions of a larger latent space
+        centred = s - s.mean(0)
+        s = centred @ np.linalg.svd(centred, full_matrices=False)[2][:3].T
     angle = (states[:, 0] + np.pi) % (2 * np.pi) - np.pi
     fig = plt.figure(figsize=(11, 5))
     for i, (values, name, cmap) in enumerate(
@@ -90,7 +94,9 @@ def plot_latents(model, rollouts, path: Path) -> None:
         ax = fig.add_subplot(1, 2, i + 1, projection="3d" if s.shape[1] >= 3 else None)
         coords = [s[:, j] for j in range(min(3, s.shape[1]))]
         sc = ax.scatter(*coords, c=values, cmap=cmap, s=2)
-        ax.set_title(f"latent means coloured by {name}")
+        ax.set_title(
+            f"latent means{' (first 3 principal axes)' if projected else ''} coloured by {name}"
+        )
         fig.colorbar(sc, ax=ax, shrink=0.7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
