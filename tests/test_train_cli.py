@@ -69,6 +69,42 @@ def test_tiny_train_and_evaluate_end_to_end(tmp_path, ros_domain):
 
 
 @pytest.mark.slow
+def test_retries_train_the_next_seed_while_unfit_and_keep_the_best(tmp_path, ros_domain):
+    """One epoch is never fit: --retries 1 trains seeds 5 and 6, keeps the better verdict
+    margin in OUT with both attempts listed; the same command with --resume reuses both."""
+    from gp_dynamics.model import load_model
+
+    bag = tmp_path / "explore"
+    assert dlgpd("explore", "--episodes", "12", "--bag", bag, "--seed", "4").returncode == 0
+    out = tmp_path / "model"
+    args = ["train", "--bags", bag, "--out", out, "--epochs", "1", "--batch", "112"]
+    result = dlgpd(*args, "--seed", "5", "--retries", "1")
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "attempt seed 5 judged NOT FIT; retrying with seed 6 (1 left)" in result.stdout
+    assert "attempt seed 6 judged NOT FIT; no retries left" in result.stdout
+    record = json.loads((out / "model.json").read_text())
+    attempts = record["attempts"]
+    assert [a["seed"] for a in attempts] == [5, 6] and not any(a["fit"] for a in attempts)
+
+    def margin(a):
+        return max(a["latent_rmse"] / 0.2, a["image_mae"] / 0.02)
+
+    best = min(attempts, key=margin)
+    assert record["checkpoint_id"] == best["checkpoint_id"] and record["seed"] == best["seed"]
+    assert load_model(out).checkpoint_id == best["checkpoint_id"]  # weights and record agree
+    for a in attempts:
+        attempt = out / "attempts" / f"seed{a['seed']}"
+        assert load_model(attempt).checkpoint_id == a["checkpoint_id"]
+    assert f"kept seed {best['seed']}" in result.stdout
+    again = dlgpd(*args, "--seed", "5", "--retries", "1", "--resume")
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert again.stderr.count("finished before: reused") == 2
+    assert json.loads((out / "model.json").read_text())["attempts"] == attempts
+    refused = dlgpd(*args, "--seed", "5", "--retries", "-1", "--force")
+    assert refused.returncode == 2 and "--retries must be >= 0" in refused.stderr
+
+
+@pytest.mark.slow
 def test_train_on_control_and_exploration_bags_then_kill_and_resume(tmp_path, ros_domain):
     """A control run (149-transition episodes) trains together with exploration episodes; a
     run killed after an epoch and resumed ends with the uninterrupted run's checkpoint."""

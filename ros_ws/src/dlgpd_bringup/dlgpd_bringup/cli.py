@@ -371,6 +371,14 @@ def build_parser() -> argparse.ArgumentParser:
         "(default: the recipe's)",
     )
     tr.add_argument(
+        "--retries",
+        type=int,
+        default=0,
+        metavar="N",
+        help="when the verdict says NOT FIT, train again with the next seed, up to N more "
+        "times (attempts in OUT/attempts/; the fit one, or else the best, is kept in OUT)",
+    )
+    tr.add_argument(
         "--latent-dim",
         type=int,
         default=None,

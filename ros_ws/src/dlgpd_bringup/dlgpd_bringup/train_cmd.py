@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 import platform
@@ -13,7 +14,7 @@ from pathlib import Path
 import torch
 from gp_dynamics.data import bag_digest, load_rollouts
 from gp_dynamics.evidence import encode_rollouts
-from gp_dynamics.fitness import verdict
+from gp_dynamics.fitness import MAX_IMAGE_MAE, MAX_LATENT_RMSE, verdict
 from gp_dynamics.model import load_model
 from gp_dynamics.training import PRESETS, STATE_FILE, ResumeError, train
 
@@ -125,6 +126,7 @@ def command_line(args) -> str:
         ("--select-every", args.select_every),
         ("--transition-warmup", args.transition_warmup),
         ("--latent-dim", args.latent_dim),
+        ("--retries", getattr(args, "retries", 0) or None),
         ("--candidates", args.candidates),
         ("--candidate-epochs", args.candidate_epochs),
         ("--max-rollouts", args.max_rollouts or None),
@@ -157,7 +159,85 @@ def _prepare_out(out: Path, args) -> None:
     out.mkdir(parents=True, exist_ok=True)
 
 
+ATTEMPT_FILES = ("model.safetensors", "model.json", "losses.json", "losses.png", "latents.png")
+
+
 def run_training(args) -> None:
+    """``dlgpd train``: one run, or with ``--retries N`` up to N more seeds while the
+    verdict says unfit."""
+    if getattr(args, "retries", 0) < 0:
+        raise ValueError(f"--retries must be >= 0, got {args.retries}")
+    if getattr(args, "retries", 0):
+        _train_with_retries(args)
+    else:
+        _train_one(args)
+
+
+def _margin(record: dict) -> float:
+    fitness = record["fitness"]
+    return max(fitness["latent_rmse"] / MAX_LATENT_RMSE, fitness["image_mae"] / MAX_IMAGE_MAE)
+
+
+def _train_with_retries(args) -> None:
+    """Train seed, seed + 1, ... (each attempt in OUT/attempts/seedS, a finished one reused and
+    an interrupted one resumed when the command is repeated with --resume) until one is judged
+    fit or the retries are spent; the fit one, or else the best by verdict margin, is copied
+    to OUT with the list of attempts in its model.json."""
+    out = Path(args.out)
+    if out.exists() and any(out.iterdir()) and not args.resume:
+        if not args.force:
+            raise FileExistsError(f"{out} exists; pass --force to overwrite it")
+        shutil.rmtree(out)
+    if args.resume and not (out / "attempts").is_dir():
+        raise ResumeError(f"nothing to resume in {out} (no attempts/ folder)")
+    attempts = []
+    for k in range(args.retries + 1):
+        seed = args.seed + k
+        folder = out / "attempts" / f"seed{seed}"
+        if (folder / "model.json").is_file() and not (folder / STATE_FILE).is_file():
+            record = json.loads((folder / "model.json").read_text())
+            print(f"train: attempt seed {seed} finished before: reused", file=sys.stderr)
+        else:
+            resume = bool(args.resume and (folder / STATE_FILE).is_file())
+            one = argparse.Namespace(
+                **vars(args) | {"out": str(folder), "seed": seed, "retries": 0}
+            )
+            one.resume, one.force = resume, not resume
+            _train_one(one)
+            record = json.loads((folder / "model.json").read_text())  # as saved, with its id
+        attempts.append((seed, folder, record))
+        if record["fitness"]["fit"]:
+            break
+        left = args.retries - k
+        print(
+            f"train: attempt seed {seed} judged NOT FIT; "
+            + (f"retrying with seed {seed + 1} ({left} left)" if left else "no retries left")
+        )
+    seed, folder, record = min(attempts, key=lambda a: (not a[2]["fitness"]["fit"], _margin(a[2])))
+    for name in ATTEMPT_FILES:
+        if (folder / name).is_file():
+            shutil.copy2(folder / name, out / name)
+    record["attempts"] = [
+        {
+            "seed": s,
+            "checkpoint_id": r["checkpoint_id"],
+            "fit": r["fitness"]["fit"],
+            "latent_rmse": r["fitness"]["latent_rmse"],
+            "image_mae": r["fitness"]["image_mae"],
+            "minutes": round(r["duration_s"] / 60, 2),
+        }
+        for s, _, r in attempts
+    ]
+    (out / "model.json").write_text(json.dumps(record, indent=2))
+    minutes = sum(r["duration_s"] for _, _, r in attempts) / 60
+    print(
+        f"train: kept seed {seed} ({record['checkpoint_id']}) of {len(attempts)} attempt(s), "
+        f"{minutes:.1f} min in all: {'FIT' if record['fitness']['fit'] else 'NOT FIT'}"
+        f" for control; model in {out}"
+    )
+
+
+def _train_one(args) -> None:
     out = Path(args.out)
     _prepare_out(out, args)
     init = load_model(args.init) if args.init else None
