@@ -24,6 +24,12 @@ RULE = (
 )
 
 
+def margin(latent_rmse: float, image_mae: float) -> float:
+    """The verdict's worst normalised number: the larger of each over its limit (<= 1: fit;
+    lower is better). Checkpoint selection, candidates and ``--retries`` rank by it."""
+    return max(latent_rmse / MAX_LATENT_RMSE, image_mae / MAX_IMAGE_MAE)
+
+
 @dataclass(frozen=True)
 class Verdict:
     fit: bool

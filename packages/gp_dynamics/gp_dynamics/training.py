@@ -29,7 +29,7 @@ from torch.nn import functional as F
 
 from gp_dynamics.data import Rollouts
 from gp_dynamics.evidence import build_evidence, encode_rollouts
-from gp_dynamics.fitness import MAX_IMAGE_MAE, MAX_LATENT_RMSE
+from gp_dynamics.fitness import margin
 from gp_dynamics.gps import enforce_noise_floor, snr_penalty
 from gp_dynamics.model import DLGPDModel, Dynamics
 
@@ -475,17 +475,15 @@ def checkpoint_score(
 ) -> dict:
     """The selection score of the weights as they are now: the held-out validation's open-loop
     latent RMSE and image MAE at the validation horizon (the numbers the fitness verdict
-    judges) and ``margin``, the larger of each over its verdict threshold (lower is better). Leaves the model in training mode; draws no random numbers, so a run with
-    selection trains exactly as one without."""
+    judges) and their ``margin`` (``fitness.margin``, lower is better). Leaves the model in
+    training mode; draws no random numbers, so a run with selection trains exactly as one
+    without."""
     model.eval()
     finalise_normalisation(model, train_set)
     v = validate(model, train_set, val_set, config)
     model.train()
     latent, image = v["latent_rmse"][-1], v["image_mae"][-1]
-    # the verdict's worst normalised number (<= 1: fit), so the kept checkpoint is the one the
-    # verdict likes best
-    margin = max(latent / MAX_LATENT_RMSE, image / MAX_IMAGE_MAE)
-    return {"latent_rmse": latent, "image_mae": image, "margin": margin}
+    return {"latent_rmse": latent, "image_mae": image, "margin": margin(latent, image)}
 
 
 TERMS = ("loss", "reconstruction", "entropy", "transition_mll", "reward_mll", "snr")

@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 from gp_dynamics.data import bag_digest, load_rollouts
 from gp_dynamics.evidence import encode_rollouts
-from gp_dynamics.fitness import MAX_IMAGE_MAE, MAX_LATENT_RMSE, verdict
+from gp_dynamics.fitness import margin, verdict
 from gp_dynamics.model import load_model
 from gp_dynamics.training import PRESETS, STATE_FILE, ResumeError, train
 
@@ -126,7 +126,7 @@ def command_line(args) -> str:
         ("--select-every", args.select_every),
         ("--transition-warmup", args.transition_warmup),
         ("--latent-dim", args.latent_dim),
-        ("--retries", getattr(args, "retries", 0) or None),
+        ("--retries", args.retries or None),
         ("--candidates", args.candidates),
         ("--candidate-epochs", args.candidate_epochs),
         ("--max-rollouts", args.max_rollouts or None),
@@ -159,23 +159,19 @@ def _prepare_out(out: Path, args) -> None:
     out.mkdir(parents=True, exist_ok=True)
 
 
-ATTEMPT_FILES = ("model.safetensors", "model.json", "losses.json", "losses.png", "latents.png")
+# copied from the kept attempt as they are; its model.json is written with the attempts list
+ATTEMPT_FILES = ("model.safetensors", "losses.json", "losses.png", "latents.png")
 
 
 def run_training(args) -> None:
     """``dlgpd train``: one run, or with ``--retries N`` up to N more seeds while the
     verdict says unfit."""
-    if getattr(args, "retries", 0) < 0:
+    if args.retries < 0:
         raise ValueError(f"--retries must be >= 0, got {args.retries}")
-    if getattr(args, "retries", 0):
+    if args.retries:
         _train_with_retries(args)
     else:
         _train_one(args)
-
-
-def _margin(record: dict) -> float:
-    fitness = record["fitness"]
-    return max(fitness["latent_rmse"] / MAX_LATENT_RMSE, fitness["image_mae"] / MAX_IMAGE_MAE)
 
 
 def _train_with_retries(args) -> None:
@@ -213,7 +209,13 @@ def _train_with_retries(args) -> None:
             f"train: attempt seed {seed} judged NOT FIT; "
             + (f"retrying with seed {seed + 1} ({left} left)" if left else "no retries left")
         )
-    seed, folder, record = min(attempts, key=lambda a: (not a[2]["fitness"]["fit"], _margin(a[2])))
+    seed, folder, record = min(
+        attempts,
+        key=lambda a: (
+            not a[2]["fitness"]["fit"],
+            margin(a[2]["fitness"]["latent_rmse"], a[2]["fitness"]["image_mae"]),
+        ),
+    )
     for name in ATTEMPT_FILES:
         if (folder / name).is_file():
             shutil.copy2(folder / name, out / name)
