@@ -70,16 +70,21 @@ def test_mcap_library_reads_every_message(explore_bag):
         assert total == reader.message_count
 
 
+def _repeats_of(out) -> Counter:
+    """What the loader may skip of an explore run: one repeated frame per command timeout that
+    explore reported (``out`` is its stdout, a path or the text)."""
+    text = out if isinstance(out, str) else out.read_text()
+    timeouts = int(re.search(r"command timeouts (\d+)", text)[1])
+    return Counter(repeated_frames=timeouts) if timeouts else Counter()
+
+
 def test_dataset_shapes_and_rewards_match_ground_truth(explore_bag):
     dataset = load_episodes(explore_bag)
     # Under load a frame can go unanswered for command_timeout (e.g. the policy's subscription
     # still matching at start-up): lockstep then publishes the same frame again, which the
     # loader skips as a repeat. Nothing else may be skipped, and every repeat is one timeout.
-    timeouts = re.search(
-        r"command timeouts (\d+)", (explore_bag.parent / "explore.out").read_text()
-    )
     assert len(dataset.episodes) == 3
-    assert dataset.skipped == Counter(repeated_frames=int(timeouts[1]))
+    assert dataset.skipped == _repeats_of(explore_bag.parent / "explore.out")
     store = typestore()
     with Reader(explore_bag) as reader:
         conns = [c for c in reader.connections if c.topic == "/effort_controller/commands"]
@@ -215,7 +220,9 @@ def test_a_stalled_recorder_paces_the_lockstep_sim_and_loses_nothing(tmp_path):
     sim_log = (tmp_path / "logs" / "stalled" / "sim_bridge.log").read_text()
     assert "waiting for the recorder" in sim_log
     dataset = load_episodes(bag)
-    assert len(dataset.episodes) == 150 and not dataset.skipped
+    # A frame unanswered for command_timeout (CPU starved while the recorder drains its
+    # backlog) is published again and skipped by the loader as a repeat; nothing else may be.
+    assert len(dataset.episodes) == 150 and dataset.skipped == _repeats_of(out)
     assert all(len(e.frames) == 30 for e in dataset.episodes)
 
 
