@@ -53,6 +53,9 @@ class TrainConfig:
     ``transition_warmup`` (0: the full weight from the start), so the reconstruction shapes the
     latent space before the GP term pulls on it.
     ``latent_dim``: the latent size (0: the network's, 3 for ``fast`` and ``paper``).
+    ``multistep_weight``: weight of the held-out open-loop term (``multistep_loss``): the
+    transition GP conditioned on half of the batch's episodes predicts the other half
+    ``multistep_horizon`` steps ahead (0: off, the paper's one-step objective alone).
     ``candidates``: train that many initialisations for ``candidate_epochs`` epochs each and
     continue the one that predicts best (see ``train``).
     """
@@ -74,6 +77,8 @@ class TrainConfig:
     candidate_epochs: int = 30
     transition_warmup: int = 0
     latent_dim: int = 0
+    multistep_weight: float = 0.0
+    multistep_horizon: int = 10
 
     def __post_init__(self) -> None:
         if self.network not in CONFIGS:
@@ -87,6 +92,11 @@ class TrainConfig:
             raise ValueError(f"final_learning_rate must be > 0, got {self.final_learning_rate}")
         if self.latent_dim < 0:
             raise ValueError(f"latent_dim must be >= 0 (0: the network's), got {self.latent_dim}")
+        if self.multistep_weight < 0 or self.multistep_horizon < 1:
+            raise ValueError(
+                f"multistep_weight must be >= 0 and multistep_horizon >= 1, got "
+                f"{self.multistep_weight}, {self.multistep_horizon}"
+            )
         if self.transition_warmup < 0:
             raise ValueError(f"transition_warmup must be >= 0, got {self.transition_warmup}")
         if self.select_every < 0:
@@ -150,11 +160,16 @@ class EpochLog:
     reward_mll: float
     snr: float
     seconds: float
+    multistep: float = 0.0
+
+
+def _batch_statistics(s: torch.Tensor, s2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    both = torch.cat([s, s2])
+    return both.mean(0), both.std(0).clamp_min(1e-6)
 
 
 def _standardise(s: torch.Tensor, s2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    both = torch.cat([s, s2])
-    mean, std = both.mean(0), both.std(0).clamp_min(1e-6)
+    mean, std = _batch_statistics(s, s2)
     return (s - mean) / std, (s2 - mean) / std
 
 
@@ -164,6 +179,8 @@ def batch_loss(
     actions: torch.Tensor,
     rewards: torch.Tensor,
     transition_weight: float = 1.0,
+    multistep_weight: float = 0.0,
+    multistep_horizon: int = 10,
 ):
     """Loss terms of one batch: ``obs`` E x (T+1) x 6 x R x R, ``actions`` E x T x K, ``rewards`` E x T."""
     e, t1 = obs.shape[:2]
@@ -202,13 +219,58 @@ def batch_loss(
 
     snr = snr_penalty(gp) + snr_penalty(rg)
     loss = reconstruction - entropy - transition_weight * transition_mll - reward_mll + snr
+    multistep = torch.zeros(())
+    if multistep_weight and e >= 2:
+        mean, std = _batch_statistics(s, s2)
+        multistep = multistep_loss(gp, (latent - mean) / std, actions, multistep_horizon)
+        loss = loss + multistep_weight * multistep
     return loss, {
         "reconstruction": reconstruction.item(),
         "entropy": entropy.item(),
         "transition_mll": transition_mll.item(),
         "reward_mll": reward_mll.item(),
         "snr": snr.item(),
+        "multistep": multistep.item(),
     }
+
+
+def multistep_loss(gp, latent: torch.Tensor, actions: torch.Tensor, horizon: int) -> torch.Tensor:
+    """Held-out open-loop error of the transition GP, differentiable in latents and GP.
+
+    ``latent`` E x (T+1) x D (batch-standardised samples), ``actions`` E x T x K. The GP mean
+    (identity prior mean, current hyperparameters) conditioned on the transitions of the first
+    half of the episodes is rolled forward from every step of the second half that leaves
+    ``horizon`` steps (at most T), with the recorded actions; returns the mean squared error
+    against that half's latents over all steps, horizons and dimensions. Training points are
+    interpolated almost exactly by the GP, so the one-step MLL cannot see how predictions
+    compound away from them; this term does (what the fitness verdict measures).
+    """
+    e, t1, d = latent.shape
+    horizon = min(horizon, t1 - 1)
+    half = e // 2
+    evidence, query = latent[:half], latent[half:]
+    x = torch.cat(
+        [evidence[:, :-1].reshape(-1, d), actions[:half].reshape(-1, actions.shape[-1])], 1
+    )
+    y = evidence[:, 1:].reshape(-1, d)
+    xb = gp.batched_inputs(x)
+    kernel = gp.covar_module(xb).to_dense()  # D x N x N
+    noise = gp.likelihood.noise.reshape(d, 1, 1)
+    eye = torch.eye(x.shape[0], dtype=x.dtype)
+    chol = torch.linalg.cholesky(kernel + (noise + 1e-6) * eye)
+    alpha = torch.cholesky_solve((y - x[:, :d]).T.unsqueeze(-1), chol)  # D x N x 1
+    starts = t1 - horizon  # step t leaves horizon steps when t + horizon <= T
+    state = query[:, :starts].reshape(-1, d)
+    q_actions = actions[half:]
+    error = torch.zeros((), dtype=latent.dtype)
+    for h in range(horizon):
+        a = q_actions[:, h : h + starts].reshape(-1, q_actions.shape[-1])
+        xq = torch.cat([state, a], 1)
+        cross = gp.covar_module(gp.batched_inputs(xq), xb).to_dense()  # D x M x N
+        state = state + (cross @ alpha).squeeze(-1).T
+        target = query[:, h + 1 : h + 1 + starts].reshape(-1, d)
+        error = error + (state - target).pow(2).mean()
+    return error / horizon
 
 
 STATE_FILE = "train_state.pt"
@@ -291,6 +353,8 @@ def _train_epoch(model, optimiser, generator, train_set: Rollouts, config, epoch
             train_set.actions[idx],
             train_set.rewards[idx],
             config.transition_weight_at(epoch),
+            config.multistep_weight,
+            config.multistep_horizon,
         )
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
@@ -301,9 +365,8 @@ def _train_epoch(model, optimiser, generator, train_set: Rollouts, config, epoch
         for k, v in terms.items():
             sums[k] += v
         batches += 1
-    return EpochLog(
-        epoch + 1, *(sums[k] / max(1, batches) for k in TERMS), time.monotonic() - started
-    )
+    means = {k: sums[k] / max(1, batches) for k in TERMS}
+    return EpochLog(epoch=epoch + 1, seconds=time.monotonic() - started, **means)
 
 
 def candidate_seed(seed: int, index: int) -> int:
@@ -486,7 +549,7 @@ def checkpoint_score(
     return {"latent_rmse": latent, "image_mae": image, "margin": margin(latent, image)}
 
 
-TERMS = ("loss", "reconstruction", "entropy", "transition_mll", "reward_mll", "snr")
+TERMS = ("loss", "reconstruction", "entropy", "transition_mll", "reward_mll", "snr", "multistep")
 
 
 @torch.no_grad()

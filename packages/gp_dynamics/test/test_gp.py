@@ -188,3 +188,37 @@ def test_core_imports_no_ros():
         "assert 'rclpy' not in sys.modules"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_multistep_loss_is_the_held_out_gp_prediction_error():
+    from gp_dynamics.training import multistep_loss
+
+    torch.manual_seed(3)
+    gp = TransitionGP(3, 1).double()
+    gp.likelihood.noise = 1e-4
+    actions = torch.rand(6, 8, 1, dtype=torch.float64) * 4 - 2
+    walk = torch.randn(6, 9, 3, dtype=torch.float64).cumsum(1) * 0.3
+    latent = walk.clone().requires_grad_(True)
+    # horizon 1 is the mean squared error of gpytorch's posterior mean, conditioned on the
+    # first half of the episodes, on every transition of the second half
+    loss = multistep_loss(gp, latent, actions, horizon=1)
+    x = torch.cat([walk[:3, :-1].reshape(-1, 3), actions[:3].reshape(-1, 1)], 1)
+    gp.eval()
+    gp.set_train_data(gp.batched_inputs(x), walk[:3, 1:].reshape(-1, 3).T, strict=False)
+    xq = torch.cat([walk[3:, :-1].reshape(-1, 3), actions[3:].reshape(-1, 1)], 1)
+    with torch.no_grad(), gpytorch.settings.fast_computations(False, False, False):
+        predicted = gp(gp.batched_inputs(xq)).mean.T
+    reference = (predicted - walk[3:, 1:].reshape(-1, 3)).pow(2).mean()
+    assert float(loss.detach()) == pytest.approx(float(reference), rel=1e-4)
+    loss.backward()  # differentiable in the latents of both halves
+    assert latent.grad[:3].abs().sum() > 0 and latent.grad[3:].abs().sum() > 0
+    gp.train()
+    # episodes the GP has seen exactly are predicted along the whole horizon, drift-free;
+    # unrelated ones are not, and the horizon is capped at the episode length
+    seen = torch.cat([walk[:3], walk[:3]])
+    seen_actions = torch.cat([actions[:3], actions[:3]])
+    assert float(multistep_loss(gp, seen, seen_actions, horizon=8)) < 1e-4
+    assert float(multistep_loss(gp, walk, actions, horizon=8)) > 0.05
+    assert float(multistep_loss(gp, walk, actions, horizon=50)) == pytest.approx(
+        float(multistep_loss(gp, walk, actions, horizon=8))
+    )

@@ -394,6 +394,22 @@ def build_parser() -> argparse.ArgumentParser:
         "epochs (default: the recipe's)",
     )
     tr.add_argument(
+        "--multistep-weight",
+        type=float,
+        default=None,
+        metavar="W",
+        help="weight of the held-out open-loop term: the transition GP conditioned on half of "
+        "each batch's episodes predicts the other half --multistep-horizon steps ahead "
+        "(default: the recipe's; 0 = the paper's one-step objective alone)",
+    )
+    tr.add_argument(
+        "--multistep-horizon",
+        type=int,
+        default=None,
+        metavar="H",
+        help="steps ahead of the held-out open-loop term (default: the recipe's)",
+    )
+    tr.add_argument(
         "--candidates",
         type=int,
         default=None,

@@ -31,6 +31,7 @@ def _progress(total: int):
             rec=f"{entry.reconstruction:.1f}",
             trans=f"{entry.transition_mll:.2f}",
             rew=f"{entry.reward_mll:.2f}",
+            **({"multi": f"{entry.multistep:.3f}"} if entry.multistep else {}),
         )
 
     return update, bar
@@ -125,6 +126,8 @@ def command_line(args) -> str:
         ("--final-lr", args.final_lr),
         ("--select-every", args.select_every),
         ("--transition-warmup", args.transition_warmup),
+        ("--multistep-weight", args.multistep_weight),
+        ("--multistep-horizon", args.multistep_horizon),
         ("--latent-dim", args.latent_dim),
         ("--retries", args.retries or None),
         ("--candidates", args.candidates),
@@ -267,6 +270,10 @@ def _train_one(args) -> None:
         overrides["select_every"] = args.select_every
     if args.transition_warmup is not None:
         overrides["transition_warmup"] = args.transition_warmup
+    if args.multistep_weight is not None:
+        overrides["multistep_weight"] = args.multistep_weight
+    if args.multistep_horizon is not None:
+        overrides["multistep_horizon"] = args.multistep_horizon
     if args.candidates is not None:
         overrides["candidates"] = args.candidates
     if args.candidate_epochs is not None:
