@@ -92,6 +92,8 @@ class TrainConfig:
             raise ValueError(f"final_learning_rate must be > 0, got {self.final_learning_rate}")
         if self.latent_dim < 0:
             raise ValueError(f"latent_dim must be >= 0 (0: the network's), got {self.latent_dim}")
+        if not self.transition_weight > 0:
+            raise ValueError(f"transition_weight must be > 0, got {self.transition_weight}")
         if self.multistep_weight < 0 or self.multistep_horizon < 1:
             raise ValueError(
                 f"multistep_weight must be >= 0 and multistep_horizon >= 1, got "

@@ -394,6 +394,14 @@ def build_parser() -> argparse.ArgumentParser:
         "epochs (default: the recipe's)",
     )
     tr.add_argument(
+        "--transition-weight",
+        type=float,
+        default=None,
+        metavar="W",
+        help="weight of the transition-GP marginal likelihood (default: the recipe's, 20 for "
+        "fast, 1 for paper)",
+    )
+    tr.add_argument(
         "--multistep-weight",
         type=float,
         default=None,

@@ -126,6 +126,7 @@ def command_line(args) -> str:
         ("--final-lr", args.final_lr),
         ("--select-every", args.select_every),
         ("--transition-warmup", args.transition_warmup),
+        ("--transition-weight", args.transition_weight),
         ("--multistep-weight", args.multistep_weight),
         ("--multistep-horizon", args.multistep_horizon),
         ("--latent-dim", args.latent_dim),
@@ -270,6 +271,8 @@ def _train_one(args) -> None:
         overrides["select_every"] = args.select_every
     if args.transition_warmup is not None:
         overrides["transition_warmup"] = args.transition_warmup
+    if args.transition_weight is not None:
+        overrides["transition_weight"] = args.transition_weight
     if args.multistep_weight is not None:
         overrides["multistep_weight"] = args.multistep_weight
     if args.multistep_horizon is not None:
