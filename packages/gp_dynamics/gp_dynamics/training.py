@@ -53,6 +53,8 @@ class TrainConfig:
     ``transition_warmup`` (0: the full weight from the start), so the reconstruction shapes the
     latent space before the GP term pulls on it.
     ``latent_dim``: the latent size (0: the network's, 3 for ``fast`` and ``paper``).
+    ``final_transition_weight``: the transition-GP weight decays along a half cosine from
+    ``transition_weight`` at the first epoch to this at the last (None: constant).
     ``multistep_weight``: weight of the held-out open-loop term (``multistep_loss``): the
     transition GP conditioned on half of the batch's episodes predicts the other half
     ``multistep_horizon`` steps ahead (0: off, the paper's one-step objective alone).
@@ -79,6 +81,7 @@ class TrainConfig:
     latent_dim: int = 0
     multistep_weight: float = 0.0
     multistep_horizon: int = 10
+    final_transition_weight: float | None = None
 
     def __post_init__(self) -> None:
         if self.network not in CONFIGS:
@@ -94,6 +97,10 @@ class TrainConfig:
             raise ValueError(f"latent_dim must be >= 0 (0: the network's), got {self.latent_dim}")
         if not self.transition_weight > 0:
             raise ValueError(f"transition_weight must be > 0, got {self.transition_weight}")
+        if self.final_transition_weight is not None and not self.final_transition_weight > 0:
+            raise ValueError(
+                f"final_transition_weight must be > 0, got {self.final_transition_weight}"
+            )
         if self.multistep_weight < 0 or self.multistep_horizon < 1:
             raise ValueError(
                 f"multistep_weight must be >= 0 and multistep_horizon >= 1, got "
@@ -128,9 +135,16 @@ class TrainConfig:
 
     def transition_weight_at(self, epoch: int) -> float:
         """The transition-GP weight of ``epoch`` (0-based)."""
+        weight = self.transition_weight
+        if self.final_transition_weight is not None and self.epochs > 1:
+            progress = epoch / (self.epochs - 1)
+            span = weight - self.final_transition_weight
+            weight = self.final_transition_weight + 0.5 * span * (
+                1.0 + math.cos(math.pi * progress)
+            )
         if not self.transition_warmup:
-            return self.transition_weight
-        return self.transition_weight * min(1.0, (epoch + 1) / self.transition_warmup)
+            return weight
+        return weight * min(1.0, (epoch + 1) / self.transition_warmup)
 
     def selects_at(self, epoch: int) -> bool:
         """Whether the model is validated for checkpoint selection after ``epoch`` (1-based)."""

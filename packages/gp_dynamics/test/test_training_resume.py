@@ -210,12 +210,20 @@ def test_learning_rate_schedule_and_selection_epochs():
     ramp = training.TrainConfig(transition_weight=20.0, transition_warmup=4)
     assert [ramp.transition_weight_at(e) for e in range(6)] == [5.0, 10.0, 15.0, 20.0, 20.0, 20.0]
     assert training.TrainConfig().transition_weight_at(0) == 20.0  # full weight by default
+    decay = training.TrainConfig(epochs=11, transition_weight=20.0, final_transition_weight=2.0)
+    weights = [decay.transition_weight_at(e) for e in range(11)]
+    assert weights[0] == pytest.approx(20.0) and weights[-1] == pytest.approx(2.0)
+    assert weights[5] == pytest.approx(11.0)  # half way down the half cosine
     for bad in (
         {"final_learning_rate": 0.0},
         {"select_every": -1},
         {"select_from": 1.5},
         {"transition_warmup": -1},
         {"latent_dim": -1},
+        {"transition_weight": 0.0},
+        {"final_transition_weight": -1.0},
+        {"multistep_weight": -1.0},
+        {"multistep_horizon": 0},
     ):
         with pytest.raises(ValueError):
             training.TrainConfig(**bad)

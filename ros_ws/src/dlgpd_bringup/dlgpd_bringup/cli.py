@@ -402,6 +402,14 @@ def build_parser() -> argparse.ArgumentParser:
         "fast, 1 for paper)",
     )
     tr.add_argument(
+        "--final-transition-weight",
+        type=float,
+        default=None,
+        metavar="W",
+        help="decay the transition-GP weight along a half cosine to this at the last epoch "
+        "(default: constant)",
+    )
+    tr.add_argument(
         "--multistep-weight",
         type=float,
         default=None,

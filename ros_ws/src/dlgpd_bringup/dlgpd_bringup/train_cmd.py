@@ -127,6 +127,7 @@ def command_line(args) -> str:
         ("--select-every", args.select_every),
         ("--transition-warmup", args.transition_warmup),
         ("--transition-weight", args.transition_weight),
+        ("--final-transition-weight", args.final_transition_weight),
         ("--multistep-weight", args.multistep_weight),
         ("--multistep-horizon", args.multistep_horizon),
         ("--latent-dim", args.latent_dim),
@@ -273,6 +274,8 @@ def _train_one(args) -> None:
         overrides["transition_warmup"] = args.transition_warmup
     if args.transition_weight is not None:
         overrides["transition_weight"] = args.transition_weight
+    if args.final_transition_weight is not None:
+        overrides["final_transition_weight"] = args.final_transition_weight
     if args.multistep_weight is not None:
         overrides["multistep_weight"] = args.multistep_weight
     if args.multistep_horizon is not None:
