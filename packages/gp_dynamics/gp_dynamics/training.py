@@ -55,6 +55,10 @@ class TrainConfig:
     ``latent_dim``: the latent size (0: the network's, 3 for ``fast`` and ``paper``).
     ``final_transition_weight``: the transition-GP weight decays along a half cosine from
     ``transition_weight`` at the first epoch to this at the last (None: constant).
+    ``sample_noise``: the reparametrised latent sample's standard deviation is at least this
+    fraction of the batch's spread of encoder means, per dimension (0: the encoder's own
+    sigma, whose floor of 0.01 is absolute): squeezing a region of the latent space below the
+    noise then costs reconstruction.
     ``multistep_weight``: weight of the held-out open-loop term (``multistep_loss``): the
     transition GP conditioned on half of the batch's episodes predicts the other half
     ``multistep_horizon`` steps ahead (0: off, the paper's one-step objective alone).
@@ -82,6 +86,7 @@ class TrainConfig:
     multistep_weight: float = 0.0
     multistep_horizon: int = 10
     final_transition_weight: float | None = None
+    sample_noise: float = 0.0
 
     def __post_init__(self) -> None:
         if self.network not in CONFIGS:
@@ -101,6 +106,8 @@ class TrainConfig:
             raise ValueError(
                 f"final_transition_weight must be > 0, got {self.final_transition_weight}"
             )
+        if not 0.0 <= self.sample_noise < 1.0:
+            raise ValueError(f"sample_noise must be in [0, 1), got {self.sample_noise}")
         if self.multistep_weight < 0 or self.multistep_horizon < 1:
             raise ValueError(
                 f"multistep_weight must be >= 0 and multistep_horizon >= 1, got "
@@ -189,6 +196,16 @@ def _standardise(s: torch.Tensor, s2: torch.Tensor) -> tuple[torch.Tensor, torch
     return (s - mean) / std, (s2 - mean) / std
 
 
+def reparametrised_sample(
+    mean: torch.Tensor, std: torch.Tensor, sample_noise: float = 0.0
+) -> torch.Tensor:
+    """mean + sigma * eps, with sigma = max(std, ``sample_noise`` x the batch's per-dimension
+    spread of ``mean``) (the floor carries no gradient)."""
+    if sample_noise:
+        std = torch.maximum(std, sample_noise * mean.detach().std(0))
+    return mean + std * torch.randn_like(std)
+
+
 def batch_loss(
     model: DLGPDModel,
     obs: torch.Tensor,
@@ -197,12 +214,13 @@ def batch_loss(
     transition_weight: float = 1.0,
     multistep_weight: float = 0.0,
     multistep_horizon: int = 10,
+    sample_noise: float = 0.0,
 ):
     """Loss terms of one batch: ``obs`` E x (T+1) x 6 x R x R, ``actions`` E x T x K, ``rewards`` E x T."""
     e, t1 = obs.shape[:2]
     flat = obs.reshape(e * t1, *obs.shape[2:])
     mean, std = model.encoder(flat)
-    sample = mean + std * torch.randn_like(std)
+    sample = reparametrised_sample(mean, std, sample_noise)
     latent = sample.reshape(e, t1, -1)
     s = latent[:, :-1].reshape(-1, model.latent_dim)
     s2 = latent[:, 1:].reshape(-1, model.latent_dim)
@@ -371,6 +389,7 @@ def _train_epoch(model, optimiser, generator, train_set: Rollouts, config, epoch
             config.transition_weight_at(epoch),
             config.multistep_weight,
             config.multistep_horizon,
+            config.sample_noise,
         )
         optimiser.zero_grad(set_to_none=True)
         loss.backward()

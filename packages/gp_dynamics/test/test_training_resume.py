@@ -224,6 +224,7 @@ def test_learning_rate_schedule_and_selection_epochs():
         {"final_transition_weight": -1.0},
         {"multistep_weight": -1.0},
         {"multistep_horizon": 0},
+        {"sample_noise": 1.0},
     ):
         with pytest.raises(ValueError):
             training.TrainConfig(**bad)
@@ -272,3 +273,15 @@ def test_candidates_continue_the_best_initialisation(tiny_network):
         assert [e.loss for e in logs] == [e.loss for e in plain_logs]
     with pytest.raises(ValueError, match="candidates"):
         training.TrainConfig(candidates=0)
+
+
+def test_the_sample_noise_floor_is_relative_to_the_batch_spread():
+    torch.manual_seed(0)
+    mean = torch.randn(4000, 3) * torch.tensor([1.0, 10.0, 0.1])
+    tiny = torch.full_like(mean, 0.01)
+    noise = training.reparametrised_sample(mean, tiny, 0.05) - mean
+    expected = 0.05 * mean.std(0)  # 0.05, 0.5, 0.01 (the encoder's 0.01 wins there)
+    expected = torch.maximum(expected, torch.tensor(0.01))
+    assert torch.allclose(noise.std(0), expected, rtol=0.06)
+    plain = training.reparametrised_sample(mean, tiny) - mean  # off: the encoder's sigma
+    assert torch.allclose(plain.std(0), torch.full((3,), 0.01), rtol=0.06)

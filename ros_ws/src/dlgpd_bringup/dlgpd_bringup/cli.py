@@ -410,6 +410,14 @@ def build_parser() -> argparse.ArgumentParser:
         "(default: constant)",
     )
     tr.add_argument(
+        "--sample-noise",
+        type=float,
+        default=None,
+        metavar="F",
+        help="the latent sample's std is at least F x the batch's spread of encoder means "
+        "(default: the recipe's; 0 = the encoder's sigma alone)",
+    )
+    tr.add_argument(
         "--multistep-weight",
         type=float,
         default=None,

@@ -128,6 +128,7 @@ def command_line(args) -> str:
         ("--transition-warmup", args.transition_warmup),
         ("--transition-weight", args.transition_weight),
         ("--final-transition-weight", args.final_transition_weight),
+        ("--sample-noise", args.sample_noise),
         ("--multistep-weight", args.multistep_weight),
         ("--multistep-horizon", args.multistep_horizon),
         ("--latent-dim", args.latent_dim),
@@ -276,6 +277,8 @@ def _train_one(args) -> None:
         overrides["transition_weight"] = args.transition_weight
     if args.final_transition_weight is not None:
         overrides["final_transition_weight"] = args.final_transition_weight
+    if args.sample_noise is not None:
+        overrides["sample_noise"] = args.sample_noise
     if args.multistep_weight is not None:
         overrides["multistep_weight"] = args.multistep_weight
     if args.multistep_horizon is not None:
