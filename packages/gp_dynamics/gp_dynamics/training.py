@@ -34,6 +34,14 @@ from gp_dynamics.gps import enforce_noise_floor, snr_penalty
 from gp_dynamics.model import DLGPDModel, Dynamics
 
 
+def _half_cosine(first: float, last: float, epoch: int, epochs: int) -> float:
+    """``first`` at epoch 0 down a half cosine to ``last`` at epoch ``epochs - 1``."""
+    if epochs == 1:
+        return first
+    progress = epoch / (epochs - 1)
+    return last + 0.5 * (first - last) * (1.0 + math.cos(math.pi * progress))
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """Training recipe. ``paper``: 64x64 paper networks, batch 1024, Adam 1e-3, 2000 epochs.
@@ -127,11 +135,9 @@ class TrainConfig:
 
     def learning_rate_at(self, epoch: int) -> float:
         """The learning rate of ``epoch`` (0-based)."""
-        if self.final_learning_rate is None or self.epochs == 1:
+        if self.final_learning_rate is None:
             return self.learning_rate
-        progress = epoch / (self.epochs - 1)
-        span = self.learning_rate - self.final_learning_rate
-        return self.final_learning_rate + 0.5 * span * (1.0 + math.cos(math.pi * progress))
+        return _half_cosine(self.learning_rate, self.final_learning_rate, epoch, self.epochs)
 
     def network_config(self) -> NetworkConfig:
         """The architecture: the named network, with ``latent_dim`` when set (0: its own)."""
@@ -143,12 +149,8 @@ class TrainConfig:
     def transition_weight_at(self, epoch: int) -> float:
         """The transition-GP weight of ``epoch`` (0-based)."""
         weight = self.transition_weight
-        if self.final_transition_weight is not None and self.epochs > 1:
-            progress = epoch / (self.epochs - 1)
-            span = weight - self.final_transition_weight
-            weight = self.final_transition_weight + 0.5 * span * (
-                1.0 + math.cos(math.pi * progress)
-            )
+        if self.final_transition_weight is not None:
+            weight = _half_cosine(weight, self.final_transition_weight, epoch, self.epochs)
         if not self.transition_warmup:
             return weight
         return weight * min(1.0, (epoch + 1) / self.transition_warmup)
@@ -255,8 +257,8 @@ def batch_loss(
     loss = reconstruction - entropy - transition_weight * transition_mll - reward_mll + snr
     multistep = torch.zeros(())
     if multistep_weight and e >= 2:
-        mean, std = _batch_statistics(s, s2)
-        multistep = multistep_loss(gp, (latent - mean) / std, actions, multistep_horizon)
+        centre, scale = _batch_statistics(s, s2)
+        multistep = multistep_loss(gp, (latent - centre) / scale, actions, multistep_horizon)
         loss = loss + multistep_weight * multistep
     return loss, {
         "reconstruction": reconstruction.item(),
