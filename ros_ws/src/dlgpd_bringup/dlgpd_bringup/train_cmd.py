@@ -105,6 +105,29 @@ def plot_latents(model, rollouts, path: Path) -> None:
     plt.close(fig)
 
 
+# `dlgpd train` flags that override a TrainConfig field: (flag, field)
+RECIPE_FLAGS = (
+    ("--epochs", "epochs"),
+    ("--batch", "batch_transitions"),
+    ("--lr", "learning_rate"),
+    ("--final-lr", "final_learning_rate"),
+    ("--select-every", "select_every"),
+    ("--transition-warmup", "transition_warmup"),
+    ("--transition-weight", "transition_weight"),
+    ("--final-transition-weight", "final_transition_weight"),
+    ("--sample-noise", "sample_noise"),
+    ("--multistep-weight", "multistep_weight"),
+    ("--multistep-horizon", "multistep_horizon"),
+    ("--candidates", "candidates"),
+    ("--candidate-epochs", "candidate_epochs"),
+)
+
+
+def _attribute(flag: str) -> str:
+    """argparse's attribute name of ``flag`` (--final-lr -> final_lr)."""
+    return flag[2:].replace("-", "_")
+
+
 def command_line(args) -> str:
     """The exact `dlgpd train` command that reproduces this model."""
     parts = [
@@ -120,21 +143,9 @@ def command_line(args) -> str:
         str(args.seed),
     ]
     for flag, value in (
-        ("--epochs", args.epochs),
-        ("--batch", args.batch),
-        ("--lr", args.lr),
-        ("--final-lr", args.final_lr),
-        ("--select-every", args.select_every),
-        ("--transition-warmup", args.transition_warmup),
-        ("--transition-weight", args.transition_weight),
-        ("--final-transition-weight", args.final_transition_weight),
-        ("--sample-noise", args.sample_noise),
-        ("--multistep-weight", args.multistep_weight),
-        ("--multistep-horizon", args.multistep_horizon),
+        *((flag, getattr(args, _attribute(flag))) for flag, _ in RECIPE_FLAGS),
         ("--latent-dim", args.latent_dim),
         ("--retries", args.retries or None),
-        ("--candidates", args.candidates),
-        ("--candidate-epochs", args.candidate_epochs),
         ("--max-rollouts", args.max_rollouts or None),
         ("--window", args.window if args.window != 28 else None),
         ("--init", args.init),
@@ -261,32 +272,9 @@ def _train_one(args) -> None:
             )
     elif args.latent_dim is not None:
         overrides["latent_dim"] = args.latent_dim
-    if args.epochs is not None:
-        overrides["epochs"] = args.epochs
-    if args.batch is not None:
-        overrides["batch_transitions"] = args.batch
-    if args.lr is not None:
-        overrides["learning_rate"] = args.lr
-    if args.final_lr is not None:
-        overrides["final_learning_rate"] = args.final_lr
-    if args.select_every is not None:
-        overrides["select_every"] = args.select_every
-    if args.transition_warmup is not None:
-        overrides["transition_warmup"] = args.transition_warmup
-    if args.transition_weight is not None:
-        overrides["transition_weight"] = args.transition_weight
-    if args.final_transition_weight is not None:
-        overrides["final_transition_weight"] = args.final_transition_weight
-    if args.sample_noise is not None:
-        overrides["sample_noise"] = args.sample_noise
-    if args.multistep_weight is not None:
-        overrides["multistep_weight"] = args.multistep_weight
-    if args.multistep_horizon is not None:
-        overrides["multistep_horizon"] = args.multistep_horizon
-    if args.candidates is not None:
-        overrides["candidates"] = args.candidates
-    if args.candidate_epochs is not None:
-        overrides["candidate_epochs"] = args.candidate_epochs
+    for flag, field in RECIPE_FLAGS:
+        if getattr(args, _attribute(flag)) is not None:
+            overrides[field] = getattr(args, _attribute(flag))
     config = dataclasses.replace(preset, **overrides)
     network = config.network_config()
     started = time.monotonic()
