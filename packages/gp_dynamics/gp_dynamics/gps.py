@@ -85,14 +85,22 @@ class RewardGP(gpytorch.models.ExactGP):
         return gpytorch.distributions.MultivariateNormal(self.mean_module(x), self.covar_module(x))
 
 
-def hyperparameters(gp: gpytorch.models.ExactGP) -> dict[str, torch.Tensor]:
-    """Lengthscales ``G x Din``, outputscale ``G``, noise ``G`` of a (batched) GP, detached."""
+def hyperparameters(gp: gpytorch.models.ExactGP, detach: bool = True) -> dict[str, torch.Tensor]:
+    """Lengthscales ``G x Din``, outputscale ``G``, noise ``G`` of a (batched) GP, detached
+    (``detach=False``: still in the autograd graph, for losses through a posterior)."""
     kernel = gp.covar_module
-    lengthscale = kernel.base_kernel.lengthscale.detach()
+    values = {
+        "lengthscale": kernel.base_kernel.lengthscale,
+        "outputscale": kernel.outputscale,
+        "noise": gp.likelihood.noise,
+    }
+    if detach:
+        values = {k: v.detach() for k, v in values.items()}
+    lengthscale = values["lengthscale"]
     return {
         "lengthscale": lengthscale.reshape(-1, lengthscale.shape[-1]),
-        "outputscale": kernel.outputscale.detach().reshape(-1),
-        "noise": gp.likelihood.noise.detach().reshape(-1),
+        "outputscale": values["outputscale"].reshape(-1),
+        "noise": values["noise"].reshape(-1),
     }
 
 

@@ -30,8 +30,9 @@ from torch.nn import functional as F
 from gp_dynamics.data import Rollouts
 from gp_dynamics.evidence import build_evidence, encode_rollouts
 from gp_dynamics.fitness import margin
-from gp_dynamics.gps import enforce_noise_floor, snr_penalty
+from gp_dynamics.gps import enforce_noise_floor, hyperparameters, snr_penalty
 from gp_dynamics.model import DLGPDModel, Dynamics
+from gp_dynamics.posterior import MEAN_IDENTITY, GPHyper, GPPosterior
 
 
 def _half_cosine(first: float, last: float, epoch: int, epochs: int) -> float:
@@ -288,22 +289,15 @@ def multistep_loss(gp, latent: torch.Tensor, actions: torch.Tensor, horizon: int
     x = torch.cat(
         [evidence[:, :-1].reshape(-1, d), actions[:half].reshape(-1, actions.shape[-1])], 1
     )
-    y = evidence[:, 1:].reshape(-1, d)
-    xb = gp.batched_inputs(x)
-    kernel = gp.covar_module(xb).to_dense()  # D x N x N
-    noise = gp.likelihood.noise.reshape(d, 1, 1)
-    eye = torch.eye(x.shape[0], dtype=x.dtype)
-    chol = torch.linalg.cholesky(kernel + (noise + 1e-6) * eye)
-    alpha = torch.cholesky_solve((y - x[:, :d]).T.unsqueeze(-1), chol)  # D x N x 1
+    hyper = GPHyper(**hyperparameters(gp, detach=False), mean=MEAN_IDENTITY)
+    posterior = GPPosterior(hyper, x, evidence[:, 1:].reshape(-1, d).T, dtype=latent.dtype)
     starts = t1 - horizon  # step t leaves horizon steps when t + horizon <= T
     state = query[:, :starts].reshape(-1, d)
     q_actions = actions[half:]
     error = torch.zeros((), dtype=latent.dtype)
     for h in range(horizon):
         a = q_actions[:, h : h + starts].reshape(-1, q_actions.shape[-1])
-        xq = torch.cat([state, a], 1)
-        cross = gp.covar_module(gp.batched_inputs(xq), xb).to_dense()  # D x M x N
-        state = state + (cross @ alpha).squeeze(-1).T
+        state = posterior.mean(torch.cat([state, a], 1)).T
         target = query[:, h + 1 : h + 1 + starts].reshape(-1, d)
         error = error + (state - target).pow(2).mean()
     return error / horizon
