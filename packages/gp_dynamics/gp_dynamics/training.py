@@ -68,6 +68,10 @@ class TrainConfig:
     fraction of the batch's spread of encoder means, per dimension (0: the encoder's own
     sigma, whose floor of 0.01 is absolute): squeezing a region of the latent space below the
     noise then costs reconstruction.
+    ``motion_weight``: each pixel's reconstruction term is weighted by 1 + this x its change
+    between the observation's two frames (mean over colour channels, in [0, 1]; 0: plain BCE).
+    The velocity is visible only in the few pixels the pole moved over, so plain BCE barely
+    pays for a latent that blurs it; weighting them makes the velocity matter to (I).
     ``multistep_weight``: weight of the held-out open-loop term (``multistep_loss``): the
     transition GP conditioned on half of the batch's episodes predicts the other half
     ``multistep_horizon`` steps ahead (0: off, the paper's one-step objective alone).
@@ -96,6 +100,7 @@ class TrainConfig:
     multistep_horizon: int = 10
     final_transition_weight: float | None = None
     sample_noise: float = 0.0
+    motion_weight: float = 0.0
 
     def __post_init__(self) -> None:
         if self.network not in CONFIGS:
@@ -117,6 +122,8 @@ class TrainConfig:
             )
         if not 0.0 <= self.sample_noise < 1.0:
             raise ValueError(f"sample_noise must be in [0, 1), got {self.sample_noise}")
+        if not self.motion_weight >= 0:
+            raise ValueError(f"motion_weight must be >= 0, got {self.motion_weight}")
         if self.multistep_weight < 0 or self.multistep_horizon < 1:
             raise ValueError(
                 f"multistep_weight must be >= 0 and multistep_horizon >= 1, got "
@@ -209,6 +216,15 @@ def reparametrised_sample(
     return mean + std * torch.randn_like(std)
 
 
+def motion_weights(obs: torch.Tensor, motion_weight: float) -> torch.Tensor:
+    """Per-pixel reconstruction weights of two-frame observations ``N x 2C x R x R``:
+    1 + ``motion_weight`` x |second frame - first| (mean over the C colour channels), the same
+    for both frames' channels; ``N x 2C x R x R``."""
+    c = obs.shape[1] // 2
+    motion = (obs[:, c:] - obs[:, :c]).abs().mean(1, keepdim=True)
+    return (1.0 + motion_weight * motion).expand_as(obs)
+
+
 def batch_loss(
     model: DLGPDModel,
     obs: torch.Tensor,
@@ -218,6 +234,7 @@ def batch_loss(
     multistep_weight: float = 0.0,
     multistep_horizon: int = 10,
     sample_noise: float = 0.0,
+    motion_weight: float = 0.0,
 ):
     """Loss terms of one batch: ``obs`` E x (T+1) x 6 x R x R, ``actions`` E x T x K, ``rewards`` E x T."""
     e, t1 = obs.shape[:2]
@@ -235,7 +252,10 @@ def batch_loss(
     next_idx = torch.arange(e * t1).reshape(e, t1)[:, 1:].reshape(-1)
     logits = model.decoder(sample[next_idx])
     target = flat[next_idx]
-    reconstruction = F.binary_cross_entropy_with_logits(logits, target, reduction="sum") / n
+    weight = motion_weights(target, motion_weight) if motion_weight else None
+    reconstruction = (
+        F.binary_cross_entropy_with_logits(logits, target, weight=weight, reduction="sum") / n
+    )
     entropy = std[next_idx].log().sum(-1).mean()
 
     # (III) transition GPs on batch-standardised latents
@@ -386,6 +406,7 @@ def _train_epoch(model, optimiser, generator, train_set: Rollouts, config, epoch
             config.multistep_weight,
             config.multistep_horizon,
             config.sample_noise,
+            config.motion_weight,
         )
         optimiser.zero_grad(set_to_none=True)
         loss.backward()

@@ -285,3 +285,19 @@ def test_the_sample_noise_floor_is_relative_to_the_batch_spread():
     assert torch.allclose(noise.std(0), expected, rtol=0.06)
     plain = training.reparametrised_sample(mean, tiny) - mean  # off: the encoder's sigma
     assert torch.allclose(plain.std(0), torch.full((3,), 0.01), rtol=0.06)
+
+
+def test_motion_weights_raise_only_the_pixels_that_changed_between_the_frames():
+    obs = torch.zeros(2, 6, 4, 4)
+    obs[0, 3:, 1, 2] = 1.0  # a pixel lit in the second frame only (all colour channels)
+    obs[1, 0, 0, 0] = 0.6  # one colour channel dimmed between the frames: |change| 0.6 / 3
+    obs[1, 3, 0, 0] = 0.0
+    weights = training.motion_weights(obs, 10.0).clone()
+    assert weights.shape == obs.shape
+    assert torch.allclose(weights[0, :, 1, 2], torch.full((6,), 11.0))  # both frames' channels
+    assert torch.allclose(weights[1, :, 0, 0], torch.full((6,), 3.0))
+    weights[0, :, 1, 2] = 1.0
+    weights[1, :, 0, 0] = 1.0
+    assert torch.equal(weights, torch.ones_like(obs))  # everything else: plain BCE
+    with pytest.raises(ValueError, match="motion_weight"):
+        training.TrainConfig(motion_weight=-1.0)

@@ -418,6 +418,14 @@ def build_parser() -> argparse.ArgumentParser:
         "(default: the recipe's; 0 = the encoder's sigma alone)",
     )
     tr.add_argument(
+        "--motion-weight",
+        type=float,
+        default=None,
+        metavar="W",
+        help="weight each pixel's reconstruction by 1 + W x its change between the two frames, "
+        "so the latent must carry the velocity (default: the recipe's; 0 = plain BCE)",
+    )
+    tr.add_argument(
         "--multistep-weight",
         type=float,
         default=None,

@@ -116,6 +116,7 @@ RECIPE_FLAGS = (
     ("--transition-weight", "transition_weight"),
     ("--final-transition-weight", "final_transition_weight"),
     ("--sample-noise", "sample_noise"),
+    ("--motion-weight", "motion_weight"),
     ("--multistep-weight", "multistep_weight"),
     ("--multistep-horizon", "multistep_horizon"),
     ("--candidates", "candidates"),
