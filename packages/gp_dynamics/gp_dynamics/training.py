@@ -72,6 +72,11 @@ class TrainConfig:
     between the observation's two frames (mean over colour channels, in [0, 1]; 0: plain BCE).
     The velocity is visible only in the few pixels the pole moved over, so plain BCE barely
     pays for a latent that blurs it; weighting them makes the velocity matter to (I).
+    ``initial_std``: the encoder's sigma at initialisation, the same for every input (its std
+    head's weights zeroed, its bias set to match; None: the paper's initialisation, sigma about
+    1 and input-dependent). Every trained encoder ends with sigma at its 0.01 floor; starting
+    there makes the first epochs a deterministic auto-encoder instead of a race between the
+    latent means growing and sigma shrinking.
     ``multistep_weight``: weight of the held-out open-loop term (``multistep_loss``): the
     transition GP conditioned on half of the batch's episodes predicts the other half
     ``multistep_horizon`` steps ahead (0: off, the paper's one-step objective alone).
@@ -101,6 +106,7 @@ class TrainConfig:
     final_transition_weight: float | None = None
     sample_noise: float = 0.0
     motion_weight: float = 0.0
+    initial_std: float | None = None
 
     def __post_init__(self) -> None:
         if self.network not in CONFIGS:
@@ -122,6 +128,10 @@ class TrainConfig:
             )
         if not 0.0 <= self.sample_noise < 1.0:
             raise ValueError(f"sample_noise must be in [0, 1), got {self.sample_noise}")
+        if self.initial_std is not None and not self.initial_std > 0.01:
+            raise ValueError(
+                f"initial_std must be > 0.01 (the encoder's floor), got {self.initial_std}"
+            )
         if not self.motion_weight >= 0:
             raise ValueError(f"motion_weight must be >= 0, got {self.motion_weight}")
         if self.multistep_weight < 0 or self.multistep_horizon < 1:
@@ -374,6 +384,12 @@ def _fresh_model(network, action_dim, train_set, per_episode, config, init) -> D
         model.load_state_dict(init.state_dict())
         model.minimum_reward.fill_(min(float(init.minimum_reward), float(train_set.rewards.min())))
     else:
+        if config.initial_std is not None:
+            head = model.encoder.std  # sigma = softplus(head(h) + 0.55) + 0.01
+            with torch.no_grad():
+                head.weight.zero_()
+                excess = torch.tensor(config.initial_std - 0.01, dtype=torch.float64)
+                head.bias.fill_(float(excess.expm1().log()) - 0.55)  # softplus^-1
         model.minimum_reward.fill_(float(train_set.rewards.min()))
         model.reward.initialise(
             train_set.rewards[: max(1, config.batch_transitions // per_episode)].reshape(-1),

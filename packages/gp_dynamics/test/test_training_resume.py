@@ -301,3 +301,20 @@ def test_motion_weights_raise_only_the_pixels_that_changed_between_the_frames():
     assert torch.equal(weights, torch.ones_like(obs))  # everything else: plain BCE
     with pytest.raises(ValueError, match="motion_weight"):
         training.TrainConfig(motion_weight=-1.0)
+
+
+def test_initial_std_starts_every_input_at_the_same_encoder_sigma():
+    config = training.TrainConfig(initial_std=0.02)
+
+    class Data:
+        rewards = torch.linspace(-5.0, 0.0, 56).reshape(2, 28)
+
+    model = training._fresh_model(config.network_config(), 1, Data, 28, config, None)
+    _, std = model.encoder(torch.rand(7, 6, 32, 32))
+    assert torch.allclose(std, torch.full_like(std, 0.02), atol=1e-6)
+    plain = training._fresh_model(
+        config.network_config(), 1, Data, 28, training.TrainConfig(), None
+    )
+    assert plain.encoder(torch.rand(7, 6, 32, 32))[1].mean() > 0.5  # the paper's: about 1
+    with pytest.raises(ValueError, match="initial_std"):
+        training.TrainConfig(initial_std=0.01)

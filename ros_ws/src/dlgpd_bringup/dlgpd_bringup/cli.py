@@ -426,6 +426,14 @@ def build_parser() -> argparse.ArgumentParser:
         "so the latent must carry the velocity (default: the recipe's; 0 = plain BCE)",
     )
     tr.add_argument(
+        "--initial-std",
+        type=float,
+        default=None,
+        metavar="S",
+        help="the encoder's sigma at initialisation, the same for every input (default: the "
+        "paper's, about 1; every trained encoder ends at its 0.01 floor)",
+    )
+    tr.add_argument(
         "--multistep-weight",
         type=float,
         default=None,

@@ -117,6 +117,7 @@ RECIPE_FLAGS = (
     ("--final-transition-weight", "final_transition_weight"),
     ("--sample-noise", "sample_noise"),
     ("--motion-weight", "motion_weight"),
+    ("--initial-std", "initial_std"),
     ("--multistep-weight", "multistep_weight"),
     ("--multistep-horizon", "multistep_horizon"),
     ("--candidates", "candidates"),
