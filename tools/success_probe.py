@@ -23,16 +23,16 @@ from gp_dynamics.model import load_model
 from gp_dynamics.success import SuccessModel
 from latent_encoder.preprocess import frames_to_tensor
 
+from sim_bridge.config import SimConfig
 from sim_bridge.env import PendulumEnv
-from sim_bridge.pendulum import reward
+from sim_bridge.pendulum import DT, reward
 
 ANGLES_DEG = range(0, 181, 20)
-DT = 0.05  # the sim's control period: the previous frame is one step back along the velocity
 
 
 def probe(model, success: SuccessModel, velocities) -> dict:
     """{velocity: [(angle_deg, dense reward, log p), ...]} for ``ANGLES_DEG``."""
-    env = PendulumEnv(image_size=64)
+    env = PendulumEnv(image_size=SimConfig().image_size)
     action = np.zeros((1, success.action_dim))
     table = {}
     for velocity in velocities:
@@ -40,7 +40,7 @@ def probe(model, success: SuccessModel, velocities) -> dict:
         for deg in ANGLES_DEG:
             theta = math.radians(deg)
             frames = []
-            for angle in (theta - velocity * DT, theta):
+            for angle in (theta - velocity * DT, theta):  # the previous frame one step back
                 env.set_state(angle, velocity)
                 frames.append(env.render())
             pair = frames_to_tensor(np.stack(frames), model.network.resolution)
