@@ -30,6 +30,14 @@ def margin(latent_rmse: float, image_mae: float) -> float:
     return max(latent_rmse / MAX_LATENT_RMSE, image_mae / MAX_IMAGE_MAE)
 
 
+# A fit verdict is necessary, not sufficient: two retrains it judged fit (issue 15's
+# --initial-std runs) swung up 0/9 and 3/9, the first one failing with the paper's CEM too.
+FIT_CAVEAT = (
+    "held-out prediction is good, which control needs but which does not promise it (2 of the "
+    "13 retrains evaluated so far were judged fit and failed): evaluate before relying on the model"
+)
+
+
 @dataclass(frozen=True)
 class Verdict:
     fit: bool
@@ -48,7 +56,9 @@ class Verdict:
             f"latent RMSE h{self.horizon} {self.latent_rmse:.3f} (max {MAX_LATENT_RMSE}), "
             f"image MAE h{self.horizon} {self.image_mae:.4f} (max {MAX_IMAGE_MAE})"
         )
-        return f"{head}: {numbers}" + ("" if self.fit else f"; {'; '.join(self.reasons)}")
+        if self.fit:
+            return f"{head}: {numbers}; {FIT_CAVEAT}"
+        return f"{head}: {numbers}; {'; '.join(self.reasons)}"
 
 
 def verdict(validation: dict) -> Verdict:
