@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from gp_dynamics.model import load_model
 from gp_dynamics.success import SuccessModel
-from latent_encoder.preprocess import frames_to_tensor
+from latent_encoder.preprocess import frames_to_tensor, stack_pairs
 
 from sim_bridge.config import SimConfig
 from sim_bridge.env import PendulumEnv
@@ -44,7 +44,7 @@ def probe(model, success: SuccessModel, velocities) -> dict:
                 env.set_state(angle, velocity)
                 frames.append(env.render())
             pair = frames_to_tensor(np.stack(frames), model.network.resolution)
-            latent = model.encode_mean(torch.cat([pair[:1], pair[1:]], 1)).double().numpy()
+            latent = model.encode_mean(stack_pairs(pair)).double().numpy()
             rows.append(
                 (
                     deg,

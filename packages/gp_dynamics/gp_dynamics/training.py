@@ -24,7 +24,7 @@ from pathlib import Path
 import gpytorch
 import numpy as np
 import torch
-from latent_encoder.networks import CONFIGS, NetworkConfig
+from latent_encoder.networks import CONFIGS, STD_FLOOR, NetworkConfig
 from torch.nn import functional as F
 
 from gp_dynamics.data import Rollouts
@@ -128,9 +128,9 @@ class TrainConfig:
             )
         if not 0.0 <= self.sample_noise < 1.0:
             raise ValueError(f"sample_noise must be in [0, 1), got {self.sample_noise}")
-        if self.initial_std is not None and not self.initial_std > 0.01:
+        if self.initial_std is not None and not self.initial_std > STD_FLOOR:
             raise ValueError(
-                f"initial_std must be > 0.01 (the encoder's floor), got {self.initial_std}"
+                f"initial_std must be > {STD_FLOOR} (the encoder's floor), got {self.initial_std}"
             )
         if not self.motion_weight >= 0:
             raise ValueError(f"motion_weight must be >= 0, got {self.motion_weight}")
@@ -385,11 +385,7 @@ def _fresh_model(network, action_dim, train_set, per_episode, config, init) -> D
         model.minimum_reward.fill_(min(float(init.minimum_reward), float(train_set.rewards.min())))
     else:
         if config.initial_std is not None:
-            head = model.encoder.std  # sigma = softplus(head(h) + 0.55) + 0.01
-            with torch.no_grad():
-                head.weight.zero_()
-                excess = torch.tensor(config.initial_std - 0.01, dtype=torch.float64)
-                head.bias.fill_(float(excess.expm1().log()) - 0.55)  # softplus^-1
+            model.encoder.start_std_at(config.initial_std)
         model.minimum_reward.fill_(float(train_set.rewards.min()))
         model.reward.initialise(
             train_set.rewards[: max(1, config.batch_transitions // per_episode)].reshape(-1),

@@ -61,6 +61,10 @@ def _conv_out(resolution: int, layers: int, kernel: int = 4, stride: int = 2) ->
     return size
 
 
+STD_OFFSET = 0.55  # sigma = softplus(std head + STD_OFFSET) + STD_FLOOR (paper)
+STD_FLOOR = 0.01
+
+
 class Encoder(nn.Module):
     """CNN with a mean head and a std head: sigma = softplus(linear + 0.55) + 0.01 (paper)."""
 
@@ -80,7 +84,17 @@ class Encoder(nn.Module):
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``B x 6 x R x R`` -> (mean ``B x D``, std ``B x D``)."""
         h = self.conv(obs).flatten(1)
-        return self.mean(h), F.softplus(self.std(h) + 0.55) + 0.01
+        return self.mean(h), F.softplus(self.std(h) + STD_OFFSET) + STD_FLOOR
+
+    @torch.no_grad()
+    def start_std_at(self, sigma: float) -> None:
+        """Make sigma ``sigma`` (> STD_FLOOR) for every input: std head weights zeroed, its bias
+        the inverse softplus of ``sigma - STD_FLOOR`` minus STD_OFFSET."""
+        if not sigma > STD_FLOOR:
+            raise ValueError(f"sigma must be > {STD_FLOOR} (the encoder's floor), got {sigma}")
+        excess = torch.tensor(sigma - STD_FLOOR, dtype=torch.float64)
+        self.std.weight.zero_()
+        self.std.bias.fill_(float(excess.expm1().log()) - STD_OFFSET)
 
 
 class Decoder(nn.Module):
