@@ -43,6 +43,10 @@ def _half_cosine(first: float, last: float, epoch: int, epochs: int) -> float:
     return last + 0.5 * (first - last) * (1.0 + math.cos(math.pi * progress))
 
 
+# how the candidate phase ranks initialisations (TrainConfig.candidate_score)
+CANDIDATE_SCORES = ("verdict", "loss")
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """Training recipe. ``paper``: 64x64 paper networks, batch 1024, Adam 1e-3, 2000 epochs.
@@ -81,7 +85,10 @@ class TrainConfig:
     transition GP conditioned on half of the batch's episodes predicts the other half
     ``multistep_horizon`` steps ahead (0: off, the paper's one-step objective alone).
     ``candidates``: train that many initialisations for ``candidate_epochs`` epochs each and
-    continue the one that predicts best (see ``train``).
+    continue the best (see ``train``). ``candidate_score``: how the best is chosen, ``verdict``
+    (the held-out open-loop verdict margin) or ``loss`` (the training objective of the
+    candidate's last epoch: the classic best-of-restarts rule; runs that control leave the
+    auto-encoder's blank plateau within a few epochs, runs that fail stay on it for 10-15).
     """
 
     network: str = "fast"
@@ -99,6 +106,7 @@ class TrainConfig:
     select_from: float = 0.4
     candidates: int = 1
     candidate_epochs: int = 30
+    candidate_score: str = "verdict"
     transition_warmup: int = 0
     latent_dim: int = 0
     multistep_weight: float = 0.0
@@ -147,6 +155,10 @@ class TrainConfig:
             raise ValueError(
                 f"candidates and candidate_epochs must be >= 1, got {self.candidates}, "
                 f"{self.candidate_epochs}"
+            )
+        if self.candidate_score not in CANDIDATE_SCORES:
+            raise ValueError(
+                f"candidate_score must be one of {CANDIDATE_SCORES}, got {self.candidate_score!r}"
             )
         if not 0.0 <= self.select_from <= 1.0:
             raise ValueError(f"select_from must be in [0, 1], got {self.select_from}")
@@ -460,8 +472,9 @@ def train(
     (on the same machine, library versions and thread count).
 
     With ``config.candidates`` > 1, that many initialisations (seeds ``seed``, ``seed + 1000``,
-    ...) first train ``candidate_epochs`` epochs each; the one with the lowest held-out
-    open-loop latent RMSE continues to ``epochs`` (the others are dropped). A run killed during
+    ...) first train ``candidate_epochs`` epochs each; the one with the lowest score (the
+    held-out verdict margin, or with ``candidate_score="loss"`` the last epoch's training loss)
+    continues to ``epochs`` (the others are dropped). A run killed during
     this phase cannot be resumed (its state is written from the first epoch after it).
     """
     torch.manual_seed(config.seed)
@@ -518,15 +531,17 @@ def train(
                 for e in range(warm)
             ]
             score = checkpoint_score(model, train_set, val_set, config)
+            score["loss"] = own_logs[-1].loss
+            rank = score["margin"] if config.candidate_score == "verdict" else score["loss"]
             candidates.append({"seed": seed, "epochs": warm, **score})
             log(
                 f"train: candidate {index + 1}/{config.candidates} (seed {seed}) after {warm} "
                 f"epochs: open-loop latent RMSE h{config.validation_horizon} "
-                f"{score['latent_rmse']:.3f}"
+                f"{score['latent_rmse']:.3f}, training loss {score['loss']:.1f}"
             )
-            if kept is None or score["margin"] < kept["score"]:
+            if kept is None or rank < kept["score"]:
                 kept = {
-                    "score": score["margin"],
+                    "score": rank,
                     "model": model,
                     "optimiser": optimiser,
                     "generator": generator,

@@ -318,3 +318,19 @@ def test_initial_std_starts_every_input_at_the_same_encoder_sigma():
     assert plain.encoder(torch.rand(7, 6, 32, 32))[1].mean() > 0.5  # the paper's: about 1
     with pytest.raises(ValueError, match="initial_std"):
         training.TrainConfig(initial_std=0.01)
+
+
+def test_candidates_can_be_ranked_by_their_training_loss(tiny_network):
+    rollouts = fake(episodes=8)
+    config = training.TrainConfig(
+        **{**CONFIG.__dict__, "candidates": 3, "candidate_epochs": 2, "candidate_score": "loss"}
+    )
+    said = []
+    _, logs, validation = training.train(rollouts, config, log=said.append)
+    losses = [c["loss"] for c in validation["candidates"]]
+    kept = losses.index(min(losses))
+    assert f"kept candidate {kept + 1}" in " ".join(said)
+    # the kept candidate's own first epochs are the run's log
+    assert logs[1].loss == losses[kept]
+    with pytest.raises(ValueError, match="candidate_score"):
+        training.TrainConfig(candidate_score="best")

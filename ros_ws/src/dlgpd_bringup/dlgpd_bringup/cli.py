@@ -454,9 +454,16 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=None,
         help="train N initialisations (seeds S, S+1000, ...) for --candidate-epochs each and "
-        "continue the one with the lowest held-out open-loop error (default: the recipe's)",
+        "continue the best by --candidate-score (default: the recipe's)",
     )
     tr.add_argument("--candidate-epochs", type=int, default=None, help="epochs of each candidate")
+    tr.add_argument(
+        "--candidate-score",
+        default=None,
+        metavar="{verdict,loss}",
+        help="how the candidates are ranked: the held-out open-loop verdict margin, or the "
+        "training loss of their last epoch (default: the recipe's)",
+    )
     tr.add_argument(
         "--select-every",
         type=int,

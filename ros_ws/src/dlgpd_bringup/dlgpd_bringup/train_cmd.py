@@ -122,6 +122,7 @@ RECIPE_FLAGS = (
     ("--multistep-horizon", "multistep_horizon"),
     ("--candidates", "candidates"),
     ("--candidate-epochs", "candidate_epochs"),
+    ("--candidate-score", "candidate_score"),
 )
 
 
