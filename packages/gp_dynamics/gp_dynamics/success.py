@@ -81,15 +81,28 @@ class SuccessModel:
         )
 
 
+CURVATURE = 10.0  # default penalty factor of the quadratic terms (see fit_success)
+
+
 def fit_success(
     latents: np.ndarray,
     actions: np.ndarray,
     labels: np.ndarray,
     l2: float = 1e-2,
     iterations: int = 50,
+    curvature: float = CURVATURE,
 ) -> SuccessModel:
     """Fit p(f = 1 | s, a) to binary ``labels`` (Newton / IRLS, L2 penalty ``l2`` on the
-    standardised weights, classes weighted to equal total weight)."""
+    standardised weights, classes weighted to equal total weight).
+
+    ``curvature`` multiplies the penalty of the quadratic terms (1: SOLAR's plain quadratic
+    fit). The labels say where success is, not how the failed states rank among themselves
+    (the logistic loss is flat once p ~ 0), and the planner climbs log p through them: a freely
+    fitted quadratic bends back along the encoder's curved latent ring, so that hanging scored
+    better than 80 deg on the shipped model (log p -2.8 vs -9.5). Penalising the curvature
+    keeps the logit close to a linear ramp towards the solved states, which falls monotonically
+    from upright to hanging there (``tools/success_probe.py``), while the quadratic terms that
+    the labels do demand (e.g. speed at the top) survive."""
     latents, actions = np.atleast_2d(latents), np.atleast_2d(actions)
     y = np.asarray(labels, dtype=np.float64).reshape(-1)
     if not (len(latents) == len(actions) == len(y)):
@@ -108,7 +121,10 @@ def fit_success(
     scale[scale < 1e-9] = 1.0
     phi = np.concatenate([(raw - offset) / scale, np.ones((len(y), 1))], axis=1)
     sample_weight = np.where(y == 1, len(y) / (2 * positives), len(y) / (2 * negatives))
+    if not curvature > 0:
+        raise ValueError(f"curvature must be > 0, got {curvature}")
     penalty = np.full(phi.shape[1], l2 * len(y))
+    penalty[z.shape[1] : -1] *= curvature  # the quadratic terms
     penalty[-1] = 0.0  # the bias is not penalised
     theta = np.zeros(phi.shape[1])
     for _ in range(iterations):

@@ -49,3 +49,29 @@ def test_refusals_and_features():
         fit_success(np.zeros((2, 3)), np.zeros((2, 1)), np.array([0, 2]))
     with pytest.raises(ValueError, match="one row per label"):
         fit_success(np.zeros((3, 3)), np.zeros((2, 1)), np.array([0, 1]))
+
+
+def test_penalising_curvature_removes_the_hanging_local_optimum():
+    """Failed labels crowd around 'hanging' (random exploration), solved ones sit at 'upright'
+    of a ring-shaped latent: a free quadratic logit bends back along the ring, so log p rises
+    again towards hanging and a planner climbing it stays down; with the curvature penalised it
+    falls all the way from upright to hanging."""
+    rng = np.random.default_rng(0)
+
+    def ring(t):
+        return np.stack([np.cos(t), np.sin(t), 0.3 * np.sin(t) * np.cos(t)], 1)
+
+    failed = np.concatenate([np.pi + rng.normal(0, 0.6, 3000), rng.uniform(-np.pi, np.pi, 300)])
+    failed = failed[np.abs((failed + np.pi) % (2 * np.pi) - np.pi) > 0.3]
+    t = np.concatenate([failed, rng.normal(0, 0.15, 150)])
+    y = np.concatenate([np.zeros(len(failed)), np.ones(150)])
+    s = ring(t) + rng.normal(0, 0.02, (len(t), 3))
+    a = rng.uniform(-2, 2, (len(t), 1))
+    probe = ring(np.linspace(0, np.pi, 10))  # upright ... hanging
+    zero = np.zeros((10, 1))
+    free = fit_success(s, a, y, curvature=1.0).log_probability(probe, zero)
+    assert free[-1] > free.min() + 1.0  # hanging is a local optimum of the free fit
+    ramp = fit_success(s, a, y, curvature=100.0).log_probability(probe, zero)
+    assert (np.diff(ramp) < 0).all(), ramp  # falls all the way down
+    with pytest.raises(ValueError, match="curvature"):
+        fit_success(s, a, y, curvature=0.0)

@@ -599,6 +599,14 @@ def build_parser() -> argparse.ArgumentParser:
     rw.add_argument("--model", required=True, help="model folder (its encoder is used frozen)")
     rw.add_argument("--bags", nargs="+", required=True, help="labelled bags")
     rw.add_argument("--l2", type=float, default=1e-2, help="L2 penalty per label")
+    rw.add_argument(
+        "--curvature",
+        type=float,
+        default=None,
+        help="penalty factor of the quadratic terms (1 = SOLAR's plain quadratic; larger keeps "
+        "the cost closer to a ramp towards the solved states, so hanging is not a local "
+        "optimum; default: gp_dynamics.success.CURVATURE)",
+    )
     rw.add_argument("--seed", type=int, default=0, help="seed of the held-out split")
     rw.add_argument(
         "--unlabelled",

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 from gp_dynamics.data import bag_digest
 from gp_dynamics.model import load_model
-from gp_dynamics.success import fit_success, labelled_latents
+from gp_dynamics.success import CURVATURE, fit_success, labelled_latents
 
 from recording.dataset import load_episodes
 
@@ -26,6 +26,8 @@ def _auc(score: np.ndarray, truth: np.ndarray) -> float:
 
 
 def run_train_reward(args) -> int:
+    if args.curvature is None:
+        args.curvature = CURVATURE
     loaded = load_model(args.model)
     episodes = []
     for bag in args.bags:
@@ -36,7 +38,7 @@ def run_train_reward(args) -> int:
     test = rng.random(len(y)) < 0.2
     held_out = {}
     if len(set(y[~test])) == 2 and len(set(y[test])) == 2:
-        trial = fit_success(s[~test], a[~test], y[~test], l2=args.l2)
+        trial = fit_success(s[~test], a[~test], y[~test], l2=args.l2, curvature=args.curvature)
         p = trial.probability(s[test], a[test])
         predicted = p > 0.5
         truth = y[test] == 1
@@ -47,7 +49,7 @@ def run_train_reward(args) -> int:
                 0.5 * (predicted[truth].mean() + (~predicted[~truth]).mean())
             ),
         }
-    model = fit_success(s, a, y, l2=args.l2)
+    model = fit_success(s, a, y, l2=args.l2, curvature=args.curvature)
     record = {
         "format": "dlgpd-success/1",
         "model_checkpoint_id": loaded.checkpoint_id,
@@ -55,12 +57,14 @@ def run_train_reward(args) -> int:
         "command": " ".join(
             ["./dlgpd", "train-reward", "--model", str(args.model), "--bags", *map(str, args.bags)]
             + (["--l2", str(args.l2)] if args.l2 != 1e-2 else [])
+            + (["--curvature", str(args.curvature)] if args.curvature != CURVATURE else [])
             + (["--unlabelled", args.unlabelled] if args.unlabelled != "ignore" else [])
         ),
         "source_bags": [{"path": str(b), "sha256": bag_digest(b)} for b in args.bags],
         "episodes": len(episodes),
         "labels": {"solved": int(y.sum()), "failed": int(len(y) - y.sum())},
         "l2": args.l2,
+        "curvature": args.curvature,
         "unlabelled": args.unlabelled,
         "held_out": held_out,
         "reward": "log p(f = 1 | s, a) (gp_dynamics.success)",
