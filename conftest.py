@@ -141,6 +141,28 @@ def evidence_bags(tmp_path_factory) -> dict[str, Path]:
     return out
 
 
+@pytest.fixture(scope="session")
+def labelled_bag(evidence_bags) -> Path:
+    """A bag with labels, under the evidence bag root: 3 exploration episodes and goal-image
+    episodes whose solved frames the scripted labeller marked (`dlgpd explore --goal-images`)."""
+    import subprocess
+
+    bag = evidence_bags["root"] / "goal"
+    env = dict(os.environ)
+    env.pop("ROS_DOMAIN_ID", None)  # explore picks a private domain
+    run = subprocess.run(
+        [str(REPO / "dlgpd"), "explore", "--episodes", "3", "--bag", str(bag), "--seed", "4"]
+        + ["--goal-images", "25"],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert run.returncode == 0, run.stdout + run.stderr
+    return bag
+
+
 def other_task_bag(source: Path, target: Path) -> Path:
     """A copy of ``source`` whose StepInfo messages claim another task (once per target)."""
     from recording.bag import BagWriter, TopicSpec, read_messages
@@ -202,9 +224,16 @@ def control_command(root, bag, json_path, steps: int) -> list[str]:
 
 
 def control_nodes(
-    root, mode="lockstep", frames=121, evidence="explore_standard", rollouts=8, **planner
+    root,
+    mode="lockstep",
+    frames=121,
+    evidence="explore_standard",
+    rollouts=8,
+    dynamics=None,
+    **planner,
 ) -> list[dict]:
-    """The control graph (sim, encoder, gp_dynamics, planner) for tests, light CEM settings."""
+    """The control graph (sim, encoder, gp_dynamics, planner) for tests, light CEM settings;
+    ``dynamics``: extra gp_dynamics parameters, ``planner``: extra planner parameters."""
     return [
         {
             "name": "sim_bridge",
@@ -236,7 +265,8 @@ def control_nodes(
                 "bag_root": str(root),
                 "evidence": [evidence],
                 "max_rollouts": rollouts,
-            },
+            }
+            | (dynamics or {}),
         },
         {
             "name": "planner",

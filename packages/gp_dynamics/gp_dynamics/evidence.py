@@ -5,7 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import torch
 
@@ -84,6 +84,23 @@ def build_evidence(
         checkpoint_id=checkpoint_id,
         variants=tuple(sorted(set(transition.variants))),
         segments=tuple((v, int(transition.actions.shape[1])) for v in transition.variants),
+    )
+
+
+def without_rewards(evidence: Evidence) -> Evidence:
+    """The evidence with its reward targets zeroed (a new id): planning on learned success
+    (``reward: labels``) uses no dense reward, and the reward GP is then never evaluated."""
+    zero = torch.zeros_like(evidence.rewards)
+    parts = (
+        evidence.states,
+        evidence.actions,
+        evidence.next_states,
+        evidence.reward_states,
+        evidence.reward_actions,
+        zero,
+    )
+    return replace(
+        evidence, rewards=zero, evidence_id=_digest(*parts, extra=evidence.checkpoint_id)
     )
 
 

@@ -63,11 +63,20 @@ class EpisodeCollector:
         model_id: checkpoint id; latents of another encoder are dropped.
         task: episodes of another task are dropped.
         max_pending: complete episodes kept until taken (the oldest go first).
+        rewards: read the sim's rewards; False (reward labels): they are not read, and the
+            episodes carry zero rewards (a sim told not to publish them sends NaN).
     """
 
     def __init__(
-        self, latent_dim: int, action_dim: int, model_id: str, task: str, max_pending: int = 50
+        self,
+        latent_dim: int,
+        action_dim: int,
+        model_id: str,
+        task: str,
+        max_pending: int = 50,
+        rewards: bool = True,
     ) -> None:
+        self.rewards = rewards
         self.latent_dim, self.action_dim = latent_dim, action_dim
         self.model_id, self.task, self.max_pending = model_id, task, max_pending
         self.counters: Counter[str] = Counter()
@@ -113,6 +122,8 @@ class EpisodeCollector:
             self.counters["episodes_truncated"] += 1
             return
         effort = np.asarray(effort, dtype=np.float64).reshape(-1)
+        if not self.rewards:
+            reward = 0.0
         if not (0 <= step < MAX_STEPS_PER_EPISODE) or not np.isfinite(reward):
             self.counters["steps_malformed"] += 1
             return

@@ -34,6 +34,7 @@ from gp_dynamics.posterior import (
     MeanSnapshot,
     snapshot,
     sparse_snapshot,
+    zero_reward_snapshot,
 )
 
 
@@ -153,8 +154,11 @@ def mean_snapshots(
     posterior: str = "sparse",
     inducing_points: int = 384,
     tolerance: float = SPARSE_TOLERANCE,
+    reward: bool = True,
 ) -> tuple[MeanSnapshot, MeanSnapshot]:
     """Transition and reward mean snapshots of one evidence version (what planners evaluate).
+    ``reward`` False: the reward GP is not conditioned at all and its snapshot is zero
+    (``reward: labels``, planning on a success model).
 
     "exact" factorises the full kernel matrices (O(N^3) once, O(N) per query); "sparse" keeps at
     most ``inducing_points`` per GP (projected-process mean), fewer where the residual prior
@@ -163,17 +167,17 @@ def mean_snapshots(
     shipped model: its reward GP (lengthscale ~0.5) then misled CEM into the hold-at-160-degree
     trap in 2 of 3 trials; the tolerance 1e-4 picks ~260 reward and ~140-180 transition points.
     """
-    x = torch.cat([evidence.states, evidence.actions], dim=1)
-    reward_x = torch.cat([evidence.reward_states, evidence.reward_actions], dim=1)
-    t_hyper, r_hyper = model.transition_hyper(), model.reward_hyper()
-    if posterior == "exact":
-        return (
-            snapshot(GPPosterior(t_hyper, x, evidence.next_states.T)),
-            snapshot(GPPosterior(r_hyper, reward_x, evidence.rewards[None])),
-        )
-    if posterior != "sparse":
+    if posterior not in POSTERIORS:
         raise ValueError(f"posterior must be one of {POSTERIORS}, got {posterior!r}")
-    return (
-        sparse_snapshot(t_hyper, x, evidence.next_states.T, inducing_points, tolerance),
-        sparse_snapshot(r_hyper, reward_x, evidence.rewards[None], inducing_points, tolerance),
-    )
+
+    def conditioned(hyper, inputs, targets):
+        if posterior == "exact":
+            return snapshot(GPPosterior(hyper, inputs, targets))
+        return sparse_snapshot(hyper, inputs, targets, inducing_points, tolerance)
+
+    x = torch.cat([evidence.states, evidence.actions], dim=1)
+    transition = conditioned(model.transition_hyper(), x, evidence.next_states.T)
+    if not reward:
+        return transition, zero_reward_snapshot(x.shape[1])
+    reward_x = torch.cat([evidence.reward_states, evidence.reward_actions], dim=1)
+    return transition, conditioned(model.reward_hyper(), reward_x, evidence.rewards[None])

@@ -59,6 +59,12 @@ class GPDynamicsNode(TotalNode):
         log = self.get_logger()
         try:
             version, how = self.store.start()
+            if self.config.labels:
+                log.info(
+                    f"gp_dynamics: reward labels - planners score states with the success model "
+                    f"of {list(version.success_bags) or str(self.config.success_path)}; no "
+                    "recorded reward is read"
+                )
             log.info(
                 f"gp_dynamics: model {self.config.model} ({self.loaded.checkpoint_id}); {how}: "
                 f"{list(version.bag_paths)}, {version.evidence.rollouts} rollouts, "
@@ -73,7 +79,11 @@ class GPDynamicsNode(TotalNode):
             )
         model = self.loaded.model
         self.collector = EpisodeCollector(
-            model.latent_dim, model.action_dim, self.loaded.checkpoint_id, self.config.task
+            model.latent_dim,
+            model.action_dim,
+            self.loaded.checkpoint_id,
+            self.config.task,
+            rewards=not self.config.labels,
         )
         self._collector_lock = threading.Lock()
         deep = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
@@ -91,7 +101,7 @@ class GPDynamicsNode(TotalNode):
     def _evidence_info(self, version) -> EvidenceInfo:
         e = version.evidence
         return EvidenceInfo(
-            evidence_id=e.evidence_id,
+            evidence_id=version.evidence_id,
             source_bags=list(version.bag_paths),
             transitions=e.transitions,
             rollouts=e.rollouts,
@@ -159,7 +169,13 @@ class GPDynamicsNode(TotalNode):
         response.message = (
             f"evidence {version.evidence_id} in force: {version.evidence.rollouts} rollouts, "
             f"{version.evidence.transitions} transitions of {list(version.evidence.variants)} "
-            f"from {list(version.bag_paths)} (was {old.evidence_id if old else 'none'})"
+            f"from {list(version.bag_paths)}"
+            + (
+                f", success model fitted to the labels of {list(version.success_bags)}"
+                if version.success_bags
+                else ""
+            )
+            + f" (was {old.evidence_id if old else 'none'})"
         )
         self.get_logger().info(f"swap: {response.message} in {response.seconds:.2f} s")
         return response
@@ -185,7 +201,7 @@ class GPDynamicsNode(TotalNode):
         self.counters["transitions_evicted"] += evicted
         e = version.evidence
         message = (
-            f"evidence {e.evidence_id} in force: appended {appended} rollout(s) "
+            f"evidence {version.evidence_id} in force: appended {appended} rollout(s) "
             f"({'live episodes ' + ','.join(str(x.episode) for x in live) if live else bag_paths}), "
             f"evicted {evicted} oldest transitions; now {e.rollouts} rollouts, {e.transitions} "
             f"transitions of {list(e.variants)} (was {old.evidence_id if old else 'none'})"
@@ -194,7 +210,7 @@ class GPDynamicsNode(TotalNode):
         if response is None:
             return None
         response.success = True
-        response.evidence_id = e.evidence_id
+        response.evidence_id = version.evidence_id
         response.transitions = e.transitions
         response.seconds = time.monotonic() - started
         response.message = message

@@ -160,6 +160,18 @@ class MeanSnapshot:
         return int(self.weights.shape[0])
 
 
+def zero_reward_snapshot(input_dim: int) -> MeanSnapshot:
+    """A reward "GP" that is 0 everywhere and holds no evidence (one zero-weight point): what
+    gp_dynamics publishes under ``reward: labels``, where no dense reward may reach a planner."""
+    return MeanSnapshot(
+        lengthscale=torch.ones(1, input_dim, dtype=torch.float64),
+        points=torch.zeros(1, 1, input_dim, dtype=torch.float64),
+        weights=torch.zeros(1, 1, dtype=torch.float64),
+        mean=MEAN_CONSTANT,
+        constant=torch.zeros(1, dtype=torch.float64),
+    )
+
+
 def snapshot(posterior: GPPosterior) -> MeanSnapshot:
     h = posterior.hyper
     return MeanSnapshot(

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import torch
 from dlgpd_interfaces.msg import DynamicsSnapshot, GPMeans
@@ -45,6 +47,7 @@ def msg_to_means(m: GPMeans) -> MeanSnapshot:
 
 
 def snapshot_msg(version, checkpoint_id: str, posterior: str, latent_dim: int, action_dim: int):
+    success = getattr(version, "success", None)
     return DynamicsSnapshot(
         evidence_id=version.evidence_id,
         checkpoint_id=checkpoint_id,
@@ -53,4 +56,21 @@ def snapshot_msg(version, checkpoint_id: str, posterior: str, latent_dim: int, a
         action_dim=action_dim,
         transition=means_to_msg(version.transition),
         reward=means_to_msg(version.reward),
+        reward_source="dense" if success is None else "labels",
+        success_model="" if success is None else json.dumps(success.to_dict()),
     )
+
+
+def msg_to_success(msg: DynamicsSnapshot):
+    """The snapshot's success model (reward_source "labels"), None for "dense"; ValueError for
+    anything else or a success model that cannot be read."""
+    from gp_dynamics.success import SuccessModel
+
+    if msg.reward_source in ("", "dense"):
+        return None
+    if msg.reward_source != "labels":
+        raise ValueError(f"reward_source must be dense or labels, got {msg.reward_source[:40]!r}")
+    try:
+        return SuccessModel.from_dict(json.loads(msg.success_model))
+    except (ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"success_model is not a usable success model: {exc}") from None

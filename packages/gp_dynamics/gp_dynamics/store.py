@@ -8,10 +8,11 @@ version replaces the current one, by a single reference assignment. Any failure 
 
 from __future__ import annotations
 
+import hashlib
 import json
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import torch
@@ -25,12 +26,22 @@ from gp_dynamics.evidence import (
     live_evidence,
     load_evidence,
     save_evidence,
+    without_rewards,
 )
 from gp_dynamics.live import LiveEpisode
 from gp_dynamics.model import POSTERIORS, LoadedModel, mean_snapshots
 from gp_dynamics.posterior import MeanSnapshot
+from gp_dynamics.success import (
+    CURVATURE,
+    SuccessModel,
+    fit_success,
+    labelled_latents,
+    load_success_record,
+)
 
 WHICH = ("both", "transition", "reward")
+REWARDS = ("dense", "labels")
+SUCCESS_FILE = "success.json"  # the success model `dlgpd train-reward` adds to a model folder
 
 
 MAX_BAGS = 64  # bag paths per request
@@ -79,6 +90,8 @@ class GPDynamicsConfig:
     state_file: str = ""
     max_evidence_transitions: int = 5600
     grow_live: bool = False
+    reward: str = "dense"
+    success_model: str = ""
 
     def __post_init__(self) -> None:
         if not self.evidence:
@@ -98,6 +111,16 @@ class GPDynamicsConfig:
             )
         if not self.heartbeat_period > 0:
             raise ValueError(f"heartbeat_period must be > 0 s, got {self.heartbeat_period}")
+        if self.reward not in REWARDS:
+            raise ValueError(f"reward must be one of {REWARDS}, got {self.reward!r}")
+
+    @property
+    def labels(self) -> bool:
+        return self.reward == "labels"
+
+    @property
+    def success_path(self) -> Path:
+        return Path(self.success_model) if self.success_model else Path(self.model) / SUCCESS_FILE
 
 
 DESCRIPTIONS = {
@@ -117,6 +140,12 @@ DESCRIPTIONS = {
     "comes back with it ('' = start from the parameters every time)",
     "grow_live": "append every episode the graph completes to the evidence as soon as it is "
     "complete (else only on a SwapEvidence request with mode 'append' and no bag paths)",
+    "reward": f"one of {REWARDS}: dense (the reward GP on the recorded rewards) or labels (SOLAR: "
+    "planners score states with the success model learned from sparse labels; no recorded "
+    "reward is read, the reward GP is not conditioned, and a SwapEvidence with model 'reward' "
+    "refits the success model to the bags' labels)",
+    "success_model": "reward labels: the success.json to start from ('' = the model folder's "
+    "success.json, written by `dlgpd train-reward` or `dlgpd improve`)",
     "max_evidence_transitions": "growth (SwapEvidence mode 'append') keeps at most this many "
     "transitions per GP, dropping the oldest first (the start or swapped evidence before any "
     "appended episode); 0 = no limit. 5600 = 200 rollouts, the largest evidence in make bench",
@@ -135,10 +164,17 @@ class EvidenceVersion:
     seconds: float
     installed: float
     grown: bool = False  # holds live episodes (restored from the state file's evidence copy)
+    success: SuccessModel | None = None  # reward labels: what planners score states with
+    success_bags: tuple[str, ...] = ()  # the labelled bags it was fitted to (() = the file's)
 
     @property
     def evidence_id(self) -> str:
-        return self.evidence.evidence_id
+        """The evidence's id; under reward labels combined with the success model's, so that a
+        reward swap (new success model, same transitions) is a new version too."""
+        if self.success is None:
+            return self.evidence.evidence_id
+        text = self.evidence.evidence_id + json.dumps(self.success.to_dict(), sort_keys=True)
+        return hashlib.sha256(text.encode()).hexdigest()[:12]
 
 
 class EvidenceStore:
@@ -148,6 +184,13 @@ class EvidenceStore:
         self._current: EvidenceVersion | None = None
         self._swap_lock = threading.Lock()  # one swap at a time
         self.state_error = ""  # why the last version could not be remembered in state_file
+        self.success_record: dict = {}  # reward labels: the start success.json (its settings)
+        self._start_success: SuccessModel | None = None
+        self._start_bags: tuple[str, ...] = ()  # labelled bags of _start_success (() = file)
+        if config.labels:
+            self._start_success, self.success_record = load_success_record(
+                config.success_path, loaded.checkpoint_id
+            )
 
     @property
     def current(self) -> EvidenceVersion | None:
@@ -202,18 +245,63 @@ class EvidenceStore:
         which = which or "both"
         if which not in WHICH:
             raise SwapError(f"model must be one of {WHICH}, got {_short(which)}")
-        if which != "both" and self._current is None:
+        labels = self.config.labels
+        if which != "both" and self._current is None and not (labels and which == "transition"):
             raise SwapError(f"a {which}-only swap needs evidence in force for the other model")
         started = time.monotonic()
         paths = self.resolve(bag_paths)
+        rel = tuple(str(p.relative_to(self.bag_root)) for p in paths)
+        current = self._current
+        if labels:  # the reward is the success model: "reward" and "both" refit it to the labels
+            if which == "transition":  # in these bags; "transition" keeps it
+                success, bags = (
+                    (current.success, current.success_bags)
+                    if current
+                    else (self._start_success, self._start_bags)
+                )
+            else:
+                success, bags = self._fit_success(paths), rel
+            if which == "reward":  # the transitions stay as they are
+                return replace(
+                    current,
+                    success=success,
+                    success_bags=bags,
+                    seconds=time.monotonic() - started,
+                    installed=time.time(),
+                )
         rollouts = self._load(paths, max_rollouts, seed)
         model, checkpoint = self.loaded.model, self.loaded.checkpoint_id
         with torch.no_grad():
             new = build_evidence(model, rollouts, checkpoint_id=checkpoint)
-            if which != "both":
-                new = _combine(self._current.evidence, new, which, checkpoint)
-        rel = tuple(str(p.relative_to(self.bag_root)) for p in paths)
-        return self._conditioned(new, rel, max_rollouts, started)
+            if which != "both" and not labels:
+                new = _combine(current.evidence, new, which, checkpoint)
+        version = self._conditioned(new, rel, max_rollouts, started)
+        if labels:
+            version = replace(version, success=success, success_bags=bags)
+        return version
+
+    def _fit_success(self, paths: list[Path]) -> SuccessModel:
+        """The success model refitted to the labels in ``paths`` (the start file's settings)."""
+        from recording.dataset import load_episodes
+
+        record = self.success_record
+        try:
+            episodes = [e for p in paths for e in load_episodes(p).episodes]
+            with torch.no_grad():
+                s, a, y = labelled_latents(
+                    self.loaded.model, episodes, record.get("unlabelled") == "failed"
+                )
+            return fit_success(
+                s,
+                a,
+                y,
+                l2=float(record.get("l2", 1e-2)),
+                curvature=float(record.get("curvature", CURVATURE)),
+            )
+        except Exception as exc:  # noqa: BLE001 (corrupt bags, no labels, one class only)
+            raise SwapError(
+                f"cannot fit a success model to the labels of {[p.name for p in paths]}: {exc}"
+            ) from None
 
     def _conditioned(
         self,
@@ -224,16 +312,24 @@ class EvidenceStore:
         grown: bool = False,
     ) -> EvidenceVersion:
         """The snapshots of ``evidence`` as a version ready to install; SwapError if unusable."""
+        labels = self.config.labels
+        if labels:
+            evidence = without_rewards(evidence)  # no recorded reward is kept or used
         with torch.no_grad():
             try:
                 transition, reward = mean_snapshots(
-                    self.loaded.model, evidence, self.config.posterior, self.config.inducing_points
+                    self.loaded.model,
+                    evidence,
+                    self.config.posterior,
+                    self.config.inducing_points,
+                    reward=not labels,
                 )
             except Exception as exc:  # noqa: BLE001 (e.g. a factorisation that fails)
                 raise SwapError(f"cannot condition the GPs on this evidence: {exc}") from None
         for snap in (transition, reward):
             if not (torch.isfinite(snap.weights).all() and torch.isfinite(snap.points).all()):
                 raise SwapError("the evidence gives non-finite GP weights; not installed")
+        current = self._current
         return EvidenceVersion(
             evidence,
             transition,
@@ -243,6 +339,8 @@ class EvidenceStore:
             time.monotonic() - started,
             time.time(),
             grown,
+            success=(current.success if current else self._start_success) if labels else None,
+            success_bags=(current.success_bags if current else self._start_bags) if labels else (),
         )
 
     def prepare_growth(
@@ -312,6 +410,9 @@ class EvidenceStore:
             return
         try:
             state = {"bag_paths": list(version.bag_paths), "max_rollouts": version.max_rollouts}
+            if version.success is not None and version.success_bags:
+                state["success_model"] = version.success.to_dict()
+                state["success_bags"] = list(version.success_bags)
             if version.grown:  # live episodes are in no bag: keep the evidence itself
                 state["evidence_file"] = save_evidence(
                     version.evidence, self.config.state_file + ".evidence.safetensors"
@@ -335,19 +436,23 @@ class EvidenceStore:
     def start(self) -> tuple[EvidenceVersion, str]:
         """The evidence at start: the remembered swap if there is a usable one, else the params."""
         c = self.config
+        start = "transition" if c.labels else "both"  # labels: the success model is the file's
         if c.state_file and Path(c.state_file).is_file():
             try:
                 state = json.loads(Path(c.state_file).read_text())
+                if c.labels and "success_model" in state:  # a reward swap is remembered too
+                    success = SuccessModel.from_dict(state["success_model"])
+                    self._start_success, self._start_bags = success, tuple(state["success_bags"])
                 if "evidence_file" in state:
                     version = self._restore_grown(state)
                     return version, f"restored the grown evidence from {state['evidence_file']}"
-                version = self.swap(state["bag_paths"], int(state["max_rollouts"]))
+                version = self.swap(state["bag_paths"], int(state["max_rollouts"]), start)
                 return version, f"restored the last swap from {c.state_file}"
             except (SwapError, KeyError, ValueError, TypeError, OSError) as exc:
                 note = f"ignored {c.state_file} ({exc}); "
         else:
             note = ""
-        version = self.swap(list(c.evidence), c.max_rollouts, "both", c.evidence_seed)
+        version = self.swap(list(c.evidence), c.max_rollouts, start, c.evidence_seed)
         return version, note + "evidence from the parameters"
 
     def _restore_grown(self, state: dict) -> EvidenceVersion:

@@ -81,7 +81,7 @@ class SuccessModel:
         )
 
 
-CURVATURE = 10.0  # default penalty factor of the quadratic terms (see fit_success)
+CURVATURE = 1000.0  # default penalty factor of the quadratic terms (see fit_success)
 
 
 def fit_success(
@@ -192,3 +192,21 @@ def quadratic_form(model: SuccessModel) -> tuple[np.ndarray, np.ndarray, float]:
             Q[i, j] += weight / 2
             Q[j, i] += weight / 2
     return Q, q, c
+
+
+def load_success_record(path, checkpoint_id: str = "") -> tuple[SuccessModel, dict]:
+    """The success model of a success.json (``dlgpd train-reward`` / ``dlgpd improve``) and its
+    whole record; ValueError with the reason when it is unusable or belongs to another model
+    (``checkpoint_id``: the model planning with it; '' = do not check)."""
+    import json
+    from pathlib import Path
+
+    try:
+        record = json.loads(Path(path).read_text())
+        model = SuccessModel.from_dict(record["success_model"])
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise ValueError(f"{str(path)!r} is not a usable success.json: {exc}") from None
+    owner = str(record.get("model_checkpoint_id", ""))
+    if checkpoint_id and owner not in ("", checkpoint_id):
+        raise ValueError(f"{path} belongs to model {owner}, not {checkpoint_id}")
+    return model, record

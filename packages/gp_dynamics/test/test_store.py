@@ -88,3 +88,67 @@ def test_bag_root_symlink_escape_is_refused(loaded, evidence_bags, tmp_path):
     store.start()
     with pytest.raises(SwapError, match="outside the bag root"):
         store.swap(["link"], 2)
+
+
+def _success_file(loaded, bag, path, frames: int):
+    """A success.json fitted to the first ``frames`` labelled frames of ``bag``."""
+    import json
+
+    from gp_dynamics.success import fit_success, labelled_latents
+
+    from recording.dataset import load_episodes
+
+    s, a, y = labelled_latents(loaded.model, load_episodes(bag).episodes, True)
+    model = fit_success(s[:frames], a[:frames], y[:frames])
+    record = {
+        "model_checkpoint_id": loaded.checkpoint_id,
+        "unlabelled": "failed",
+        "l2": 1e-2,
+        "curvature": 10.0,
+        "success_model": model.to_dict(),
+    }
+    path.write_text(json.dumps(record))
+    return path
+
+
+def test_reward_labels_use_no_recorded_reward_and_a_reward_swap_refits_the_success_model(
+    loaded, evidence_bags, labelled_bag, tmp_path
+):
+    import json
+
+    import torch
+
+    root = evidence_bags["root"]
+    success = _success_file(loaded, labelled_bag, tmp_path / "success.json", 120)
+    state = tmp_path / "state.json"
+    kw = dict(max_rollouts=4, reward="labels", success_model=str(success), state_file=str(state))
+    store = make_store(loaded, root, **kw)
+    base, _ = store.start()
+    # the recorded rewards are gone from the evidence and the reward snapshot is zero
+    assert base.success is not None and bool((base.evidence.rewards == 0).all())
+    assert float(base.reward.weights.abs().sum()) == 0.0 and base.reward.points.shape[1] == 1
+    # an unlabelled bag cannot be reward evidence: refused, the old version stays
+    with pytest.raises(SwapError, match="cannot fit a success model"):
+        store.swap(["explore_standard"], 4, "reward")
+    assert store.current is base
+    swapped = store.swap([labelled_bag.name], 0, "reward")
+    assert swapped.evidence_id != base.evidence_id  # a new version for the planners
+    assert swapped.transition is base.transition  # the transitions are untouched
+    assert not torch.equal(
+        torch.from_numpy(swapped.success.weights), torch.from_numpy(base.success.weights)
+    )
+    assert swapped.success_bags == (labelled_bag.name,)
+    # a transition swap keeps the swapped success model
+    moved = store.swap(["explore_mass_1.5"], 3, "transition")
+    assert moved.success is swapped.success and moved.evidence.variants == ("mass_1.5",)
+    # a restarted node comes back with both
+    again, how = make_store(loaded, root, **kw).start()
+    assert "restored" in how and again.evidence_id == moved.evidence_id
+    # a success model of another checkpoint is refused at start
+    record = json.loads(success.read_text())
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps(record | {"model_checkpoint_id": "0123456789abcdef"}))
+    with pytest.raises(ValueError, match="belongs to model 0123456789abcdef"):
+        make_store(loaded, root, reward="labels", success_model=str(other))
+    with pytest.raises(ValueError, match="not a usable success.json"):
+        make_store(loaded, root, reward="labels", success_model=str(tmp_path / "none.json"))

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from labeler.core import SOLVED, Label
+from labeler.core import SOLVED, Label, Labeler
 
 
 @dataclass(frozen=True)
@@ -80,3 +80,26 @@ class ScriptedJudge:
                 self.flipped += 1
             out.append(label)
         return out
+
+
+def replay_episode(
+    states, dt: float, episode: int, judge: ScriptedJudge, labeler: Labeler
+) -> list[Label]:
+    """The labels the scripted labeller node sends for one episode whose frame k showed
+    ``states[k]`` = (theta, theta_dot) at sim time k * dt (offline runs such as `dlgpd
+    improve`): the same judge and ``Labeler`` in the node's order - presses that are due when a
+    frame's ``sim/step`` arrives first, then the frame, then its ground truth - and the same
+    flips. Frame k's label carries stamp k * dt in nanoseconds."""
+    labels: list[Label] = []
+    last = len(states) - 1
+    for k, (theta, theta_dot) in enumerate(states):
+        now = k * dt
+        for kind, at in judge.due(now, labeler.episode):
+            labeler.press(kind, at)
+        labeler.on_step(episode, k, round(now * 1e9), k == last, now)
+        judge.on_state(labeler.episode, float(theta), float(theta_dot), now)
+        labels += judge.flip(labeler.take())
+    judge.due(math.inf, None)  # presses still pending belong to an ended episode: late
+    labeler.flush(last * dt + labeler.config.window + 1.0)
+    labels += judge.flip(labeler.take())
+    return labels

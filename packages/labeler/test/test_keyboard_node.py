@@ -1,6 +1,7 @@
 """The keyboard labeller through a real pseudo-terminal: keys -> SparseLabel, undo, refusals,
 the terminal's mode restored after SIGTERM, and a clear refusal without a terminal."""
 
+import json
 import os
 import pty
 import select
@@ -14,13 +15,17 @@ from collections import Counter
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from dlgpd_interfaces.msg import SparseLabel, StepInfo
-from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
 from conftest import REPO
 
 pytestmark = pytest.mark.slow
 EXE = REPO / "ros_ws" / "install" / "labeler" / "lib" / "labeler" / "labeler"
 QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+LATCHED = QoSProfile(
+    depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
+)
+MODEL_DIR = REPO / "models" / "pendulum"  # the shipped model: it has no success.json
 
 
 class PtyNode:
@@ -327,18 +332,29 @@ def test_success_model_from_labels_and_the_planner_planning_on_it(
     run_graph, evidence_bags, ros_probe, tmp_path
 ):
     """train-reward on scripted labels ranks held-out frames; with reward: labels in the live
-    graph every plan's predicted return is a sum of log probabilities (<= 0), and a planner
-    without a success model refuses to start."""
-    from dlgpd_interfaces.msg import PlanInfo
+    graph gp_dynamics publishes no recorded reward (a zero reward GP and the success model in
+    the snapshot), every plan's predicted return is a sum of log probabilities (<= 0), a
+    labelled bag swapped in as reward evidence refits the success model, and gp_dynamics
+    without a usable success model refuses to start."""
+    from dlgpd_interfaces.msg import DynamicsSnapshot, PlanInfo
+    from dlgpd_interfaces.srv import SwapEvidence
 
     from conftest import control_nodes
     from dlgpd_bringup.control import GraphClient
 
     success = train_success(run_graph, ros_probe, tmp_path)
-    plans = []
+    plans, snapshots = [], []
     info = ros_probe.node.create_subscription(PlanInfo, "planner/info", plans.append, QOS)
+    ros_probe.node.create_subscription(
+        DynamicsSnapshot, "gp_dynamics/snapshot", snapshots.append, LATCHED
+    )
+    # the labelled goal bag joins the evidence root, to be swapped in as reward evidence
+    shutil.copytree(tmp_path / "goal", evidence_bags["root"] / f"labels_{tmp_path.name}")
     nodes = control_nodes(
-        evidence_bags["root"], frames=40, rollouts=8, reward="labels", success_model=str(success)
+        evidence_bags["root"],
+        frames=40,
+        rollouts=8,
+        dynamics={"reward": "labels", "success_model": str(success)},
     )
     run_graph(nodes)
     client = GraphClient()
@@ -347,6 +363,15 @@ def test_success_model_from_labels_and_the_planner_planning_on_it(
         # every plan of the episode is counted: the probe's reader matched the planner's writer
         ros_probe.wait_for(lambda: info.get_publisher_count() >= 1, 30.0, "planner/info")
         record = client.run_episode(3)
+        ros_probe.wait_for(lambda: snapshots, 10.0, "a snapshot")
+        first = snapshots[-1]
+        swap = ros_probe.node.create_client(SwapEvidence, "gp_dynamics/swap_evidence")
+        response = ros_probe.call(
+            swap, SwapEvidence.Request(bag_paths=[f"labels_{tmp_path.name}"], model="reward")
+        )
+        refused = ros_probe.call(
+            swap, SwapEvidence.Request(bag_paths=["explore_standard"], model="reward")
+        )
     finally:
         client.close()
     assert len(record.rewards) == 39
@@ -354,12 +379,21 @@ def test_success_model_from_labels_and_the_planner_planning_on_it(
     assert len(planned) >= 30, (len(plans), Counter(p.method for p in plans))
     returns = [p.predicted_return for p in planned]
     assert all(r <= 0.0 for r in returns), returns[:5]
-    refused = subprocess.run(
+    assert first.reward_source == "labels" and json.loads(first.success_model)["weights"]
+    assert not any(first.reward.weights), "a recorded reward reached the snapshot"
+    assert response.success, response.message
+    assert response.evidence_id != first.evidence_id and "success model fitted" in response.message
+    ros_probe.wait_for(lambda: snapshots[-1].evidence_id == response.evidence_id, 10.0, "swap")
+    assert snapshots[-1].success_model != first.success_model
+    assert snapshots[-1].transition.weights == first.transition.weights
+    assert not refused.success and "cannot fit a success model" in refused.message
+    assert response.evidence_id in refused.message  # the swapped version stays in force
+    missing = subprocess.run(
         [
-            str(REPO / "ros_ws/install/planner/lib/planner/planner"),
+            str(REPO / "ros_ws/install/gp_dynamics/lib/gp_dynamics/gp_dynamics"),
             "--ros-args",
             "-p",
-            "policy:=cem",
+            f"model:={MODEL_DIR}",
             "-p",
             "reward:=labels",
         ],
@@ -367,4 +401,4 @@ def test_success_model_from_labels_and_the_planner_planning_on_it(
         text=True,
         timeout=60,
     )
-    assert refused.returncode != 0 and "success_model" in refused.stderr + refused.stdout
+    assert missing.returncode != 0 and "success.json" in missing.stderr + missing.stdout

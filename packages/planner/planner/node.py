@@ -7,7 +7,6 @@ the gp_dynamics snapshot; without fresh latents or a live gp_dynamics it command
 from __future__ import annotations
 
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -91,9 +90,6 @@ class Planner(TotalNode):
         c = self.config
         torch.set_num_threads(c.threads)
         self._FusedMean, self._msg_to_means, self._Snapshot = FusedMean, msg_to_means, Snapshot
-        self._success, self._success_checkpoint = None, ""
-        if c.reward == "labels":
-            self._load_success(c.success_model)
         self.controller = Controller(
             c.cem(), c.action_dim, c.dynamics_timeout, c.seed, c.plan_budget, c.method, c.ilqr()
         )
@@ -123,21 +119,6 @@ class Planner(TotalNode):
             f"{c.warm_start}, dynamics from {c.dynamics}, {c.threads} thread(s)"
         )
 
-    def _load_success(self, path: str) -> None:
-        """The success model of reward labels (a clear error at start-up when it is unusable)."""
-        import json
-
-        from gp_dynamics.success import SuccessModel
-
-        try:
-            record = json.loads(Path(path).read_text())
-            self._success = SuccessModel.from_dict(record["success_model"])
-        except (OSError, ValueError, KeyError, TypeError) as exc:
-            raise ValueError(
-                f"success_model {path!r} is not a usable success.json: {exc}"
-            ) from None
-        self._success_checkpoint = str(record.get("model_checkpoint_id", ""))
-
     def _snapshot_problem(self, msg: DynamicsSnapshot) -> str:
         """Why a snapshot cannot be planned on ('' if it can): sizes, values, dimensions."""
         k = self.config.action_dim
@@ -159,11 +140,6 @@ class Planner(TotalNode):
                     return f"{name}.{field} holds non-finite values"
             if not (np.asarray(gp.lengthscale) > 0).all():
                 return f"{name}.lengthscale must be > 0"
-        if self._success is not None and self._success_checkpoint not in ("", msg.checkpoint_id):
-            return (
-                f"the success model belongs to model {self._success_checkpoint}, the snapshot "
-                f"to {msg.checkpoint_id}"
-            )
         return ""
 
     def _set_method(self, method) -> None:
@@ -175,15 +151,18 @@ class Planner(TotalNode):
         self.get_logger().info(f"method {old} -> {method}, from the next plan on")
 
     def _on_snapshot(self, msg: DynamicsSnapshot) -> None:
+        from gp_dynamics.snapshot_msg import msg_to_success
+
         problem = self._snapshot_problem(msg)
         try:
-            if not problem and self._success is not None:
+            # the snapshot says what to plan on: its reward GP, or (reward labels) the success
+            # model gp_dynamics fitted to sparse labels - then the reward GP is not evaluated
+            success = None if problem else msg_to_success(msg)
+            if not problem and success is not None:
                 from gp_dynamics.labelled import LabelledMean
 
                 fused = LabelledMean(
-                    self._msg_to_means(msg.transition),
-                    self._msg_to_means(msg.reward),
-                    self._success,
+                    self._msg_to_means(msg.transition), self._msg_to_means(msg.reward), success
                 )
             elif not problem:
                 fused = self._FusedMean(
@@ -205,7 +184,10 @@ class Planner(TotalNode):
         )
         snapshot = self._Snapshot(msg.evidence_id, fused, msg.checkpoint_id)
         self.controller.on_snapshot(snapshot, time.monotonic())
-        self.get_logger().info(f"dynamics snapshot {msg.evidence_id} ({msg.posterior}) in use")
+        self.get_logger().info(
+            f"dynamics snapshot {msg.evidence_id} ({msg.posterior}, reward "
+            f"{msg.reward_source or 'dense'}) in use"
+        )
 
     def _on_evidence(self, msg: EvidenceInfo) -> None:
         self.controller.on_heartbeat(msg.evidence_id, time.monotonic())

@@ -8,7 +8,6 @@ import numpy as np
 
 POLICIES = ("random", "zero", "cem")
 METHODS = ("cem", "ilqr", "cem_ilqr")  # planning methods of policy cem (planner.methods)
-REWARDS = ("dense", "labels")
 
 
 @dataclass(frozen=True)
@@ -39,8 +38,6 @@ class PlannerConfig:
     latent_timeout: float = 0.25
     dynamics_timeout: float = 1.5
     threads: int = 1
-    reward: str = "dense"
-    success_model: str = ""
 
     def __post_init__(self) -> None:
         if self.policy not in POLICIES:
@@ -61,13 +58,6 @@ class PlannerConfig:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
         if self.ilqr_iterations < 1:
             raise ValueError(f"ilqr_iterations must be >= 1, got {self.ilqr_iterations}")
-        if self.reward not in REWARDS:
-            raise ValueError(f"reward must be one of {REWARDS}, got {self.reward!r}")
-        if self.reward == "labels" and not self.success_model:
-            raise ValueError(
-                "reward labels needs success_model: the success.json that `dlgpd train-reward` "
-                "wrote into the model folder"
-            )
         if self.policy == "cem":
             self.cem()  # validates the CEM settings
 
@@ -127,10 +117,6 @@ DESCRIPTIONS = {
     "dynamics_timeout": "cem: seconds without a gp_dynamics heartbeat after which the planner "
     "holds zero effort",
     "threads": "cem: torch threads for planning",
-    "reward": "cem: dense (the snapshot's reward GP) | labels (log p(solved | s, a) of the "
-    "success model learned from sparse labels, SOLAR; the reward GP is not used)",
-    "success_model": "cem, reward labels: path of the success.json written by "
-    "`dlgpd train-reward` (its model must be the snapshots' model)",
 }
 
 

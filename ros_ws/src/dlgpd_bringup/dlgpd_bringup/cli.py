@@ -98,6 +98,12 @@ def _cmd_train_reward(args: argparse.Namespace) -> int:
     return run_train_reward(args)
 
 
+def _cmd_improve(args: argparse.Namespace) -> int:
+    from dlgpd_bringup.improve import run_improve
+
+    return run_improve(args)
+
+
 def _cmd_label(args: argparse.Namespace) -> int:
     from dlgpd_bringup.control import prepare_environment
     from dlgpd_bringup.launcher import find_executable
@@ -616,6 +622,66 @@ def build_parser() -> argparse.ArgumentParser:
         "failed (frame-mode labels, e.g. explore --goal-images: solved frames are labelled)",
     )
     rw.set_defaults(func=_cmd_train_reward)
+
+    im = sub.add_parser(
+        "improve",
+        help="SOLAR's loop offline: control on the success model, label, refit, repeat",
+        description="Each iteration runs --episodes swing-ups in the ROS-free env planning on "
+        "the success model (reward: labels; no dense reward is used), has the scripted "
+        "labeller judge them (its delay, flips and mode as the live node's), refits the "
+        "success model on all labels and appends the episodes to the GP evidence. Writes "
+        "OUT/success.json, OUT/improve.json and the learning curve OUT/improve.png; the true "
+        "returns there are the simulator's, for evaluation only.",
+    )
+    im.add_argument("--model", required=True, help="model folder (its encoder is used frozen)")
+    im.add_argument(
+        "--labels", nargs="+", required=True, help="labelled bags to start from (goal images)"
+    )
+    im.add_argument(
+        "--unlabelled",
+        choices=["ignore", "failed"],
+        default="failed",
+        help="unlabelled frames of --labels (as in train-reward; default failed: goal-image "
+        "bags label only the solved frames)",
+    )
+    im.add_argument("--evidence", nargs="+", required=True, help="GP evidence bags")
+    im.add_argument("--max-rollouts", type=int, default=50, help="evidence rollouts (0 = all)")
+    im.add_argument("--evidence-seed", type=int, default=0, help="evidence draw (-1: first N)")
+    im.add_argument("--out", required=True, help="output folder")
+    im.add_argument("--iterations", type=int, default=5)
+    im.add_argument("--episodes", type=int, default=10, help="controlled episodes per iteration")
+    im.add_argument(
+        "--labeller",
+        default="scripted",
+        choices=["scripted", "keyboard"],
+        help="who labels (offline: scripted; a person labels live runs with `dlgpd label`)",
+    )
+    im.add_argument("--mode", choices=["episode", "frame"], default="frame", help="label mode")
+    im.add_argument("--delay", type=float, default=0.2, help="labeller reaction delay (s)")
+    im.add_argument("--flip-rate", type=float, default=0.1, help="labels flipped (fraction)")
+    im.add_argument("--seed", type=int, default=0, help="start seed of the first episode")
+    im.add_argument("--steps", type=int, default=150, help="planned steps per episode")
+    im.add_argument(
+        "--no-grow-evidence",
+        action="store_true",
+        help="keep the GP evidence fixed (default: append every episode's transitions)",
+    )
+    im.add_argument("--curvature", type=float, default=None, help="as in train-reward")
+    im.add_argument("--cem", default="fast", choices=["paper", "fast"])
+    im.add_argument("--candidates", type=int, default=None)
+    im.add_argument("--iterations-cem", dest="iterations_cem", type=int, default=None)
+    im.add_argument("--horizon", type=int, default=None)
+    im.add_argument("--posterior", default="sparse", choices=["exact", "sparse"])
+    im.add_argument("--inducing-points", type=int, default=384)
+    im.add_argument("--method", default="cem_ilqr", choices=["cem", "ilqr", "cem_ilqr"])
+    im.add_argument("--ilqr-iterations", type=int, default=None)
+    im.add_argument(
+        "--plan-budget",
+        type=float,
+        default=0.0,
+        help="seconds per plan, cut as the live planner cuts it (0: full iterations)",
+    )
+    im.set_defaults(func=_cmd_improve)
 
     lab = sub.add_parser(
         "label",

@@ -39,6 +39,7 @@ def cem_config(args) -> CEMConfig:
     }
     if "candidates" in overrides:
         overrides["elites"] = max(1, overrides["candidates"] // 10)
+        overrides["keep_elites"] = min(config.keep_elites, overrides["elites"])
     return dataclasses.replace(config, **overrides)
 
 

@@ -9,3 +9,6 @@ uint32 latent_dim
 uint32 action_dim
 GPMeans transition        # latent_dim GPs, identity prior: next state mean
 GPMeans reward            # one GP, constant prior: reward mean
+string reward_source      # "dense" (plan on the reward GP) or "labels" (plan on success_model)
+string success_model      # reward "labels": the success model as gp_dynamics.success JSON
+                          # (SuccessModel.to_dict); the reward GP is then not evaluated
