@@ -101,8 +101,10 @@ def fit_success(
     fitted quadratic bends back along the encoder's curved latent ring, so that hanging scored
     better than 80 deg on the shipped model (log p -2.8 vs -9.5). Penalising the curvature
     keeps the logit close to a linear ramp towards the solved states, which falls monotonically
-    from upright to hanging there (``tools/success_probe.py``), while the quadratic terms that
-    the labels do demand (e.g. speed at the top) survive."""
+    from upright to hanging there (``tools/success_probe.py``; the default 1000 is the
+    smallest tried that does so on the shipped model: 10 and 30 still bend back). The price: a
+    nearly linear logit cannot describe a bounded success region in the middle of the latent
+    space (a reacher's target): there use 1, SOLAR's plain fit."""
     latents, actions = np.atleast_2d(latents), np.atleast_2d(actions)
     y = np.asarray(labels, dtype=np.float64).reshape(-1)
     if not (len(latents) == len(actions) == len(y)):

@@ -20,7 +20,8 @@ def test_a_quadratic_success_region_is_learned_from_noisy_labels(latent_dim, act
     y = truth(s, a).astype(float)
     flips = rng.random(len(y)) < 0.1  # a labeller wrong one time in ten
     y[flips] = 1 - y[flips]
-    model = fit_success(s[:3000], a[:3000], y[:3000])
+    # a bounded success region needs the quadratic terms: SOLAR's plain fit (curvature 1)
+    model = fit_success(s[:3000], a[:3000], y[:3000], curvature=1.0)
     # ranking of held-out states (AUC against the true, unflipped success)
     score = model.logits(s[3000:], a[3000:])
     true = truth(s[3000:], a[3000:])
