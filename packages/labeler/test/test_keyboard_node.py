@@ -342,14 +342,22 @@ def test_success_model_from_labels_and_the_planner_planning_on_it(
     from conftest import control_nodes
     from dlgpd_bringup.control import GraphClient
 
-    success = train_success(run_graph, ros_probe, tmp_path)
+    trained = train_success(run_graph, ros_probe, tmp_path)
+    # gp_dynamics starts from a different success model than these bags give (weights halved),
+    # so that swapping the bags in as reward evidence visibly refits it
+    record = json.loads(trained.read_text())
+    record["success_model"]["weights"] = [w / 2 for w in record["success_model"]["weights"]]
+    success = tmp_path / "start_success.json"
+    success.write_text(json.dumps(record))
     plans, snapshots = [], []
     info = ros_probe.node.create_subscription(PlanInfo, "planner/info", plans.append, QOS)
     ros_probe.node.create_subscription(
         DynamicsSnapshot, "gp_dynamics/snapshot", snapshots.append, LATCHED
     )
-    # the labelled goal bag joins the evidence root, to be swapped in as reward evidence
-    shutil.copytree(tmp_path / "goal", evidence_bags["root"] / f"labels_{tmp_path.name}")
+    # the labelled bags join the evidence root, to be swapped in as reward evidence
+    labelled = [f"{name}_{tmp_path.name}" for name in ("goal", "explore")]
+    for name, target in zip(("goal", "explore"), labelled, strict=True):
+        shutil.copytree(tmp_path / name, evidence_bags["root"] / target)
     nodes = control_nodes(
         evidence_bags["root"],
         frames=40,
@@ -366,9 +374,7 @@ def test_success_model_from_labels_and_the_planner_planning_on_it(
         ros_probe.wait_for(lambda: snapshots, 10.0, "a snapshot")
         first = snapshots[-1]
         swap = ros_probe.node.create_client(SwapEvidence, "gp_dynamics/swap_evidence")
-        response = ros_probe.call(
-            swap, SwapEvidence.Request(bag_paths=[f"labels_{tmp_path.name}"], model="reward")
-        )
+        response = ros_probe.call(swap, SwapEvidence.Request(bag_paths=labelled, model="reward"))
         refused = ros_probe.call(
             swap, SwapEvidence.Request(bag_paths=["explore_standard"], model="reward")
         )
