@@ -230,10 +230,12 @@ def control_nodes(
     evidence="explore_standard",
     rollouts=8,
     dynamics=None,
+    sim=None,
     **planner,
 ) -> list[dict]:
     """The control graph (sim, encoder, gp_dynamics, planner) for tests, light CEM settings;
-    ``dynamics``: extra gp_dynamics parameters, ``planner``: extra planner parameters."""
+    ``dynamics`` / ``sim``: extra gp_dynamics / sim_bridge parameters, ``planner``: extra
+    planner parameters."""
     return [
         {
             "name": "sim_bridge",
@@ -246,7 +248,8 @@ def control_nodes(
                 "max_episodes": 1,
                 "autostart": False,
                 "command_timeout": 2.0,
-            },
+            }
+            | (sim or {}),
         },
         {
             "name": "latent_encoder",

@@ -2,6 +2,7 @@
 the terminal's mode restored after SIGTERM, and a clear refusal without a terminal."""
 
 import json
+import math
 import os
 import pty
 import select
@@ -363,7 +364,10 @@ def test_success_model_from_labels_and_the_planner_planning_on_it(
         frames=40,
         rollouts=8,
         dynamics={"reward": "labels", "success_model": str(success)},
+        sim={"publish_reward": False},  # no dense reward leaves the sim
     )
+    steps = []
+    ros_probe.node.create_subscription(StepInfo, "sim/step", steps.append, QOS)
     run_graph(nodes)
     client = GraphClient()
     try:
@@ -381,6 +385,9 @@ def test_success_model_from_labels_and_the_planner_planning_on_it(
     finally:
         client.close()
     assert len(record.rewards) == 39
+    # the sim sent no reward; the trial's true return comes from the ground truth
+    assert steps and all(math.isnan(s.reward) for s in steps)
+    assert all(math.isfinite(r) and r <= 0 for r in record.rewards)
     planned = [p for p in plans if p.method != "zero"]
     assert len(planned) >= 30, (len(plans), Counter(p.method for p in plans))
     returns = [p.predicted_return for p in planned]

@@ -28,6 +28,7 @@ class SimConfig:
     realtime_factor: float = 1.0
     qos_depth: int = 1000
     recorder_lag_max: int = 0
+    publish_reward: bool = True
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -75,6 +76,9 @@ DESCRIPTIONS: dict[str, str] = {
     "realtime_factor": "realtime: wall-clock speed-up (1.0 = 20 Hz for dt = 0.05)",
     "qos_depth": "history depth of the reliable publishers (a lagging subscriber loses nothing "
     "until it is this many messages behind)",
+    "publish_reward": "put the task's dense reward into sim/step; false: NaN there, for runs "
+    "that must learn from labels alone (SOLAR; joint_states still carries the ground truth, "
+    "from which evaluation computes the true return)",
     "recorder_lag_max": "lockstep: hold the next frame while the recorder (recorder/progress) "
     "is more than this many frames behind, so a slow recorder loses nothing; keep it well "
     "below the queue depths (0 = do not wait for a recorder)",

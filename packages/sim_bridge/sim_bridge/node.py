@@ -384,7 +384,7 @@ class SimBridge(TotalNode):
             episode=self._episode,
             step=self._step_index,
             effort=effort or [],
-            reward=float(reward),
+            reward=float(reward) if self.config.publish_reward else math.nan,
             episode_end=episode_end,
             truncated=truncated,
             task=pendulum.TASK_NAME,

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import sys
 import threading
@@ -74,7 +75,7 @@ class GraphClient:
         from dlgpd_interfaces.srv import ResetEpisode, SwapEvidence
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-        from sensor_msgs.msg import Image
+        from sensor_msgs.msg import Image, JointState
 
         self.context = rclpy.Context()
         ros_args = ["--ros-args", "-r", f"__ns:=/{namespace.strip('/')}"] if namespace else []
@@ -86,6 +87,9 @@ class GraphClient:
         self.steps: dict[int, list] = defaultdict(list)  # episode -> StepInfo
         self.ended: set[int] = set()
         self.image_arrival: dict[int, float] = {}
+        # stamp -> (theta, theta_dot) of the ground truth: the true reward of a sim that does
+        # not publish its reward (publish_reward false, runs that learn from labels)
+        self.truth: dict[int, tuple[float, float]] = {}
         self.plans: dict[int, tuple[float, str, str]] = {}  # stamp -> (arrival, method, id)
         self.evidence = None
         # (arrival, stamp, method, evidence id, first action) of recent PlanInfo, for checks
@@ -101,6 +105,7 @@ class GraphClient:
         n = self.node
         n.create_subscription(StepInfo, "sim/step", self._on_step, qos)
         n.create_subscription(Image, "camera/image_raw", self._on_image, qos)
+        n.create_subscription(JointState, "joint_states", self._on_joints, qos)
         n.create_subscription(PlanInfo, "planner/info", self._on_plan, qos)
         n.create_subscription(EvidenceInfo, "gp_dynamics/evidence", self._on_evidence, latched)
         n.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 50)
@@ -121,6 +126,23 @@ class GraphClient:
     def _on_image(self, msg) -> None:
         with self._lock:
             self.image_arrival[stamp_ns(msg.header.stamp)] = time.monotonic()
+
+    def _on_joints(self, msg) -> None:
+        if len(msg.position) and len(msg.velocity):
+            with self._lock:
+                self.truth[stamp_ns(msg.header.stamp)] = (msg.position[0], msg.velocity[0])
+                while len(self.truth) > 20_000:
+                    self.truth.pop(next(iter(self.truth)))
+
+    def _true_reward(self, step) -> float:
+        """The step's reward: the sim's, or (publish_reward false) the task's reward of the
+        ground truth shown in the frame and the effort applied after it."""
+        if math.isfinite(step.reward):
+            return float(step.reward)
+        from sim_bridge.pendulum import reward
+
+        state = self.truth.pop(stamp_ns(step.header.stamp), None)
+        return float("nan") if state is None else reward(*state, float(step.effort[0]))
 
     def _on_plan(self, msg) -> None:
         now, stamp = time.monotonic(), stamp_ns(msg.header.stamp)
@@ -246,6 +268,8 @@ class GraphClient:
                 if plan[2] and (not ids or ids[-1] != plan[2]):
                     ids.append(plan[2])
 
+            rewards = [self._true_reward(s) for s in infos if len(s.effort)]
+
         def delta(key: str) -> int:
             return int(after.get(key, 0)) - int(before.get(key, 0))
 
@@ -253,7 +277,7 @@ class GraphClient:
             episode=episode,
             seed=seed,
             variant=infos[-1].variant if infos else variant,
-            rewards=[float(s.reward) for s in infos if len(s.effort)],
+            rewards=rewards,
             latency_ms=latency,
             deadline_misses=delta("deadline_misses"),
             command_timeouts=delta("command_timeouts"),
