@@ -259,6 +259,14 @@ def _add_control_parsers(sub) -> None:
         help="gp_dynamics keeps at most this many evidence transitions when growing (oldest "
         "leave first; default 5600)",
     )
+    co.add_argument(
+        "--success-model",
+        default=None,
+        metavar="SUCCESS_JSON",
+        help="reward labels (SOLAR): gp_dynamics gives the planner this success model instead "
+        "of the reward GP, and the sim publishes no reward (the trials' true returns come from "
+        "the ground truth)",
+    )
     co.add_argument("--verbose", action="store_true", help="show the nodes' output")
     _graph_client_args(co)
     co.set_defaults(func=_cmd_control)

@@ -481,6 +481,11 @@ def control(args) -> int:
     planner_config = dict(next(n.parameters for n in spec.nodes if n.name == "planner"))
     if args.inducing_points is not None:
         spec = with_parameters(spec, {"gp_dynamics": {"inducing_points": args.inducing_points}})
+    if args.success_model:  # SOLAR: plan on learned success, no dense reward leaves the sim
+        labels = {"reward": "labels", "success_model": str(Path(args.success_model).resolve())}
+        spec = with_parameters(
+            spec, {"gp_dynamics": labels, "sim_bridge": {"publish_reward": False}}
+        )
     launcher = Launcher(
         spec,
         str(log_dir),
