@@ -4,14 +4,16 @@ import json
 import os
 import subprocess
 
+import numpy as np
 import pytest
 from gp_dynamics.success import SuccessModel
 
 from conftest import MODEL, REPO
+from recording.dataset import load_episodes
 
 pytestmark = pytest.mark.slow
 
-STEPS, EPISODES = 15, 2
+STEPS, EPISODES = 30, 2  # 30 frames: one 28-transition rollout of GP evidence each
 
 
 def improve(bag, out, *extra):
@@ -51,6 +53,36 @@ def test_each_iteration_labels_its_episodes_refits_and_grows_the_evidence(labell
     SuccessModel.from_dict(record["success_model"])  # usable by evaluate and the planner
     assert (out / "improve.png").stat().st_size > 10_000
     assert "rewards zeroed" in run.stderr
+    # every controlled episode is in a bag, as the live graph would have recorded it: frames,
+    # ground truth and the labels sent, and no reward
+    dataset = load_episodes(out / "episodes")
+    assert len(dataset.episodes) == 2 * EPISODES
+    assert all(len(e.frames) == STEPS and np.isnan(e.rewards).all() for e in dataset.episodes)
+    assert all(e.labels is not None and e.states.shape == (STEPS, 2) for e in dataset.episodes)
+    # it is reward evidence for a labels-mode gp_dynamics (a reward swap refits on its labels)
+    from gp_dynamics.model import load_model
+    from gp_dynamics.store import EvidenceStore, GPDynamicsConfig
+
+    config = GPDynamicsConfig(
+        model=MODEL,
+        bag_root=str(out),
+        evidence=("episodes",),
+        max_rollouts=0,
+        reward="labels",
+        success_model=str(out / "success.json"),
+    )
+    store = EvidenceStore(load_model(MODEL), config)
+    version, _ = store.start()
+    assert version.evidence.transitions > 0 and bool((version.evidence.rewards == 0).all())
+    # dense training refuses bags without rewards, with the reason
+    refused = subprocess.run(
+        [str(REPO / "dlgpd"), "train", "--bags", str(out / "episodes"), "--out"]
+        + [str(tmp_path / "model"), "--epochs", "1"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert refused.returncode != 0 and "without a reward" in refused.stderr
 
 
 def test_the_keyboard_labeller_is_refused_offline_with_the_way_to_label(labelled_bag, tmp_path):

@@ -87,7 +87,7 @@ def swingup_windows(loaded, success: SuccessModel, evidence: str) -> tuple[float
         "standard",
         0,
         method="cem_ilqr",
-        on_frame=lambda latent, action, _: frames.append((latent, action)),
+        on_frame=lambda latent, action, *_: frames.append((latent, action)),
     )
     latents = np.stack([f[0] for f in frames])
     actions = np.stack([f[1] for f in frames])

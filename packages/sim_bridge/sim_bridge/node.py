@@ -27,7 +27,7 @@ from sim_bridge.env import PendulumEnv, sanitize_effort
 
 RESPAWN_EPISODES = 1_000_000
 RESPAWN_STEPS = 100_000_000
-JOINT_NAME = "hinge"
+JOINT_NAME = pendulum.JOINT_NAME
 FRAME_ID = "camera"
 
 

@@ -22,6 +22,7 @@ DT = 0.05
 MAX_TORQUE = 2.0
 MAX_SPEED = 8.0
 TASK_NAME = "pendulum"
+JOINT_NAME = "hinge"  # the MJCF joint, named in joint_states
 
 
 @dataclass(frozen=True)

@@ -72,14 +72,16 @@ def run_trial(
     method: str = "cem",
     ilqr_iterations: int = PlannerConfig.ilqr_iterations,
     plan_budget: float | None = None,
-    on_frame: Callable[[np.ndarray, np.ndarray, tuple[float, float]], None] | None = None,
+    on_frame: Callable[[np.ndarray, np.ndarray, tuple[float, float], np.ndarray], None]
+    | None = None,
 ) -> Trial:
     """One swing-up from theta = pi +- 0.05, theta_dot = +-0.05 (seeded), ``steps`` planned steps.
 
     ``method`` cem | ilqr | cem_ilqr (``planner.methods``; ilqr needs a FusedMean snapshot);
     ``plan_budget`` (seconds) cuts each plan as the live planner's anytime budget does.
-    ``on_frame(latent, action, state)`` is called for every planned frame: the latent planned
-    from, the action applied after it and the true (theta, theta_dot) the frame shows."""
+    ``on_frame(latent, action, state, image)`` is called for every planned frame: the latent
+    planned from, the action applied after it, the true (theta, theta_dot) the frame shows and
+    the rendered frame itself."""
     model = loaded.model
     env = PendulumEnv(variant, image_size=64, seed=seed)
     env.reset("swingup")
@@ -100,7 +102,8 @@ def run_trial(
     trial = Trial(seed)
     try:
         for _ in range(steps):
-            obs = stacker.push(env.render())
+            image = env.render()
+            obs = stacker.push(image)
             shown = env.state()
             started = time.perf_counter()
             with torch.no_grad():
@@ -114,7 +117,9 @@ def run_trial(
             trial.plan_ms.append((time.perf_counter() - started) * 1e3)
             action = float(actions[0, 0])
             if on_frame is not None:
-                on_frame(latent.double().numpy(), np.asarray(actions[0], dtype=float), shown)
+                on_frame(
+                    latent.double().numpy(), np.asarray(actions[0], dtype=float), shown, image
+                )
             trial.rewards.append(env.step(action).reward)
     finally:
         env.close()

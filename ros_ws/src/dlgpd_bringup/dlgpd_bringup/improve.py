@@ -40,7 +40,8 @@ from dlgpd_bringup.evaluation import TRIAL_STEPS, run_trial
 from dlgpd_bringup.reward_cmd import SUCCESS_FILE
 from planner.cem import CEMConfig
 from recording.dataset import load_episodes
-from sim_bridge.pendulum import DT
+from recording.offline import OfflineBag
+from sim_bridge.pendulum import DT, JOINT_NAME, TASK_NAME
 
 
 @dataclass(frozen=True)
@@ -135,8 +136,11 @@ def improve(
     plan_budget: float | None = None,
     steps: int = TRIAL_STEPS,
     log=print,
+    bag=None,
 ) -> tuple[SuccessModel, list[dict]]:
-    """Run the loop; returns the final success model and one record per iteration."""
+    """Run the loop; returns the final success model and one record per iteration. ``bag``
+    (a ``recording.offline.OfflineBag``): every episode is recorded there, frames, ground
+    truth, efforts and the labels sent (no reward)."""
     success = labels.fit(config)
     judge = ScriptedJudge(
         ScriptedConfig(delay=config.delay, flip_rate=config.flip_rate, seed=config.seed),
@@ -166,11 +170,22 @@ def improve(
                 method=method,
                 ilqr_iterations=ilqr_iterations,
                 plan_budget=plan_budget,
-                on_frame=lambda latent, action, state, frames=frames: frames.append(
-                    (latent, action, state)
+                on_frame=lambda latent, action, state, image, frames=frames: frames.append(
+                    (latent, action, state, image)
                 ),
             )
             sent = replay_episode([f[2] for f in frames], DT, index, judge, Labeler(label_config))
+            if bag is not None:  # the episode as the live graph would have recorded it
+                bag.write_episode(
+                    index,
+                    "standard",
+                    np.stack([f[3] for f in frames]),
+                    np.array([[f[2][0]] for f in frames]),
+                    np.array([[f[2][1]] for f in frames]),
+                    np.stack([f[1] for f in frames[:-1]]),
+                    np.full(len(frames) - 1, np.nan),  # no dense reward is published
+                    [(round(lab.stamp_ns / 1e9 / DT), lab.label) for lab in sent],
+                )
             s, a, y = labelled_episode(frames, sent, config.mode)
             if len(y):
                 labels.add(s, a, y)
@@ -290,20 +305,24 @@ def run_improve(args) -> int:
     )
     if args.ilqr_iterations is None:
         args.ilqr_iterations = PlannerConfig.ilqr_iterations
-    success, history = improve(
-        loaded,
-        labels,
-        evidence,
-        cem,
-        config,
-        args.posterior,
-        args.inducing_points,
-        args.method,
-        args.ilqr_iterations,
-        args.plan_budget or None,
-        args.steps,
-        log=lambda m: print(m, flush=True),
-    )
+    with OfflineBag(
+        out / "episodes", DT, TASK_NAME, (JOINT_NAME,), "scripted"
+    ) as bag:  # every controlled episode, as a recording: labels, frames, ground truth
+        success, history = improve(
+            loaded,
+            labels,
+            evidence,
+            cem,
+            config,
+            args.posterior,
+            args.inducing_points,
+            args.method,
+            args.ilqr_iterations,
+            args.plan_budget or None,
+            args.steps,
+            log=lambda m: print(m, flush=True),
+            bag=bag,
+        )
     record = {
         "format": "dlgpd-success/1",
         "model_checkpoint_id": loaded.checkpoint_id,
@@ -313,6 +332,10 @@ def run_improve(args) -> int:
         "labels": labels.counts,
         "l2": config.l2,
         "curvature": config.curvature,
+        # how a reward swap refits it: the loop counts the unlabelled frames of its frame-mode
+        # episodes as failed, and those of --labels as --unlabelled says
+        "unlabelled": args.unlabelled,
+        "episodes_bag": str(out / "episodes"),
         "improve": dataclasses.asdict(config) | {"iterations_run": len(history)},
         "reward": "log p(f = 1 | s, a) (gp_dynamics.success)",
         "success_model": success.to_dict(),
@@ -322,5 +345,8 @@ def run_improve(args) -> int:
         json.dumps({"config": dataclasses.asdict(config), "iterations": history}, indent=1)
     )
     plot(history, out / "improve.png")
-    print(f"improve: wrote {out / SUCCESS_FILE}, {out / 'improve.json'}, {out / 'improve.png'}")
+    print(
+        f"improve: wrote {out / SUCCESS_FILE}, {out / 'improve.json'}, {out / 'improve.png'} "
+        f"and the episodes' bag {out / 'episodes'}"
+    )
     return 0

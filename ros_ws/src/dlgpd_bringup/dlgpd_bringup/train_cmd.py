@@ -283,6 +283,12 @@ def _train_one(args) -> None:
     started = time.monotonic()
     rollouts = load_rollouts(args.bags, network.resolution, args.max_rollouts, window=args.window)
     load_seconds = time.monotonic() - started
+    if not torch.isfinite(rollouts.rewards).all():
+        raise ValueError(
+            f"{args.bags} hold steps without a reward (a sim with publish_reward false, or "
+            "`dlgpd improve` episodes): training learns the reward GP from them; train on "
+            "recordings with rewards, and use these bags as evidence under reward labels"
+        )
     sources = [{"path": str(b), "sha256": bag_digest(b)} for b in args.bags]
     fingerprint = {
         "train_config": dataclasses.asdict(config),
