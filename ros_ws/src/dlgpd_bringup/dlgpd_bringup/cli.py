@@ -674,6 +674,13 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="keep the GP evidence fixed (default: append every episode's transitions)",
     )
+    im.add_argument(
+        "--max-evidence-transitions",
+        type=int,
+        default=None,
+        help="the grown evidence keeps at most this many transitions, the oldest leave first "
+        "(0 = no limit; default: gp_dynamics')",
+    )
     im.add_argument("--curvature", type=float, default=None, help="as in train-reward")
     im.add_argument("--cem", default="fast", choices=["paper", "fast"])
     im.add_argument("--candidates", type=int, default=None)

@@ -32,6 +32,7 @@ from gp_dynamics.evidence import (
 from gp_dynamics.labelled import LabelledMean
 from gp_dynamics.live import LiveEpisode
 from gp_dynamics.model import LoadedModel, load_model, mean_snapshots
+from gp_dynamics.store import GPDynamicsConfig
 from gp_dynamics.success import CURVATURE, SuccessModel, fit_success, labelled_latents
 from labeler.core import LabelConfig, Labeler
 from labeler.scripted import ScriptedConfig, ScriptedJudge, replay_episode
@@ -55,7 +56,7 @@ class ImproveConfig:
     flip_rate: float = 0.1
     seed: int = 0  # start states (seed + episode index) and the labeller's flips
     grow_evidence: bool = True
-    max_evidence_transitions: int = 5600
+    max_evidence_transitions: int = GPDynamicsConfig.max_evidence_transitions
     l2: float = 1e-2
     curvature: float = CURVATURE
 
@@ -272,6 +273,9 @@ def run_improve(args) -> int:
         flip_rate=args.flip_rate,
         seed=args.seed,
         grow_evidence=not args.no_grow_evidence,
+        max_evidence_transitions=ImproveConfig.max_evidence_transitions
+        if args.max_evidence_transitions is None
+        else args.max_evidence_transitions,
         curvature=CURVATURE if args.curvature is None else args.curvature,
     )
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
