@@ -670,9 +670,10 @@ def build_parser() -> argparse.ArgumentParser:
     im.add_argument("--seed", type=int, default=0, help="start seed of the first episode")
     im.add_argument("--steps", type=int, default=150, help="planned steps per episode")
     im.add_argument(
-        "--no-grow-evidence",
+        "--grow-evidence",
         action="store_true",
-        help="keep the GP evidence fixed (default: append every episode's transitions)",
+        help="append every episode's transitions to the GP evidence (default: keep it fixed; "
+        "growing it made the loop worse, see README)",
     )
     im.add_argument(
         "--max-evidence-transitions",

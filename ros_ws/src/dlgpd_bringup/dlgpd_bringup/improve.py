@@ -3,8 +3,8 @@
 Each iteration runs M controlled swing-ups that plan on the current success model (``reward:
 labels``: the GP transitions of the evidence, log p(solved) as the reward), has the scripted
 labeller judge them (``labeler.scripted.replay_episode``: the live node's judge, delay, flips and
-label modes), adds the labelled frames to the success model's data and refits it, and appends
-the episodes' transitions to the GP evidence. The planner never sees a dense reward: the
+label modes), adds the labelled frames to the success model's data and refits it, and (with
+``grow_evidence``) appends the episodes' transitions to the GP evidence. The planner never sees a dense reward: the
 evidence's reward targets are zeroed (the reward GP is not evaluated under labels), and the
 simulator's dense reward is only recorded, as the evaluation's true return.
 """
@@ -55,7 +55,7 @@ class ImproveConfig:
     delay: float = 0.2
     flip_rate: float = 0.1
     seed: int = 0  # start states (seed + episode index) and the labeller's flips
-    grow_evidence: bool = True
+    grow_evidence: bool = False  # growing it with the loop's episodes made control worse
     max_evidence_transitions: int = GPDynamicsConfig.max_evidence_transitions
     l2: float = 1e-2
     curvature: float = CURVATURE
@@ -272,7 +272,7 @@ def run_improve(args) -> int:
         delay=args.delay,
         flip_rate=args.flip_rate,
         seed=args.seed,
-        grow_evidence=not args.no_grow_evidence,
+        grow_evidence=args.grow_evidence,
         max_evidence_transitions=ImproveConfig.max_evidence_transitions
         if args.max_evidence_transitions is None
         else args.max_evidence_transitions,
