@@ -71,6 +71,10 @@ def msg_to_success(msg: DynamicsSnapshot):
     if msg.reward_source != "labels":
         raise ValueError(f"reward_source must be dense or labels, got {msg.reward_source[:40]!r}")
     try:
-        return SuccessModel.from_dict(json.loads(msg.success_model))
+        model = SuccessModel.from_dict(json.loads(msg.success_model))
     except (ValueError, KeyError, TypeError) as exc:
         raise ValueError(f"success_model is not a usable success model: {exc}") from None
+    numbers = np.concatenate([model.weights, model.scale, model.offset, [model.bias]])
+    if not np.isfinite(numbers).all() or not (model.scale != 0).all():
+        raise ValueError("success_model holds non-finite weights or a zero scale")
+    return model

@@ -108,3 +108,27 @@ def test_ilqr_model_uses_the_success_reward():
     assert np.isclose(cost, -success.log_probability(x[None], u[None])[0], atol=1e-12)
     expected, _ = mean(torch.from_numpy(np.concatenate([x, u])[None]))
     np.testing.assert_allclose(nxt, expected[0].numpy(), atol=1e-9)
+
+
+def test_the_planner_reads_the_success_model_from_the_snapshot_and_refuses_bad_ones():
+    """What the planner node does with a DynamicsSnapshot's reward_source / success_model."""
+    import json
+
+    import pytest
+    from dlgpd_interfaces.msg import DynamicsSnapshot
+    from gp_dynamics.snapshot_msg import msg_to_success
+
+    success = success_model()
+    assert msg_to_success(DynamicsSnapshot(reward_source="dense")) is None
+    assert msg_to_success(DynamicsSnapshot()) is None  # an older gp_dynamics: dense
+    good = DynamicsSnapshot(reward_source="labels", success_model=json.dumps(success.to_dict()))
+    np.testing.assert_allclose(msg_to_success(good).weights, success.weights)
+    broken = success.to_dict() | {"bias": float("nan")}
+    bad = [
+        (DynamicsSnapshot(reward_source="sparse"), "reward_source"),
+        (DynamicsSnapshot(reward_source="labels", success_model="{"), "not a usable"),
+        (DynamicsSnapshot(reward_source="labels", success_model=json.dumps(broken)), "finite"),
+    ]
+    for msg, reason in bad:
+        with pytest.raises(ValueError, match=reason):
+            msg_to_success(msg)
