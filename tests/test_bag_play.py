@@ -1,5 +1,6 @@
 """`dlgpd bag play` end to end: a recorded lockstep control run replayed into a fresh encoder."""
 
+import os
 import re
 import shutil
 import subprocess
@@ -167,11 +168,17 @@ def test_clock_loop_and_ctrl_c(control_bag, ros_probe, ros_domain):
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        env=os.environ | {"PYTHONFAULTHANDLER": "1"},  # SIGABRT dumps every thread's stack
     )
     try:
         ros_probe.wait_for(lambda: len(ticks) >= 40, 60, "40 /clock messages")
         proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=20)
+        try:
+            out, err = proc.communicate(timeout=20)
+        except subprocess.TimeoutExpired:  # where is it stuck? (seen in full runs only)
+            proc.send_signal(signal.SIGABRT)
+            out, err = proc.communicate(timeout=20)
+            pytest.fail(f"the player did not stop within 20 s of SIGINT; its stacks:\n{err}")
     finally:
         proc.kill()
     assert proc.returncode == 0, out + err
