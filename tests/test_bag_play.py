@@ -4,6 +4,7 @@ import os
 import re
 import shutil
 import subprocess
+import sys
 import time
 
 import pytest
@@ -150,8 +151,18 @@ def test_clock_loop_and_ctrl_c(control_bag, ros_probe, ros_domain):
 
     ticks = []
     ros_probe.node.create_subscription(Clock, "/clock", ticks.append, 100)
+    # start it with SIGINT at its default: in full runs the player was found looping on after
+    # SIGINT (its stack, dumped below, in the playing loop), as if it had inherited an ignored
+    # SIGINT; a disposition reset here survives the exec into the player
+    default_sigint = (
+        "import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_DFL); "
+        "os.execv(sys.argv[1], sys.argv[1:])"
+    )
     proc = subprocess.Popen(
         [
+            sys.executable,
+            "-c",
+            default_sigint,
             str(REPO / "dlgpd"),
             "bag",
             "play",
