@@ -61,17 +61,11 @@ def run_evaluation(args) -> int:
         dynamics = Dynamics(model, evidence)
     elif args.success_model:
         from gp_dynamics.labelled import LabelledMean
-        from gp_dynamics.success import SuccessModel
+        from gp_dynamics.success import load_success_record
 
-        record = json.loads(Path(args.success_model).read_text())
-        if record.get("model_checkpoint_id") not in ("", loaded.checkpoint_id):
-            raise ValueError(
-                f"{args.success_model} belongs to model {record.get('model_checkpoint_id')}, "
-                f"not {loaded.checkpoint_id}"
-            )
+        success, _ = load_success_record(args.success_model, loaded.checkpoint_id)
         dynamics = LabelledMean(
-            *mean_snapshots(model, evidence, args.posterior, args.inducing_points),
-            SuccessModel.from_dict(record["success_model"]),
+            *mean_snapshots(model, evidence, args.posterior, args.inducing_points), success
         )
         print(f"evaluate: planning on {args.success_model} (reward: labels)", flush=True)
     else:

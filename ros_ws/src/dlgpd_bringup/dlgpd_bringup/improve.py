@@ -92,13 +92,13 @@ class LabelSet:
 
 
 def labelled_episode(frames: list, labels, mode: str) -> tuple[np.ndarray, ...]:
-    """(latents, actions, labels) of an episode's labelled frames; in frame mode a frame the
-    labeller did not mark counts as failed (a person presses only while it is solved)."""
+    """(latents, actions, labels) of an episode's labelled frames, ``labels`` as (frame, 1 or
+    0); in frame mode a frame the labeller did not mark counts as failed (a person presses only
+    while it is solved)."""
     marks = np.full(len(frames), -1.0)
-    for label in labels:
-        k = round(label.stamp_ns / 1e9 / DT)
+    for k, value in labels:
         if 0 <= k < len(frames):
-            marks[k] = label.label
+            marks[k] = value
     if mode == "frame":
         marks[marks < 0] = 0.0
     keep = np.flatnonzero(marks >= 0)
@@ -113,7 +113,7 @@ def episode_evidence(frames: list, episode: int, loaded: LoadedModel) -> Evidenc
     actions = torch.tensor(np.stack([f[1] for f in frames[:-1]]), dtype=torch.float32)
     live = LiveEpisode(
         episode,
-        "pendulum",
+        TASK_NAME,
         "standard",
         latents[:-1],
         actions,
@@ -176,6 +176,7 @@ def improve(
                 ),
             )
             sent = replay_episode([f[2] for f in frames], DT, index, judge, Labeler(label_config))
+            marked = [(round(lab.stamp_ns / 1e9 / DT), lab.label) for lab in sent]  # by frame
             if bag is not None:  # the episode as the live graph would have recorded it
                 bag.write_episode(
                     index,
@@ -185,9 +186,9 @@ def improve(
                     np.array([[f[2][1]] for f in frames]),
                     np.stack([f[1] for f in frames[:-1]]),
                     np.full(len(frames) - 1, np.nan),  # no dense reward is published
-                    [(round(lab.stamp_ns / 1e9 / DT), lab.label) for lab in sent],
+                    marked,
                 )
-            s, a, y = labelled_episode(frames, sent, config.mode)
+            s, a, y = labelled_episode(frames, marked, config.mode)
             if len(y):
                 labels.add(s, a, y)
                 new["solved"] += int(y.sum())
