@@ -66,6 +66,23 @@ def test_tiny_train_and_evaluate_end_to_end(tmp_path, ros_domain):
     data = json.loads(report.read_text())
     assert len(data["episodes"]) == 1 and len(data["episodes"][0]["rewards"]) == 10
     assert data["successes"] in (0, 1) and data["mean_return"] == data["episodes"][0]["return"]
+    # the verdict set: the held-out episodes and the training episodes after the GP evidence
+    judged = record["validation"]["verdict_set"]
+    assert judged["held_out"] == 10 and judged["episodes"] == 10  # 2 training < 50 evidence
+    assert record["fitness"]["latent_rmse"] == judged["latent_rmse"][-1]
+    # `judge` on the bag: GPs on 5 rollouts predict the other 7; --write appends it
+    result = dlgpd("judge", "--model", out, "--bags", bag, "--evidence-rollouts", "5", "--write")
+    assert result.returncode in (0, 1), result.stderr[-2000:]
+    assert "on 7 episodes of" in result.stdout and "only 7 of the 150 episodes" in result.stdout
+    after = json.loads((out / "model.json").read_text())
+    (entry,) = after["judgements"]
+    assert entry["episodes"] == 7 and entry["evidence_rollouts"] == 5
+    assert entry["bags"][0]["sha256"] == record["source_bags"][0]["sha256"]
+    assert entry["fitness"]["fit"] is (result.returncode == 0)
+    assert after["checkpoint_id"] == record["checkpoint_id"]
+    assert {k: after[k] for k in record} == record  # nothing else in the record changed
+    too_few = dlgpd("judge", "--model", out, "--bags", bag, "--evidence-rollouts", "12")
+    assert too_few.returncode == 2 and "at least one more to predict" in too_few.stderr
 
 
 @pytest.mark.slow
@@ -86,10 +103,9 @@ def test_retries_train_the_next_seed_while_unfit_and_keep_the_best(tmp_path, ros
     attempts = record["attempts"]
     assert [a["seed"] for a in attempts] == [5, 6] and not any(a["fit"] for a in attempts)
 
-    def margin(a):
-        return max(a["latent_rmse"] / 0.2, a["image_mae"] / 0.02)
+    from gp_dynamics.fitness import margin
 
-    best = min(attempts, key=margin)
+    best = min(attempts, key=lambda a: margin(a["latent_rmse"], a["image_mae"]))
     assert record["checkpoint_id"] == best["checkpoint_id"] and record["seed"] == best["seed"]
     assert load_model(out).checkpoint_id == best["checkpoint_id"]  # weights and record agree
     for a in attempts:

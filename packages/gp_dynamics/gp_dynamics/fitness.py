@@ -1,26 +1,49 @@
-"""Is a trained model fit for control? A verdict from held-out data alone (no simulator).
+"""Is a trained model fit for control? A verdict from recorded data alone (no simulator).
 
-``dlgpd train`` holds out whole episodes and rolls the transition GPs' mean forward open loop
-from three encoded observations of each (its first step, the last that leaves a full horizon,
-and between) with the recorded actions (``training.validate``). A model whose latent
+The transition GPs, conditioned on 50 rollouts, roll their mean forward open loop from three
+encoded observations of each judged episode (its first step, the last that leaves a full
+horizon, and between) with the recorded actions (``training.validate``). A model whose latent
 prediction drifts within a planning-relevant horizon misleads the planner whatever the
-optimiser: the bad retrained models of issue 15 drifted to a normalised latent RMSE of 0.446
-(first steps only) and 0.314 (three starts; 0/9 swing-ups) at 10 steps, where models that
-control (shipped: 0.061 first steps, 0.075 three starts; the seed-1 retrain that the paper's
-CEM swings up: 0.087) stay below 0.1. The rule uses only images, actions and rewards of
-held-out episodes, so it applies to a real robot's recordings as well.
+optimiser. The rule uses only images, actions and rewards, so it applies to a real robot's
+recordings as well.
+
+Which episodes are judged matters more than the threshold. ``dlgpd train`` used to judge the
+10 held-out episodes alone; that estimate is too noisy: a retrain that swings up 0/9 scored
+0.163 on them, where any 150 other episodes (of its own bag, two other bags, or 15 disjoint
+sets of 10 from a fourth: 0.29-0.65) put it at 0.42-0.53. So the verdict now judges
+``VERDICT_EPISODES`` episodes outside the GP's evidence: the held-out ones plus training
+episodes the GPs were not conditioned on (the transition GP predicts them open loop from
+evidence it has not seen them in; the encoder has, which measured no advantage: the same
+models judged on 150 episodes of a bag none of them trained on score within 0.03 of it when
+they are good and within 0.09 when they are bad, not lower on the whole). On such sets the 15
+models of issue 15 with a known outcome fall into two groups: every one at or above 0.41
+failed (9 swung up 0/9; 2 failed their first two trials and were stopped), the four below
+0.24 scored 0.12 (the shipped model, 9/9), 0.21 (7/9), 0.24 (8/9) and 0.20 (3/9: the one this
+rule misjudges; the evidence draw does not explain it). The latent threshold sits between the
+groups.
 """
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
-# Thresholds (normalised latent units, pixel intensity in [0, 1]) at the validation horizon.
-MAX_LATENT_RMSE = 0.2
+# Thresholds (normalised latent units, pixel intensity in [0, 1]) at the validation horizon, on
+# VERDICT_EPISODES episodes outside the GP evidence.
+MAX_LATENT_RMSE = 0.3
 MAX_IMAGE_MAE = 0.02
+VERDICT_EPISODES = 150
 RULE = (
-    f"open-loop prediction of held-out episodes at the validation horizon: normalised latent "
-    f"RMSE <= {MAX_LATENT_RMSE} and decoded-image MAE <= {MAX_IMAGE_MAE}"
+    f"open-loop prediction of up to {VERDICT_EPISODES} recorded episodes outside the GP "
+    f"evidence at the validation horizon: normalised latent RMSE <= {MAX_LATENT_RMSE} and "
+    f"decoded-image MAE <= {MAX_IMAGE_MAE}"
+)
+# Records written before the verdict set existed: the 10 held-out episodes, judged by the
+# thresholds of that time.
+LEGACY_MAX_LATENT_RMSE = 0.2
+LEGACY_RULE = (
+    f"open-loop prediction of the held-out episodes at the validation horizon: normalised "
+    f"latent RMSE <= {LEGACY_MAX_LATENT_RMSE} and decoded-image MAE <= {MAX_IMAGE_MAE} (an "
+    "older record: judged on its few held-out episodes only; `dlgpd judge` re-judges it)"
 )
 
 
@@ -30,11 +53,11 @@ def margin(latent_rmse: float, image_mae: float) -> float:
     return max(latent_rmse / MAX_LATENT_RMSE, image_mae / MAX_IMAGE_MAE)
 
 
-# A fit verdict is necessary, not sufficient: two retrains it judged fit (issue 15's
-# --initial-std runs) swung up 0/9 and 3/9, the first one failing with the paper's CEM too.
+# A fit verdict is necessary, not sufficient: one retrain it judges fit swung up 3/9.
 FIT_CAVEAT = (
-    "held-out prediction is good, which control needs but which does not promise it (2 of the "
-    "13 retrains evaluated so far were judged fit and failed): evaluate before relying on the model"
+    "open-loop prediction is good, which control needs but which does not promise it (of the 4 "
+    "models of issue 15's study this rule judges fit, one swung up only 3/9): evaluate before "
+    "relying on the model"
 )
 
 
@@ -46,6 +69,7 @@ class Verdict:
     image_mae: float
     horizon: int
     rule: str = RULE
+    max_latent_rmse: float = MAX_LATENT_RMSE
 
     def as_dict(self) -> dict:
         return asdict(self) | {"reasons": list(self.reasons)}
@@ -53,7 +77,7 @@ class Verdict:
     def summary(self) -> str:
         head = "FIT for control" if self.fit else "NOT FIT for control"
         numbers = (
-            f"latent RMSE h{self.horizon} {self.latent_rmse:.3f} (max {MAX_LATENT_RMSE}), "
+            f"latent RMSE h{self.horizon} {self.latent_rmse:.3f} (max {self.max_latent_rmse}), "
             f"image MAE h{self.horizon} {self.image_mae:.4f} (max {MAX_IMAGE_MAE})"
         )
         if self.fit:
@@ -62,7 +86,8 @@ class Verdict:
 
 
 def verdict(validation: dict) -> Verdict:
-    """The verdict on ``training.validate``'s record; unfit when the record is missing."""
+    """The verdict on ``training.validate``'s record (its ``verdict_set`` when it has one, else
+    the older held-out-only numbers and thresholds); unfit when the record is missing."""
     if not validation or not validation.get("latent_rmse"):
         return Verdict(
             False,
@@ -71,25 +96,49 @@ def verdict(validation: dict) -> Verdict:
             float("nan"),
             0,
         )
-    latent = float(validation["latent_rmse"][-1])
-    image = float(validation["image_mae"][-1])
+    judged = validation.get("verdict_set")
+    if judged:
+        return judge(judged["latent_rmse"][-1], judged["image_mae"][-1], judged["horizon"])
+    return judge(
+        validation["latent_rmse"][-1],
+        validation["image_mae"][-1],
+        validation["horizon"],
+        LEGACY_MAX_LATENT_RMSE,
+        LEGACY_RULE,
+    )
+
+
+def judge(
+    latent: float,
+    image: float,
+    horizon: int,
+    max_latent: float = MAX_LATENT_RMSE,
+    rule: str = RULE,
+) -> Verdict:
+    """The verdict on one set's open-loop numbers at ``horizon``."""
+    latent, image = float(latent), float(image)
     reasons = []
-    if not latent <= MAX_LATENT_RMSE:  # NaN fails too
+    if not latent <= max_latent:  # NaN fails too
         reasons.append(
-            f"the latent prediction drifts (RMSE {latent:.3f} > {MAX_LATENT_RMSE} after "
-            f"{validation['horizon']} steps): retrain (another --seed, more epochs or data)"
+            f"the latent prediction drifts (RMSE {latent:.3f} > {max_latent} after "
+            f"{horizon} steps): retrain (another --seed, more epochs or data)"
         )
     if not image <= MAX_IMAGE_MAE:
         reasons.append(
             f"predicted images are off (MAE {image:.4f} > {MAX_IMAGE_MAE}): the decoder or "
             "the dynamics did not converge"
         )
-    return Verdict(not reasons, tuple(reasons), latent, image, int(validation["horizon"]))
+    return Verdict(not reasons, tuple(reasons), latent, image, int(horizon), rule, max_latent)
 
 
 def recorded_verdict(record: dict) -> Verdict | None:
-    """The verdict stored in a model's ``model.json`` record, recomputed from its validation
-    (so models trained before verdicts existed get one too); None without validation."""
+    """The verdict of a model's ``model.json`` record: its latest ``dlgpd judge`` judgement
+    when it has one, else recomputed from its training validation (so models trained before
+    verdicts existed get one too); None without either."""
+    judgements = record.get("judgements")
+    if judgements:
+        last = judgements[-1]
+        return judge(last["latent_rmse"][-1], last["image_mae"][-1], last["horizon"])
     validation = record.get("validation")
     return verdict(validation) if validation else None
 

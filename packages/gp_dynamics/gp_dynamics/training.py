@@ -29,7 +29,7 @@ from torch.nn import functional as F
 
 from gp_dynamics.data import Rollouts
 from gp_dynamics.evidence import build_evidence, encode_rollouts
-from gp_dynamics.fitness import margin
+from gp_dynamics.fitness import VERDICT_EPISODES, margin
 from gp_dynamics.gps import enforce_noise_floor, hyperparameters, snr_penalty
 from gp_dynamics.model import DLGPDModel, Dynamics
 from gp_dynamics.posterior import MEAN_IDENTITY, GPHyper, GPPosterior
@@ -54,11 +54,14 @@ class TrainConfig:
     ``fast`` (default): 32x32 network, batch 512, Adam 3e-3, and the transition-GP term weighted
     by 20 - with weight 1 the encoder had not learned the velocity after 60 epochs.
 
+    ``verdict_episodes``: the fitness verdict judges this many episodes outside the
+    validation's GP evidence (``verdict_order``: the ``validation_episodes`` held-out ones, then
+    training episodes); they are predicted, not trained on, so the training is unchanged.
     ``final_learning_rate``: the learning rate decays along a half cosine from
     ``learning_rate`` at the first epoch to this at the last (None: constant).
     ``select_every``: every that many epochs from ``select_from`` x ``epochs`` on, the model is
-    validated (open-loop latent RMSE and image MAE at ``validation_horizon`` on the held-out
-    episodes, the numbers the fitness verdict judges) and the checkpoint with the best
+    validated (open-loop latent RMSE and image MAE at ``validation_horizon`` on the verdict
+    set, the numbers the fitness verdict judges) and the checkpoint with the best
     verdict margin (the larger of the two over its threshold) is the one kept (0: the last
     epoch's weights, whatever they predict).
     ``transition_warmup``: the transition-GP weight rises linearly from
@@ -100,6 +103,7 @@ class TrainConfig:
     validation_episodes: int = 10
     validation_evidence: int = 50
     validation_horizon: int = 10
+    verdict_episodes: int = VERDICT_EPISODES
     threads: int = 2
     final_learning_rate: float | None = None
     select_every: int = 0
@@ -490,6 +494,7 @@ def train(
     order = torch.randperm(rollouts.episodes, generator=generator)
     n_val = min(config.validation_episodes, max(0, rollouts.episodes - 2))
     train_set, val_set = rollouts.subset(order[n_val:]), rollouts.subset(order[:n_val])
+    judged_set = rollouts.subset(verdict_order(order, n_val, config))
     per_episode = rollouts.actions.shape[1]
     action_dim = rollouts.actions.shape[-1]
     model = _fresh_model(network, action_dim, train_set, per_episode, config, init)
@@ -530,7 +535,7 @@ def train(
                 _train_epoch(model, optimiser, generator, train_set, config, e)
                 for e in range(warm)
             ]
-            score = checkpoint_score(model, train_set, val_set, config)
+            score = checkpoint_score(model, train_set, judged_set, config)
             score["loss"] = own_logs[-1].loss
             rank = score["margin"] if config.candidate_score == "verdict" else score["loss"]
             candidates.append({"seed": seed, "epochs": warm, **score})
@@ -563,7 +568,7 @@ def train(
         entry = _train_epoch(model, optimiser, generator, train_set, config, epoch)
         logs.append(entry)
         if n_val and config.selects_at(epoch + 1):
-            score = checkpoint_score(model, train_set, val_set, config)
+            score = checkpoint_score(model, train_set, judged_set, config)
             selection.append({"epoch": epoch + 1, **score})
             if best is None or score["margin"] < best["score"]:
                 best = {
@@ -599,6 +604,10 @@ def train(
     model.eval()
     finalise_normalisation(model, train_set)
     validation = validate(model, train_set, val_set, config) if n_val else {}
+    if n_val:
+        validation["verdict_set"] = verdict_record(
+            validate(model, train_set, judged_set, config), n_val
+        )
     if selection:
         validation["selection"] = {
             "every": config.select_every,
@@ -611,18 +620,39 @@ def train(
     return model, logs, validation
 
 
+def verdict_order(order: torch.Tensor, n_val: int, config: TrainConfig) -> torch.Tensor:
+    """The episodes the fitness verdict judges (indices into the rollouts, in ``order``): the
+    ``n_val`` held-out ones, then training episodes after the first ``validation_evidence``
+    (the validation's GP evidence), up to ``verdict_episodes`` in all (``fitness``'s docstring
+    says why the held-out episodes alone are not enough)."""
+    if not n_val:
+        return order[:0]
+    skip = n_val + config.validation_evidence
+    extra = max(0, config.verdict_episodes - n_val)
+    return torch.cat([order[:n_val], order[skip : skip + extra]])
+
+
+def verdict_record(validation: dict, held_out: int) -> dict:
+    """What ``validation["verdict_set"]`` keeps of a ``validate`` run on the verdict set."""
+    keys = ("episodes", "evidence_rollouts", "horizon", "latent_rmse", "image_mae")
+    return {k: validation[k] for k in keys} | {
+        "held_out": held_out,
+        "reward_rmse_open_loop": validation["reward_rmse_open_loop"],
+    }
+
+
 @torch.no_grad()
 def checkpoint_score(
-    model: DLGPDModel, train_set: Rollouts, val_set: Rollouts, config: TrainConfig
+    model: DLGPDModel, train_set: Rollouts, judged_set: Rollouts, config: TrainConfig
 ) -> dict:
-    """The selection score of the weights as they are now: the held-out validation's open-loop
+    """The selection score of the weights as they are now: the verdict set's open-loop
     latent RMSE and image MAE at the validation horizon (the numbers the fitness verdict
     judges) and their ``margin`` (``fitness.margin``, lower is better). Leaves the model in
     training mode; draws no random numbers, so a run with selection trains exactly as one
     without."""
     model.eval()
     finalise_normalisation(model, train_set)
-    v = validate(model, train_set, val_set, config)
+    v = validate(model, train_set, judged_set, config)
     model.train()
     latent, image = v["latent_rmse"][-1], v["image_mae"][-1]
     return {"latent_rmse": latent, "image_mae": image, "margin": margin(latent, image)}

@@ -1,28 +1,47 @@
-"""The fitness verdict separates the models of issue 15 by their held-out validation."""
+"""The fitness verdict separates the models of issue 15 by their open-loop validation."""
 
 import json
 from pathlib import Path
 
 import pytest
-from gp_dynamics.fitness import MAX_LATENT_RMSE, recorded_verdict, verdict
+from gp_dynamics.fitness import (
+    LEGACY_MAX_LATENT_RMSE,
+    MAX_LATENT_RMSE,
+    recorded_verdict,
+    verdict,
+)
 
 REPO = Path(__file__).resolve().parents[3]
 
 
-def _validation(latent_h10, image_h10):
+def _curve(last):
+    return [0.01] * 9 + [last]
+
+
+def _validation(latent_h10, image_h10, held_out=(0.05, 0.005)):
+    """A training record: held-out numbers plus the verdict set's."""
     return {
         "horizon": 10,
-        "latent_rmse": [0.01] * 9 + [latent_h10],
-        "image_mae": [0.005] * 9 + [image_h10],
+        "latent_rmse": _curve(held_out[0]),
+        "image_mae": _curve(held_out[1]),
+        "verdict_set": {
+            "horizon": 10,
+            "episodes": 150,
+            "held_out": 10,
+            "latent_rmse": _curve(latent_h10),
+            "image_mae": _curve(image_h10),
+        },
     }
 
 
 @pytest.mark.parametrize(
     ("latent", "image", "fit"),
-    [
-        (0.061, 0.010, True),  # the shipped model: 9/9 swing-ups
-        (0.087, 0.010, True),  # retrained seed 1: the paper CEM swings it up
-        (0.446, 0.026, False),  # retrained seed 0: fails even with the paper CEM
+    [  # verdict-set numbers of fitness.py's table (own training bag, 150 episodes)
+        (0.123, 0.0137, True),  # the shipped model: 9/9 swing-ups
+        (0.235, 0.0194, True),  # train_s31 seed 0: 8/9
+        (0.209, 0.0208, False),  # train_s32 seed 0: 7/9, its images just off
+        (0.415, 0.0312, False),  # the best of the 0/9 runs
+        (0.532, 0.0197, False),  # --initial-std on train_s31: held-out alone said 0.163, fit
         (0.15, 0.03, False),  # images off alone is enough
         (float("nan"), 0.01, False),  # a diverged run is never fit
     ],
@@ -32,6 +51,19 @@ def test_verdict_on_the_issues_models(latent, image, fit):
     assert v.fit is fit
     assert bool(v.reasons) is (not fit)
     assert ("NOT FIT" in v.summary()) is (not fit)
+    assert v.max_latent_rmse == MAX_LATENT_RMSE
+
+
+def test_the_verdict_set_rules_not_the_few_held_out_episodes():
+    v = verdict(_validation(0.532, 0.0197, held_out=(0.163, 0.0142)))
+    assert not v.fit and v.latent_rmse == 0.532
+
+
+def test_an_older_record_is_judged_on_its_held_out_episodes_by_the_old_limit():
+    old = {"horizon": 10, "latent_rmse": _curve(0.25), "image_mae": _curve(0.01)}
+    v = verdict(old)
+    assert not v.fit and v.max_latent_rmse == LEGACY_MAX_LATENT_RMSE
+    assert "dlgpd judge" in v.rule
 
 
 def test_no_validation_is_unfit_and_says_why():
@@ -39,7 +71,31 @@ def test_no_validation_is_unfit_and_says_why():
     assert not v.fit and "no held-out validation" in v.reasons[0]
 
 
+def test_the_newest_judgement_is_the_models_verdict():
+    record = {"validation": _validation(0.1, 0.01)}
+    assert recorded_verdict(record).fit
+    bad = {"horizon": 10, "latent_rmse": _curve(0.5), "image_mae": _curve(0.01)}
+    good = {"horizon": 10, "latent_rmse": _curve(0.1), "image_mae": _curve(0.01)}
+    assert not recorded_verdict(record | {"judgements": [good, bad]}).fit
+    assert recorded_verdict(record | {"judgements": [bad, good]}).fit
+
+
 def test_shipped_model_is_judged_fit_from_its_record():
     record = json.loads((REPO / "models" / "pendulum" / "model.json").read_text())
     v = recorded_verdict(record)
     assert v is not None and v.fit and v.latent_rmse < MAX_LATENT_RMSE
+    assert record["judgements"], "the shipped model carries a judgement on unseen data"
+
+
+def test_the_verdict_set_is_the_held_out_episodes_then_training_ones_outside_the_evidence():
+    import torch
+    from gp_dynamics.training import TrainConfig, verdict_order
+
+    order = torch.randperm(500, generator=torch.Generator().manual_seed(0))
+    picked = verdict_order(order, 10, TrainConfig())
+    assert len(picked) == 150 and picked[:10].tolist() == order[:10].tolist()
+    evidence = set(order[10:60].tolist())  # validate's GP evidence: the first 50 training ones
+    assert not evidence & set(picked.tolist())
+    assert picked[10:].tolist() == order[60:200].tolist()
+    assert verdict_order(order[:40], 10, TrainConfig()).tolist() == order[:10].tolist()
+    assert len(verdict_order(order, 0, TrainConfig())) == 0

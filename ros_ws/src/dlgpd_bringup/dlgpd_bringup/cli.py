@@ -170,6 +170,12 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return run_evaluation(args)
 
 
+def _cmd_judge(args: argparse.Namespace) -> int:
+    from dlgpd_bringup.judge_cmd import run_judge
+
+    return run_judge(args)
+
+
 def _cmd_yardstick(args: argparse.Namespace) -> int:
     from dlgpd_bringup.yardstick import run_yardstick
 
@@ -581,6 +587,24 @@ def build_parser() -> argparse.ArgumentParser:
         "returns reported are still the simulator's dense reward",
     )
     ev.set_defaults(func=_cmd_evaluate)
+    jd = sub.add_parser(
+        "judge",
+        help="the fitness verdict of a model on any recording (data only, no simulator)",
+        description="Conditions the GPs on the first --evidence-rollouts rollouts of the bags "
+        "and predicts the next --episodes open loop; prints the verdict (exit status 0 fit, 1 "
+        "not fit) and with --write appends it to the model's model.json, where it becomes the "
+        "model's verdict (the weights are untouched).",
+    )
+    jd.add_argument("--model", required=True, help="model folder")
+    jd.add_argument("--bags", nargs="+", required=True, help="recorded bags (best: unseen)")
+    jd.add_argument(
+        "--episodes", type=int, default=150, help="episodes to predict (more: less noise)"
+    )
+    jd.add_argument("--evidence-rollouts", type=int, default=50, help="GP evidence rollouts")
+    jd.add_argument("--threads", type=int, default=2, help="torch threads")
+    jd.add_argument("--write", action="store_true", help="append the judgement to model.json")
+    jd.set_defaults(func=_cmd_judge)
+
     ys = sub.add_parser(
         "yardstick",
         help="swing-up trials planned on the true dynamics (perfect-model CEM)",

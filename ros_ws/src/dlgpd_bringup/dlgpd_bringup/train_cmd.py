@@ -63,7 +63,7 @@ def plot_losses(logs, path: Path, selection: dict | None = None) -> None:
         kept = next(p for p in points if p["epoch"] == selection["chosen_epoch"])
         axes[3].plot([kept["epoch"]], [kept["latent_rmse"]], "r*", markersize=14, label="kept")
         axes[3].axhline(MAX_LATENT_RMSE, color="k", linestyle="--", label="fitness limit")
-        axes[3].set(title="held-out open-loop latent RMSE", xlabel="epoch", yscale="log")
+        axes[3].set(title="verdict-set open-loop latent RMSE", xlabel="epoch", yscale="log")
         axes[3].legend()
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -361,6 +361,14 @@ def _train_one(args) -> None:
             f"{val['image_mae'][0]:.4f} h{val['horizon']} {val['image_mae'][-1]:.4f}; "
             f"one-step reward RMSE {val['reward_rmse_one_step']:.3f}"
         )
+        judged = val.get("verdict_set")
+        if judged:
+            print(
+                f"  verdict set ({judged['episodes']} episodes outside the GP evidence: the "
+                f"{judged['held_out']} held-out and {judged['episodes'] - judged['held_out']} "
+                f"training episodes): latent RMSE h{judged['horizon']} "
+                f"{judged['latent_rmse'][-1]:.3f}, image MAE {judged['image_mae'][-1]:.4f}"
+            )
         for c in val.get("candidates", []):
             print(
                 f"  candidate seed {c['seed']} after {c['epochs']} epochs: open-loop latent "
