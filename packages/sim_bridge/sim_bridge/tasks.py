@@ -1,0 +1,286 @@
+"""The task layer: a task = MJCF model + camera + reset distribution + reward + success rule +
+named variants + action bounds, registered by name; ``TaskEnv`` runs any of them.
+
+A task's state is MuJoCo's (qpos, qvel) over its named joints (``joint_names``, the order of
+``joint_states``); an action is ``action_dim`` efforts within +-``action_limit``, sanitised by
+``sanitize_action`` (wrong length or non-finite -> zeros, out of range -> clipped; what was
+wrong is returned so that callers count it). ``TaskEnv("pendulum")`` steps exactly as
+``env.PendulumEnv`` (tested bit for bit); ``cartpole`` and ``reacher`` are documented in their
+modules. Downstream code asks the task for sizes instead of assuming the pendulum's.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from sim_bridge import cartpole, pendulum, reacher
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+import mujoco  # noqa: E402  (MUJOCO_GL must be set before the import)
+
+INITIAL_STATES = ("random", "swingup", "goal")
+# The pendulum is solved when up and nearly still: |wrap(theta)| <= 0.3 rad and |theta_dot| <=
+# 1.5 rad/s, the scripted labeller's default judge (a trial in the evaluation's success band,
+# reward > -1 over its last 25 steps, is inside it).
+PENDULUM_SOLVED = (0.3, 1.5)
+
+
+@dataclass(frozen=True)
+class Task:
+    """What the simulator needs to know about one task (all of it plain functions)."""
+
+    name: str
+    dt: float  # control period, seconds
+    substeps: int  # physics steps per control step
+    joint_names: tuple[str, ...]
+    action_limit: tuple[float, ...]  # per action dimension, symmetric
+    variants: dict[str, Any]
+    mjcf: Callable[[Any, int], str]  # (variant, image size) -> MJCF
+    initial_state: Callable[[np.random.Generator, str, Any], tuple[np.ndarray, np.ndarray]]
+    actuation: Callable[[Any, np.ndarray], np.ndarray]  # sanitised action -> actuator ctrl
+    reward: Callable[[np.ndarray, np.ndarray, np.ndarray, Any], float]  # pre-step state, ctrl
+    solved: Callable[[np.ndarray, np.ndarray, Any], bool]
+    max_speed: float | None = None  # velocity clip after each step (gym's pendulum)
+
+    @property
+    def action_dim(self) -> int:
+        return len(self.action_limit)
+
+    @property
+    def state_dim(self) -> int:
+        return 2 * len(self.joint_names)
+
+    def variant(self, name: str):
+        try:
+            return self.variants[name]
+        except KeyError:
+            raise ValueError(
+                f"unknown {self.name} variant {name!r}; expected one of {sorted(self.variants)}"
+            ) from None
+
+
+def _pendulum_initial(rng, initial, variant):
+    if initial == "random":
+        theta = rng.uniform(-math.pi, math.pi)
+        theta_dot = rng.uniform(-pendulum.MAX_SPEED, pendulum.MAX_SPEED)
+    elif initial == "swingup":
+        theta = math.pi + rng.uniform(-0.05, 0.05)
+        theta_dot = rng.uniform(-0.05, 0.05)
+    elif initial == "goal":
+        theta = rng.uniform(-0.1, 0.1)
+        theta_dot = rng.uniform(-0.5, 0.5)
+    else:
+        raise ValueError(f"initial must be one of {INITIAL_STATES}, got {initial!r}")
+    return np.array([theta]), np.array([theta_dot])
+
+
+TASKS: dict[str, Task] = {
+    pendulum.TASK_NAME: Task(
+        name=pendulum.TASK_NAME,
+        dt=pendulum.DT,
+        substeps=1,
+        joint_names=(pendulum.JOINT_NAME,),
+        action_limit=(pendulum.MAX_TORQUE,),
+        variants=pendulum.VARIANTS,
+        mjcf=pendulum.mjcf,
+        initial_state=_pendulum_initial,
+        actuation=lambda v, a: np.clip(
+            v.action_sign * np.asarray(a, dtype=np.float64),
+            -pendulum.MAX_TORQUE,
+            pendulum.MAX_TORQUE,
+        ),
+        reward=lambda qpos, qvel, ctrl, v: pendulum.reward(qpos[0], qvel[0], ctrl[0]),
+        solved=lambda qpos, qvel, v: bool(
+            abs(float(pendulum.angle_normalize(qpos[0]))) <= PENDULUM_SOLVED[0]
+            and abs(float(qvel[0])) <= PENDULUM_SOLVED[1]
+        ),
+        max_speed=pendulum.MAX_SPEED,
+    ),
+    cartpole.TASK_NAME: Task(
+        name=cartpole.TASK_NAME,
+        dt=cartpole.DT,
+        substeps=cartpole.SUBSTEPS,
+        joint_names=cartpole.JOINT_NAMES,
+        action_limit=(cartpole.ACTION_LIMIT,),
+        variants=cartpole.VARIANTS,
+        mjcf=cartpole.mjcf,
+        initial_state=lambda rng, initial, v: cartpole.initial_state(rng, initial),
+        actuation=cartpole.actuation,
+        reward=lambda qpos, qvel, ctrl, v: cartpole.reward(qpos, qvel, ctrl),
+        solved=lambda qpos, qvel, v: cartpole.solved(qpos, qvel),
+    ),
+    reacher.TASK_NAME: Task(
+        name=reacher.TASK_NAME,
+        dt=reacher.DT,
+        substeps=reacher.SUBSTEPS,
+        joint_names=reacher.JOINT_NAMES,
+        action_limit=(reacher.ACTION_LIMIT, reacher.ACTION_LIMIT),
+        variants=reacher.VARIANTS,
+        mjcf=reacher.mjcf,
+        initial_state=reacher.initial_state,
+        actuation=reacher.actuation,
+        reward=lambda qpos, qvel, ctrl, v: reacher.reward_of(qpos, ctrl, v.target),
+        solved=lambda qpos, qvel, v: bool(
+            np.linalg.norm(reacher.fingertip(qpos) - np.asarray(v.target))
+            < reacher.SOLVED_DISTANCE
+        ),
+    ),
+}
+
+
+def get_task(name: str) -> Task:
+    try:
+        return TASKS[name]
+    except KeyError:
+        raise ValueError(f"unknown task {name!r}; expected one of {sorted(TASKS)}") from None
+
+
+def sanitize_action(command, task: Task) -> tuple[np.ndarray, str]:
+    """A finite, in-range action for ``task`` and what was wrong with ``command``: "" (fine),
+    "length" (wrong length -> zeros), "nonfinite" (NaN/inf anywhere -> zeros) or "clipped"."""
+    values = np.asarray(command, dtype=np.float64).reshape(-1)
+    if values.shape[0] != task.action_dim:
+        return np.zeros(task.action_dim), "length"
+    if not np.all(np.isfinite(values)):
+        return np.zeros(task.action_dim), "nonfinite"
+    limit = np.asarray(task.action_limit)
+    clipped = np.clip(values, -limit, limit)
+    return clipped, ("clipped" if np.any(clipped != values) else "")
+
+
+@dataclass(frozen=True)
+class TaskStep:
+    """What one control step did: the actuator controls applied (after the variant's sign or
+    motor swap) and the reward of the pre-step state."""
+
+    ctrl: np.ndarray
+    reward: float
+
+
+class TaskEnv:
+    """Reset / step / render any registered task on MuJoCo (ROS-free).
+
+    Args:
+        task: a ``TASKS`` name. variant: one of the task's variants.
+        image_size: square camera resolution in pixels. seed: seed of the start sampler.
+    """
+
+    def __init__(
+        self,
+        task: str = "pendulum",
+        variant: str = "standard",
+        image_size: int = 64,
+        seed: int = 0,
+    ) -> None:
+        if image_size < 16 or image_size > 1024:
+            raise ValueError(f"image_size must be in [16, 1024], got {image_size}")
+        self.task = get_task(task)
+        self.image_size = image_size
+        self._rng = np.random.default_rng(seed)
+        self._renderer: mujoco.Renderer | None = None
+        self.set_variant(variant)
+
+    def set_variant(self, name: str) -> None:
+        """Rebuild the model for another variant; keeps the current state."""
+        variant = self.task.variant(name)
+        state = self.state() if hasattr(self, "data") else None
+        self.variant = variant
+        self.model = mujoco.MjModel.from_xml_string(self.task.mjcf(variant, self.image_size))
+        self.data = mujoco.MjData(self.model)
+        self._qpos = [self.model.jnt_qposadr[self._joint(j)] for j in self.task.joint_names]
+        self._qvel = [self.model.jnt_dofadr[self._joint(j)] for j in self.task.joint_names]
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        if state is not None:
+            self.set_state(*state)
+        else:
+            mujoco.mj_forward(self.model, self.data)
+
+    def _joint(self, name: str) -> int:
+        index = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, name)
+        if index < 0:
+            raise ValueError(f"task {self.task.name}: its MJCF has no joint {name!r}")
+        return index
+
+    def seed(self, seed: int) -> None:
+        self._rng = np.random.default_rng(seed)
+
+    @property
+    def time(self) -> float:
+        return float(self.data.time)
+
+    def state(self) -> tuple[np.ndarray, np.ndarray]:
+        """(qpos, qvel) of the task's joints, in ``joint_names`` order (copies)."""
+        return self.data.qpos[self._qpos].copy(), self.data.qvel[self._qvel].copy()
+
+    def set_state(self, qpos, qvel) -> None:
+        qpos = np.asarray(qpos, dtype=np.float64).reshape(-1)
+        qvel = np.asarray(qvel, dtype=np.float64).reshape(-1)
+        n = len(self.task.joint_names)
+        if qpos.shape != (n,) or qvel.shape != (n,):
+            raise ValueError(f"task {self.task.name} has {n} joints; got {qpos} / {qvel}")
+        if not (np.all(np.isfinite(qpos)) and np.all(np.isfinite(qvel))):
+            raise ValueError(f"state must be finite, got ({qpos}, {qvel})")
+        if self.task.max_speed is not None and np.any(np.abs(qvel) > self.task.max_speed):
+            raise ValueError(f"velocities must be within +-{self.task.max_speed}, got {qvel}")
+        mujoco.mj_resetData(self.model, self.data)
+        self.data.qpos[self._qpos] = qpos
+        self.data.qvel[self._qvel] = qvel
+        mujoco.mj_forward(self.model, self.data)
+
+    def reset(self, initial: str | tuple = "random") -> tuple[np.ndarray, np.ndarray]:
+        """Start an episode from the task's ``random`` (exploration), ``swingup`` (evaluation)
+        or ``goal`` (near solved) distribution, or from a given (qpos, qvel)."""
+        if isinstance(initial, str):
+            if initial not in INITIAL_STATES:
+                raise ValueError(f"initial must be one of {INITIAL_STATES} or a state")
+            qpos, qvel = self.task.initial_state(self._rng, initial, self.variant)
+        else:
+            qpos, qvel = initial
+        self.set_state(qpos, qvel)
+        return self.state()
+
+    def step(self, action) -> TaskStep:
+        """Apply a sanitised ``action`` (``sanitize_action``) for one control period."""
+        ctrl = self.task.actuation(self.variant, np.asarray(action, dtype=np.float64))
+        qpos, qvel = self.state()
+        r = self.task.reward(qpos, qvel, ctrl, self.variant)
+        self.data.ctrl[:] = ctrl
+        for _ in range(self.task.substeps):
+            before = self.data.qpos[self._qpos].copy()
+            mujoco.mj_step(self.model, self.data)
+            if self.task.max_speed is not None:
+                self._clip_speed(before)
+        mujoco.mj_forward(self.model, self.data)
+        return TaskStep(ctrl=ctrl, reward=float(r))
+
+    def _clip_speed(self, before: np.ndarray) -> None:
+        """gym's pendulum clips the velocity before integrating the angle: redo that update."""
+        speed = self.task.max_speed
+        qvel = self.data.qvel[self._qvel]
+        if np.any(np.abs(qvel) > speed):
+            clipped = np.clip(qvel, -speed, speed)
+            self.data.qvel[self._qvel] = clipped
+            self.data.qpos[self._qpos] = before + clipped * self.model.opt.timestep
+
+    def solved(self) -> bool:
+        return bool(self.task.solved(*self.state(), self.variant))
+
+    def render(self) -> np.ndarray:
+        """RGB frame of the current state from the task's ``front`` camera, uint8 [H, W, 3]."""
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.model, self.image_size, self.image_size)
+        self._renderer.update_scene(self.data, camera="front")
+        return self._renderer.render().copy()
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None

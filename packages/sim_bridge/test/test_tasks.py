@@ -1,0 +1,147 @@
+"""The task layer: every task's physics against its reference equations, the pendulum through
+``TaskEnv`` exactly as ``PendulumEnv``, action sanitising, variants, starts and rendering."""
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from sim_bridge import cartpole, reacher
+from sim_bridge.env import PendulumEnv
+from sim_bridge.tasks import TASKS, TaskEnv, get_task, sanitize_action
+
+
+def test_registry_names_every_task_and_refuses_unknown_ones():
+    assert set(TASKS) == {"pendulum", "cartpole", "reacher"}
+    assert [TASKS[t].action_dim for t in ("pendulum", "cartpole", "reacher")] == [1, 1, 2]
+    with pytest.raises(ValueError, match="unknown task 'acrobot'; expected one of"):
+        get_task("acrobot")
+    with pytest.raises(ValueError, match="unknown reacher variant 'mass_1.5'"):
+        TaskEnv("reacher", "mass_1.5")
+
+
+@pytest.mark.parametrize("variant", ["standard", "mass_1.5", "inverted_action"])
+def test_pendulum_through_the_task_layer_is_bit_identical_to_pendulum_env(variant):
+    rng = np.random.default_rng(7)
+    old, new = PendulumEnv(variant, 32, seed=3), TaskEnv("pendulum", variant, 32, seed=3)
+    for episode in range(3):
+        start = "random" if episode else "swingup"
+        theta, theta_dot = old.reset(start)
+        qpos, qvel = new.reset(start)
+        assert (qpos[0], qvel[0]) == (theta, theta_dot)
+        for _ in range(40):
+            effort = float(rng.uniform(-3, 3))  # beyond the limit too
+            action, _ = sanitize_action([effort], new.task)
+            a = old.step(float(np.clip(effort, -2, 2)))
+            b = new.step(action)
+            assert (b.ctrl[0], b.reward) == (a.effort, a.reward)
+            assert tuple(x[0] for x in new.state()) == old.state()
+        assert np.array_equal(new.render(), old.render())
+
+
+def test_sanitize_action_counts_what_was_wrong():
+    reach = get_task("reacher")
+    assert sanitize_action([0.5, -0.5], reach)[1] == ""
+    action, why = sanitize_action([0.5], reach)
+    assert why == "length" and action.tolist() == [0.0, 0.0]
+    action, why = sanitize_action([0.5, float("nan")], reach)
+    assert why == "nonfinite" and action.tolist() == [0.0, 0.0]
+    action, why = sanitize_action([3.0, -0.2], reach)
+    assert why == "clipped" and action.tolist() == [1.0, -0.2]
+
+
+def _random_states(n, joints, speed, seed):
+    rng = np.random.default_rng(seed)
+    for _ in range(n):
+        yield rng.uniform(-math.pi, math.pi, joints), rng.uniform(-speed, speed, joints), rng
+
+
+@pytest.mark.parametrize("variant", sorted(cartpole.VARIANTS))
+def test_cartpole_accelerations_match_its_equations_of_motion(variant):
+    env = TaskEnv("cartpole", variant)
+    for qpos, qvel, rng in _random_states(50, 2, 4.0, 1):
+        qpos[0] = rng.uniform(-1.2, 1.2)  # inside the rail: no limit force
+        action = rng.uniform(-1, 1, 1)
+        env.set_state(qpos, qvel)
+        ctrl = env.task.actuation(env.variant, action)
+        env.data.ctrl[:] = ctrl
+        mujoco.mj_forward(env.model, env.data)
+        expected = cartpole.reference_accelerations(qpos, qvel, ctrl, env.variant)
+        np.testing.assert_allclose(env.data.qacc, expected, rtol=1e-9, atol=1e-9)
+    assert cartpole.VARIANTS["inverted_action"].action_sign == -1.0
+
+
+def test_cartpole_swings_the_way_physics_says():
+    """Pole hanging at rest stays hanging; pushed right, the cart moves right and the hanging
+    pole swings back (left of the cart); DMC's reward is 0 hanging-and-still-ish and 1 at the
+    solved state, and the rail holds the cart."""
+    env = TaskEnv("cartpole")
+    env.reset(([0.0, math.pi], [0.0, 0.0]))
+    for _ in range(20):
+        env.step(np.zeros(1))
+    qpos, qvel = env.state()
+    assert abs(qpos[0]) < 1e-9 and abs(float(cartpole.angle_normalize(qpos[1] - math.pi))) < 1e-6
+    for _ in range(4):
+        env.step(np.ones(1))
+    qpos, qvel = env.state()
+    assert qpos[0] > 0.05 and qvel[0] > 0
+    assert float(cartpole.angle_normalize(qpos[1])) > 0 - math.pi  # defined
+    assert cartpole.reward([0, 0], [0, 0], [0]) == pytest.approx(1.0)
+    assert cartpole.reward([0, math.pi], [0, 0], [0]) == pytest.approx(0.0, abs=1e-12)
+    assert 0.1 < cartpole.reward([0, 0], [0, 5.0], [1.0]) < 0.5
+    env.reset(([1.9, 0.0], [0.0, 0.0]))
+    for _ in range(100):
+        env.step(np.ones(1))
+    assert env.state()[0][0] < cartpole.RAIL + 0.1
+
+
+@pytest.mark.parametrize("variant", sorted(reacher.VARIANTS))
+def test_reacher_mass_matrix_and_forces_match_the_two_link_equations(variant):
+    env = TaskEnv("reacher", variant)
+    for qpos, qvel, _ in _random_states(50, 2, 5.0, 2):
+        env.set_state(qpos, qvel)
+        full = np.zeros((2, 2))
+        mujoco.mj_fullM(env.model, env.data, full)
+        mass, bias = reacher.reference_dynamics(qpos, qvel, env.variant)
+        np.testing.assert_allclose(full, mass, rtol=1e-9, atol=1e-12)
+        passive_and_bias = env.data.qfrc_bias - env.data.qfrc_passive
+        np.testing.assert_allclose(passive_and_bias, bias, rtol=1e-9, atol=1e-12)
+
+
+def test_reacher_fingertip_targets_motors_and_starts():
+    env = TaskEnv("reacher", seed=4)
+    tip = env.data.site("fingertip").xpos
+    for qpos, qvel, _ in _random_states(20, 2, 1.0, 3):
+        env.set_state(qpos, qvel)
+        np.testing.assert_allclose(tip[[0, 2]], reacher.fingertip(qpos), atol=1e-12)
+    for name, v in reacher.VARIANTS.items():
+        pose = reacher.inverse_kinematics(v.target)
+        np.testing.assert_allclose(reacher.fingertip(pose), v.target, atol=1e-12)
+        env.set_variant(name)
+        env.reset("goal")
+        assert env.solved(), name
+        env.reset("swingup")
+        assert not env.solved()
+        assert reacher.reward_of(env.state()[0], [0, 0], v.target) < -0.5
+    swapped = TaskEnv("reacher", "swapped_motors")
+    assert swapped.task.actuation(swapped.variant, np.array([0.3, -0.7])).tolist() == [-0.7, 0.3]
+    with pytest.raises(ValueError, match="out of reach"):
+        reacher.inverse_kinematics((2.0, 0.0))
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_every_task_renders_its_state_and_resets_from_its_distributions(task):
+    env = TaskEnv(task, image_size=64, seed=5)
+    frames = []
+    for start in ("random", "swingup", "goal"):
+        env.reset(start)
+        frame = env.render()
+        assert frame.shape == (64, 64, 3) and frame.dtype == np.uint8
+        frames.append(frame)
+        assert (frame < 200).any(axis=2).mean() > 0.01  # the body is in the picture
+    assert not np.array_equal(frames[1], frames[2])  # hanging / stretched vs solved differ
+    if task == "reacher":
+        green = (frames[0][..., 1] > 120) & (frames[0][..., 0] < 80)
+        assert green.sum() > 4, "the target is drawn"
+    env.close()
