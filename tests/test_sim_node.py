@@ -160,3 +160,36 @@ def test_a_repeated_frame_gets_its_latent_again(run_graph, ros_probe):
     assert latents[0].episode == 0 and latents[0].step == 0
     probe.send_and_step([0.3])
     ros_probe.wait_for(lambda: any(m.step == 1 for m in latents), 10, "the next latent")
+
+
+def test_a_two_joint_task_publishes_every_joint_and_takes_two_efforts(run_graph, ros_probe):
+    """`task: reacher`: joint_states names both joints, a 2-effort command is applied as sent
+    (the StepInfo says which task), a 1-effort command is zeros and counted, and a reset takes
+    both positions then both velocities."""
+    probe = SimProbe(ros_probe)
+    params = dict(SIM["parameters"], task="reacher", variant="swapped_motors")
+    launcher = run_graph([dict(SIM, parameters=params)])
+    ros_probe.wait_for(lambda: len(probe.frames) >= 1 and probe.joints, 30, "the first frame")
+    assert list(probe.joints[0].name) == ["shoulder", "elbow"]
+    assert len(probe.joints[0].position) == len(probe.joints[0].velocity) == 2
+    step = probe.send_and_step([0.25, -2.0])
+    assert list(step.effort) == [0.25, -1.0] and step.task == "reacher"
+    assert step.variant == "swapped_motors" and math.isfinite(step.reward) and step.reward < 0
+    assert list(probe.send_and_step([0.5]).effort) == [0.0, 0.0]
+    ros_probe.wait_for(probe.reset.service_is_ready, 10, "the reset service")
+    refused = ros_probe.call(probe.reset, ResetEpisode.Request(initial_state=[0.1, 0.2]))
+    assert not refused.success and "shoulder position, elbow position" in refused.message
+    n_joints = len(probe.joints)
+    ok = ros_probe.call(probe.reset, ResetEpisode.Request(initial_state=[0.1, 0.2, 0.3, -0.4]))
+    assert ok.success
+    probe.commands.publish(Float64MultiArray(data=[0.0, 0.0]))  # wakes the lockstep wait
+    ros_probe.wait_for(
+        lambda: any(abs(j.position[0] - 0.1) < 1e-9 for j in probe.joints[n_joints:]),
+        10,
+        "joint_states at the requested state",
+    )
+    first = next(j for j in probe.joints[n_joints:] if abs(j.position[0] - 0.1) < 1e-9)
+    assert list(first.position) == pytest.approx([0.1, 0.2])
+    assert list(first.velocity) == pytest.approx([0.3, -0.4])
+    ros_probe.wait_for(lambda: probe.diag.get("commands_length", 0) >= 1, 5, "diagnostics")
+    assert probe.diag["loop_errors"] == 0 and launcher.running() == ["sim_bridge"]

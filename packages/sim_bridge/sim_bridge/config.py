@@ -4,10 +4,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, fields
 
-from sim_bridge import pendulum
+from sim_bridge.tasks import INITIAL_STATES, TASKS, get_task
 
 MODES = ("lockstep", "realtime")
-INITIAL_STATES = ("random", "swingup", "goal")
 
 
 @dataclass(frozen=True)
@@ -15,6 +14,7 @@ class SimConfig:
     """sim_bridge parameters. Field metadata "doc" becomes the ROS parameter description."""
 
     mode: str = "lockstep"
+    task: str = "pendulum"
     variant: str = "standard"
     image_size: int = 64
     episode_frames: int = 30
@@ -33,7 +33,7 @@ class SimConfig:
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
-        pendulum.get_variant(self.variant)
+        get_task(self.task).variant(self.variant)
         if not 16 <= self.image_size <= 1024:
             raise ValueError(f"image_size must be in [16, 1024], got {self.image_size}")
         if self.episode_frames < 2:
@@ -60,12 +60,15 @@ class SimConfig:
 
 DESCRIPTIONS: dict[str, str] = {
     "mode": "lockstep: wait for one command per frame; realtime: step at 1/dt wall-clock (ZOH)",
-    "variant": f"pendulum variant, one of {sorted(pendulum.VARIANTS)}",
+    "task": f"the task (sim_bridge.tasks), one of {sorted(TASKS)}",
+    "variant": "the task's variant: "
+    + "; ".join(f"{name}: {', '.join(sorted(t.variants))}" for name, t in sorted(TASKS.items())),
     "image_size": "square camera image size in pixels",
     "episode_frames": "frames per episode (30 frames = 28 usable transitions)",
     "max_episodes": "stop stepping after this many episodes (0 = run until shut down)",
-    "initial_state": "random: exploration U(-pi,pi) x U(-8,8); swingup: pi+-0.05, +-0.05; "
-    "goal: 0+-0.1, +-0.5 (near the solved state: goal images)",
+    "initial_state": "random: exploration (pendulum U(-pi,pi) x U(-8,8)); swingup: the "
+    "evaluation start (pendulum pi+-0.05, +-0.05); goal: near the solved state (goal images); "
+    "each task documents its distributions",
     "seed": "seed of the initial-state sampler",
     "command_timeout": "lockstep: seconds without a command after which the frame is published "
     "again (counted as command_timeouts); lockstep never applies an effort it was not sent",

@@ -1,4 +1,5 @@
-"""sim_bridge node: steps the pendulum, publishes camera frames, takes effort commands."""
+"""sim_bridge node: steps a task (``sim_bridge.tasks``), publishes camera frames, takes effort
+commands."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import threading
 import time
 from collections import Counter
 
+import numpy as np
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 from dlgpd_interfaces.msg import StepInfo
@@ -21,13 +23,11 @@ from dlgpd_common.diagnostics import ERROR, OK, publish_counters
 from dlgpd_common.ros_params import declare_config
 from dlgpd_common.spin import spin_node
 from dlgpd_common.total import TotalNode
-from sim_bridge import pendulum
 from sim_bridge.config import DESCRIPTIONS, SimConfig
-from sim_bridge.env import PendulumEnv, sanitize_effort
+from sim_bridge.tasks import TaskEnv, sanitize_action
 
 RESPAWN_EPISODES = 1_000_000
 RESPAWN_STEPS = 100_000_000
-JOINT_NAME = pendulum.JOINT_NAME
 FRAME_ID = "camera"
 
 
@@ -40,17 +40,20 @@ class SimBridge(TotalNode):
     def __init__(self) -> None:
         super().__init__("sim_bridge")
         self.config: SimConfig = declare_config(self, SimConfig, DESCRIPTIONS)
-        self.env = PendulumEnv(self.config.variant, self.config.image_size, self.config.seed)
+        self.env = TaskEnv(
+            self.config.task, self.config.variant, self.config.image_size, self.config.seed
+        )
+        self.task = self.env.task
         self.counters: Counter[str] = Counter()
         self._lock = threading.Lock()
         self._command_event = threading.Event()
-        self._latest_command: float | None = None
+        self._latest_command: np.ndarray | None = None
         self._pending_reset: dict | None = None
         self._episode = -1
         self._step_index = 0
         self._sim_step = 0  # global step count; sim time = _sim_step * dt, monotonic over episodes
         self._stop = threading.Event()
-        self._held_command = 0.0  # realtime: zero-order hold of the last command
+        self._held_command = np.zeros(self.task.action_dim)  # realtime: zero-order hold
         # A respawned sim (the launcher counts starts) must never reuse an episode id or a
         # stamp of its predecessor: it numbers episodes from (starts - 1) * RESPAWN_EPISODES and
         # runs its clock from (starts - 1) * RESPAWN_STEPS steps (~58 days of sim time apart).
@@ -89,16 +92,16 @@ class SimBridge(TotalNode):
         if self.starts > 1:
             self.get_logger().warning(
                 f"respawned (start {self.starts}): episodes from {self._episode + 1}, sim time "
-                f"from {self._sim_step * pendulum.DT:.0f} s; the episode that was running is lost"
+                f"from {self._sim_step * self.task.dt:.0f} s; the episode that was running is lost"
             )
         self.get_logger().info(
-            f"sim_bridge: {self.config.mode}, variant {self.config.variant}, "
+            f"sim_bridge: {self.config.mode}, task {self.task.name}, variant {self.config.variant}, "
             f"{self.config.episode_frames} frames/episode, max_episodes {self.config.max_episodes}"
         )
 
     # -- inputs -----------------------------------------------------------------------------
     def _on_command(self, msg: Float64MultiArray) -> None:
-        effort, problem = sanitize_effort(list(msg.data))
+        effort, problem = sanitize_action(list(msg.data), self.task)
         self.counters["commands_received"] += 1
         if problem:
             self.counters[f"commands_{problem}"] += 1
@@ -114,7 +117,7 @@ class SimBridge(TotalNode):
         self._command_event.set()
 
     def _on_recorder_progress(self, msg: Header) -> None:
-        step = round((msg.stamp.sec + msg.stamp.nanosec * 1e-9) / pendulum.DT)
+        step = round((msg.stamp.sec + msg.stamp.nanosec * 1e-9) / self.task.dt)
         with self._lock:
             if self._recorded_step is None or step > self._recorded_step:
                 self._recorded_step = step
@@ -146,20 +149,22 @@ class SimBridge(TotalNode):
     def _on_reset(self, request: ResetEpisode.Request, response: ResetEpisode.Response):
         try:
             initial = None
-            if len(request.initial_state) not in (0, 2):
+            n = len(self.task.joint_names)
+            if len(request.initial_state) not in (0, 2 * n):
                 raise ValueError(
-                    f"initial_state must be empty or [theta, theta_dot], "
+                    f"initial_state must be empty or [{self._state_names()}] ({2 * n} values), "
                     f"got {len(request.initial_state)} values"
                 )
-            if len(request.initial_state) == 2:
-                theta, theta_dot = (float(x) for x in request.initial_state)
-                if not (math.isfinite(theta) and math.isfinite(theta_dot)):
+            if request.initial_state:
+                values = np.asarray(request.initial_state, dtype=np.float64)
+                if not np.all(np.isfinite(values)):
                     raise ValueError("initial_state must be finite")
-                if abs(theta_dot) > pendulum.MAX_SPEED:
-                    raise ValueError(f"theta_dot must be within +-{pendulum.MAX_SPEED}")
-                initial = (theta, theta_dot)
+                speed = self.task.max_speed
+                if speed is not None and np.any(np.abs(values[n:]) > speed):
+                    raise ValueError(f"velocities must be within +-{speed}")
+                initial = (values[:n], values[n:])
             if request.variant:
-                pendulum.get_variant(request.variant)
+                self.task.variant(request.variant)
         except ValueError as exc:
             self.counters["resets_rejected"] += 1
             response.success = False
@@ -177,6 +182,10 @@ class SimBridge(TotalNode):
         response.episode = next_episode
         response.message = f"episode {next_episode} starts at the next frame"
         return response
+
+    def _state_names(self) -> str:
+        joints = self.task.joint_names
+        return ", ".join([f"{j} position" for j in joints] + [f"{j} velocity" for j in joints])
 
     # -- simulation loop --------------------------------------------------------------------
     def _wait_for_subscribers(self) -> None:
@@ -260,13 +269,13 @@ class SimBridge(TotalNode):
         self._start_episode()
         return True
 
-    def _take_command(self) -> float | None:
+    def _take_command(self) -> np.ndarray | None:
         with self._lock:
             command, self._latest_command = self._latest_command, None
         self._command_event.clear()
         return command
 
-    def _await_command(self) -> tuple[float | None, bool]:
+    def _await_command(self) -> tuple[np.ndarray | None, bool]:
         """Lockstep: wait for the answer to the frame just published, or a reset request."""
         deadline = time.monotonic() + self.config.command_timeout
         while not self._stop.is_set():
@@ -315,7 +324,7 @@ class SimBridge(TotalNode):
             self._apply(command)
 
     def _run_realtime(self) -> None:
-        period = pendulum.DT / self.config.realtime_factor
+        period = self.task.dt / self.config.realtime_factor
         next_tick = time.monotonic()
         while not self._stop.is_set():
             self._take_command()
@@ -345,22 +354,25 @@ class SimBridge(TotalNode):
             self._held_command = command
             self._apply(command)
 
-    def _apply(self, effort: float) -> None:
+    def _apply(self, effort: np.ndarray) -> None:
         result = self.env.step(effort)
-        # StepInfo carries the effort before the variant's sign flip: what the controller sent.
-        self._publish_step([effort], result.reward, episode_end=False, truncated=False)
+        # StepInfo carries the effort before the variant's sign flip or motor swap: what the
+        # controller sent (sanitised).
+        self._publish_step(effort.tolist(), result.reward, episode_end=False, truncated=False)
         self._step_index += 1
         self._sim_step += 1
 
     # -- outputs ----------------------------------------------------------------------------
     def _now(self) -> float:
-        return self._sim_step * pendulum.DT
+        return self._sim_step * self.task.dt
 
     def _publish_frame(self) -> None:
         t = stamp(self._now())
         self.clock_pub.publish(Clock(clock=t))
-        theta, theta_dot = self.env.state()
-        joints = JointState(name=[JOINT_NAME], position=[theta], velocity=[theta_dot])
+        qpos, qvel = self.env.state()
+        joints = JointState(
+            name=list(self.task.joint_names), position=qpos.tolist(), velocity=qvel.tolist()
+        )
         joints.header.stamp = t
         self.joint_pub.publish(joints)
         pixels = self.env.render()
@@ -387,7 +399,7 @@ class SimBridge(TotalNode):
             reward=float(reward) if self.config.publish_reward else math.nan,
             episode_end=episode_end,
             truncated=truncated,
-            task=pendulum.TASK_NAME,
+            task=self.task.name,
             variant=self.env.variant.name,
             command_timeouts=self.counters["command_timeouts"],
         )
@@ -429,7 +441,7 @@ class SimBridge(TotalNode):
             {k: self.counters[k] for k in keys} | {"starts": self.starts},
             ERROR if self.counters["loop_errors"] else OK,
             f"episode {self._episode} step {self._step_index}",
-            "mujoco_pendulum",
+            f"mujoco_{self.task.name}",
         )
 
     def destroy_node(self) -> None:

@@ -147,7 +147,7 @@ def test_bad_settings_are_rejected_with_reasons():
 
 def test_core_imports_no_ros():
     code = (
-        "import sys; import sim_bridge.env, sim_bridge.config, sim_bridge.pendulum; "
+        "import sys; import sim_bridge.env, sim_bridge.config, sim_bridge.pendulum, sim_bridge.tasks; "
         "assert 'rclpy' not in sys.modules, 'core imported rclpy'"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
