@@ -19,7 +19,8 @@ class Rollouts:
     """E rollouts of T transitions (whole exploration episodes, or windows of longer ones).
 
     frames ``E x (T+2) x 3 x R x R`` float32 in [0, 1]; actions ``E x T x K``; rewards ``E x T``;
-    states ``E x (T+2) x 2`` ground truth (NaN when the bag had no joint_states).
+    states ``E x (T+2) x 2J`` ground truth, joint positions then velocities (NaN when the bag
+    had no joint_states).
     """
 
     frames: torch.Tensor
@@ -102,6 +103,7 @@ def from_episodes(
         raise BagError(f"no complete episodes in {sources}")
     frames, actions, rewards, states, variants = [], [], [], [], []
     dropped: dict[str, int] = {"short_episodes": 0, "remainder_transitions": 0}
+    width = next((e.states.shape[1] for e in episodes if e.states is not None), 2)
     for e in episodes:
         pieces = episode_windows(e, window)
         if not pieces:
@@ -109,7 +111,7 @@ def from_episodes(
             continue
         dropped["remainder_transitions"] += e.transitions - window * len(pieces)
         tensor = frames_to_tensor(e.frames, resolution)
-        truth = e.states if e.states is not None else np.full((e.frames.shape[0], 2), np.nan)
+        truth = e.states if e.states is not None else np.full((e.frames.shape[0], width), np.nan)
         for piece in pieces:
             acts = slice(piece.start, piece.start + window)
             frames.append(tensor[piece])
@@ -124,6 +126,8 @@ def from_episodes(
         )
     if len({a.shape[-1] for a in actions}) != 1:
         raise BagError(f"episodes with different action sizes in {sources}")
+    if len({s.shape[-1] for s in states}) != 1:
+        raise BagError(f"episodes with different joint counts in {sources}")
     return Rollouts(
         torch.stack(frames),
         torch.stack(actions),

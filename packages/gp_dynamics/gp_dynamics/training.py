@@ -735,19 +735,33 @@ def validate(
 
 
 def state_decodability(latents: torch.Tensor, rollouts: Rollouts, k: int = 10) -> dict:
-    """How well the true (cos theta, sin theta, theta_dot) can be read from the latent means.
+    """How well the true state can be read from the latent means: for each joint the cosine and
+    sine of its position and its velocity (the pendulum's keys: ``cos``, ``sin``,
+    ``theta_dot``; with several joints ``cos_j``, ``sin_j``, ``velocity_j``; a slider's cosine
+    and sine are of its position in metres, which is fine at a rail's size).
 
     Leave-one-out k-nearest-neighbour regression; R^2 per quantity (1 = perfectly decodable).
     Uses ground truth from joint_states, for diagnosis only.
     """
-    states = rollouts.states[:, 1:].reshape(-1, 2)
+    width = rollouts.states.shape[-1]
+    states = rollouts.states[:, 1:].reshape(-1, width)
     if torch.isnan(states).any():
         return {}
+    joints = width // 2
     x = latents.reshape(-1, latents.shape[-1]).double()
-    y = torch.stack([states[:, 0].cos(), states[:, 0].sin(), states[:, 1]], 1)
+    columns, names = [], []
+    for j in range(joints):
+        position, velocity = states[:, j], states[:, joints + j]
+        columns += [position.cos(), position.sin(), velocity]
+        names += (
+            ["cos", "sin", "theta_dot"]
+            if joints == 1
+            else [f"cos_{j}", f"sin_{j}", f"velocity_{j}"]
+        )
+    y = torch.stack(columns, 1)
     d = torch.cdist(x, x)
     d.fill_diagonal_(float("inf"))
     idx = d.topk(min(k, len(x) - 1), largest=False).indices
     residual = y - y[idx].mean(1)
     r2 = 1 - residual.var(0) / y.var(0).clamp_min(1e-12)
-    return {"cos": float(r2[0]), "sin": float(r2[1]), "theta_dot": float(r2[2])}
+    return {name: float(v) for name, v in zip(names, r2, strict=True)}

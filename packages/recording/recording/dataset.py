@@ -33,8 +33,9 @@ class Episode:
         frames: uint8 ``(T+2) x H x W x 3`` RGB frames i_0 .. i_{T+1}.
         actions: float64 ``T x K``, a_1 .. a_T (the efforts the controller sent).
         rewards: float64 ``T``, r(s_k, a_k) for k = 1 .. T.
-        states: float64 ``(T+2) x 2`` ground truth [theta, theta_dot] from ``joint_states``
-            (evaluation and plots only), or None when the bag has no joint_states.
+        states: float64 ``(T+2) x 2J`` ground truth from ``joint_states``: the J joints'
+            positions, then their velocities (the pendulum: [theta, theta_dot]; evaluation and
+            plots only), or None when the bag has no joint_states.
         stamps: int64 ``T+2`` sim time of each frame in ns.
         first_action: float64 ``K``, a_0.
         labels: int8 ``T+2``, the sparse success label of each frame from
@@ -142,8 +143,9 @@ def load_episodes(path: str | Path, namespace: str | None = None) -> Dataset:
             frames[t] = image
         elif m.topic == topics[STEP_TOPIC]:
             steps[int(msg.episode)].append(msg)
-        elif m.topic == joints and len(msg.position) and len(msg.velocity):
-            states[_stamp_ns(msg.header)] = (float(msg.position[0]), float(msg.velocity[0]))
+        elif m.topic == joints and len(msg.position) and len(msg.position) == len(msg.velocity):
+            # every joint: positions, then velocities (the pendulum: theta, theta_dot)
+            states[_stamp_ns(msg.header)] = (*map(float, msg.position), *map(float, msg.velocity))
         elif m.topic == label_topic:
             if int(msg.label) not in (0, 1):
                 dataset.skipped["malformed_labels"] += 1

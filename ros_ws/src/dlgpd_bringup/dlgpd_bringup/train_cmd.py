@@ -71,7 +71,8 @@ def plot_losses(logs, path: Path, selection: dict | None = None) -> None:
 
 
 def plot_latents(model, rollouts, path: Path) -> None:
-    """Latent means coloured by the true angle and angular velocity (cf. DLGPD fig. 3)."""
+    """Latent means coloured by the true angle and angular velocity (cf. DLGPD fig. 3; of the
+    first joint when there are several)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -79,7 +80,8 @@ def plot_latents(model, rollouts, path: Path) -> None:
     import numpy as np
 
     s, _, _, _ = encode_rollouts(model, rollouts)
-    states = rollouts.states[:, 1:-1].reshape(-1, 2).numpy()
+    width = rollouts.states.shape[-1]  # joint positions, then velocities
+    states = rollouts.states[:, 1:-1].reshape(-1, width).numpy()
     s = s.numpy()
     projected = s.shape[1] > 3
     if projected:  # the three principal directions of a larger latent space
@@ -90,7 +92,7 @@ def plot_latents(model, rollouts, path: Path) -> None:
     for i, (values, name, cmap) in enumerate(
         (
             (angle, "angle [rad]", "twilight"),
-            (states[:, 1], "angular velocity [rad/s]", "coolwarm"),
+            (states[:, width // 2], "angular velocity [rad/s]", "coolwarm"),
         )
     ):
         ax = fig.add_subplot(1, 2, i + 1, projection="3d" if s.shape[1] >= 3 else None)
