@@ -1,14 +1,25 @@
 """A multi-joint task's episodes through the dataset: every joint's ground truth and K-dim
 actions reach Episode / Rollouts (the reacher: 2 joints, 2 torques)."""
 
+import json
+import subprocess
+
 import numpy as np
+import pytest
 import torch
 from gp_dynamics.data import load_rollouts
 from gp_dynamics.training import state_decodability
 
+from conftest import REPO
 from recording.dataset import load_episodes
 from recording.offline import OfflineBag
 from sim_bridge.tasks import TaskEnv, sanitize_action
+
+
+def dlgpd(*args, timeout=900):
+    return subprocess.run(
+        [str(REPO / "dlgpd"), *map(str, args)], capture_output=True, text=True, timeout=timeout
+    )
 
 
 def test_reacher_episodes_keep_every_joint_and_both_torques(tmp_path):
@@ -53,3 +64,53 @@ def test_reacher_episodes_keep_every_joint_and_both_torques(tmp_path):
     assert set(r2) == {"cos_0", "sin_0", "velocity_0", "cos_1", "sin_1", "velocity_1"}
     assert min(r2[k] for k in ("cos_0", "sin_0", "cos_1", "sin_1")) > 0.9
     assert max(r2["velocity_0"], r2["velocity_1"]) < 0.5  # no velocity in these "latents"
+
+
+@pytest.mark.slow
+def test_explore_and_train_a_two_torque_task_through_the_graph(tmp_path, ros_domain):
+    """`dlgpd explore --task reacher` records both joints and 2-torque random actions through
+    the real graph; `dlgpd train --task reacher` learns a model with a 2-D action from it; a
+    pendulum training refuses the bag, naming the task."""
+    bag = tmp_path / "reacher"
+    result = dlgpd("explore", "--task", "reacher", "--episodes", "12", "--bag", bag, "--seed", "5")
+    assert result.returncode == 0, result.stderr[-2000:]
+    data = load_episodes(bag)
+    assert len(data.episodes) == 12 and {e.task for e in data.episodes} == {"reacher"}
+    actions = np.concatenate([e.actions for e in data.episodes])
+    assert actions.shape[1] == 2 and np.abs(actions).max() <= 1.0 and actions.std(0).min() > 0.4
+    assert data.episodes[0].states.shape == (30, 4)
+    refused = dlgpd("train", "--bags", bag, "--out", tmp_path / "p", "--epochs", "1")
+    assert (
+        refused.returncode == 2 and "holds task 'reacher', expected 'pendulum'" in refused.stderr
+    )
+    out = tmp_path / "model"
+    args = ["--bags", bag, "--out", out, "--task", "reacher", "--epochs", "2", "--batch", "112"]
+    result = dlgpd("train", *args)
+    assert result.returncode == 0, result.stderr[-2000:]
+    record = json.loads((out / "model.json").read_text())
+    assert record["task"] == "reacher" and record["action_dim"] == 2
+    assert "--task reacher" in record["command"]
+    assert set(record["validation"]["state_r2"]) >= {"cos_1", "velocity_1"}
+    judged = dlgpd("judge", "--model", out, "--bags", bag, "--evidence-rollouts", "5")
+    assert judged.returncode in (0, 1) and "on 7 episodes of" in judged.stdout
+    # offline trials plan 2 torques (CEM + iLQR on the GP snapshot) in the reacher env
+    report = tmp_path / "eval.json"
+    args = ["--model", out, "--evidence", bag, "--max-rollouts", "5", "--episodes", "1"]
+    result = dlgpd("evaluate", *args, "--steps", "10", "--cem", "fast", "--json", report)
+    assert result.returncode == 0, result.stderr[-2000:]
+    data = json.loads(report.read_text())
+    assert data["task"] == "reacher" and len(data["episodes"][0]["rewards"]) == 10
+    assert all(r < 0 for r in data["episodes"][0]["rewards"])  # minus a distance
+    assert data["cem"]["action_low"] == -1.0 and data["cem"]["action_high"] == 1.0
+    bad = dlgpd(
+        "explore",
+        "--task",
+        "reacher",
+        "--goal-images",
+        "3",
+        "--episodes",
+        "1",
+        "--bag",
+        tmp_path / "g",
+    )
+    assert bad.returncode == 2 and "--goal-images needs the pendulum" in bad.stderr

@@ -72,15 +72,21 @@ def tolerance(d, margin: float):
     return 0.1 ** ((np.asarray(d, dtype=np.float64) / margin) ** 2)
 
 
-def reward(qpos, qvel, action) -> float:
-    """DMC's smooth swing-up reward of the pre-step state and the applied action (in [-1, 1])."""
-    x, theta = float(qpos[0]), float(qpos[1])
-    u = float(np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[0], -1.0, 1.0))
-    upright = (math.cos(theta) + 1.0) / 2.0
-    centered = (1.0 + float(tolerance(x, 2.0))) / 2.0
+def rewards(qpos, qvel, action) -> np.ndarray:
+    """DMC's smooth swing-up reward of N pre-step states (``N x 2`` each) and the applied
+    actions (``N x 1``, in [-1, 1])."""
+    qpos, qvel = np.atleast_2d(qpos), np.atleast_2d(qvel)
+    u = np.clip(np.atleast_2d(np.asarray(action, dtype=np.float64))[:, 0], -1.0, 1.0)
+    upright = (np.cos(qpos[:, 1]) + 1.0) / 2.0
+    centered = (1.0 + tolerance(qpos[:, 0], 2.0)) / 2.0
     small_control = (4.0 + (1.0 - u * u)) / 5.0
-    small_velocity = (1.0 + float(tolerance(qvel[1], 5.0))) / 2.0
+    small_velocity = (1.0 + tolerance(qvel[:, 1], 5.0)) / 2.0
     return upright * centered * small_control * small_velocity
+
+
+def reward(qpos, qvel, action) -> float:
+    """``rewards`` of one state."""
+    return float(rewards(qpos, qvel, np.asarray(action, dtype=np.float64).reshape(1, -1))[0])
 
 
 def solved(qpos, qvel) -> bool:

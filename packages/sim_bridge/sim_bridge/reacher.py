@@ -66,16 +66,29 @@ VARIANTS: dict[str, Variant] = {
 
 def fingertip(qpos) -> np.ndarray:
     """(x, z) of the fingertip for joint angles ``qpos``."""
-    q1, q2 = float(qpos[0]), float(qpos[1])
+    return fingertips(np.asarray(qpos, dtype=np.float64).reshape(1, -1))[0]
+
+
+def fingertips(qpos) -> np.ndarray:
+    """``N x 2`` (x, z) of the fingertip for ``N x 2`` joint angles."""
+    q = np.atleast_2d(np.asarray(qpos, dtype=np.float64))
     l1, l2 = LINK_LENGTHS
-    return np.array(
-        [l1 * math.cos(q1) + l2 * math.cos(q1 + q2), -l1 * math.sin(q1) - l2 * math.sin(q1 + q2)]
+    both = q[:, 0] + q[:, 1]
+    return np.stack(
+        [l1 * np.cos(q[:, 0]) + l2 * np.cos(both), -l1 * np.sin(q[:, 0]) - l2 * np.sin(both)], 1
     )
 
 
+def rewards(qpos, action, target) -> np.ndarray:
+    """Minus the fingertip's distance to ``target`` minus 0.01 |u|^2, for N states and actions."""
+    u = np.clip(np.atleast_2d(np.asarray(action, dtype=np.float64)), -1.0, 1.0)
+    distance = np.linalg.norm(fingertips(qpos) - np.asarray(target), axis=1)
+    return -distance - 0.01 * (u * u).sum(1)
+
+
 def reward_of(qpos, action, target) -> float:
-    u = np.clip(np.asarray(action, dtype=np.float64).reshape(-1), -1.0, 1.0)
-    return -float(np.linalg.norm(fingertip(qpos) - np.asarray(target))) - 0.01 * float(u @ u)
+    """``rewards`` of one state."""
+    return float(rewards(qpos, np.asarray(action, dtype=np.float64).reshape(1, -1), target)[0])
 
 
 def inverse_kinematics(target) -> np.ndarray:
@@ -107,8 +120,9 @@ def initial_state(rng: np.random.Generator, initial: str, variant: Variant):
 
 
 def actuation(variant: Variant, action: np.ndarray) -> np.ndarray:
-    u = np.clip(np.asarray(action, dtype=np.float64).reshape(-1), -1.0, 1.0)
-    return u[::-1].copy() if variant.swap_motors else u
+    """Actuator controls for sanitised actions (``... x 2``; the motors swapped if so)."""
+    u = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+    return u[..., ::-1].copy() if variant.swap_motors else u
 
 
 def reference_dynamics(qpos, qvel, variant: Variant) -> tuple[np.ndarray, np.ndarray]:

@@ -23,12 +23,28 @@ from sim_bridge import cartpole, pendulum, reacher
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco  # noqa: E402  (MUJOCO_GL must be set before the import)
+from mujoco import rollout  # noqa: E402
 
 INITIAL_STATES = ("random", "swingup", "goal")
 # The pendulum is solved when up and nearly still: |wrap(theta)| <= 0.3 rad and |theta_dot| <=
 # 1.5 rad/s, the scripted labeller's default judge (a trial in the evaluation's success band,
 # reward > -1 over its last 25 steps, is inside it).
 PENDULUM_SOLVED = (0.3, 1.5)
+# A trial succeeds when its last SUCCESS_WINDOW steps are in the task's success band: for the
+# pendulum every reward > -1 (the rule of every pendulum number so far), for the other tasks
+# every state solved (``Task.solved``).
+SUCCESS_WINDOW = 25
+PENDULUM_SUCCESS_REWARD = -1.0
+
+
+def _solved_tail(rewards, solved) -> bool:
+    tail = list(solved)[-SUCCESS_WINDOW:]
+    return len(tail) == SUCCESS_WINDOW and all(tail)
+
+
+def _pendulum_success(rewards, solved) -> bool:
+    tail = list(rewards)[-SUCCESS_WINDOW:]
+    return len(tail) == SUCCESS_WINDOW and all(r > PENDULUM_SUCCESS_REWARD for r in tail)
 
 
 @dataclass(frozen=True)
@@ -45,8 +61,13 @@ class Task:
     initial_state: Callable[[np.random.Generator, str, Any], tuple[np.ndarray, np.ndarray]]
     actuation: Callable[[Any, np.ndarray], np.ndarray]  # sanitised action -> actuator ctrl
     reward: Callable[[np.ndarray, np.ndarray, np.ndarray, Any], float]  # pre-step state, ctrl
+    # the same for N states and controls (N x J, N x J, N x K) -> N; None: the pendulum, whose
+    # perfect model is its closed-form ``pendulum.rollout_returns``
+    rewards: Callable[[np.ndarray, np.ndarray, np.ndarray, Any], np.ndarray] | None
     solved: Callable[[np.ndarray, np.ndarray, Any], bool]
     max_speed: float | None = None  # velocity clip after each step (gym's pendulum)
+    # (rewards, solved flags of the states the frames showed) of a trial -> success
+    trial_success: Callable[[list[float], list[bool]], bool] = _solved_tail
 
     @property
     def action_dim(self) -> int:
@@ -96,11 +117,13 @@ TASKS: dict[str, Task] = {
             pendulum.MAX_TORQUE,
         ),
         reward=lambda qpos, qvel, ctrl, v: pendulum.reward(qpos[0], qvel[0], ctrl[0]),
+        rewards=None,
         solved=lambda qpos, qvel, v: bool(
             abs(float(pendulum.angle_normalize(qpos[0]))) <= PENDULUM_SOLVED[0]
             and abs(float(qvel[0])) <= PENDULUM_SOLVED[1]
         ),
         max_speed=pendulum.MAX_SPEED,
+        trial_success=_pendulum_success,
     ),
     cartpole.TASK_NAME: Task(
         name=cartpole.TASK_NAME,
@@ -113,6 +136,7 @@ TASKS: dict[str, Task] = {
         initial_state=lambda rng, initial, v: cartpole.initial_state(rng, initial),
         actuation=cartpole.actuation,
         reward=lambda qpos, qvel, ctrl, v: cartpole.reward(qpos, qvel, ctrl),
+        rewards=lambda qpos, qvel, ctrl, v: cartpole.rewards(qpos, qvel, ctrl),
         solved=lambda qpos, qvel, v: cartpole.solved(qpos, qvel),
     ),
     reacher.TASK_NAME: Task(
@@ -126,6 +150,7 @@ TASKS: dict[str, Task] = {
         initial_state=reacher.initial_state,
         actuation=reacher.actuation,
         reward=lambda qpos, qvel, ctrl, v: reacher.reward_of(qpos, ctrl, v.target),
+        rewards=lambda qpos, qvel, ctrl, v: reacher.rewards(qpos, ctrl, v.target),
         solved=lambda qpos, qvel, v: bool(
             np.linalg.norm(reacher.fingertip(qpos) - np.asarray(v.target))
             < reacher.SOLVED_DISTANCE
@@ -272,6 +297,41 @@ class TaskEnv:
 
     def solved(self) -> bool:
         return bool(self.task.solved(*self.state(), self.variant))
+
+    def returns(self, actions: np.ndarray) -> np.ndarray:
+        """Returns of ``N`` action sequences ``N x H x K`` (sanitised actions) from the current
+        state under the true dynamics: a perfect model, for the planner's yardstick. The
+        pendulum uses its closed form (gym's velocity clip is not MuJoCo's); the other tasks
+        roll MuJoCo itself out (``mujoco.rollout``, the same model, substeps and reward)."""
+        actions = np.asarray(actions, dtype=np.float64)
+        n, h, _ = actions.shape
+        if self.task.rewards is None:
+            qpos, qvel = self.state()
+            return pendulum.rollout_returns(qpos[0], qvel[0], actions[..., 0], self.variant)
+        ctrl = self.task.actuation(self.variant, actions)  # N x H x K
+        physics = np.repeat(ctrl, self.task.substeps, axis=1)
+        spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        start = np.empty(mujoco.mj_stateSize(self.model, spec))
+        mujoco.mj_getState(self.model, self.data, start, spec)
+        states, _ = rollout.rollout(self.model, self._rollout_data(), start, physics)
+        nq = self.model.nq
+        # the pre-step state of control step t: the start, then the end of step t - 1
+        before = np.concatenate(
+            [
+                np.tile(start, (n, 1, 1)),
+                states[:, self.task.substeps - 1 :: self.task.substeps][:, : h - 1],
+            ],
+            1,
+        )
+        qpos = before[..., 1 : 1 + nq][..., self._qpos].reshape(n * h, -1)
+        qvel = before[..., 1 + nq : 1 + nq + self.model.nv][..., self._qvel].reshape(n * h, -1)
+        r = self.task.rewards(qpos, qvel, ctrl.reshape(n * h, -1), self.variant)
+        return r.reshape(n, h).sum(1)
+
+    def _rollout_data(self):
+        if getattr(self, "_scratch", None) is None or self._scratch[0] is not self.model:
+            self._scratch = (self.model, mujoco.MjData(self.model))
+        return self._scratch[1]
 
     def render(self) -> np.ndarray:
         """RGB frame of the current state from the task's ``front`` camera, uint8 [H, W, 3]."""

@@ -145,3 +145,27 @@ def test_every_task_renders_its_state_and_resets_from_its_distributions(task):
         green = (frames[0][..., 1] > 120) & (frames[0][..., 0] < 80)
         assert green.sum() > 4, "the target is drawn"
     env.close()
+
+
+@pytest.mark.parametrize(
+    ("task", "variant"),
+    [("pendulum", "mass_1.5"), ("cartpole", "inverted_action"), ("reacher", "swapped_motors")],
+)
+def test_the_perfect_model_returns_what_stepping_the_env_earns(task, variant):
+    """TaskEnv.returns (the yardstick's objective) on N sequences equals the rewards that
+    stepping the env through each sequence earns, from a mid-episode state (rail limits too)."""
+    env = TaskEnv(task, variant, image_size=16, seed=6)
+    env.reset("random")
+    for _ in range(3):
+        env.step(np.full(env.task.action_dim, 0.3))
+    start = env.state()
+    rng = np.random.default_rng(1)
+    limit = np.asarray(env.task.action_limit)
+    actions = rng.uniform(-limit, limit, (5, 12, env.task.action_dim))
+    actions[0] = limit  # full push: the cart reaches its rail end
+    predicted = env.returns(actions)
+    for k in range(5):
+        env.set_state(*start)
+        earned = sum(env.step(a).reward for a in actions[k])
+        assert predicted[k] == pytest.approx(earned, rel=1e-9, abs=1e-9)
+        env.set_state(*start)

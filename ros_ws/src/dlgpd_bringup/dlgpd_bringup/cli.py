@@ -58,6 +58,7 @@ def _cmd_explore(args: argparse.Namespace) -> int:
         verbose=args.verbose,
         domain_id=args.domain_id,
         goal_images=args.goal_images,
+        task=args.task,
     )
     rate = result.transitions / result.seconds if result.seconds > 0 else float("nan")
     print(
@@ -343,6 +344,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--variant", default="standard", help="standard, mass_0.2, mass_1.5 or inverted_action"
     )
     ex.add_argument("--seed", type=int, default=0, help="seed of initial states and actions")
+    ex.add_argument(
+        "--task", default="pendulum", help="sim_bridge task: pendulum, cartpole or reacher"
+    )
     ex.add_argument("--namespace", default="", help="namespace of the graph")
     ex.add_argument(
         "--domain-id",
@@ -374,6 +378,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     tr.add_argument("--bags", nargs="+", required=True, help="bag directories")
     tr.add_argument("--out", required=True, help="output model folder, e.g. models/NAME")
+    tr.add_argument(
+        "--task",
+        default="pendulum",
+        help="the bags' sim_bridge task (pendulum, cartpole, reacher); bags of another are refused",
+    )
     tr.add_argument(
         "--config",
         default="fast",
@@ -611,7 +620,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="The yardstick of every learned-model result: the same CEM, start states "
         "and score as `dlgpd evaluate`, planning on the simulator's own equations.",
     )
-    ys.add_argument("--variant", nargs="+", default=["standard"], help="pendulum variants")
+    ys.add_argument("--task", default="pendulum", help="pendulum, cartpole or reacher")
+    ys.add_argument("--variant", nargs="+", default=["standard"], help="the task's variants")
     ys.add_argument("--episodes", type=int, default=9, help="trials per variant")
     ys.add_argument("--seed", type=int, default=0, help="start-state seed of the first trial")
     ys.add_argument(

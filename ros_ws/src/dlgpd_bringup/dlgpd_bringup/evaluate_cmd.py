@@ -20,6 +20,7 @@ from gp_dynamics.store import GPDynamicsConfig
 from dlgpd_bringup.evaluation import run_trial, summary
 from planner.cem import CEMConfig
 from planner.policies import PlannerConfig
+from sim_bridge.tasks import get_task
 
 CEM_PRESETS = {
     "paper": CEMConfig(),
@@ -52,7 +53,9 @@ def run_evaluation(args) -> int:
     if warning:
         print(f"evaluate: {warning}", file=sys.stderr, flush=True)
     model = loaded.model
-    pool = load_rollouts(args.evidence, model.network.resolution)
+    task = get_task(loaded.record.get("task", "pendulum"))  # older models: the pendulum
+    task.variant(args.variant)
+    pool = load_rollouts(args.evidence, model.network.resolution, task=task.name)
     chosen = select_rollouts(pool, args.max_rollouts, args.evidence_seed)
     evidence = build_evidence(model, chosen, checkpoint_id=loaded.checkpoint_id)
     if args.reward_samples:
@@ -73,6 +76,11 @@ def run_evaluation(args) -> int:
             *mean_snapshots(model, evidence, args.posterior, args.inducing_points)
         )
     config = cem_config(args)
+    if len(set(task.action_limit)) != 1:
+        raise ValueError(f"task {task.name}: the planner needs one bound for every action")
+    config = dataclasses.replace(
+        config, action_low=-task.action_limit[0], action_high=task.action_limit[0]
+    )
     if args.method is None:  # iLQR needs the mean snapshot, not sampled rewards
         args.method = "cem" if args.reward_samples else PlannerConfig.method
     if args.ilqr_iterations is None:
@@ -104,6 +112,7 @@ def run_evaluation(args) -> int:
             args.method,
             args.ilqr_iterations,
             args.plan_budget or None,
+            task=task.name,
         )
         trials.append(trial)
         print(
@@ -122,6 +131,7 @@ def run_evaluation(args) -> int:
             "evidence_id": evidence.evidence_id,
             "variants": list(evidence.variants),
         },
+        "task": task.name,
         "variant": args.variant,
         "cem": dataclasses.asdict(config),
         "method": args.method,

@@ -1,4 +1,4 @@
-"""`dlgpd evaluate`: closed-loop swing-up trials in the ROS-free env, planning from pixels.
+"""`dlgpd evaluate`: closed-loop trials of any task in the ROS-free env, planning from pixels.
 
 One function wires the parts: the env renders a frame, the encoder maps the two newest frames
 to a latent, CEM plans on the GP posterior of the evidence, the first action is applied.
@@ -21,17 +21,18 @@ from planner.cem import CEM, CEMConfig
 from planner.ilqr import ILQRConfig
 from planner.methods import MethodPlanner
 from planner.policies import PlannerConfig
-from sim_bridge.env import PendulumEnv
+from sim_bridge.tasks import TaskEnv, get_task, sanitize_action
 
 TRIAL_STEPS = 150
-SUCCESS_WINDOW = 25
-SUCCESS_REWARD = -1.0
 
 
-class SwingupScore:
-    """Return and success of a swing-up trial from its ``rewards`` (offline and live trials)."""
+class TaskScore:
+    """Return and success of a trial from its ``rewards`` and the ``solved`` flags of the
+    states its frames showed, by its task's rule (``sim_bridge.tasks``; offline and live)."""
 
     rewards: list[float]
+    solved: list[bool]
+    task: str
 
     @property
     def total(self) -> float:
@@ -39,15 +40,24 @@ class SwingupScore:
 
     @property
     def success(self) -> bool:
-        tail = self.rewards[-SUCCESS_WINDOW:]
-        return len(tail) == SUCCESS_WINDOW and all(r > SUCCESS_REWARD for r in tail)
+        return get_task(self.task).trial_success(self.rewards, self.solved)
+
+
+class SwingupScore(TaskScore):
+    """The pendulum's score (success: the last 25 rewards > -1), for callers that only keep
+    rewards (the live trial client)."""
+
+    solved: list[bool] = []
+    task: str = "pendulum"
 
 
 @dataclass
-class Trial(SwingupScore):
+class Trial(TaskScore):
     seed: int
     rewards: list[float] = field(default_factory=list)
     plan_ms: list[float] = field(default_factory=list)
+    solved: list[bool] = field(default_factory=list)
+    task: str = "pendulum"
 
 
 def objective_factory(
@@ -72,18 +82,24 @@ def run_trial(
     method: str = "cem",
     ilqr_iterations: int = PlannerConfig.ilqr_iterations,
     plan_budget: float | None = None,
-    on_frame: Callable[[np.ndarray, np.ndarray, tuple[float, float], np.ndarray], None]
+    on_frame: Callable[[np.ndarray, np.ndarray, tuple[float, ...], np.ndarray], None]
     | None = None,
+    task: str = "pendulum",
 ) -> Trial:
-    """One swing-up from theta = pi +- 0.05, theta_dot = +-0.05 (seeded), ``steps`` planned steps.
+    """One trial of ``task`` from its evaluation start (``swingup``; the pendulum's: theta = pi
+    +- 0.05, theta_dot = +-0.05, seeded), ``steps`` planned steps.
 
     ``method`` cem | ilqr | cem_ilqr (``planner.methods``; ilqr needs a FusedMean snapshot);
     ``plan_budget`` (seconds) cuts each plan as the live planner's anytime budget does.
     ``on_frame(latent, action, state, image)`` is called for every planned frame: the latent
-    planned from, the action applied after it, the true (theta, theta_dot) the frame shows and
-    the rendered frame itself."""
+    planned from, the action applied after it, the true state the frame shows (the joints'
+    positions, then velocities: the pendulum's (theta, theta_dot)) and the rendered frame."""
     model = loaded.model
-    env = PendulumEnv(variant, image_size=64, seed=seed)
+    env = TaskEnv(task, variant, image_size=64, seed=seed)
+    if env.task.action_dim != model.action_dim:
+        raise ValueError(
+            f"task {task} takes {env.task.action_dim} actions, the model {model.action_dim}"
+        )
     env.reset("swingup")
     stacker = FrameStacker(model.network.resolution)
     cem = CEM(cem_config, model.action_dim, seed=seed)
@@ -99,12 +115,13 @@ def run_trial(
             action_high=cem_config.action_high,
         )
         planner = MethodPlanner(cem_config, ilqr, model.action_dim, seed=seed)
-    trial = Trial(seed)
+    trial = Trial(seed, task=task)
     try:
         for _ in range(steps):
             image = env.render()
             obs = stacker.push(image)
-            shown = env.state()
+            shown = tuple(float(x) for x in np.concatenate(env.state()))
+            trial.solved.append(env.solved())
             started = time.perf_counter()
             with torch.no_grad():
                 latent = model.encode_mean(obs[None])[0]
@@ -115,11 +132,9 @@ def run_trial(
                         method, dynamics, latent.double().numpy(), plan_budget
                     ).actions
             trial.plan_ms.append((time.perf_counter() - started) * 1e3)
-            action = float(actions[0, 0])
+            action, _ = sanitize_action(np.asarray(actions[0], dtype=float), env.task)
             if on_frame is not None:
-                on_frame(
-                    latent.double().numpy(), np.asarray(actions[0], dtype=float), shown, image
-                )
+                on_frame(latent.double().numpy(), action, shown, image)
             trial.rewards.append(env.step(action).reward)
     finally:
         env.close()

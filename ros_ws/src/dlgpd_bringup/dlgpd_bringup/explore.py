@@ -172,6 +172,7 @@ def explore(
     chunk_size: int | None = None,
     domain_id: int | None = None,
     goal_images: int = 0,
+    task: str = "pendulum",
 ) -> ExploreResult:
     """Run the exploration graph for ``episodes`` episodes; returns what was recorded.
 
@@ -180,7 +181,22 @@ def explore(
     further episodes start near the solved state (theta 0 +- 0.1, theta_dot +- 0.5, seeded)
     until at least that many frames are labelled solved. They are ordinary 30-frame episodes
     (the pendulum falls under the random torques), so they are valid dynamics data too.
+
+    ``task``: a ``sim_bridge.tasks`` name; the random planner draws that task's action size
+    within its bounds. Goal images exist for the pendulum only (the scripted labeller judges
+    the pendulum).
     """
+    from sim_bridge.tasks import get_task
+
+    spec_task = get_task(task)
+    spec_task.variant(variant)
+    if goal_images and task != "pendulum":
+        raise ValueError(
+            f"--goal-images needs the pendulum (the scripted labeller judges its angle); task "
+            f"{task} has no goal-image recording yet"
+        )
+    if len(set(spec_task.action_limit)) != 1:
+        raise ValueError(f"task {task}: the random planner needs one bound for every action")
     if episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {episodes}")
     bag_path = Path(bag).resolve()
@@ -191,8 +207,18 @@ def explore(
     spec = with_parameters(
         load_graph(graph_path(graph)),
         {
-            "sim_bridge": {"max_episodes": episodes, "variant": variant, "seed": seed},
-            "planner": {"seed": seed * 2 + 1},
+            "sim_bridge": {
+                "max_episodes": episodes,
+                "task": task,
+                "variant": variant,
+                "seed": seed,
+            },
+            "planner": {
+                "seed": seed * 2 + 1,
+                "action_dim": spec_task.action_dim,
+                "action_low": -spec_task.action_limit[0],
+                "action_high": spec_task.action_limit[0],
+            },
             "recorder": recorder,
         },
     )

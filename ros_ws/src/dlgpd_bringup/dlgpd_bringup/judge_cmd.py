@@ -31,7 +31,8 @@ def run_judge(args: argparse.Namespace) -> int:
     model = loaded.model
     torch.set_num_threads(args.threads)
     needed = args.evidence_rollouts + args.episodes
-    rollouts = load_rollouts(args.bags, model.network.resolution, needed)
+    task = loaded.record.get("task", "pendulum")  # models before the task layer: pendulum
+    rollouts = load_rollouts(args.bags, model.network.resolution, needed, task=task)
     if rollouts.episodes < args.evidence_rollouts + 1:
         raise ValueError(
             f"the bags hold {rollouts.episodes} rollouts; judging needs "

@@ -144,6 +144,7 @@ def command_line(args) -> str:
         str(args.out),
         "--config",
         args.config,
+        *(["--task", args.task] if args.task != "pendulum" else []),
         "--seed",
         str(args.seed),
     ]
@@ -283,7 +284,9 @@ def _train_one(args) -> None:
     config = dataclasses.replace(preset, **overrides)
     network = config.network_config()
     started = time.monotonic()
-    rollouts = load_rollouts(args.bags, network.resolution, args.max_rollouts, window=args.window)
+    rollouts = load_rollouts(
+        args.bags, network.resolution, args.max_rollouts, task=args.task, window=args.window
+    )
     load_seconds = time.monotonic() - started
     if not torch.isfinite(rollouts.rewards).all():
         raise ValueError(
@@ -329,6 +332,7 @@ def _train_one(args) -> None:
         "seed": args.seed,
         "duration_s": seconds,
         "load_s": load_seconds,
+        "task": args.task,
         "source_bags": sources,
         "episodes": rollouts.episodes,
         "source_episodes": rollouts.source_episodes,

@@ -1,9 +1,10 @@
-"""`dlgpd yardstick`: swing-up trials planned on the true dynamics (a perfect model).
+"""`dlgpd yardstick`: trials of any task planned on the true dynamics (a perfect model).
 
-The same CEM, the same start states (``PendulumEnv`` seeds) and the same score as
-``dlgpd evaluate`` and the live trials, but the objective is the simulator's own equations
-(``sim_bridge.pendulum.rollout_returns``), so the returns measure what the optimiser can do at a
-budget, without model error: the yardstick for every learned-model result.
+The same CEM, the same start states (``TaskEnv`` seeds) and the same score as ``dlgpd
+evaluate`` and the live trials, but the objective is the simulator itself
+(``TaskEnv.returns``: the pendulum's closed-form equations, MuJoCo rollouts of the other
+tasks), so the returns measure what the optimiser can do at a budget, without model error: the
+yardstick for every learned-model result.
 """
 
 from __future__ import annotations
@@ -18,32 +19,34 @@ import torch
 from dlgpd_bringup.evaluate_cmd import CEM_PRESETS
 from dlgpd_bringup.evaluation import TRIAL_STEPS, Trial, summary
 from planner.cem import CEM, CEMConfig
-from sim_bridge import pendulum
-from sim_bridge.env import PendulumEnv, sanitize_effort
+from sim_bridge.tasks import TaskEnv, sanitize_action
 
 
-def _true_objective(state: tuple[float, float], truth: pendulum.Variant):
+def _true_objective(env: TaskEnv):
     def objective(actions: torch.Tensor) -> torch.Tensor:
-        efforts = actions[..., 0].double().numpy()
-        return torch.from_numpy(pendulum.rollout_returns(*state, efforts, truth))
+        return torch.from_numpy(env.returns(actions.double().numpy()))
 
     return objective
 
 
-def perfect_trial(config: CEMConfig, variant: str, seed: int, steps: int = TRIAL_STEPS) -> Trial:
-    """One swing-up (start as in ``evaluation.run_trial``) planned on the true dynamics."""
-    env = PendulumEnv(variant, image_size=16, seed=seed)
+def perfect_trial(
+    config: CEMConfig, variant: str, seed: int, steps: int = TRIAL_STEPS, task: str = "pendulum"
+) -> Trial:
+    """One trial (start as in ``evaluation.run_trial``) planned on the true dynamics."""
+    env = TaskEnv(task, variant, image_size=16, seed=seed)
     env.reset("swingup")
-    truth = pendulum.get_variant(variant)
-    cem = CEM(config, action_dim=1, seed=seed)
-    trial = Trial(seed)
+    limit = env.task.action_limit[0]
+    config = dataclasses.replace(config, action_low=-limit, action_high=limit)
+    cem = CEM(config, action_dim=env.task.action_dim, seed=seed)
+    trial = Trial(seed, task=task)
     try:
         for _ in range(steps):
+            trial.solved.append(env.solved())
             started = time.perf_counter()
-            actions = cem.plan(_true_objective(env.state(), truth)).actions
+            actions = cem.plan(_true_objective(env)).actions
             trial.plan_ms.append((time.perf_counter() - started) * 1e3)
-            effort, _ = sanitize_effort(actions[0].double().numpy())  # as the sim node does
-            trial.rewards.append(env.step(effort).reward)
+            action, _ = sanitize_action(actions[0].double().numpy(), env.task)  # as the sim does
+            trial.rewards.append(env.step(action).reward)
     finally:
         env.close()
     return trial
@@ -56,14 +59,15 @@ def run_yardstick(args) -> int:
     records = {}
     for variant in args.variant:
         trials = [
-            perfect_trial(config, variant, args.seed + k, args.steps) for k in range(args.episodes)
+            perfect_trial(config, variant, args.seed + k, args.steps, args.task)
+            for k in range(args.episodes)
         ]
         record = summary(trials)
         for episode in record["episodes"]:
             del episode["rewards"]
-        records[variant] = record | {"cem": dataclasses.asdict(config)}
+        records[variant] = record | {"cem": dataclasses.asdict(config), "task": args.task}
         print(
-            f"perfect model, {args.cem} CEM ({config.candidates} x {config.iterations} "
+            f"perfect model, {args.task}, {args.cem} CEM ({config.candidates} x {config.iterations} "
             f"h{config.horizon}), {variant:16} mean return {record['mean_return']:8.1f}  "
             f"successes {record['successes']}/{len(trials)}  "
             f"returns {[round(e['return']) for e in record['episodes']]}",
