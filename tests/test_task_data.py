@@ -102,15 +102,20 @@ def test_explore_and_train_a_two_torque_task_through_the_graph(tmp_path, ros_dom
     assert data["task"] == "reacher" and len(data["episodes"][0]["rewards"]) == 10
     assert all(r < 0 for r in data["episodes"][0]["rewards"])  # minus a distance
     assert data["cem"]["action_low"] == -1.0 and data["cem"]["action_high"] == 1.0
-    bad = dlgpd(
-        "explore",
-        "--task",
-        "reacher",
-        "--goal-images",
-        "3",
-        "--episodes",
-        "1",
-        "--bag",
-        tmp_path / "g",
+    # the live graph takes the task from the model: 2 torques from the planner to the sim
+    control_bag, summary = tmp_path / "control", tmp_path / "control.json"
+    run = dlgpd(
+        *("control", "--model", out, "--evidence", bag, "--bag-root", tmp_path),
+        *("--max-rollouts", "5", "--episodes", "1", "--steps", "20", "--candidates", "50"),
+        *("--iterations", "2", "--bag", control_bag, "--json", summary),
     )
+    assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
+    (trial,) = json.loads(summary.read_text())["episodes"]
+    assert trial["task"] == "reacher" and len(trial["rewards"]) == 20
+    assert all(r < 0 for r in trial["rewards"]) and trial["zero_plans"] == 0
+    (episode,) = load_episodes(control_bag).episodes
+    assert episode.task == "reacher" and episode.actions.shape == (19, 2)
+    assert np.abs(episode.actions).max() <= 1.0 and episode.states.shape == (21, 4)
+    goal = ["--goal-images", "3", "--episodes", "1", "--bag", tmp_path / "g"]
+    bad = dlgpd("explore", "--task", "reacher", *goal)
     assert bad.returncode == 2 and "--goal-images needs the pendulum" in bad.stderr

@@ -21,12 +21,13 @@ from pathlib import Path
 
 import numpy as np
 
-from dlgpd_bringup.evaluation import SwingupScore
+from dlgpd_bringup.evaluation import TaskScore
 from dlgpd_bringup.explore import _check_alive, with_parameters
 from dlgpd_bringup.graphs import graph_path
 from dlgpd_bringup.launcher import Launcher, load_graph
 from dlgpd_common.stamps import stamp_ns
 from planner.policies import PlannerConfig
+from sim_bridge.tasks import Task, get_task
 
 DEFAULT_DOMAIN = "42"
 
@@ -41,7 +42,7 @@ def prepare_environment(domain_id: int | None = None) -> None:
 
 
 @dataclasses.dataclass
-class EpisodeRecord(SwingupScore):
+class EpisodeRecord(TaskScore):
     episode: int
     seed: int
     variant: str
@@ -53,10 +54,13 @@ class EpisodeRecord(SwingupScore):
     evidence_ids: list[str]
     growth: str = ""
     lost: str = ""  # why the episode ended without its end (e.g. the sim restarted)
+    task: str = "pendulum"
+    # per step: the task's solved rule on the ground truth the frame showed (joint_states)
+    solved: list[bool] = dataclasses.field(default_factory=list)
 
     @property
     def success(self) -> bool:
-        return not self.lost and SwingupScore.success.fget(self)
+        return not self.lost and TaskScore.success.fget(self)
 
 
 def _percentiles(values: list[float]) -> dict:
@@ -87,9 +91,10 @@ class GraphClient:
         self.steps: dict[int, list] = defaultdict(list)  # episode -> StepInfo
         self.ended: set[int] = set()
         self.image_arrival: dict[int, float] = {}
-        # stamp -> (theta, theta_dot) of the ground truth: the true reward of a sim that does
-        # not publish its reward (publish_reward false, runs that learn from labels)
-        self.truth: dict[int, tuple[float, float]] = {}
+        # stamp -> (positions, velocities) of the ground truth: the task's success rule on
+        # every frame, and the true reward of a sim that does not publish its reward
+        # (publish_reward false, runs that learn from labels)
+        self.truth: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.plans: dict[int, tuple[float, str, str]] = {}  # stamp -> (arrival, method, id)
         self.evidence = None
         # (arrival, stamp, method, evidence id, first action) of recent PlanInfo, for checks
@@ -128,21 +133,27 @@ class GraphClient:
             self.image_arrival[stamp_ns(msg.header.stamp)] = time.monotonic()
 
     def _on_joints(self, msg) -> None:
-        if len(msg.position) and len(msg.velocity):
+        if len(msg.position) and len(msg.position) == len(msg.velocity):
+            state = (np.asarray(msg.position, float), np.asarray(msg.velocity, float))
             with self._lock:
-                self.truth[stamp_ns(msg.header.stamp)] = (msg.position[0], msg.velocity[0])
+                self.truth[stamp_ns(msg.header.stamp)] = state
                 while len(self.truth) > 20_000:
                     self.truth.pop(next(iter(self.truth)))
 
-    def _true_reward(self, step) -> float:
-        """The step's reward: the sim's, or (publish_reward false) the task's reward of the
-        ground truth shown in the frame and the effort applied after it."""
-        if math.isfinite(step.reward):
-            return float(step.reward)
-        from sim_bridge.pendulum import reward
-
+    def _score_step(self, step) -> tuple[float, bool]:
+        """The step's reward - the sim's, or (publish_reward false) the task's reward of the
+        ground truth shown in the frame and the effort applied after it - and whether that
+        ground truth is solved by the task's rule (False when no joint_states came)."""
+        task = get_task(step.task)
+        variant = task.variant(step.variant)
         state = self.truth.pop(stamp_ns(step.header.stamp), None)
-        return float("nan") if state is None else reward(*state, float(step.effort[0]))
+        solved = state is not None and bool(task.solved(*state, variant))
+        if math.isfinite(step.reward):
+            return float(step.reward), solved
+        if state is None:
+            return float("nan"), solved
+        ctrl = task.actuation(variant, np.asarray(step.effort, dtype=float))
+        return float(task.reward(*state, ctrl, variant)), solved
 
     def _on_plan(self, msg) -> None:
         now, stamp = time.monotonic(), stamp_ns(msg.header.stamp)
@@ -268,7 +279,8 @@ class GraphClient:
                 if plan[2] and (not ids or ids[-1] != plan[2]):
                     ids.append(plan[2])
 
-            rewards = [self._true_reward(s) for s in infos if len(s.effort)]
+            scored = [self._score_step(s) for s in infos if len(s.effort)]
+        rewards, solved = [r for r, _ in scored], [f for _, f in scored]
 
         def delta(key: str) -> int:
             return int(after.get(key, 0)) - int(before.get(key, 0))
@@ -284,6 +296,8 @@ class GraphClient:
             zero_plans=zeros,
             evidence_ids=ids,
             lost=lost,
+            task=infos[-1].task if infos else "pendulum",
+            solved=solved,
         )
 
     def wait_for_recorder(self, timeout: float = 10.0) -> bool:
@@ -346,7 +360,9 @@ def summary(records: list[EpisodeRecord], extra: dict) -> dict:
                 "success": r.success,
                 "rewards": r.rewards,
                 "seed": r.seed,
+                "task": r.task,
                 "variant": r.variant,
+                "solved_steps": int(sum(r.solved)),
                 "latency_ms": _percentiles(r.latency_ms),
                 "deadline_misses": r.deadline_misses,
                 "command_timeouts": r.command_timeouts,
@@ -409,8 +425,9 @@ def _relative_bags(bags: list[str], root: Path) -> list[str]:
     return out
 
 
-def _preflight(model: str, bags: list[Path]) -> None:
-    """Fail in a second, not after the start timeout, when a node could only crash-loop."""
+def _preflight(model: str, bags: list[Path]) -> Task:
+    """Fail in a second, not after the start timeout, when a node could only crash-loop;
+    returns the model's task (models from before the task layer: the pendulum)."""
     from gp_dynamics.fitness import unfit_warning
     from latent_encoder.checkpoint import CheckpointError, read_checkpoint
 
@@ -424,6 +441,23 @@ def _preflight(model: str, bags: list[Path]) -> None:
     for bag in bags:
         if not bag.is_dir() or not any(bag.glob("*.mcap")):
             raise SystemExit(f"dlgpd control: evidence bag {bag} does not exist or has no .mcap")
+    task = get_task(record.get("task", "pendulum"))
+    if len(set(task.action_limit)) != 1:
+        raise SystemExit(f"dlgpd control: task {task.name} needs one bound for every action")
+    return task
+
+
+def task_parameters(task: Task) -> dict[str, dict]:
+    """The graph's parameters that follow from the model's task (one source: the task)."""
+    return {
+        "sim_bridge": {"task": task.name},
+        "gp_dynamics": {"task": task.name},
+        "planner": {
+            "action_dim": task.action_dim,
+            "action_low": -task.action_limit[0],
+            "action_high": task.action_limit[0],
+        },
+    }
 
 
 def control(args) -> int:
@@ -431,7 +465,8 @@ def control(args) -> int:
     prepare_environment(args.domain_id)
     root = Path(args.bag_root).resolve()
     evidence = _relative_bags(args.evidence, root)
-    _preflight(args.model, [root / e for e in evidence])
+    task = _preflight(args.model, [root / e for e in evidence])
+    task.variant(args.variant)
     stamp = time.strftime("%Y%m%d-%H%M%S")
     bag = Path(args.bag or f"bags/control-{stamp}").resolve()
     if bag.exists() and any(bag.iterdir()):
@@ -478,6 +513,7 @@ def control(args) -> int:
             "recorder": {"bag": str(bag)},
         },
     )
+    spec = with_parameters(spec, task_parameters(task))
     planner_config = dict(next(n.parameters for n in spec.nodes if n.name == "planner"))
     if args.inducing_points is not None:
         spec = with_parameters(spec, {"gp_dynamics": {"inducing_points": args.inducing_points}})
