@@ -2,7 +2,8 @@
 # The exploration bags behind the shipped model and its evaluation (seeds recorded here).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-explore() { [ -f "bags/$1/metadata.yaml" ] || ./dlgpd explore --bag "bags/$1" --episodes "$2" --seed "$3" --variant "$4"; }
+# explore BAG EPISODES SEED VARIANT [TASK]
+explore() { [ -f "bags/$1/metadata.yaml" ] || ./dlgpd explore --bag "bags/$1" --episodes "$2" --seed "$3" --variant "$4" --task "${5:-pendulum}"; }
 explore pendulum_train     500 1 standard         # training data (paper: 500 random rollouts)
 explore pendulum_evidence  200 2 standard         # separate evidence pool for evaluation
 explore pendulum_mass_1.5   50 3 mass_1.5         # transfer: heavier pole
@@ -16,5 +17,12 @@ explore transfer_inverted_action  100 14 inverted_action
 explore train_s21 500 21 standard
 explore train_s31 500 31 standard
 explore train_s32 500 32 standard
+explore train_s41 500 41 standard
+explore train_s42 500 42 standard
 # SOLAR labels (README "Sparse labels"): exploration + goal images labelled by the scripted judge
 [ -f bags/labels_s51/metadata.yaml ] || ./dlgpd explore --bag bags/labels_s51 --episodes 200 --seed 51 --goal-images 200
+# more tasks (issue 10; README "Tasks"): training data and a separate evidence pool each
+explore cartpole_train    500 61 standard cartpole
+explore cartpole_evidence 200 62 standard cartpole
+explore reacher_train     500 71 standard reacher
+explore reacher_evidence  200 72 standard reacher

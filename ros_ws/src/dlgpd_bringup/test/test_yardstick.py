@@ -48,3 +48,13 @@ def test_yardstick_command_writes_its_record(tmp_path):
     assert proc.returncode == 0, proc.stderr
     record = json.loads(out.read_text())["mass_0.2"]
     assert len(record["episodes"]) == 1 and f"{record['mean_return']:8.1f}" in proc.stdout
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", ["cartpole", "reacher"])
+def test_perfect_model_solves_the_other_tasks_at_the_live_budget(task):
+    """The new tasks are solvable by the live planner's CEM on the true dynamics (MuJoCo
+    rollouts), within the trial length, from their evaluation start."""
+    trial = perfect_trial(CEM_PRESETS["fast"], "standard", seed=0, task=task)
+    assert trial.task == task and len(trial.rewards) == 150
+    assert trial.success, (task, trial.total, sum(trial.solved))
