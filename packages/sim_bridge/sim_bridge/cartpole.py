@@ -25,6 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sim_bridge import scene
+
 TASK_NAME = "cartpole"
 JOINT_NAMES = ("slider", "hinge")  # qpos / qvel order; named in joint_states
 ACTUATOR_NAMES = ("push",)
@@ -138,23 +140,11 @@ def mjcf(variant: Variant, image_size: int = 64) -> str:
     """MJCF of the cart-pole: rail along x, hinge about y on the cart, pole up (+z) at 0."""
     m, big, length = variant.pole_mass, variant.cart_mass, POLE_LENGTH
     pole_inertia = m * length**2 / 12.0  # about its centre; + m (l/2)^2 = m l^2 / 3
-    return f"""
-<mujoco model="cartpole_{variant.name}">
-  <option timestep="{TIMESTEP}" gravity="0 0 -{GRAVITY}" integrator="Euler">
-    <flag contact="disable" energy="disable"/>
-  </option>
-  <visual>
-    <quality offsamples="0" shadowsize="0"/>
-    <global offwidth="{image_size}" offheight="{image_size}"/>
-    <headlight ambient="0.6 0.6 0.6" diffuse="0.4 0.4 0.4" specular="0 0 0"/>
-    <rgba haze="1 1 1 1"/>
-  </visual>
-  <asset>
-    <texture name="sky" type="skybox" builtin="flat" rgb1="1 1 1" rgb2="1 1 1"
-             width="8" height="8"/>
-  </asset>
-  <worldbody>
-    <camera name="front" pos="0 -4.8 0" xyaxes="1 0 0 0 0 1" fovy="45"/>
+    head = scene.header(f"cartpole_{variant.name}", TIMESTEP, GRAVITY, image_size)
+    return (
+        head
+        + scene.world(4.8)
+        + f"""
     <geom name="rail" type="capsule" fromto="-{RAIL + 0.3} 0.1 0 {RAIL + 0.3} 0.1 0"
           size="0.05" rgba="0.4 0.4 0.4 1" contype="0" conaffinity="0"/>
     <body name="cart" pos="0 0 0">
@@ -177,3 +167,4 @@ def mjcf(variant: Variant, image_size: int = 64) -> str:
   </actuator>
 </mujoco>
 """
+    )

@@ -16,6 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sim_bridge import scene
+
 GRAVITY = 10.0
 LENGTH = 1.0
 DT = 0.05
@@ -102,23 +104,11 @@ def mjcf(variant: Variant, image_size: int = 64) -> str:
     """MJCF of the pendulum: hinge about y at the origin, rod pointing up (+z) at angle 0."""
     m = variant.mass
     inertia_com = m * LENGTH**2 / 12.0  # uniform rod about its centre; + m (l/2)^2 = m l^2 / 3
-    return f"""
-<mujoco model="pendulum_{variant.name}">
-  <option timestep="{DT}" gravity="0 0 -{GRAVITY}" integrator="Euler">
-    <flag contact="disable" energy="disable"/>
-  </option>
-  <visual>
-    <quality offsamples="0" shadowsize="0"/>
-    <global offwidth="{image_size}" offheight="{image_size}"/>
-    <headlight ambient="0.6 0.6 0.6" diffuse="0.4 0.4 0.4" specular="0 0 0"/>
-    <rgba haze="1 1 1 1"/>
-  </visual>
-  <asset>
-    <texture name="sky" type="skybox" builtin="flat" rgb1="1 1 1" rgb2="1 1 1"
-             width="8" height="8"/>
-  </asset>
-  <worldbody>
-    <camera name="front" pos="0 -2.9 0" xyaxes="1 0 0 0 0 1" fovy="45"/>
+    head = scene.header(f"pendulum_{variant.name}", DT, GRAVITY, image_size)
+    return (
+        head
+        + scene.world(2.9)
+        + f"""
     <body name="pole" pos="0 0 0">
       <joint name="hinge" type="hinge" axis="0 1 0" damping="0" armature="0" limited="false"/>
       <inertial pos="0 0 {LENGTH / 2}" mass="{m}" diaginertia="{inertia_com} {inertia_com} 1e-6"/>
@@ -134,3 +124,4 @@ def mjcf(variant: Variant, image_size: int = 64) -> str:
   </actuator>
 </mujoco>
 """
+    )

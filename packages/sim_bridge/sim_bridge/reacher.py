@@ -28,6 +28,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sim_bridge import scene
+
 TASK_NAME = "reacher"
 JOINT_NAMES = ("shoulder", "elbow")
 ACTUATOR_NAMES = ("shoulder_motor", "elbow_motor")
@@ -142,23 +144,11 @@ def mjcf(variant: Variant, image_size: int = 64) -> str:
     (l1, l2), (m1, m2) = LINK_LENGTHS, variant.link_masses
     i1, i2 = m1 * l1**2 / 12, m2 * l2**2 / 12  # about each centre
     tx, tz = variant.target
-    return f"""
-<mujoco model="reacher_{variant.name}">
-  <option timestep="{TIMESTEP}" gravity="0 0 0" integrator="Euler">
-    <flag contact="disable" energy="disable"/>
-  </option>
-  <visual>
-    <quality offsamples="0" shadowsize="0"/>
-    <global offwidth="{image_size}" offheight="{image_size}"/>
-    <headlight ambient="0.6 0.6 0.6" diffuse="0.4 0.4 0.4" specular="0 0 0"/>
-    <rgba haze="1 1 1 1"/>
-  </visual>
-  <asset>
-    <texture name="sky" type="skybox" builtin="flat" rgb1="1 1 1" rgb2="1 1 1"
-             width="8" height="8"/>
-  </asset>
-  <worldbody>
-    <camera name="front" pos="0 -2.9 0" xyaxes="1 0 0 0 0 1" fovy="45"/>
+    head = scene.header(f"reacher_{variant.name}", TIMESTEP, 0, image_size)
+    return (
+        head
+        + scene.world(2.9)
+        + f"""
     <geom name="target" type="cylinder" pos="{tx} 0.2 {tz}" zaxis="0 1 0"
           size="{TARGET_RADIUS} 0.01" rgba="0.1 0.7 0.1 1" contype="0" conaffinity="0"/>
     <geom name="base" type="sphere" pos="0 -0.1 0" size="0.06" rgba="0.1 0.1 0.1 1"
@@ -186,3 +176,4 @@ def mjcf(variant: Variant, image_size: int = 64) -> str:
   </actuator>
 </mujoco>
 """
+    )

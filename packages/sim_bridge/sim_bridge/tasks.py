@@ -4,9 +4,8 @@ named variants + action bounds, registered by name; ``TaskEnv`` runs any of them
 A task's state is MuJoCo's (qpos, qvel) over its named joints (``joint_names``, the order of
 ``joint_states``); an action is ``action_dim`` efforts within +-``action_limit``, sanitised by
 ``sanitize_action`` (wrong length or non-finite -> zeros, out of range -> clipped; what was
-wrong is returned so that callers count it). ``TaskEnv("pendulum")`` steps exactly as
-``env.PendulumEnv`` (tested bit for bit); ``cartpole`` and ``reacher`` are documented in their
-modules. Downstream code asks the task for sizes instead of assuming the pendulum's.
+wrong is returned so that callers count it). ``env.PendulumEnv`` is ``TaskEnv("pendulum")``
+with scalar accessors; ``cartpole`` and ``reacher`` are documented in their modules. Downstream code asks the task for sizes instead of assuming the pendulum's.
 """
 
 from __future__ import annotations
@@ -214,7 +213,7 @@ class TaskEnv:
     def set_variant(self, name: str) -> None:
         """Rebuild the model for another variant; keeps the current state."""
         variant = self.task.variant(name)
-        state = self.state() if hasattr(self, "data") else None
+        state = self._state() if hasattr(self, "data") else None
         self.variant = variant
         self.model = mujoco.MjModel.from_xml_string(self.task.mjcf(variant, self.image_size))
         self.data = mujoco.MjData(self.model)
@@ -224,7 +223,7 @@ class TaskEnv:
             self._renderer.close()
             self._renderer = None
         if state is not None:
-            self.set_state(*state)
+            self._set_state(*state)
         else:
             mujoco.mj_forward(self.model, self.data)
 
@@ -243,9 +242,15 @@ class TaskEnv:
 
     def state(self) -> tuple[np.ndarray, np.ndarray]:
         """(qpos, qvel) of the task's joints, in ``joint_names`` order (copies)."""
+        return self._state()
+
+    def _state(self) -> tuple[np.ndarray, np.ndarray]:
         return self.data.qpos[self._qpos].copy(), self.data.qvel[self._qvel].copy()
 
     def set_state(self, qpos, qvel) -> None:
+        self._set_state(qpos, qvel)
+
+    def _set_state(self, qpos, qvel) -> None:
         qpos = np.asarray(qpos, dtype=np.float64).reshape(-1)
         qvel = np.asarray(qvel, dtype=np.float64).reshape(-1)
         n = len(self.task.joint_names)
@@ -269,13 +274,13 @@ class TaskEnv:
             qpos, qvel = self.task.initial_state(self._rng, initial, self.variant)
         else:
             qpos, qvel = initial
-        self.set_state(qpos, qvel)
+        self._set_state(qpos, qvel)
         return self.state()
 
     def step(self, action) -> TaskStep:
         """Apply a sanitised ``action`` (``sanitize_action``) for one control period."""
         ctrl = self.task.actuation(self.variant, np.asarray(action, dtype=np.float64))
-        qpos, qvel = self.state()
+        qpos, qvel = self._state()
         r = self.task.reward(qpos, qvel, ctrl, self.variant)
         self.data.ctrl[:] = ctrl
         for _ in range(self.task.substeps):
@@ -296,7 +301,7 @@ class TaskEnv:
             self.data.qpos[self._qpos] = before + clipped * self.model.opt.timestep
 
     def solved(self) -> bool:
-        return bool(self.task.solved(*self.state(), self.variant))
+        return bool(self.task.solved(*self._state(), self.variant))
 
     def returns(self, actions: np.ndarray) -> np.ndarray:
         """Returns of ``N`` action sequences ``N x H x K`` (sanitised actions) from the current
@@ -306,7 +311,7 @@ class TaskEnv:
         actions = np.asarray(actions, dtype=np.float64)
         n, h, _ = actions.shape
         if self.task.rewards is None:
-            qpos, qvel = self.state()
+            qpos, qvel = self._state()
             return pendulum.rollout_returns(qpos[0], qvel[0], actions[..., 0], self.variant)
         ctrl = self.task.actuation(self.variant, actions)  # N x H x K
         physics = np.repeat(ctrl, self.task.substeps, axis=1)

@@ -1,5 +1,5 @@
-"""The task layer: every task's physics against its reference equations, the pendulum through
-``TaskEnv`` exactly as ``PendulumEnv``, action sanitising, variants, starts and rendering."""
+"""The task layer: every task's physics against its reference equations (the pendulum's: gym's
+closed form), action sanitising, variants, starts, rendering and the perfect model."""
 
 import math
 
@@ -7,7 +7,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from sim_bridge import cartpole, reacher
+from sim_bridge import cartpole, pendulum, reacher
 from sim_bridge.env import PendulumEnv
 from sim_bridge.tasks import TASKS, TaskEnv, get_task, sanitize_action
 
@@ -22,21 +22,29 @@ def test_registry_names_every_task_and_refuses_unknown_ones():
 
 
 @pytest.mark.parametrize("variant", ["standard", "mass_1.5", "inverted_action"])
-def test_pendulum_through_the_task_layer_is_bit_identical_to_pendulum_env(variant):
+def test_the_pendulum_task_follows_gyms_equations_and_the_scalar_env_is_the_same(variant):
+    """TaskEnv("pendulum") steps as gym's closed form (velocity clip included), and
+    PendulumEnv (the scalar API over it) gives the same states, rewards and frames."""
     rng = np.random.default_rng(7)
-    old, new = PendulumEnv(variant, 32, seed=3), TaskEnv("pendulum", variant, 32, seed=3)
+    new, old = TaskEnv("pendulum", variant, 32, seed=3), PendulumEnv(variant, 32, seed=3)
     for episode in range(3):
         start = "random" if episode else "swingup"
-        theta, theta_dot = old.reset(start)
         qpos, qvel = new.reset(start)
-        assert (qpos[0], qvel[0]) == (theta, theta_dot)
+        assert (qpos[0], qvel[0]) == old.reset(start)
+        theta, theta_dot = float(qpos[0]), float(qvel[0])
         for _ in range(40):
             effort = float(rng.uniform(-3, 3))  # beyond the limit too
             action, _ = sanitize_action([effort], new.task)
-            a = old.step(float(np.clip(effort, -2, 2)))
-            b = new.step(action)
-            assert (b.ctrl[0], b.reward) == (a.effort, a.reward)
-            assert tuple(x[0] for x in new.state()) == old.state()
+            expected = pendulum.reward(
+                theta, theta_dot, new.task.actuation(new.variant, action)[0]
+            )
+            step = new.step(action)
+            assert step.reward == pytest.approx(expected, abs=1e-12)
+            assert old.step(float(action[0])).reward == step.reward
+            theta, theta_dot = pendulum.reference_step(theta, theta_dot, action[0], new.variant)
+            qpos, qvel = new.state()
+            assert abs(qpos[0] - theta) < 1e-6 and abs(qvel[0] - theta_dot) < 1e-6
+            assert old.state() == (qpos[0], qvel[0])
         assert np.array_equal(new.render(), old.render())
 
 
