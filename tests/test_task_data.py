@@ -12,6 +12,7 @@ from gp_dynamics.training import state_decodability
 
 from conftest import REPO
 from recording.dataset import load_episodes
+from recording.info import bag_info, format_info
 from recording.offline import OfflineBag
 from sim_bridge.tasks import TaskEnv, sanitize_action
 
@@ -79,6 +80,9 @@ def test_explore_and_train_a_two_torque_task_through_the_graph(tmp_path, ros_dom
     actions = np.concatenate([e.actions for e in data.episodes])
     assert actions.shape[1] == 2 and np.abs(actions).max() <= 1.0 and actions.std(0).min() > 0.4
     assert data.episodes[0].states.shape == (30, 4)
+    info = bag_info(bag)
+    assert info["episodes"]["/sim/step"]["tasks"] == ["reacher/standard"]
+    assert "task/variant reacher/standard" in format_info(info)
     refused = dlgpd("train", "--bags", bag, "--out", tmp_path / "p", "--epochs", "1")
     assert (
         refused.returncode == 2 and "holds task 'reacher', expected 'pendulum'" in refused.stderr

@@ -27,6 +27,7 @@ def bag_info(path: str | Path) -> dict:
     store = typestore()
     labels: dict[str, Counter] = {}  # label topic -> {"solved", "failed"} counts
     span: dict[int, list[int]] = {}  # file index -> [first, last] log time
+    tasks: dict[str, set] = {}  # step topic -> "task/variant" of its episodes
     for m in read_messages(bag, reports=reports):
         counts[m.topic] += 1
         file_span = span.setdefault(len(reports) - 1, [m.log_time, m.log_time])
@@ -40,6 +41,7 @@ def bag_info(path: str | Path) -> dict:
         if m.msgtype == STEP_TYPE:
             msg = store.deserialize_cdr(m.data, m.msgtype)
             episodes.setdefault(m.topic, set()).add(int(msg.episode))
+            tasks.setdefault(m.topic, set()).add(f"{msg.task}/{msg.variant}")
             if msg.episode_end:
                 kind = "truncated" if msg.truncated else "complete"
                 complete_episodes.setdefault(m.topic, Counter())[kind] += 1
@@ -87,6 +89,7 @@ def bag_info(path: str | Path) -> dict:
                 "seen": len(ids),
                 "complete": complete_episodes.get(topic, Counter())["complete"],
                 "truncated": complete_episodes.get(topic, Counter())["truncated"],
+                "tasks": sorted(tasks.get(topic, ())),
             }
             for topic, ids in episodes.items()
         },
@@ -125,6 +128,7 @@ def format_info(info: dict) -> str:
             f"Episodes ({topic}): {ep['complete']} complete, {ep['truncated']} truncated, "
             f"{ep['seen']} seen"
             + (f" ({partial} without end: gap or still running)" if partial > 0 else "")
+            + (f"; task/variant {', '.join(ep['tasks'])}" if ep.get("tasks") else "")
         )
     for topic, count in info.get("labels", {}).items():
         lines.append(
