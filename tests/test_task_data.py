@@ -67,46 +67,58 @@ def test_reacher_episodes_keep_every_joint_and_both_torques(tmp_path):
     assert max(r2["velocity_0"], r2["velocity_1"]) < 0.5  # no velocity in these "latents"
 
 
+# per task: its joints, actions, and a check of a reward it earns (reacher: minus a distance;
+# cart-pole: DMC's reward in [0, 1])
+TASK_CASES = {
+    "reacher": (2, 2, lambda r: r < 0),
+    "cartpole": (2, 1, lambda r: 0 <= r <= 1),
+}
+
+
 @pytest.mark.slow
-def test_explore_and_train_a_two_torque_task_through_the_graph(tmp_path, ros_domain):
-    """`dlgpd explore --task reacher` records both joints and 2-torque random actions through
-    the real graph; `dlgpd train --task reacher` learns a model with a 2-D action from it; a
-    pendulum training refuses the bag, naming the task."""
-    bag = tmp_path / "reacher"
-    result = dlgpd("explore", "--task", "reacher", "--episodes", "12", "--bag", bag, "--seed", "5")
+@pytest.mark.parametrize("task", sorted(TASK_CASES))
+def test_explore_train_evaluate_and_control_another_task_through_the_cli(
+    task, tmp_path, ros_domain
+):
+    """`dlgpd explore --task T` records every joint and the task's random actions through the
+    real graph; `dlgpd train --task T` learns a model with its action size; `judge`,
+    `evaluate` (offline, CEM + iLQR on the GP snapshot) and `control` (the live graph) run
+    on it with the task's bounds; a pendulum training refuses the bag, naming the task."""
+    joints, k, plausible = TASK_CASES[task]
+    bag = tmp_path / task
+    result = dlgpd("explore", "--task", task, "--episodes", "12", "--bag", bag, "--seed", "5")
     assert result.returncode == 0, result.stderr[-2000:]
     data = load_episodes(bag)
-    assert len(data.episodes) == 12 and {e.task for e in data.episodes} == {"reacher"}
+    assert len(data.episodes) == 12 and {e.task for e in data.episodes} == {task}
     actions = np.concatenate([e.actions for e in data.episodes])
-    assert actions.shape[1] == 2 and np.abs(actions).max() <= 1.0 and actions.std(0).min() > 0.4
-    assert data.episodes[0].states.shape == (30, 4)
+    assert actions.shape[1] == k and np.abs(actions).max() <= 1.0 and actions.std(0).min() > 0.4
+    assert data.episodes[0].states.shape == (30, 2 * joints)
     info = bag_info(bag)
-    assert info["episodes"]["/sim/step"]["tasks"] == ["reacher/standard"]
-    assert "task/variant reacher/standard" in format_info(info)
+    assert info["episodes"]["/sim/step"]["tasks"] == [f"{task}/standard"]
+    assert f"task/variant {task}/standard" in format_info(info)
     refused = dlgpd("train", "--bags", bag, "--out", tmp_path / "p", "--epochs", "1")
     assert (
-        refused.returncode == 2 and "holds task 'reacher', expected 'pendulum'" in refused.stderr
+        refused.returncode == 2 and f"holds task '{task}', expected 'pendulum'" in refused.stderr
     )
     out = tmp_path / "model"
-    args = ["--bags", bag, "--out", out, "--task", "reacher", "--epochs", "2", "--batch", "112"]
+    args = ["--bags", bag, "--out", out, "--task", task, "--epochs", "2", "--batch", "112"]
     result = dlgpd("train", *args)
     assert result.returncode == 0, result.stderr[-2000:]
     record = json.loads((out / "model.json").read_text())
-    assert record["task"] == "reacher" and record["action_dim"] == 2
-    assert "--task reacher" in record["command"]
+    assert record["task"] == task and record["action_dim"] == k
+    assert f"--task {task}" in record["command"]
     assert set(record["validation"]["state_r2"]) >= {"cos_1", "velocity_1"}
     judged = dlgpd("judge", "--model", out, "--bags", bag, "--evidence-rollouts", "5")
     assert judged.returncode in (0, 1) and "on 7 episodes of" in judged.stdout
-    # offline trials plan 2 torques (CEM + iLQR on the GP snapshot) in the reacher env
     report = tmp_path / "eval.json"
     args = ["--model", out, "--evidence", bag, "--max-rollouts", "5", "--episodes", "1"]
     result = dlgpd("evaluate", *args, "--steps", "10", "--cem", "fast", "--json", report)
     assert result.returncode == 0, result.stderr[-2000:]
     data = json.loads(report.read_text())
-    assert data["task"] == "reacher" and len(data["episodes"][0]["rewards"]) == 10
-    assert all(r < 0 for r in data["episodes"][0]["rewards"])  # minus a distance
+    assert data["task"] == task and len(data["episodes"][0]["rewards"]) == 10
+    assert all(plausible(r) for r in data["episodes"][0]["rewards"])
     assert data["cem"]["action_low"] == -1.0 and data["cem"]["action_high"] == 1.0
-    # the live graph takes the task from the model: 2 torques from the planner to the sim
+    # the live graph takes the task from the model: K efforts from the planner to the sim
     control_bag, summary = tmp_path / "control", tmp_path / "control.json"
     run = dlgpd(
         *("control", "--model", out, "--evidence", bag, "--bag-root", tmp_path),
@@ -115,11 +127,11 @@ def test_explore_and_train_a_two_torque_task_through_the_graph(tmp_path, ros_dom
     )
     assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
     (trial,) = json.loads(summary.read_text())["episodes"]
-    assert trial["task"] == "reacher" and len(trial["rewards"]) == 20
-    assert all(r < 0 for r in trial["rewards"]) and trial["zero_plans"] == 0
+    assert trial["task"] == task and len(trial["rewards"]) == 20
+    assert all(plausible(r) for r in trial["rewards"]) and trial["zero_plans"] == 0
     (episode,) = load_episodes(control_bag).episodes
-    assert episode.task == "reacher" and episode.actions.shape == (19, 2)
-    assert np.abs(episode.actions).max() <= 1.0 and episode.states.shape == (21, 4)
+    assert episode.task == task and episode.actions.shape == (19, k)
+    assert np.abs(episode.actions).max() <= 1.0 and episode.states.shape == (21, 2 * joints)
     goal = ["--goal-images", "3", "--episodes", "1", "--bag", tmp_path / "g"]
-    bad = dlgpd("explore", "--task", "reacher", *goal)
+    bad = dlgpd("explore", "--task", task, *goal)
     assert bad.returncode == 2 and "--goal-images needs the pendulum" in bad.stderr
