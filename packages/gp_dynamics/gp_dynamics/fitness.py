@@ -20,7 +20,8 @@ models of issue 15 with a known outcome fall into two groups: every one at or ab
 failed (9 swung up 0/9; 2 failed their first two trials and were stopped), the four below
 0.24 scored 0.12 (the shipped model, 9/9), 0.21 (7/9), 0.24 (8/9) and 0.20 (3/9: the one this
 rule misjudges; the evidence draw does not explain it). The latent threshold sits between the
-groups.
+groups. Three later runs on freshly recorded bags agree with it: 0.338 (5/9, unfit), 0.291
+(9/9, fit), 0.469 (3/9, unfit).
 """
 
 from __future__ import annotations
@@ -55,7 +56,7 @@ def margin(latent_rmse: float, image_mae: float) -> float:
 
 # A fit verdict is necessary, not sufficient: one retrain it judges fit swung up 3/9.
 FIT_CAVEAT = (
-    "open-loop prediction is good, which control needs but which does not promise it (of the 4 "
+    "open-loop prediction is good, which control needs but which does not promise it (of the 5 "
     "models of issue 15's study this rule judges fit, one swung up only 3/9): evaluate before "
     "relying on the model"
 )
