@@ -95,7 +95,8 @@ class SimBridge(TotalNode):
                 f"from {self._sim_step * self.task.dt:.0f} s; the episode that was running is lost"
             )
         self.get_logger().info(
-            f"sim_bridge: {self.config.mode}, task {self.task.name}, variant {self.config.variant}, "
+            f"sim_bridge: {self.config.mode}, task {self.task.name}, "
+            f"variant {self.config.variant}, "
             f"{self.config.episode_frames} frames/episode, max_episodes {self.config.max_episodes}"
         )
 

@@ -11,7 +11,8 @@ Equations of motion (uniform rods: I_i = m_i l_i^2 / 3 about their own joint, ce
 l_i / 2)::
 
     M(q) q'' + c(q, q') = tau - b q'
-    M11 = m1 l1^2 / 3 + m2 (l1^2 + l2^2 / 3 + l1 l2 cos q2),  M12 = m2 (l2^2 / 3 + l1 l2 cos q2 / 2)
+    M11 = m1 l1^2 / 3 + m2 (l1^2 + l2^2 / 3 + l1 l2 cos q2)
+    M12 = m2 (l2^2 / 3 + l1 l2 cos q2 / 2)
     M22 = m2 l2^2 / 3,  c = m2 l1 l2 / 2 sin q2 (-(2 q1' q2' + q2'^2), q1'^2)
 
 ``test_tasks.py`` checks MuJoCo's mass matrix and bias forces against them. Actions: two

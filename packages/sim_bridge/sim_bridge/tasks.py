@@ -5,7 +5,8 @@ A task's state is MuJoCo's (qpos, qvel) over its named joints (``joint_names``, 
 ``joint_states``); an action is ``action_dim`` efforts within +-``action_limit``, sanitised by
 ``sanitize_action`` (wrong length or non-finite -> zeros, out of range -> clipped; what was
 wrong is returned so that callers count it). ``env.PendulumEnv`` is ``TaskEnv("pendulum")``
-with scalar accessors; ``cartpole`` and ``reacher`` are documented in their modules. Downstream code asks the task for sizes instead of assuming the pendulum's.
+with scalar accessors; ``cartpole`` and ``reacher`` are documented in their modules.
+Downstream code asks the task for sizes instead of assuming the pendulum's.
 """
 
 from __future__ import annotations

@@ -381,7 +381,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument(
         "--task",
         default="pendulum",
-        help="the bags' sim_bridge task (pendulum, cartpole, reacher); bags of another are refused",
+        help="the bags' sim_bridge task (pendulum, cartpole, reacher); other tasks' bags are "
+        "refused",
     )
     tr.add_argument(
         "--config",

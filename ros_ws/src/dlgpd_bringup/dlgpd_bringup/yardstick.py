@@ -67,7 +67,8 @@ def run_yardstick(args) -> int:
             del episode["rewards"]
         records[variant] = record | {"cem": dataclasses.asdict(config), "task": args.task}
         print(
-            f"perfect model, {args.task}, {args.cem} CEM ({config.candidates} x {config.iterations} "
+            f"perfect model, {args.task}, {args.cem} CEM "
+            f"({config.candidates} x {config.iterations} "
             f"h{config.horizon}), {variant:16} mean return {record['mean_return']:8.1f}  "
             f"successes {record['successes']}/{len(trials)}  "
             f"returns {[round(e['return']) for e in record['episodes']]}",
