@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 import torch
-from gp_dynamics import training
+from gp_dynamics import fitness, training
 from gp_dynamics.data import Rollouts, episode_windows, from_episodes
 from latent_encoder.networks import NetworkConfig
 
@@ -163,10 +163,12 @@ def test_selection_keeps_the_best_validated_checkpoint_and_trains_as_without(tin
     epoch = picked["chosen_epoch"]
     assert epoch == min(scores, key=scores.get)  # the verdict's best margin
     for c in picked["checkpoints"]:  # margin: the worse of the two numbers over its limit
-        assert c["margin"] == pytest.approx(max(c["latent_rmse"] / 0.2, c["image_mae"] / 0.02))
-    # the returned weights are the chosen epoch's: their validation is that epoch's
+        limits = (fitness.MAX_LATENT_RMSE, fitness.MAX_IMAGE_MAE)
+        expected = max(c["latent_rmse"] / limits[0], c["image_mae"] / limits[1])
+        assert c["margin"] == pytest.approx(expected)
+    # the returned weights are the chosen epoch's: their verdict-set numbers are that epoch's
     latent = next(c["latent_rmse"] for c in picked["checkpoints"] if c["epoch"] == epoch)
-    assert validation["latent_rmse"][-1] == pytest.approx(latent, rel=1e-6)
+    assert validation["verdict_set"]["latent_rmse"][-1] == pytest.approx(latent, rel=1e-6)
     same = all(
         torch.equal(a, b)
         for a, b in zip(plain.state_dict().values(), chosen.state_dict().values(), strict=True)
