@@ -74,6 +74,13 @@ class Task:
         return len(self.action_limit)
 
     @property
+    def action_bound(self) -> float:
+        """The one bound of every action dimension (the planners take a single +-bound)."""
+        if len(set(self.action_limit)) != 1:
+            raise ValueError(f"task {self.name}: the planner needs one bound for every action")
+        return self.action_limit[0]
+
+    @property
     def state_dim(self) -> int:
         return 2 * len(self.joint_names)
 
@@ -157,6 +164,12 @@ TASKS: dict[str, Task] = {
         ),
     ),
 }
+
+
+def task_of_record(record: dict) -> Task:
+    """The task of a model's ``model.json`` record (models from before the task layer: the
+    pendulum)."""
+    return get_task(record.get("task", pendulum.TASK_NAME))
 
 
 def get_task(name: str) -> Task:

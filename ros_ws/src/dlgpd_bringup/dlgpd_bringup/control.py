@@ -27,7 +27,7 @@ from dlgpd_bringup.graphs import graph_path
 from dlgpd_bringup.launcher import Launcher, load_graph
 from dlgpd_common.stamps import stamp_ns
 from planner.policies import PlannerConfig
-from sim_bridge.tasks import Task, get_task
+from sim_bridge.tasks import Task, get_task, task_of_record
 
 DEFAULT_DOMAIN = "42"
 
@@ -441,10 +441,7 @@ def _preflight(model: str, bags: list[Path]) -> Task:
     for bag in bags:
         if not bag.is_dir() or not any(bag.glob("*.mcap")):
             raise SystemExit(f"dlgpd control: evidence bag {bag} does not exist or has no .mcap")
-    task = get_task(record.get("task", "pendulum"))
-    if len(set(task.action_limit)) != 1:
-        raise SystemExit(f"dlgpd control: task {task.name} needs one bound for every action")
-    return task
+    return task_of_record(record)  # task_parameters refuses one the planner cannot bound
 
 
 def task_parameters(task: Task) -> dict[str, dict]:
@@ -454,8 +451,8 @@ def task_parameters(task: Task) -> dict[str, dict]:
         "gp_dynamics": {"task": task.name},
         "planner": {
             "action_dim": task.action_dim,
-            "action_low": -task.action_limit[0],
-            "action_high": task.action_limit[0],
+            "action_low": -task.action_bound,
+            "action_high": task.action_bound,
         },
     }
 

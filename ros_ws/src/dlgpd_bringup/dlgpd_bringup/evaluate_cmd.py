@@ -20,7 +20,7 @@ from gp_dynamics.store import GPDynamicsConfig
 from dlgpd_bringup.evaluation import run_trial, summary
 from planner.cem import CEMConfig
 from planner.policies import PlannerConfig
-from sim_bridge.tasks import get_task
+from sim_bridge.tasks import task_of_record
 
 CEM_PRESETS = {
     "paper": CEMConfig(),
@@ -53,7 +53,7 @@ def run_evaluation(args) -> int:
     if warning:
         print(f"evaluate: {warning}", file=sys.stderr, flush=True)
     model = loaded.model
-    task = get_task(loaded.record.get("task", "pendulum"))  # older models: the pendulum
+    task = task_of_record(loaded.record)
     task.variant(args.variant)
     pool = load_rollouts(args.evidence, model.network.resolution, task=task.name)
     chosen = select_rollouts(pool, args.max_rollouts, args.evidence_seed)
@@ -76,10 +76,8 @@ def run_evaluation(args) -> int:
             *mean_snapshots(model, evidence, args.posterior, args.inducing_points)
         )
     config = cem_config(args)
-    if len(set(task.action_limit)) != 1:
-        raise ValueError(f"task {task.name}: the planner needs one bound for every action")
     config = dataclasses.replace(
-        config, action_low=-task.action_limit[0], action_high=task.action_limit[0]
+        config, action_low=-task.action_bound, action_high=task.action_bound
     )
     if args.method is None:  # iLQR needs the mean snapshot, not sampled rewards
         args.method = "cem" if args.reward_samples else PlannerConfig.method

@@ -195,8 +195,7 @@ def explore(
             f"--goal-images needs the pendulum (the scripted labeller judges its angle); task "
             f"{task} has no goal-image recording yet"
         )
-    if len(set(spec_task.action_limit)) != 1:
-        raise ValueError(f"task {task}: the random planner needs one bound for every action")
+    bound = spec_task.action_bound  # the random planner draws within one +-bound
     if episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {episodes}")
     bag_path = Path(bag).resolve()
@@ -216,8 +215,8 @@ def explore(
             "planner": {
                 "seed": seed * 2 + 1,
                 "action_dim": spec_task.action_dim,
-                "action_low": -spec_task.action_limit[0],
-                "action_high": spec_task.action_limit[0],
+                "action_low": -bound,
+                "action_high": bound,
             },
             "recorder": recorder,
         },

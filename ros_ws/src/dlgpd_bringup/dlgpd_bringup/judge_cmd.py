@@ -23,6 +23,8 @@ from gp_dynamics.model import load_model
 from gp_dynamics.training import TrainConfig, validate
 from latent_encoder.checkpoint import RECORD
 
+from sim_bridge.tasks import task_of_record
+
 
 def run_judge(args: argparse.Namespace) -> int:
     if args.episodes < 1 or args.evidence_rollouts < 1:
@@ -31,7 +33,7 @@ def run_judge(args: argparse.Namespace) -> int:
     model = loaded.model
     torch.set_num_threads(args.threads)
     needed = args.evidence_rollouts + args.episodes
-    task = loaded.record.get("task", "pendulum")  # models before the task layer: pendulum
+    task = task_of_record(loaded.record).name
     rollouts = load_rollouts(args.bags, model.network.resolution, needed, task=task)
     if rollouts.episodes < args.evidence_rollouts + 1:
         raise ValueError(

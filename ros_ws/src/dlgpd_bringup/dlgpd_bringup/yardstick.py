@@ -35,7 +35,7 @@ def perfect_trial(
     """One trial (start as in ``evaluation.run_trial``) planned on the true dynamics."""
     env = TaskEnv(task, variant, image_size=16, seed=seed)
     env.reset("swingup")
-    limit = env.task.action_limit[0]
+    limit = env.task.action_bound
     config = dataclasses.replace(config, action_low=-limit, action_high=limit)
     cem = CEM(config, action_dim=env.task.action_dim, seed=seed)
     trial = Trial(seed, task=task)
