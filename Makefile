@@ -1,10 +1,10 @@
-# make setup | demo | test | bench   (each runs setup first; setup is idempotent and quick)
+# make setup | demo | test | bench | report   (each runs setup first; setup is idempotent and quick)
 SHELL := /bin/bash
 ROOT := $(abspath $(dir $(lastword $(MAKEFILE_LIST))))
 ENV := source $(ROOT)/tools/env.sh &&
 PYTEST_ARGS ?=
 
-.PHONY: setup demo test test-fast bench soak lint clean
+.PHONY: setup demo test test-fast bench soak report report-quick lint clean
 
 setup:
 	@$(ROOT)/tools/setup.sh
@@ -23,6 +23,12 @@ bench: setup
 
 soak: setup
 	@$(ENV) cd $(ROOT) && python bench/soak.py $(SOAK_ARGS)
+
+report: setup
+	@$(ENV) cd $(ROOT) && ./dlgpd report $(REPORT_ARGS)
+
+report-quick: setup
+	@$(ENV) cd $(ROOT) && ./dlgpd report --quick --out reports/quick $(REPORT_ARGS)
 
 lint: setup
 	@$(ENV) cd $(ROOT) && ruff check . && ruff format --check .

@@ -177,6 +177,18 @@ def _cmd_judge(args: argparse.Namespace) -> int:
     return run_judge(args)
 
 
+def _cmd_report(args: argparse.Namespace) -> int:
+    from dlgpd_bringup.report import run_report
+
+    return run_report(args)
+
+
+def _cmd_train_neural(args: argparse.Namespace) -> int:
+    from dlgpd_bringup.neural_cmd import run_train_neural
+
+    return run_train_neural(args)
+
+
 def _cmd_yardstick(args: argparse.Namespace) -> int:
     from dlgpd_bringup.yardstick import run_yardstick
 
@@ -596,6 +608,18 @@ def build_parser() -> argparse.ArgumentParser:
         help="plan on this success.json (reward: labels, SOLAR) instead of the reward GP; the "
         "returns reported are still the simulator's dense reward",
     )
+    ev.add_argument(
+        "--neural",
+        default=None,
+        help="plan on this neural baseline (train-neural) fine-tuned on the evidence rollouts "
+        "instead of the GPs conditioned on them (CEM only)",
+    )
+    ev.add_argument(
+        "--finetune-steps",
+        type=int,
+        default=None,
+        help="Adam steps of --neural fine-tuning on the evidence (default: NeuralConfig's)",
+    )
     ev.set_defaults(func=_cmd_evaluate)
     jd = sub.add_parser(
         "judge",
@@ -614,6 +638,30 @@ def build_parser() -> argparse.ArgumentParser:
     jd.add_argument("--threads", type=int, default=2, help="torch threads")
     jd.add_argument("--write", action="store_true", help="append the judgement to model.json")
     jd.set_defaults(func=_cmd_judge)
+
+    rp = sub.add_parser(
+        "report",
+        help="regenerate DLGPD's experiments (cached grid, figures, HTML and Markdown)",
+        description="Runs the evidence-swap grid with the model (matching vs standard evidence "
+        "per variant and evidence size, the neural baseline, the perfect-model and hanging "
+        "yardsticks), caching every cell, and writes OUT/index.html, report.md, report.json "
+        "and the figures. Missing evidence pools are recorded first.",
+    )
+    rp.add_argument("--model", default="models/pendulum", help="model folder")
+    rp.add_argument("--out", default="reports/latest", help="report folder")
+    rp.add_argument(
+        "--scale",
+        default="full",
+        choices=["full", "quick", "test"],
+        help="full: the whole grid (<= 90 min); quick: a few cells (<= 10 min)",
+    )
+    rp.add_argument(
+        "--quick", dest="scale", action="store_const", const="quick", help="same as --scale quick"
+    )
+    rp.add_argument("--cache", default="reports/cache", help="cell cache folder")
+    rp.add_argument("--bag-root", default="bags", help="where the evidence pools live")
+    rp.add_argument("--jobs", type=int, default=2, help="cells computed at once (1 thread each)")
+    rp.set_defaults(func=_cmd_report)
 
     ys = sub.add_parser(
         "yardstick",
@@ -634,9 +682,28 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ys.add_argument("--horizon", type=int, default=None, help="override the planning horizon")
     ys.add_argument("--steps", type=int, default=150, help="planned steps per trial")
+    ys.add_argument(
+        "--still", action="store_true", help="zero action instead of planning (hanging still)"
+    )
     ys.add_argument("--json", default=None, help="write the per-variant record here")
     ys.set_defaults(func=_cmd_yardstick)
     _add_control_parsers(sub)
+
+    tn = sub.add_parser(
+        "train-neural",
+        help="train the neural-dynamics baseline (latent MLP ensemble) on a model's encoder",
+        description="An ensemble of latent MLPs (transition and reward) on the frozen encoder's "
+        "means of the bags: the baseline `evaluate --neural` fine-tunes on the evidence "
+        "rollouts and plans on with the same CEM as the GP model.",
+    )
+    tn.add_argument("--model", required=True, help="model folder (its encoder is used frozen)")
+    tn.add_argument("--bags", nargs="+", required=True, help="training bags (standard data)")
+    tn.add_argument("--out", required=True, help="weights file to write (.pt; record beside)")
+    tn.add_argument("--max-rollouts", type=int, default=0, help="rollouts to use (0 = all)")
+    tn.add_argument("--epochs", type=int, default=None, help="passes over the data")
+    tn.add_argument("--members", type=int, default=None, help="ensemble members")
+    tn.add_argument("--seed", type=int, default=None, help="initialisation and shuffle seed")
+    tn.set_defaults(func=_cmd_train_neural)
 
     rw = sub.add_parser(
         "train-reward",

@@ -14,6 +14,7 @@ from gp_dynamics.data import load_rollouts, select_rollouts
 from gp_dynamics.evidence import build_evidence
 from gp_dynamics.fitness import unfit_warning
 from gp_dynamics.model import Dynamics, load_model, mean_snapshots
+from gp_dynamics.neural import NeuralConfig, NeuralMean, finetune, load_ensemble, transition_data
 from gp_dynamics.posterior import FusedMean
 from gp_dynamics.store import GPDynamicsConfig
 
@@ -44,6 +45,23 @@ def cem_config(args) -> CEMConfig:
     return dataclasses.replace(config, **overrides)
 
 
+def _neural_dynamics(args, loaded, chosen) -> tuple[NeuralMean, dict]:
+    """The neural baseline of ``args.neural`` fine-tuned on the ``chosen`` evidence rollouts."""
+    net, record = load_ensemble(args.neural, loaded.checkpoint_id)
+    config = NeuralConfig(**record["config"])
+    if args.finetune_steps is not None:
+        config = dataclasses.replace(config, finetune_steps=args.finetune_steps)
+    x, y = transition_data(loaded.model, chosen)
+    tuned, seconds = finetune(net, x, y, config)
+    return NeuralMean(tuned), {
+        "path": str(args.neural),
+        "base_transitions": record["transitions"],
+        "finetune_steps": config.finetune_steps,
+        "finetune_transitions": int(x.shape[0]),
+        "finetune_s": seconds,
+    }
+
+
 def run_evaluation(args) -> int:
     if args.inducing_points is None:
         args.inducing_points = GPDynamicsConfig.inducing_points  # the live graph's default
@@ -57,8 +75,13 @@ def run_evaluation(args) -> int:
     task.variant(args.variant)
     pool = load_rollouts(args.evidence, model.network.resolution, task=task.name)
     chosen = select_rollouts(pool, args.max_rollouts, args.evidence_seed)
+    adapt_started = time.monotonic()
     evidence = build_evidence(model, chosen, checkpoint_id=loaded.checkpoint_id)
-    if args.reward_samples:
+    neural_record = None
+    if args.neural:  # its own encoding of the evidence is timed, not the GP evidence's
+        adapt_started = time.monotonic()
+        dynamics, neural_record = _neural_dynamics(args, loaded, chosen)
+    elif args.reward_samples:
         if args.posterior != "exact":
             raise SystemExit("--reward-samples needs --posterior exact (predictive variances)")
         dynamics = Dynamics(model, evidence)
@@ -75,12 +98,17 @@ def run_evaluation(args) -> int:
         dynamics = FusedMean(
             *mean_snapshots(model, evidence, args.posterior, args.inducing_points)
         )
+    # what adapting to this evidence cost: encoding it and conditioning the GPs (the offline
+    # counterpart of a swap), or fine-tuning the neural baseline on it
+    adaptation_s = time.monotonic() - adapt_started
     config = cem_config(args)
     config = dataclasses.replace(
         config, action_low=-task.action_bound, action_high=task.action_bound
     )
     if args.method is None:  # iLQR needs the mean snapshot, not sampled rewards
-        args.method = "cem" if args.reward_samples else PlannerConfig.method
+        args.method = "cem" if args.reward_samples or args.neural else PlannerConfig.method
+    if args.neural and args.method != "cem":
+        raise SystemExit("--neural plans with CEM only (iLQR needs the GP mean's expansions)")
     if args.ilqr_iterations is None:
         args.ilqr_iterations = PlannerConfig.ilqr_iterations
     if args.plan_budget is None:
@@ -93,7 +121,9 @@ def run_evaluation(args) -> int:
         f"{config.iterations} h{config.horizon}"
         + (f" (budget {args.plan_budget * 1e3:.0f} ms)" if args.plan_budget else "")
         + f", {args.posterior} posterior"
-        + (f" ({args.inducing_points} inducing points)" if args.posterior == "sparse" else ""),
+        + (f" ({args.inducing_points} inducing points)" if args.posterior == "sparse" else "")
+        + (f"; neural baseline {args.neural}" if args.neural else "")
+        + f"; adapted to the evidence in {adaptation_s:.2f} s",
         flush=True,
     )
     trials = []
@@ -138,6 +168,9 @@ def run_evaluation(args) -> int:
         "reward_samples": args.reward_samples,
         "posterior": args.posterior,
         "inducing_points": args.inducing_points if args.posterior == "sparse" else None,
+        "dynamics": "neural" if args.neural else "gp",
+        "neural": neural_record,
+        "adaptation_s": adaptation_s,
     }
     print(
         f"mean return {record['mean_return']:.1f}, successes {record['successes']}/{len(trials)}"

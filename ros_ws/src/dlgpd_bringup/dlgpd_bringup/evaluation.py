@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 from gp_dynamics.model import Dynamics, LoadedModel
+from gp_dynamics.neural import NeuralMean
 from gp_dynamics.objective import make_mean_objective, make_objective
 from gp_dynamics.posterior import FusedMean
 from latent_encoder.preprocess import FrameStacker
@@ -61,11 +62,12 @@ class Trial(TaskScore):
 
 
 def objective_factory(
-    dynamics: Dynamics | FusedMean, reward_samples: int = 0, seed: int = 0
+    dynamics: Dynamics | FusedMean | NeuralMean, reward_samples: int = 0, seed: int = 0
 ) -> Callable[[torch.Tensor], Callable]:
-    """start latent -> CEM objective; a FusedMean snapshot (what the live planner runs) or the
-    cached exact posteriors with optional reward sampling."""
-    if isinstance(dynamics, FusedMean):
+    """start latent -> CEM objective; a FusedMean snapshot (what the live planner runs), the
+    neural baseline's mean rollouts, or the cached exact posteriors with optional reward
+    sampling."""
+    if isinstance(dynamics, FusedMean | NeuralMean):
         return lambda latent: make_mean_objective(dynamics, latent)
     generator = torch.Generator().manual_seed(seed)
     return lambda latent: make_objective(dynamics, latent, reward_samples, generator)
@@ -85,6 +87,7 @@ def run_trial(
     on_frame: Callable[[np.ndarray, np.ndarray, tuple[float, ...], np.ndarray], None]
     | None = None,
     task: str = "pendulum",
+    on_plan: Callable[[np.ndarray, np.ndarray], None] | None = None,
 ) -> Trial:
     """One trial of ``task`` from its evaluation start (``swingup``; the pendulum's: theta = pi
     +- 0.05, theta_dot = +-0.05, seeded), ``steps`` planned steps.
@@ -93,7 +96,8 @@ def run_trial(
     ``plan_budget`` (seconds) cuts each plan as the live planner's anytime budget does.
     ``on_frame(latent, action, state, image)`` is called for every planned frame: the latent
     planned from, the action applied after it, the true state the frame shows (the joints'
-    positions, then velocities: the pendulum's (theta, theta_dot)) and the rendered frame."""
+    positions, then velocities: the pendulum's (theta, theta_dot)) and the rendered frame.
+    ``on_plan(latent, plan)`` gets the whole planned action sequence ``H x K`` of each step."""
     model = loaded.model
     env = TaskEnv(task, variant, image_size=64, seed=seed)
     if env.task.action_dim != model.action_dim:
@@ -132,6 +136,8 @@ def run_trial(
                         method, dynamics, latent.double().numpy(), plan_budget
                     ).actions
             trial.plan_ms.append((time.perf_counter() - started) * 1e3)
+            if on_plan is not None:
+                on_plan(latent.double().numpy(), np.asarray(actions, dtype=float))
             action, _ = sanitize_action(np.asarray(actions[0], dtype=float), env.task)
             if on_frame is not None:
                 on_frame(latent.double().numpy(), action, shown, image)
@@ -150,6 +156,7 @@ def summary(trials: list[Trial]) -> dict:
                 "rewards": t.rewards,
                 "seed": t.seed,
                 "plan_ms_p50": float(np.median(t.plan_ms)) if t.plan_ms else 0.0,
+                "plan_ms_p95": float(np.percentile(t.plan_ms, 95)) if t.plan_ms else 0.0,
             }
             for t in trials
         ],

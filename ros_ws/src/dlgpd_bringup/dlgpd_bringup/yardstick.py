@@ -14,6 +14,7 @@ import json
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from dlgpd_bringup.evaluate_cmd import CEM_PRESETS
@@ -52,6 +53,25 @@ def perfect_trial(
     return trial
 
 
+def still_trial(
+    variant: str, seed: int, steps: int = TRIAL_STEPS, task: str = "pendulum"
+) -> Trial:
+    """One trial (same start) with zero action throughout: hanging still, the floor a
+    controller has to beat."""
+    env = TaskEnv(task, variant, image_size=16, seed=seed)
+    env.reset("swingup")
+    zero = np.zeros(env.task.action_dim)
+    trial = Trial(seed, task=task)
+    try:
+        for _ in range(steps):
+            trial.solved.append(env.solved())
+            trial.plan_ms.append(0.0)
+            trial.rewards.append(env.step(zero).reward)
+    finally:
+        env.close()
+    return trial
+
+
 def run_yardstick(args) -> int:
     config = CEM_PRESETS[args.cem]
     if args.horizon is not None:
@@ -59,17 +79,27 @@ def run_yardstick(args) -> int:
     records = {}
     for variant in args.variant:
         trials = [
-            perfect_trial(config, variant, args.seed + k, args.steps, args.task)
+            still_trial(variant, args.seed + k, args.steps, args.task)
+            if args.still
+            else perfect_trial(config, variant, args.seed + k, args.steps, args.task)
             for k in range(args.episodes)
         ]
         record = summary(trials)
         for episode in record["episodes"]:
             del episode["rewards"]
-        records[variant] = record | {"cem": dataclasses.asdict(config), "task": args.task}
+        records[variant] = record | {
+            "cem": None if args.still else dataclasses.asdict(config),
+            "policy": "zero action" if args.still else "perfect-model CEM",
+            "task": args.task,
+        }
+        what = (
+            "zero action (hanging still)"
+            if args.still
+            else f"perfect model, {args.cem} CEM ({config.candidates} x {config.iterations} "
+            f"h{config.horizon})"
+        )
         print(
-            f"perfect model, {args.task}, {args.cem} CEM "
-            f"({config.candidates} x {config.iterations} "
-            f"h{config.horizon}), {variant:16} mean return {record['mean_return']:8.1f}  "
+            f"{what}, {args.task}, {variant:16} mean return {record['mean_return']:8.1f}  "
             f"successes {record['successes']}/{len(trials)}  "
             f"returns {[round(e['return']) for e in record['episodes']]}",
             flush=True,
