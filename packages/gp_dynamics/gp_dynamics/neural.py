@@ -242,7 +242,9 @@ class NeuralMean:
         self.latent_dim = net.latent_dim
 
     @torch.no_grad()
-    def rollout_returns(self, start: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    def rollout_returns(
+        self, start: torch.Tensor, actions: torch.Tensor, terminal_weight: float = 0.0
+    ) -> torch.Tensor:
         m, horizon, _ = actions.shape
         state = start.to(self.dtype).reshape(1, -1).expand(m, -1)
         actions = actions.to(self.dtype)
@@ -251,6 +253,9 @@ class NeuralMean:
             out = self.net(torch.cat([state, actions[:, t]], 1))
             total += out[:, -1]
             state = state + out[:, :-1]
+        if terminal_weight:
+            rest = torch.zeros(m, actions.shape[2], dtype=self.dtype)
+            total += terminal_weight * self.net(torch.cat([state, rest], 1))[:, -1]
         return total
 
 

@@ -51,13 +51,14 @@ def make_objective(
 
 
 def make_mean_objective(
-    fused: FusedMean, start: torch.Tensor
+    fused: FusedMean, start: torch.Tensor, terminal_weight: float = 0.0
 ) -> Callable[[torch.Tensor], torch.Tensor]:
     """Objective over actions ``N x H x K`` from one fused snapshot: mean propagation, reward at
-    the mean state. All of a plan's evaluations use this one ``fused`` (one evidence version)."""
+    the mean state, plus ``terminal_weight`` x the final state's reward (``rollout_returns``).
+    All of a plan's evaluations use this one ``fused`` (one evidence version)."""
     start = start.reshape(1, -1).to(fused.dtype)
 
     def objective(actions: torch.Tensor) -> torch.Tensor:
-        return fused.rollout_returns(start[0], actions)
+        return fused.rollout_returns(start[0], actions, terminal_weight)
 
     return objective

@@ -233,8 +233,12 @@ class FusedMean:
         self._weights_t = weights_t.to(dtype)  # G x sum N_i, block-diagonal
         self.points_per_gp = [int(w.shape[0]) for w in blocks]
 
-    def rollout_returns(self, start: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """Sum of mean rewards along mean trajectories: ``start`` ``D``, actions ``M x H x K``.
+    def rollout_returns(
+        self, start: torch.Tensor, actions: torch.Tensor, terminal_weight: float = 0.0
+    ) -> torch.Tensor:
+        """Sum of mean rewards along mean trajectories: ``start`` ``D``, actions ``M x H x K``;
+        plus ``terminal_weight`` x the mean reward of the final state at zero action (a
+        terminal value: the return of resting there for that many steps).
 
         The planning hot path: preallocated buffers in a points-major layout (the kernel is
         ``sum N_i x M``, so the weighted sum is a short-and-wide matrix product) and five tensor
@@ -257,6 +261,12 @@ class FusedMean:
             torch.mm(self._weights_t, kernel.exp_(), out=out)  # G x M
             total += self._step_reward(buf[:din], out)
             buf[:d] += out[:d]
+        if terminal_weight:
+            buf[d:din] = 0.0
+            torch.mul(buf[:din], buf[:din], out=buf[din : 2 * din])
+            torch.mm(self._proj_t, buf, out=kernel)
+            torch.mm(self._weights_t, kernel.exp_(), out=out)
+            total += terminal_weight * (self._step_reward(buf[:din], out) + self.reward_constant)
         return total + horizon * self.reward_constant
 
     def _step_reward(self, query: torch.Tensor, out: torch.Tensor) -> torch.Tensor:

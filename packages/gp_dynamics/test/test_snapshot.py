@@ -55,6 +55,35 @@ def test_rollout_returns_equal_the_step_by_step_loop():
     torch.testing.assert_close(fused.rollout_returns(start, actions), total, atol=1e-8, rtol=0)
     objective = make_mean_objective(fused, start)
     torch.testing.assert_close(objective(actions), total, atol=1e-8, rtol=0)
+    # terminal value: the final state's reward at zero action, weighted
+    _, final = fused(torch.cat([state, torch.zeros(20, 1, dtype=torch.float64)], 1))
+    with_terminal = make_mean_objective(fused, start, terminal_weight=7.5)(actions)
+    torch.testing.assert_close(with_terminal, total + 7.5 * final, atol=1e-8, rtol=0)
+
+
+def test_terminal_cost_expansion_matches_finite_differences():
+    from planner.gp_model import MeanModel
+
+    x, nxt, reward, th, rh = _problem()
+    fused = FusedMean(
+        snapshot(GPPosterior(th, x, nxt.T)), snapshot(GPPosterior(rh, x, reward[None])),
+        dtype=torch.float64,
+    )  # fmt: skip
+    model = MeanModel(fused, terminal_weight=4.0)
+    z = torch.tensor([0.4, -0.3, 0.2], dtype=torch.float64).numpy()
+    grad, hessian = model.terminal_expansion(z)
+    eps = 1e-5
+    numeric = [
+        (model.terminal(z + eps * e) - model.terminal(z - eps * e)) / (2 * eps)
+        for e in torch.eye(3, dtype=torch.float64).numpy()
+    ]
+    torch.testing.assert_close(
+        torch.tensor(grad), torch.tensor(numeric, dtype=torch.float64), atol=1e-5, rtol=1e-4
+    )
+    assert (torch.linalg.eigvalsh(torch.tensor(hessian)) > 0).all()
+    _, step_cost = model.step(z, torch.zeros(1, dtype=torch.float64).numpy())
+    assert model.terminal(z) == pytest.approx(4.0 * step_cost)
+    assert MeanModel(fused).terminal(z) == 0.0
 
 
 def test_sparse_mean_converges_to_exact():

@@ -47,11 +47,12 @@ class Controller:
         plan_budget: float = 0.0,
         method: str = "cem",
         ilqr: ILQRConfig | None = None,
+        terminal_weight: float = 0.0,
     ) -> None:
         ilqr = ilqr or ILQRConfig(
             horizon=cem.horizon, action_low=cem.action_low, action_high=cem.action_high
         )
-        self.planner = MethodPlanner(cem, ilqr, action_dim, seed)
+        self.planner = MethodPlanner(cem, ilqr, action_dim, seed, terminal_weight=terminal_weight)
         self.cem = self.planner.cem
         self.method = ""
         self.set_method(method)

@@ -19,8 +19,11 @@ class MeanModel:
     action jointly) is made positive definite by clipping its eigenvalues at ``min_curvature``.
     """
 
-    def __init__(self, fused: FusedMean, min_curvature: float = 1e-4) -> None:
+    def __init__(
+        self, fused: FusedMean, min_curvature: float = 1e-4, terminal_weight: float = 0.0
+    ) -> None:
         self.fused, self.min_curvature = fused, min_curvature
+        self.terminal_weight = terminal_weight
         self.latent_dim = fused.latent_dim
         self._proj, self._weights = fused.projection()
         self._constant = fused.reward_constant
@@ -36,14 +39,35 @@ class MeanModel:
             return x + out[:d], -success_reward_np(self._success, q[:din])
         return x + out[:d], -(float(out[d]) + self._constant)
 
+    def terminal(self, x: np.ndarray) -> float:
+        """Terminal cost of the final state: -terminal_weight x its reward at zero action."""
+        if not self.terminal_weight:
+            return 0.0
+        _, cost = self.step(x, np.zeros(self.fused.input_dim - self.latent_dim))
+        return self.terminal_weight * cost
+
+    def _positive(self, hessian: np.ndarray) -> np.ndarray:
+        values, vectors = np.linalg.eigh(hessian)
+        return (vectors * np.maximum(values, self.min_curvature)[..., None, :]) @ np.swapaxes(
+            vectors, -1, -2
+        )
+
+    def terminal_expansion(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Gradient ``D`` and positive-definite Hessian ``D x D`` of ``terminal`` at ``x``."""
+        d = self.latent_dim
+        if not self.terminal_weight:
+            return np.zeros(d), np.zeros((d, d))
+        query = np.concatenate([x, np.zeros(self.fused.input_dim - d)])[None]
+        _, _, _, grad, hessian = (t.numpy() for t in self.fused.expansion(torch.from_numpy(query)))
+        w = self.terminal_weight
+        return -w * grad[0, :d], self._positive(-w * hessian[0, :d, :d])
+
     def linearize(self, states: np.ndarray, actions: np.ndarray) -> Expansion:
         d = self.latent_dim
         query = torch.from_numpy(np.concatenate([states[:-1], actions], axis=1))
         _, _, jac, grad, hessian = (t.numpy() for t in self.fused.expansion(query))
-        values, vectors = np.linalg.eigh(-hessian)  # the cost's Hessian
-        cost_h = (vectors * np.maximum(values, self.min_curvature)[:, None, :]) @ np.swapaxes(
-            vectors, 1, 2
-        )
+        cost_h = self._positive(-hessian)  # the cost's Hessian
+        vx, vxx = self.terminal_expansion(states[-1])
         return Expansion(
             fx=jac[:, :, :d],
             fu=jac[:, :, d:],
@@ -52,4 +76,6 @@ class MeanModel:
             lxx=cost_h[:, :d, :d],
             luu=cost_h[:, d:, d:],
             lux=cost_h[:, d:, :d],
+            vx=vx,
+            vxx=vxx,
         )

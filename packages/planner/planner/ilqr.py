@@ -58,7 +58,8 @@ class ILQRConfig:
 @dataclass
 class Expansion:
     """Along a trajectory of H steps: ``fx`` H x D x D, ``fu`` H x D x K, ``lx`` H x D,
-    ``lu`` H x K, ``lxx`` H x D x D, ``luu`` H x K x K, ``lux`` H x K x D."""
+    ``lu`` H x K, ``lxx`` H x D x D, ``luu`` H x K x K, ``lux`` H x K x D; the terminal cost's
+    gradient ``vx`` D and Hessian ``vxx`` D x D at the final state (None: no terminal cost)."""
 
     fx: np.ndarray
     fu: np.ndarray
@@ -67,6 +68,8 @@ class Expansion:
     lxx: np.ndarray
     luu: np.ndarray
     lux: np.ndarray
+    vx: np.ndarray | None = None
+    vxx: np.ndarray | None = None
 
 
 @dataclass
@@ -75,6 +78,12 @@ class ILQRResult:
     cost: float
     iterations: int
     accepted: int  # iterations whose step was accepted
+
+
+def _terminal(model, x: np.ndarray) -> float:
+    """The model's terminal cost of ``x`` (models without one: 0)."""
+    terminal = getattr(model, "terminal", None)
+    return float(terminal(x)) if terminal is not None else 0.0
 
 
 def box_qp(
@@ -181,8 +190,8 @@ class ILQR:
         jac_t = np.swapaxes(jac, 1, 2)
         k_ff = np.zeros_like(actions)
         k_fb = np.zeros((h, self.action_dim, d))
-        vx = np.zeros(d)
-        vxx = np.zeros((d, d))
+        vx = np.zeros(d) if e.vx is None else e.vx.copy()
+        vxx = np.zeros((d, d)) if e.vxx is None else e.vxx.copy()
         dv1 = dv2 = 0.0
         lower = np.full(self.action_dim, c.action_low)
         upper = np.full(self.action_dim, c.action_high)
@@ -216,13 +225,14 @@ class ILQR:
 
     @staticmethod
     def rollout(model, x0: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, float]:
-        """States ``(H+1) x D`` and total cost of open-loop ``actions`` ``H x K``."""
+        """States ``(H+1) x D`` and total cost of open-loop ``actions`` ``H x K`` (with the
+        model's terminal cost of the final state, when it has one)."""
         states = np.empty((actions.shape[0] + 1, x0.shape[0]))
         states[0], total = x0, 0.0
         for t in range(actions.shape[0]):
             nxt, cost = model.step(states[t], actions[t])
             states[t + 1], total = nxt, total + float(cost)
-        return states, total
+        return states, total + _terminal(model, states[-1])
 
     def _forward(self, model, x0, states, actions, k_ff, k_fb, alpha):
         c = self.config
@@ -234,7 +244,7 @@ class ILQR:
             new_actions[t] = np.minimum(np.maximum(u, c.action_low), c.action_high)
             nxt, cost = model.step(new_states[t], new_actions[t])
             new_states[t + 1], total = nxt, total + float(cost)
-        return new_states, new_actions, total
+        return new_states, new_actions, total + _terminal(model, new_states[-1])
 
     def plan(
         self,

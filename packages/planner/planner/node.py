@@ -91,7 +91,14 @@ class Planner(TotalNode):
         torch.set_num_threads(c.threads)
         self._FusedMean, self._msg_to_means, self._Snapshot = FusedMean, msg_to_means, Snapshot
         self.controller = Controller(
-            c.cem(), c.action_dim, c.dynamics_timeout, c.seed, c.plan_budget, c.method, c.ilqr()
+            c.cem(),
+            c.action_dim,
+            c.dynamics_timeout,
+            c.seed,
+            c.plan_budget,
+            c.method,
+            c.ilqr(),
+            c.terminal_weight,
         )
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._last_latent: float | None = None

@@ -34,6 +34,7 @@ class PlannerConfig:
     dynamics: str = "gp_dynamics"
     method: str = "cem_ilqr"  # CEM proposes, iLQR refines (README, "Planning methods")
     ilqr_iterations: int = 2
+    terminal_weight: float = 0.0
     plan_budget: float = 0.035  # 20 Hz: 50 ms per step, ~5 ms transport and encoding
     latent_timeout: float = 0.25
     dynamics_timeout: float = 1.5
@@ -56,6 +57,8 @@ class PlannerConfig:
             raise ValueError(f"threads must be >= 1, got {self.threads}")
         if self.method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+        if self.terminal_weight < 0:
+            raise ValueError(f"terminal_weight must be >= 0, got {self.terminal_weight}")
         if self.ilqr_iterations < 1:
             raise ValueError(f"ilqr_iterations must be >= 1, got {self.ilqr_iterations}")
         if self.policy == "cem":
@@ -111,6 +114,9 @@ DESCRIPTIONS = {
     "proposes, iLQR refines); changeable while the node runs (ros2 param set /planner method "
     "ilqr), effective from the next plan",
     "ilqr_iterations": "ilqr, cem_ilqr: at most this many iLQR iterations per control step",
+    "terminal_weight": "cem, ilqr: a plan's predicted return adds this many times the reward of "
+    "its final state at rest (a terminal value: without it a 30-step horizon cannot tell a "
+    "swing-up from pushing at full torque near the bottom)",
     "plan_budget": "cem: seconds of planning per control step; CEM stops early rather than "
     "overrun it (0 = always run every iteration)",
     "latent_timeout": "cem: seconds without a latent after which zero effort is commanded",

@@ -12,13 +12,18 @@ from planner.ilqr import ILQR, Expansion, ILQRConfig, box_qp
 
 
 class LinearQuadratic:
-    """x' = A x + B u, cost 0.5 x'Qx + 0.5 u'Ru per step (no terminal cost)."""
+    """x' = A x + B u, cost 0.5 x'Qx + 0.5 u'Ru per step, plus 0.5 x_H' Qf x_H at the end
+    (``qf`` None: no terminal cost)."""
 
-    def __init__(self, a, b, q, r):
+    def __init__(self, a, b, q, r, qf=None):
         self.a, self.b, self.q, self.r = (t.numpy() for t in (a, b, q, r))
+        self.qf = None if qf is None else qf.numpy()
 
     def step(self, x, u):
         return self.a @ x + self.b @ u, float(0.5 * x @ self.q @ x + 0.5 * u @ self.r @ u)
+
+    def terminal(self, x):
+        return 0.0 if self.qf is None else float(0.5 * x @ self.qf @ x)
 
     def linearize(self, states, actions):
         h, d, k = actions.shape[0], self.a.shape[0], self.b.shape[1]
@@ -30,12 +35,15 @@ class LinearQuadratic:
             np.broadcast_to(self.q, (h, d, d)),
             np.broadcast_to(self.r, (h, k, k)),
             np.zeros((h, k, d)),
+            None if self.qf is None else self.qf @ states[-1],
+            self.qf,
         )
 
 
-def riccati(a, b, q, r, x0, horizon):
-    """Finite-horizon discrete LQR by the Riccati recursion (P_H = 0), rolled out from x0."""
-    p = torch.zeros_like(q)
+def riccati(a, b, q, r, x0, horizon, qf=None):
+    """Finite-horizon discrete LQR by the Riccati recursion (P_H = Qf, or 0), rolled out from
+    x0."""
+    p = torch.zeros_like(q) if qf is None else qf.clone()
     gains = []
     for _ in range(horizon):
         k = torch.linalg.solve(r + b.T @ p @ b, b.T @ p @ a)
@@ -50,7 +58,8 @@ def riccati(a, b, q, r, x0, horizon):
     return torch.stack(actions)
 
 
-def test_ilqr_equals_riccati_lqr_on_a_linear_quadratic_problem():
+@pytest.mark.parametrize("terminal", [False, True])
+def test_ilqr_equals_riccati_lqr_on_a_linear_quadratic_problem(terminal):
     g = torch.Generator().manual_seed(0)
     d, k, h = 4, 2, 25
     a = torch.eye(d, dtype=torch.float64) + 0.1 * torch.randn(
@@ -62,9 +71,12 @@ def test_ilqr_equals_riccati_lqr_on_a_linear_quadratic_problem():
     r = r.double()
     x0 = torch.randn(d, generator=g, dtype=torch.float64)
     config = ILQRConfig(horizon=h, iterations=5, action_low=-1e6, action_high=1e6, mu_init=1e-8)
-    result = ILQR(config, k).plan(LinearQuadratic(a, b, q, r), x0.numpy())
-    expected = riccati(a, b, q, r, x0, h).numpy()
+    qf = 10.0 * (m.T @ m + torch.eye(d, dtype=torch.float64)) if terminal else None
+    result = ILQR(config, k).plan(LinearQuadratic(a, b, q, r, qf), x0.numpy())
+    expected = riccati(a, b, q, r, x0, h, qf).numpy()
     assert np.abs(result.actions - expected).max() <= 1e-6
+    if terminal:  # the terminal cost changes the plan (so the test can fail)
+        assert np.abs(expected - riccati(a, b, q, r, x0, h).numpy()).max() > 1e-3
 
 
 def test_box_qp_matches_brute_force_and_reports_the_free_set():

@@ -82,10 +82,15 @@ def reference_step(
 
 
 def rollout_returns(
-    theta: float, theta_dot: float, efforts: np.ndarray, variant: Variant
+    theta: float,
+    theta_dot: float,
+    efforts: np.ndarray,
+    variant: Variant,
+    terminal_weight: float = 0.0,
 ) -> np.ndarray:
     """Returns of ``N`` effort sequences ``N x H`` (raw commands) from one state under the true
-    dynamics: ``reference_step`` and ``reward`` vectorised over candidates (a perfect model)."""
+    dynamics: ``reference_step`` and ``reward`` vectorised over candidates (a perfect model);
+    plus ``terminal_weight`` x the reward of the final state at zero effort."""
     efforts = np.asarray(efforts, dtype=np.float64)
     th = np.full(efforts.shape[0], float(theta))
     dot = np.full(efforts.shape[0], float(theta_dot))
@@ -97,6 +102,9 @@ def rollout_returns(
         acc = 3 * GRAVITY / (2 * LENGTH) * np.sin(th) + 3.0 / (variant.mass * LENGTH**2) * u
         dot = np.clip(dot + acc * DT, -MAX_SPEED, MAX_SPEED)
         th = th + dot * DT
+    if terminal_weight:
+        wrapped = angle_normalize(th)
+        total -= terminal_weight * (wrapped * wrapped + 0.1 * dot * dot)
     return total
 
 

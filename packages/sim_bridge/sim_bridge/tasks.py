@@ -317,16 +317,20 @@ class TaskEnv:
     def solved(self) -> bool:
         return bool(self.task.solved(*self._state(), self.variant))
 
-    def returns(self, actions: np.ndarray) -> np.ndarray:
+    def returns(self, actions: np.ndarray, terminal_weight: float = 0.0) -> np.ndarray:
         """Returns of ``N`` action sequences ``N x H x K`` (sanitised actions) from the current
         state under the true dynamics: a perfect model, for the planner's yardstick. The
         pendulum uses its closed form (gym's velocity clip is not MuJoCo's); the other tasks
-        roll MuJoCo itself out (``mujoco.rollout``, the same model, substeps and reward)."""
+        roll MuJoCo itself out (``mujoco.rollout``, the same model, substeps and reward).
+        ``terminal_weight``: add that many times the final state's reward at zero action (the
+        planner's terminal value)."""
         actions = np.asarray(actions, dtype=np.float64)
         n, h, _ = actions.shape
         if self.task.rewards is None:
             qpos, qvel = self._state()
-            return pendulum.rollout_returns(qpos[0], qvel[0], actions[..., 0], self.variant)
+            return pendulum.rollout_returns(
+                qpos[0], qvel[0], actions[..., 0], self.variant, terminal_weight
+            )
         ctrl = self.task.actuation(self.variant, actions)  # N x H x K
         physics = np.repeat(ctrl, self.task.substeps, axis=1)
         spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
@@ -345,7 +349,14 @@ class TaskEnv:
         qpos = before[..., 1 : 1 + nq][..., self._qpos].reshape(n * h, -1)
         qvel = before[..., 1 + nq : 1 + nq + self.model.nv][..., self._qvel].reshape(n * h, -1)
         r = self.task.rewards(qpos, qvel, ctrl.reshape(n * h, -1), self.variant)
-        return r.reshape(n, h).sum(1)
+        total = r.reshape(n, h).sum(1)
+        if terminal_weight:
+            final = states[:, -1]
+            last_qpos = final[:, 1 : 1 + nq][:, self._qpos]
+            last_qvel = final[:, 1 + nq : 1 + nq + self.model.nv][:, self._qvel]
+            rest = np.zeros((n, ctrl.shape[-1]))
+            total += terminal_weight * self.task.rewards(last_qpos, last_qvel, rest, self.variant)
+        return total
 
     def _rollout_data(self):
         if getattr(self, "_scratch", None) is None or self._scratch[0] is not self.model:

@@ -595,6 +595,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="iLQR iterations per step (default: the planner's)",
     )
     ev.add_argument(
+        "--terminal-weight",
+        type=float,
+        default=None,
+        help="weight of the final state's reward in each plan's return (default: the planner's)",
+    )
+    ev.add_argument(
         "--plan-budget",
         type=float,
         default=None,
@@ -684,6 +690,13 @@ def build_parser() -> argparse.ArgumentParser:
     ys.add_argument("--steps", type=int, default=150, help="planned steps per trial")
     ys.add_argument(
         "--still", action="store_true", help="zero action instead of planning (hanging still)"
+    )
+    ys.add_argument(
+        "--terminal-weight",
+        type=float,
+        default=None,
+        help="weight of the final state's true reward in each plan's return (default: the "
+        "planner's)",
     )
     ys.add_argument("--json", default=None, help="write the per-variant record here")
     ys.set_defaults(func=_cmd_yardstick)

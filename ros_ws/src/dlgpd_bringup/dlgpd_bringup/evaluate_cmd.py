@@ -109,6 +109,8 @@ def run_evaluation(args) -> int:
         args.method = "cem" if args.reward_samples or args.neural else PlannerConfig.method
     if args.neural and args.method != "cem":
         raise SystemExit("--neural plans with CEM only (iLQR needs the GP mean's expansions)")
+    if args.terminal_weight is None:
+        args.terminal_weight = PlannerConfig.terminal_weight
     if args.ilqr_iterations is None:
         args.ilqr_iterations = PlannerConfig.ilqr_iterations
     if args.plan_budget is None:
@@ -141,6 +143,7 @@ def run_evaluation(args) -> int:
             args.ilqr_iterations,
             args.plan_budget or None,
             task=task.name,
+            terminal_weight=args.terminal_weight,
         )
         trials.append(trial)
         print(
@@ -164,6 +167,7 @@ def run_evaluation(args) -> int:
         "cem": dataclasses.asdict(config),
         "method": args.method,
         "ilqr_iterations": args.ilqr_iterations,
+        "terminal_weight": args.terminal_weight,
         "plan_budget": args.plan_budget or None,
         "reward_samples": args.reward_samples,
         "posterior": args.posterior,

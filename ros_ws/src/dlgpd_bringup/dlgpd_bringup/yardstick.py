@@ -20,20 +20,27 @@ import torch
 from dlgpd_bringup.evaluate_cmd import CEM_PRESETS
 from dlgpd_bringup.evaluation import TRIAL_STEPS, Trial, summary
 from planner.cem import CEM, CEMConfig
+from planner.policies import PlannerConfig
 from sim_bridge.tasks import TaskEnv, sanitize_action
 
 
-def _true_objective(env: TaskEnv):
+def _true_objective(env: TaskEnv, terminal_weight: float = 0.0):
     def objective(actions: torch.Tensor) -> torch.Tensor:
-        return torch.from_numpy(env.returns(actions.double().numpy()))
+        return torch.from_numpy(env.returns(actions.double().numpy(), terminal_weight))
 
     return objective
 
 
 def perfect_trial(
-    config: CEMConfig, variant: str, seed: int, steps: int = TRIAL_STEPS, task: str = "pendulum"
+    config: CEMConfig,
+    variant: str,
+    seed: int,
+    steps: int = TRIAL_STEPS,
+    task: str = "pendulum",
+    terminal_weight: float = PlannerConfig.terminal_weight,
 ) -> Trial:
-    """One trial (start as in ``evaluation.run_trial``) planned on the true dynamics."""
+    """One trial (start as in ``evaluation.run_trial``) planned on the true dynamics, with the
+    planner's terminal value (``terminal_weight``) on the true reward."""
     env = TaskEnv(task, variant, image_size=16, seed=seed)
     env.reset("swingup")
     limit = env.task.action_bound
@@ -44,7 +51,7 @@ def perfect_trial(
         for _ in range(steps):
             trial.solved.append(env.solved())
             started = time.perf_counter()
-            actions = cem.plan(_true_objective(env)).actions
+            actions = cem.plan(_true_objective(env, terminal_weight)).actions
             trial.plan_ms.append((time.perf_counter() - started) * 1e3)
             action, _ = sanitize_action(actions[0].double().numpy(), env.task)  # as the sim does
             trial.rewards.append(env.step(action).reward)
@@ -73,6 +80,8 @@ def still_trial(
 
 
 def run_yardstick(args) -> int:
+    if args.terminal_weight is None:
+        args.terminal_weight = PlannerConfig.terminal_weight
     config = CEM_PRESETS[args.cem]
     if args.horizon is not None:
         config = dataclasses.replace(config, horizon=args.horizon)
@@ -81,7 +90,9 @@ def run_yardstick(args) -> int:
         trials = [
             still_trial(variant, args.seed + k, args.steps, args.task)
             if args.still
-            else perfect_trial(config, variant, args.seed + k, args.steps, args.task)
+            else perfect_trial(
+                config, variant, args.seed + k, args.steps, args.task, args.terminal_weight
+            )
             for k in range(args.episodes)
         ]
         record = summary(trials)
@@ -89,6 +100,7 @@ def run_yardstick(args) -> int:
             del episode["rewards"]
         records[variant] = record | {
             "cem": None if args.still else dataclasses.asdict(config),
+            "terminal_weight": None if args.still else args.terminal_weight,
             "policy": "zero action" if args.still else "perfect-model CEM",
             "task": args.task,
         }
