@@ -11,8 +11,11 @@
 - methods: ROS-free ms per plan of cem, ilqr and cem_ilqr (live settings, 50 rollouts).
 - play: `dlgpd bag play` arrival-time error p95 at rate 1 and the highest sustained image rate.
 
+- recipe_study (opt-in, hours): issue 15's training study, tools/recipe_study.sh over the fresh
+  training bags x STUDY_SEEDS (default 0-4) with the candidate recipe.
+
 Usage: python bench/run.py [explore] [render] [recorder] [train] [control] [methods]
-(default: all)
+[recipe_study] (default: all but recipe_study)
 """
 
 from __future__ import annotations
@@ -255,6 +258,33 @@ def bench_train() -> dict:
         "eval_successes": evaluation["successes"],
         "eval_episodes": 3,
     }
+
+
+# issue 15's study: fresh training bags x seeds with the candidate recipe (opt-in: hours)
+STUDY_BAGS = "bags/train_s41 bags/train_s42"
+STUDY_SEEDS = os.environ.get("STUDY_SEEDS", "0 1 2 3 4")
+STUDY_RECIPE = ["--epochs", "220", "--final-lr", "3e-4", "--select-every", "10"]
+
+
+def bench_recipe_study() -> dict:
+    """Train, judge and evaluate every (bag, seed) of the study (tools/recipe_study.sh: 3
+    evidence draws x 3 start seeds each, full CEM iterations); finished runs in
+    bench/results/recipe_study are reused, so a repeated call only does what is missing."""
+    subprocess.run([str(REPO / "tools" / "make_bags.sh")], check=True)
+    out = RESULTS.parent / "recipe_study"
+    subprocess.run(
+        [
+            str(REPO / "tools" / "recipe_study.sh"),
+            str(out),
+            STUDY_BAGS,
+            STUDY_SEEDS,
+            *STUDY_RECIPE,
+        ],
+        check=True,
+        cwd=REPO,
+    )
+    summary = json.loads((out / "summary.json").read_text())
+    return summary | {"recipe": STUDY_RECIPE, "bags": STUDY_BAGS, "seeds": STUDY_SEEDS}
 
 
 def _plan_times(sizes: list[int]) -> dict:
@@ -566,6 +596,7 @@ def main(argv: list[str]) -> int:
             "methods": bench_methods,
             "live_methods": bench_live_methods,
             "play": bench_play,
+            "recipe_study": bench_recipe_study,
         }[name]()
         print(json.dumps(results[name], indent=2), flush=True)
     RESULTS.parent.mkdir(parents=True, exist_ok=True)

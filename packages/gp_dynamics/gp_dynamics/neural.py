@@ -243,7 +243,11 @@ class NeuralMean:
 
     @torch.no_grad()
     def rollout_returns(
-        self, start: torch.Tensor, actions: torch.Tensor, terminal_weight: float = 0.0
+        self,
+        start: torch.Tensor,
+        actions: torch.Tensor,
+        terminal_weight: float = 0.0,
+        coast_steps: int = 0,
     ) -> torch.Tensor:
         m, horizon, _ = actions.shape
         state = start.to(self.dtype).reshape(1, -1).expand(m, -1)
@@ -253,8 +257,12 @@ class NeuralMean:
             out = self.net(torch.cat([state, actions[:, t]], 1))
             total += out[:, -1]
             state = state + out[:, :-1]
+        rest = torch.zeros(m, actions.shape[2], dtype=self.dtype)
+        for _ in range(coast_steps):
+            out = self.net(torch.cat([state, rest], 1))
+            total += out[:, -1]
+            state = state + out[:, :-1]
         if terminal_weight:
-            rest = torch.zeros(m, actions.shape[2], dtype=self.dtype)
             total += terminal_weight * self.net(torch.cat([state, rest], 1))[:, -1]
         return total
 

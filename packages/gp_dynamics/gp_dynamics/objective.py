@@ -51,14 +51,15 @@ def make_objective(
 
 
 def make_mean_objective(
-    fused: FusedMean, start: torch.Tensor, terminal_weight: float = 0.0
+    fused: FusedMean, start: torch.Tensor, terminal_weight: float = 0.0, coast_steps: int = 0
 ) -> Callable[[torch.Tensor], torch.Tensor]:
     """Objective over actions ``N x H x K`` from one fused snapshot: mean propagation, reward at
-    the mean state, plus ``terminal_weight`` x the final state's reward (``rollout_returns``).
+    the mean state, plus the terminal value of ``rollout_returns`` (``coast_steps`` steps at
+    zero action, then ``terminal_weight`` x the final state's reward).
     All of a plan's evaluations use this one ``fused`` (one evidence version)."""
     start = start.reshape(1, -1).to(fused.dtype)
 
     def objective(actions: torch.Tensor) -> torch.Tensor:
-        return fused.rollout_returns(start[0], actions, terminal_weight)
+        return fused.rollout_returns(start[0], actions, terminal_weight, coast_steps)
 
     return objective

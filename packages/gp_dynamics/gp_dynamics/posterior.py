@@ -234,11 +234,16 @@ class FusedMean:
         self.points_per_gp = [int(w.shape[0]) for w in blocks]
 
     def rollout_returns(
-        self, start: torch.Tensor, actions: torch.Tensor, terminal_weight: float = 0.0
+        self,
+        start: torch.Tensor,
+        actions: torch.Tensor,
+        terminal_weight: float = 0.0,
+        coast_steps: int = 0,
     ) -> torch.Tensor:
         """Sum of mean rewards along mean trajectories: ``start`` ``D``, actions ``M x H x K``;
-        plus ``terminal_weight`` x the mean reward of the final state at zero action (a
-        terminal value: the return of resting there for that many steps).
+        then a terminal value: ``coast_steps`` more steps at zero action (their rewards added:
+        a look-ahead that knows the final velocity, at no extra planning dimensions) and
+        ``terminal_weight`` x the mean reward of the state after them, at zero action.
 
         The planning hot path: preallocated buffers in a points-major layout (the kernel is
         ``sum N_i x M``, so the weighted sum is a short-and-wide matrix product) and five tensor
@@ -261,8 +266,14 @@ class FusedMean:
             torch.mm(self._weights_t, kernel.exp_(), out=out)  # G x M
             total += self._step_reward(buf[:din], out)
             buf[:d] += out[:d]
+        buf[d:din] = 0.0
+        for _ in range(coast_steps):
+            torch.mul(buf[:din], buf[:din], out=buf[din : 2 * din])
+            torch.mm(self._proj_t, buf, out=kernel)
+            torch.mm(self._weights_t, kernel.exp_(), out=out)
+            total += self._step_reward(buf[:din], out) + self.reward_constant
+            buf[:d] += out[:d]
         if terminal_weight:
-            buf[d:din] = 0.0
             torch.mul(buf[:din], buf[:din], out=buf[din : 2 * din])
             torch.mm(self._proj_t, buf, out=kernel)
             torch.mm(self._weights_t, kernel.exp_(), out=out)

@@ -61,7 +61,28 @@ def test_rollout_returns_equal_the_step_by_step_loop():
     torch.testing.assert_close(with_terminal, total + 7.5 * final, atol=1e-8, rtol=0)
 
 
-def test_terminal_cost_expansion_matches_finite_differences():
+def test_coast_steps_add_the_rewards_of_zero_actions_after_the_horizon():
+    x, nxt, reward, th, rh = _problem()
+    fused = FusedMean(
+        snapshot(GPPosterior(th, x, nxt.T)), snapshot(GPPosterior(rh, x, reward[None])),
+        dtype=torch.float64,
+    )  # fmt: skip
+    start = torch.tensor([0.3, -0.2, 0.1], dtype=torch.float64)
+    actions = torch.rand(6, 8, 1, dtype=torch.float64) * 4 - 2
+    extended = torch.cat([actions, torch.zeros(6, 5, 1, dtype=torch.float64)], 1)
+    torch.testing.assert_close(
+        fused.rollout_returns(start, actions, coast_steps=5),
+        fused.rollout_returns(start, extended),
+        atol=1e-8, rtol=0,
+    )  # fmt: skip
+    both = fused.rollout_returns(start, actions, terminal_weight=2.0, coast_steps=5)
+    torch.testing.assert_close(
+        both, fused.rollout_returns(start, extended, terminal_weight=2.0), atol=1e-8, rtol=0
+    )
+
+
+@pytest.mark.parametrize("coast", [0, 6])
+def test_terminal_cost_expansion_matches_finite_differences(coast):
     from planner.gp_model import MeanModel
 
     x, nxt, reward, th, rh = _problem()
@@ -69,7 +90,7 @@ def test_terminal_cost_expansion_matches_finite_differences():
         snapshot(GPPosterior(th, x, nxt.T)), snapshot(GPPosterior(rh, x, reward[None])),
         dtype=torch.float64,
     )  # fmt: skip
-    model = MeanModel(fused, terminal_weight=4.0)
+    model = MeanModel(fused, terminal_weight=4.0, coast_steps=coast)
     z = torch.tensor([0.4, -0.3, 0.2], dtype=torch.float64).numpy()
     grad, hessian = model.terminal_expansion(z)
     eps = 1e-5
@@ -81,8 +102,9 @@ def test_terminal_cost_expansion_matches_finite_differences():
         torch.tensor(grad), torch.tensor(numeric, dtype=torch.float64), atol=1e-5, rtol=1e-4
     )
     assert (torch.linalg.eigvalsh(torch.tensor(hessian)) > 0).all()
-    _, step_cost = model.step(z, torch.zeros(1, dtype=torch.float64).numpy())
-    assert model.terminal(z) == pytest.approx(4.0 * step_cost)
+    if not coast:
+        _, step_cost = model.step(z, torch.zeros(1, dtype=torch.float64).numpy())
+        assert model.terminal(z) == pytest.approx(4.0 * step_cost)
     assert MeanModel(fused).terminal(z) == 0.0
 
 

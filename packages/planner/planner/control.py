@@ -48,11 +48,14 @@ class Controller:
         method: str = "cem",
         ilqr: ILQRConfig | None = None,
         terminal_weight: float = 0.0,
+        coast_steps: int = 0,
     ) -> None:
         ilqr = ilqr or ILQRConfig(
             horizon=cem.horizon, action_low=cem.action_low, action_high=cem.action_high
         )
-        self.planner = MethodPlanner(cem, ilqr, action_dim, seed, terminal_weight=terminal_weight)
+        self.planner = MethodPlanner(
+            cem, ilqr, action_dim, seed, terminal_weight=terminal_weight, coast_steps=coast_steps
+        )
         self.cem = self.planner.cem
         self.method = ""
         self.set_method(method)

@@ -20,10 +20,14 @@ class MeanModel:
     """
 
     def __init__(
-        self, fused: FusedMean, min_curvature: float = 1e-4, terminal_weight: float = 0.0
+        self,
+        fused: FusedMean,
+        min_curvature: float = 1e-4,
+        terminal_weight: float = 0.0,
+        coast_steps: int = 0,
     ) -> None:
         self.fused, self.min_curvature = fused, min_curvature
-        self.terminal_weight = terminal_weight
+        self.terminal_weight, self.coast_steps = terminal_weight, coast_steps
         self.latent_dim = fused.latent_dim
         self._proj, self._weights = fused.projection()
         self._constant = fused.reward_constant
@@ -39,12 +43,27 @@ class MeanModel:
             return x + out[:d], -success_reward_np(self._success, q[:din])
         return x + out[:d], -(float(out[d]) + self._constant)
 
+    def _coast(self, x: np.ndarray) -> tuple[np.ndarray, float]:
+        """States ``(C+1) x D`` of ``coast_steps`` steps at zero action from ``x``, and their cost."""
+        rest = np.zeros(self.fused.input_dim - self.latent_dim)
+        states = [np.asarray(x, dtype=np.float64)]
+        total = 0.0
+        for _ in range(self.coast_steps):
+            nxt, cost = self.step(states[-1], rest)
+            states.append(nxt)
+            total += cost
+        return np.stack(states), total
+
     def terminal(self, x: np.ndarray) -> float:
-        """Terminal cost of the final state: -terminal_weight x its reward at zero action."""
-        if not self.terminal_weight:
+        """Terminal cost of the final state: the cost of ``coast_steps`` steps at zero action,
+        then ``terminal_weight`` x the cost (minus reward) of the state they end in."""
+        if not (self.terminal_weight or self.coast_steps):
             return 0.0
-        _, cost = self.step(x, np.zeros(self.fused.input_dim - self.latent_dim))
-        return self.terminal_weight * cost
+        states, total = self._coast(x)
+        if self.terminal_weight:
+            _, cost = self.step(states[-1], np.zeros(self.fused.input_dim - self.latent_dim))
+            total += self.terminal_weight * cost
+        return total
 
     def _positive(self, hessian: np.ndarray) -> np.ndarray:
         values, vectors = np.linalg.eigh(hessian)
@@ -53,14 +72,24 @@ class MeanModel:
         )
 
     def terminal_expansion(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Gradient ``D`` and positive-definite Hessian ``D x D`` of ``terminal`` at ``x``."""
+        """Gradient ``D`` and positive-definite (Gauss-Newton) Hessian ``D x D`` of ``terminal``
+        at ``x``: the rest cost's expansion at the coast's end, carried back through its steps
+        (V_x = l_x + f_x' V_x, V_xx = l_xx + f_x' V_xx f_x, no second derivatives of f)."""
         d = self.latent_dim
-        if not self.terminal_weight:
+        if not (self.terminal_weight or self.coast_steps):
             return np.zeros(d), np.zeros((d, d))
-        query = np.concatenate([x, np.zeros(self.fused.input_dim - d)])[None]
-        _, _, _, grad, hessian = (t.numpy() for t in self.fused.expansion(torch.from_numpy(query)))
+        states, _ = self._coast(x)
+        rest = np.zeros((len(states), self.fused.input_dim - d))
+        query = torch.from_numpy(np.concatenate([states, rest], axis=1))
+        _, _, jac, grad, hessian = (t.numpy() for t in self.fused.expansion(query))
         w = self.terminal_weight
-        return -w * grad[0, :d], self._positive(-w * hessian[0, :d, :d])
+        vx = -w * grad[-1, :d]
+        vxx = self._positive(-w * hessian[-1, :d, :d]) if w else np.zeros((d, d))
+        for t in range(self.coast_steps - 1, -1, -1):
+            fx = jac[t, :, :d]
+            vx = -grad[t, :d] + fx.T @ vx
+            vxx = self._positive(-hessian[t, :d, :d]) + fx.T @ vxx @ fx
+        return vx, 0.5 * (vxx + vxx.T)
 
     def linearize(self, states: np.ndarray, actions: np.ndarray) -> Expansion:
         d = self.latent_dim

@@ -43,12 +43,15 @@ class MethodPlanner:
         seed: int = 0,
         cem_share: float = 0.6,
         terminal_weight: float = 0.0,
+        coast_steps: int = 0,
     ) -> None:
         if not 0 < cem_share < 1:
             raise ValueError(f"cem_share must be in (0, 1), got {cem_share}")
         if terminal_weight < 0:
             raise ValueError(f"terminal_weight must be >= 0, got {terminal_weight}")
-        self.terminal_weight = terminal_weight
+        if coast_steps < 0:
+            raise ValueError(f"coast_steps must be >= 0, got {coast_steps}")
+        self.terminal_weight, self.coast_steps = terminal_weight, coast_steps
         self.cem = CEM(cem, action_dim, seed)
         self.ilqr = ILQR(ilqr, action_dim)
         self.cem_share = cem_share
@@ -60,7 +63,9 @@ class MethodPlanner:
 
     def _model(self, fused: FusedMean) -> MeanModel:
         if self._mean_model is None or self._mean_model.fused is not fused:
-            self._mean_model = MeanModel(fused, terminal_weight=self.terminal_weight)
+            self._mean_model = MeanModel(
+                fused, terminal_weight=self.terminal_weight, coast_steps=self.coast_steps
+            )
         return self._mean_model
 
     def plan(
@@ -74,7 +79,7 @@ class MethodPlanner:
             result = self.ilqr.plan(self._model(fused), start.numpy(), budget)
             self.cem.remember(torch.from_numpy(result.actions))  # keep CEM warm too
             return Plan(result.actions, -result.cost, method)
-        objective = make_mean_objective(fused, start, self.terminal_weight)
+        objective = make_mean_objective(fused, start, self.terminal_weight, self.coast_steps)
         cem_budget = (
             None if budget is None else budget * (self.cem_share if method != "cem" else 1)
         )

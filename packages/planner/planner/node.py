@@ -99,6 +99,7 @@ class Planner(TotalNode):
             c.method,
             c.ilqr(),
             c.terminal_weight,
+            c.coast_steps,
         )
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._last_latent: float | None = None

@@ -35,6 +35,7 @@ class PlannerConfig:
     method: str = "cem_ilqr"  # CEM proposes, iLQR refines (README, "Planning methods")
     ilqr_iterations: int = 2
     terminal_weight: float = 0.0
+    coast_steps: int = 0
     plan_budget: float = 0.035  # 20 Hz: 50 ms per step, ~5 ms transport and encoding
     latent_timeout: float = 0.25
     dynamics_timeout: float = 1.5
@@ -57,6 +58,8 @@ class PlannerConfig:
             raise ValueError(f"threads must be >= 1, got {self.threads}")
         if self.method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+        if self.coast_steps < 0:
+            raise ValueError(f"coast_steps must be >= 0, got {self.coast_steps}")
         if self.terminal_weight < 0:
             raise ValueError(f"terminal_weight must be >= 0, got {self.terminal_weight}")
         if self.ilqr_iterations < 1:
@@ -115,8 +118,11 @@ DESCRIPTIONS = {
     "ilqr), effective from the next plan",
     "ilqr_iterations": "ilqr, cem_ilqr: at most this many iLQR iterations per control step",
     "terminal_weight": "cem, ilqr: a plan's predicted return adds this many times the reward of "
-    "its final state at rest (a terminal value: without it a 30-step horizon cannot tell a "
-    "swing-up from pushing at full torque near the bottom)",
+    "its final state (after the coast steps) at rest",
+    "coast_steps": "cem, ilqr: after the planned horizon, this many steps at zero action are "
+    "predicted and their rewards added (a terminal value that knows the final velocity: "
+    "without it a 30-step horizon barely tells a swing-up from pushing at full torque near the "
+    "bottom)",
     "plan_budget": "cem: seconds of planning per control step; CEM stops early rather than "
     "overrun it (0 = always run every iteration)",
     "latent_timeout": "cem: seconds without a latent after which zero effort is commanded",

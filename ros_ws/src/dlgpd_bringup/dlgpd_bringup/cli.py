@@ -253,6 +253,12 @@ def _add_control_parsers(sub) -> None:
     co.add_argument("--horizon", type=int, default=None, help="override the CEM horizon")
     co.add_argument("--candidates", type=int, default=None, help="override CEM candidates")
     co.add_argument("--iterations", type=int, default=None, help="override CEM iterations")
+    co.add_argument(
+        "--coast-steps",
+        type=int,
+        default=None,
+        help="override the planner's coast steps (zero-action look-ahead after the horizon)",
+    )
     co.add_argument("--threads", type=int, default=1, help="planner torch threads")
     co.add_argument(
         "--method",
@@ -601,6 +607,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="weight of the final state's reward in each plan's return (default: the planner's)",
     )
     ev.add_argument(
+        "--coast-steps",
+        type=int,
+        default=None,
+        help="steps at zero action predicted after each plan's horizon, rewards added "
+        "(default: the planner's)",
+    )
+    ev.add_argument(
         "--plan-budget",
         type=float,
         default=None,
@@ -697,6 +710,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="weight of the final state's true reward in each plan's return (default: the "
         "planner's)",
+    )
+    ys.add_argument(
+        "--coast-steps",
+        type=int,
+        default=None,
+        help="steps at zero action simulated after each plan's horizon, true rewards added "
+        "(default: the planner's)",
     )
     ys.add_argument("--json", default=None, help="write the per-variant record here")
     ys.set_defaults(func=_cmd_yardstick)

@@ -477,6 +477,7 @@ def control(args) -> int:
             ("candidates", args.candidates),
             ("iterations", args.iterations),
             ("method", args.method),
+            ("coast_steps", args.coast_steps),
         )
         if v is not None
     }

@@ -111,6 +111,8 @@ def run_evaluation(args) -> int:
         raise SystemExit("--neural plans with CEM only (iLQR needs the GP mean's expansions)")
     if args.terminal_weight is None:
         args.terminal_weight = PlannerConfig.terminal_weight
+    if args.coast_steps is None:
+        args.coast_steps = PlannerConfig.coast_steps
     if args.ilqr_iterations is None:
         args.ilqr_iterations = PlannerConfig.ilqr_iterations
     if args.plan_budget is None:
@@ -144,6 +146,7 @@ def run_evaluation(args) -> int:
             args.plan_budget or None,
             task=task.name,
             terminal_weight=args.terminal_weight,
+            coast_steps=args.coast_steps,
         )
         trials.append(trial)
         print(
@@ -168,6 +171,7 @@ def run_evaluation(args) -> int:
         "method": args.method,
         "ilqr_iterations": args.ilqr_iterations,
         "terminal_weight": args.terminal_weight,
+        "coast_steps": args.coast_steps,
         "plan_budget": args.plan_budget or None,
         "reward_samples": args.reward_samples,
         "posterior": args.posterior,

@@ -66,14 +66,15 @@ def objective_factory(
     reward_samples: int = 0,
     seed: int = 0,
     terminal_weight: float = 0.0,
+    coast_steps: int = 0,
 ) -> Callable[[torch.Tensor], Callable]:
     """start latent -> CEM objective; a FusedMean snapshot (what the live planner runs), the
     neural baseline's mean rollouts, or the cached exact posteriors with optional reward
     sampling."""
     if isinstance(dynamics, FusedMean | NeuralMean):
-        return lambda latent: make_mean_objective(dynamics, latent, terminal_weight)
-    if terminal_weight:
-        raise ValueError("a terminal weight needs a mean snapshot (no --reward-samples)")
+        return lambda latent: make_mean_objective(dynamics, latent, terminal_weight, coast_steps)
+    if terminal_weight or coast_steps:
+        raise ValueError("a terminal value needs a mean snapshot (no --reward-samples)")
     generator = torch.Generator().manual_seed(seed)
     return lambda latent: make_objective(dynamics, latent, reward_samples, generator)
 
@@ -94,6 +95,7 @@ def run_trial(
     task: str = "pendulum",
     on_plan: Callable[[np.ndarray, np.ndarray], None] | None = None,
     terminal_weight: float = PlannerConfig.terminal_weight,
+    coast_steps: int = PlannerConfig.coast_steps,
 ) -> Trial:
     """One trial of ``task`` from its evaluation start (``swingup``; the pendulum's: theta = pi
     +- 0.05, theta_dot = +-0.05, seeded), ``steps`` planned steps.
@@ -113,7 +115,7 @@ def run_trial(
     env.reset("swingup")
     stacker = FrameStacker(model.network.resolution)
     cem = CEM(cem_config, model.action_dim, seed=seed)
-    make = objective_factory(dynamics, reward_samples, seed, terminal_weight)
+    make = objective_factory(dynamics, reward_samples, seed, terminal_weight, coast_steps)
     planner = None
     if method != "cem":
         if not isinstance(dynamics, FusedMean):
@@ -125,7 +127,12 @@ def run_trial(
             action_high=cem_config.action_high,
         )
         planner = MethodPlanner(
-            cem_config, ilqr, model.action_dim, seed=seed, terminal_weight=terminal_weight
+            cem_config,
+            ilqr,
+            model.action_dim,
+            seed=seed,
+            terminal_weight=terminal_weight,
+            coast_steps=coast_steps,
         )
     trial = Trial(seed, task=task)
     try:

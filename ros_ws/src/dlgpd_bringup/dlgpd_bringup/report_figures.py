@@ -118,7 +118,8 @@ def figure_returns(plan, numbers: dict, path: Path) -> None:
     """(a) + (d): mean return (+- std over draws x seeds) vs evidence rollouts per variant."""
     plt = _plt()
     variants = plan.scale.variants
-    fig, axes = plt.subplots(1, len(variants), figsize=(4.2 * len(variants), 3.6), squeeze=False)
+    width = max(9.0, 4.2 * len(variants))  # room for the legend under a single panel too
+    fig, axes = plt.subplots(1, len(variants), figsize=(width, 3.8), squeeze=False)
     for ax, variant in zip(axes[0], variants, strict=True):
         v = numbers["summary"][variant]
         for (kind, evidence), style in STYLES.items():
@@ -150,7 +151,7 @@ def figure_returns(plan, numbers: dict, path: Path) -> None:
     axes[0][0].set_ylabel("return (150 steps)")
     handles, labels = axes[0][-1].get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncol=4, fontsize=8, frameon=False)
-    fig.tight_layout(rect=(0, 0.12, 1, 1))
+    fig.tight_layout(rect=(0, 0.16, 1, 1))
     fig.savefig(path, dpi=FIGURE_DPI)
     plt.close(fig)
 
@@ -168,7 +169,9 @@ def figure_success(plan, numbers: dict, path: Path) -> None:
                     rows.append([series[str(n)]["success_ratio"] for n in plan.scale.sizes])
                     labels.append(f"{variant}: {kind}, {evidence}")
     data = np.array(rows)
-    fig, ax = plt.subplots(figsize=(1.2 * len(plan.scale.sizes) + 3.5, 0.35 * len(rows) + 1.2))
+    fig, ax = plt.subplots(
+        figsize=(max(6.0, 1.2 * len(plan.scale.sizes) + 3.5), 0.35 * len(rows) + 1.4)
+    )
     ax.imshow(data, vmin=0, vmax=1, cmap="RdYlGn", aspect="auto")
     for i in range(data.shape[0]):
         for j in range(data.shape[1]):
@@ -176,7 +179,7 @@ def figure_success(plan, numbers: dict, path: Path) -> None:
     ax.set_xticks(range(len(plan.scale.sizes)), [str(n) for n in plan.scale.sizes])
     ax.set_yticks(range(len(labels)), labels, fontsize=8)
     ax.set_xlabel("evidence rollouts")
-    ax.set_title("success ratio (swing-up held for the last 25 steps)")
+    ax.set_title("success ratio per cell (swing-up held to the end)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=FIGURE_DPI)
     plt.close(fig)

@@ -24,9 +24,12 @@ from planner.policies import PlannerConfig
 from sim_bridge.tasks import TaskEnv, sanitize_action
 
 
-def _true_objective(env: TaskEnv, terminal_weight: float = 0.0):
+def _true_objective(env: TaskEnv, terminal_weight: float = 0.0, coast_steps: int = 0):
     def objective(actions: torch.Tensor) -> torch.Tensor:
-        return torch.from_numpy(env.returns(actions.double().numpy(), terminal_weight))
+        a = actions.double().numpy()
+        if coast_steps:  # the coast: zero actions appended, their true rewards counted
+            a = np.concatenate([a, np.zeros((a.shape[0], coast_steps, a.shape[2]))], 1)
+        return torch.from_numpy(env.returns(a, terminal_weight))
 
     return objective
 
@@ -38,6 +41,7 @@ def perfect_trial(
     steps: int = TRIAL_STEPS,
     task: str = "pendulum",
     terminal_weight: float = PlannerConfig.terminal_weight,
+    coast_steps: int = PlannerConfig.coast_steps,
 ) -> Trial:
     """One trial (start as in ``evaluation.run_trial``) planned on the true dynamics, with the
     planner's terminal value (``terminal_weight``) on the true reward."""
@@ -51,7 +55,7 @@ def perfect_trial(
         for _ in range(steps):
             trial.solved.append(env.solved())
             started = time.perf_counter()
-            actions = cem.plan(_true_objective(env, terminal_weight)).actions
+            actions = cem.plan(_true_objective(env, terminal_weight, coast_steps)).actions
             trial.plan_ms.append((time.perf_counter() - started) * 1e3)
             action, _ = sanitize_action(actions[0].double().numpy(), env.task)  # as the sim does
             trial.rewards.append(env.step(action).reward)
@@ -82,6 +86,8 @@ def still_trial(
 def run_yardstick(args) -> int:
     if args.terminal_weight is None:
         args.terminal_weight = PlannerConfig.terminal_weight
+    if args.coast_steps is None:
+        args.coast_steps = PlannerConfig.coast_steps
     config = CEM_PRESETS[args.cem]
     if args.horizon is not None:
         config = dataclasses.replace(config, horizon=args.horizon)
@@ -91,7 +97,13 @@ def run_yardstick(args) -> int:
             still_trial(variant, args.seed + k, args.steps, args.task)
             if args.still
             else perfect_trial(
-                config, variant, args.seed + k, args.steps, args.task, args.terminal_weight
+                config,
+                variant,
+                args.seed + k,
+                args.steps,
+                args.task,
+                args.terminal_weight,
+                args.coast_steps,
             )
             for k in range(args.episodes)
         ]
@@ -101,6 +113,7 @@ def run_yardstick(args) -> int:
         records[variant] = record | {
             "cem": None if args.still else dataclasses.asdict(config),
             "terminal_weight": None if args.still else args.terminal_weight,
+            "coast_steps": None if args.still else args.coast_steps,
             "policy": "zero action" if args.still else "perfect-model CEM",
             "task": args.task,
         }
