@@ -114,6 +114,15 @@ STYLES = {  # (kind, evidence) -> line style
 }
 
 
+def _log_sizes(ax, sizes) -> None:
+    """Log x axis labelled with the evidence sizes only (no minor-tick labels)."""
+    from matplotlib.ticker import NullFormatter
+
+    ax.set_xscale("log")
+    ax.set_xticks(sizes, [str(n) for n in sizes])
+    ax.xaxis.set_minor_formatter(NullFormatter())
+
+
 def figure_returns(plan, numbers: dict, path: Path) -> None:
     """(a) + (d): mean return (+- std over draws x seeds) vs evidence rollouts per variant."""
     plt = _plt()
@@ -143,8 +152,7 @@ def figure_returns(plan, numbers: dict, path: Path) -> None:
         ):
             if key in v:
                 ax.axhline(v[key]["mean"], color=colour, ls=":", lw=1.5, label=label)
-        ax.set_xscale("log")
-        ax.set_xticks(plan.scale.sizes, [str(n) for n in plan.scale.sizes])
+        _log_sizes(ax, plan.scale.sizes)
         ax.set_title(variant)
         ax.set_xlabel("evidence rollouts")
         ax.grid(alpha=0.3)
@@ -209,8 +217,7 @@ def figure_timing(plan, numbers: dict, path: Path) -> None:
     right.set_title("adaptation to the evidence (encode + condition / fine-tune)", fontsize=9)
     right.set_ylabel("s")
     for ax in (left, right):
-        ax.set_xscale("log")
-        ax.set_xticks(plan.scale.sizes, [str(n) for n in plan.scale.sizes])
+        _log_sizes(ax, plan.scale.sizes)
         ax.set_xlabel("evidence rollouts")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=6)
