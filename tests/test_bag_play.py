@@ -194,8 +194,18 @@ def test_clock_loop_and_ctrl_c(control_bag, ros_probe, ros_domain):
         proc.kill()
     assert proc.returncode == 0, out + err
     assert "stopped by Ctrl-C" in out, out
-    times = [t.clock.sec + t.clock.nanosec * 1e-9 for t in ticks[:20]]
-    assert all(b >= a for a, b in zip(times[:-1], times[1:], strict=True))  # within one loop
+    # the bag time advances within a loop (0.1 s of it per tick at 40 Hz and rate 4) and only
+    # ever goes back to the bag's start, when the loop starts again (a 60-step lockstep run
+    # lasts 2-4 s of recorded time: one loop is 20-40 ticks, so where the first 40 received
+    # ticks wrap depends on the machine; the rule below does not)
+    times = [t.clock.sec + t.clock.nanosec * 1e-9 for t in ticks]
+    steps = [b - a for a, b in zip(times[:-1], times[1:], strict=True)]
+    start = min(times)
+    for i, step in enumerate(steps):
+        if step < 0:
+            assert abs(times[i + 1] - start) < 0.2, (i, [round(s, 3) for s in steps])
+    forward = sorted(s for s in steps if s >= 0)
+    assert 0.07 < forward[len(forward) // 2] < 0.13, [round(s, 3) for s in steps]
     refused = subprocess.run(
         [str(REPO / "dlgpd"), "bag", "play", str(control_bag), "--clock"],
         capture_output=True,
