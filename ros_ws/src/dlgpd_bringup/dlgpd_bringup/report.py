@@ -137,8 +137,29 @@ def build_cells(scale: Scale) -> list[Cell]:
     return cells
 
 
+def _defaults_digest() -> str:
+    """The defaults a cell's command does not spell out (planner, posterior, neural baseline):
+    part of every cache key, so changed defaults compute the cells again."""
+    from gp_dynamics.neural import NeuralConfig
+    from gp_dynamics.store import GPDynamicsConfig
+
+    from planner.policies import PlannerConfig
+
+    blob = json.dumps(
+        {
+            "planner": asdict(PlannerConfig()),
+            "inducing_points": GPDynamicsConfig().inducing_points,
+            "neural": asdict(NeuralConfig()),
+        },
+        sort_keys=True,
+    )
+    return hashlib.sha256(blob.encode()).hexdigest()[:12]
+
+
 def neural_path(cache: Path, plan: Plan) -> Path:
-    return cache / f"neural_{plan.checkpoint_id}_{plan.digests['train'][:16]}.pt"
+    return (
+        cache / f"neural_{plan.checkpoint_id}_{plan.digests['train'][:16]}_{_defaults_digest()}.pt"
+    )
 
 
 def cell_command(cell: Cell, plan: Plan, cache: Path, out_json: Path) -> list[str]:
@@ -180,7 +201,13 @@ def cell_key(cell: Cell, plan: Plan, cache: Path) -> str:
     if cell.kind == "neural":
         bags.append(plan.digests["train"])
     blob = json.dumps(
-        {"argv": argv, "checkpoint": plan.checkpoint_id, "bags": bags, "cell": asdict(cell)},
+        {
+            "argv": argv,
+            "checkpoint": plan.checkpoint_id,
+            "bags": bags,
+            "cell": asdict(cell),
+            "defaults": _defaults_digest(),
+        },
         sort_keys=True,
     )
     return hashlib.sha256(blob.encode()).hexdigest()[:20]
