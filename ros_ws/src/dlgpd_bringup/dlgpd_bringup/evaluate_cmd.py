@@ -78,6 +78,8 @@ def run_evaluation(args) -> int:
     adapt_started = time.monotonic()
     evidence = build_evidence(model, chosen, checkpoint_id=loaded.checkpoint_id)
     neural_record = None
+    if args.neural and (args.success_model or args.reward_samples):
+        raise SystemExit("--neural plans on its own reward head (no --success-model or samples)")
     if args.neural:  # its own encoding of the evidence is timed, not the GP evidence's
         adapt_started = time.monotonic()
         dynamics, neural_record = _neural_dynamics(args, loaded, chosen)
