@@ -54,11 +54,11 @@ def margin(latent_rmse: float, image_mae: float) -> float:
     return max(latent_rmse / MAX_LATENT_RMSE, image_mae / MAX_IMAGE_MAE)
 
 
-# A fit verdict is necessary, not sufficient: two retrains it judges fit swung up 3/9.
+# A fit verdict is necessary, not sufficient: three retrains it judges fit swung up <= 3/9.
 FIT_CAVEAT = (
-    "open-loop prediction is good, which control needs but which does not promise it (of the 7 "
-    "models of issue 15's study this rule judges fit, two swung up only 3/9: the planner's "
-    "30-step horizon can trap a good model): evaluate before relying on the model"
+    "open-loop prediction is good, which control needs but which does not promise it (of the 8 "
+    "models of issue 15's study this rule judges fit, three swung up 3/9 or less: the "
+    "planner's 30-step horizon can trap a good model): evaluate before relying on the model"
 )
 
 
