@@ -20,10 +20,6 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from gp_dynamics.data import Rollouts
-from gp_dynamics.evidence import encode_rollouts
-from gp_dynamics.model import DLGPDModel
-
 NEURAL_FILE = "neural.pt"
 
 
@@ -119,11 +115,16 @@ class LatentEnsemble(nn.Module):
             self.out_std.copy_(y.std(0).clamp_min(1e-6))
 
 
-def transition_data(model: DLGPDModel, rollouts: Rollouts) -> tuple[torch.Tensor, torch.Tensor]:
+def transition_data(
+    states: torch.Tensor, actions: torch.Tensor, next_states: torch.Tensor, rewards: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Inputs (latent, action) ``N x (D + K)`` and targets (latent change, reward) ``N x (D +
-    1)`` from the encoder means of every transition (normalised latents, as the GPs see)."""
-    s, a, s2, r = encode_rollouts(model, rollouts)
-    return torch.cat([s, a.float()], 1), torch.cat([s2 - s, r.float().reshape(-1, 1)], 1)
+    1)`` from encoded transitions (normalised encoder means, as the GPs see them:
+    ``evidence.encode_rollouts``, or an ``Evidence``'s transition set)."""
+    return (
+        torch.cat([states, actions.float()], 1),
+        torch.cat([next_states - states, rewards.float().reshape(-1, 1)], 1),
+    )
 
 
 def _loss(net: LatentEnsemble, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:

@@ -45,13 +45,15 @@ def cem_config(args) -> CEMConfig:
     return dataclasses.replace(config, **overrides)
 
 
-def _neural_dynamics(args, loaded, chosen) -> tuple[NeuralMean, dict]:
-    """The neural baseline of ``args.neural`` fine-tuned on the ``chosen`` evidence rollouts."""
+def _neural_dynamics(args, loaded, evidence) -> tuple[NeuralMean, dict]:
+    """The neural baseline of ``args.neural`` fine-tuned on the evidence's transitions."""
     net, record = load_ensemble(args.neural, loaded.checkpoint_id)
     config = NeuralConfig(**record["config"])
     if args.finetune_steps is not None:
         config = dataclasses.replace(config, finetune_steps=args.finetune_steps)
-    x, y = transition_data(loaded.model, chosen)
+    x, y = transition_data(
+        evidence.states, evidence.actions, evidence.next_states, evidence.rewards
+    )
     tuned, seconds = finetune(net, x, y, config)
     return NeuralMean(tuned), {
         "path": str(args.neural),
@@ -80,9 +82,8 @@ def run_evaluation(args) -> int:
     neural_record = None
     if args.neural and (args.success_model or args.reward_samples):
         raise SystemExit("--neural plans on its own reward head (no --success-model or samples)")
-    if args.neural:  # its own encoding of the evidence is timed, not the GP evidence's
-        adapt_started = time.monotonic()
-        dynamics, neural_record = _neural_dynamics(args, loaded, chosen)
+    if args.neural:  # adapting: encoding the evidence (above), then fine-tuning on it
+        dynamics, neural_record = _neural_dynamics(args, loaded, evidence)
     elif args.reward_samples:
         if args.posterior != "exact":
             raise SystemExit("--reward-samples needs --posterior exact (predictive variances)")

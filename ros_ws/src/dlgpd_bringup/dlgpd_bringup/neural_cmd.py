@@ -14,6 +14,7 @@ from pathlib import Path
 
 import torch
 from gp_dynamics.data import bag_digest, load_rollouts
+from gp_dynamics.evidence import encode_rollouts
 from gp_dynamics.model import load_model
 from gp_dynamics.neural import NeuralConfig, save_ensemble, train_ensemble, transition_data
 
@@ -34,7 +35,7 @@ def run_train_neural(args: argparse.Namespace) -> int:
             if getattr(args, k) is not None
         },
     )
-    x, y = transition_data(model, rollouts)
+    x, y = transition_data(*encode_rollouts(model, rollouts))
     print(
         f"train-neural: {x.shape[0]} transitions of {rollouts.episodes} rollouts from "
         f"{[str(b) for b in args.bags]}, encoder {loaded.checkpoint_id}; {config}",
