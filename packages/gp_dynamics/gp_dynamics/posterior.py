@@ -232,6 +232,9 @@ class FusedMean:
             offset += w.shape[0]
         self._weights_t = weights_t.to(dtype)  # G x sum N_i, block-diagonal
         self.points_per_gp = [int(w.shape[0]) for w in blocks]
+        # terminal value of the final state (gp_dynamics.value.ValueFunction), set by whoever
+        # fitted one for this snapshot; None: plans see only their horizon's rewards
+        self.value = None
 
     def rollout_returns(
         self,
@@ -242,8 +245,9 @@ class FusedMean:
     ) -> torch.Tensor:
         """Sum of mean rewards along mean trajectories: ``start`` ``D``, actions ``M x H x K``;
         then a terminal value: ``coast_steps`` more steps at zero action (their rewards added:
-        a look-ahead that knows the final velocity, at no extra planning dimensions) and
-        ``terminal_weight`` x the mean reward of the state after them, at zero action.
+        a look-ahead that knows the final velocity, at no extra planning dimensions),
+        ``terminal_weight`` x the mean reward of the state after them, at zero action, and the
+        snapshot's terminal value ``self.value`` of that state when one is set.
 
         The planning hot path: preallocated buffers in a points-major layout (the kernel is
         ``sum N_i x M``, so the weighted sum is a short-and-wide matrix product) and five tensor
@@ -278,6 +282,8 @@ class FusedMean:
             torch.mm(self._proj_t, buf, out=kernel)
             torch.mm(self._weights_t, kernel.exp_(), out=out)
             total += terminal_weight * (self._step_reward(buf[:din], out) + self.reward_constant)
+        if self.value is not None:
+            total += self.value(buf[:d].T).to(self.dtype)
         return total + horizon * self.reward_constant
 
     def _step_reward(self, query: torch.Tensor, out: torch.Tensor) -> torch.Tensor:

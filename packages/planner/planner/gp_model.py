@@ -54,15 +54,21 @@ class MeanModel:
             total += cost
         return np.stack(states), total
 
+    def _has_terminal(self) -> bool:
+        return bool(self.terminal_weight or self.coast_steps or self.fused.value is not None)
+
     def terminal(self, x: np.ndarray) -> float:
         """Terminal cost of the final state: the cost of ``coast_steps`` steps at zero action,
-        then ``terminal_weight`` x the cost (minus reward) of the state they end in."""
-        if not (self.terminal_weight or self.coast_steps):
+        then ``terminal_weight`` x the cost (minus reward) of the state they end in, minus the
+        snapshot's terminal value (``fused.value``) of that state."""
+        if not self._has_terminal():
             return 0.0
         states, total = self._coast(x)
         if self.terminal_weight:
             _, cost = self.step(states[-1], np.zeros(self.fused.input_dim - self.latent_dim))
             total += self.terminal_weight * cost
+        if self.fused.value is not None:
+            total -= self.fused.value.expansion(states[-1])[0]
         return total
 
     def _positive(self, hessian: np.ndarray) -> np.ndarray:
@@ -74,9 +80,10 @@ class MeanModel:
     def terminal_expansion(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Gradient ``D`` and positive-definite (Gauss-Newton) Hessian ``D x D`` of ``terminal``
         at ``x``: the rest cost's expansion at the coast's end, carried back through its steps
-        (V_x = l_x + f_x' V_x, V_xx = l_xx + f_x' V_xx f_x, no second derivatives of f)."""
+        (V_x = l_x + f_x' V_x, V_xx = l_xx + f_x' V_xx f_x, no second derivatives of f); the
+        terminal value's own gradient and Hessian (made positive definite) at the coast's end."""
         d = self.latent_dim
-        if not (self.terminal_weight or self.coast_steps):
+        if not self._has_terminal():
             return np.zeros(d), np.zeros((d, d))
         states, _ = self._coast(x)
         rest = np.zeros((len(states), self.fused.input_dim - d))
@@ -85,6 +92,10 @@ class MeanModel:
         w = self.terminal_weight
         vx = -w * grad[-1, :d]
         vxx = self._positive(-w * hessian[-1, :d, :d]) if w else np.zeros((d, d))
+        if self.fused.value is not None:
+            _, value_grad, value_hessian = self.fused.value.expansion(states[-1])
+            vx = vx - value_grad
+            vxx = vxx + self._positive(-value_hessian)
         for t in range(self.coast_steps - 1, -1, -1):
             fx = jac[t, :, :d]
             vx = -grad[t, :d] + fx.T @ vx

@@ -614,6 +614,13 @@ def build_parser() -> argparse.ArgumentParser:
         "(default: the planner's)",
     )
     ev.add_argument(
+        "--value-gamma",
+        type=float,
+        default=None,
+        help="fit a terminal value by value iteration on the evidence's snapshot with this "
+        "discount and add it at each plan's final state (0: none; default: gp_dynamics')",
+    )
+    ev.add_argument(
         "--plan-budget",
         type=float,
         default=None,

@@ -101,6 +101,23 @@ def run_evaluation(args) -> int:
         dynamics = FusedMean(
             *mean_snapshots(model, evidence, args.posterior, args.inducing_points)
         )
+    if args.value_gamma is None:
+        args.value_gamma = 0.0
+    value_info = None
+    if args.value_gamma:
+        if not isinstance(dynamics, FusedMean):
+            raise SystemExit("--value-gamma needs the GP mean snapshot (no --reward-samples)")
+        from gp_dynamics.value import ValueConfig, fit_value
+
+        dynamics.value = fit_value(
+            dynamics,
+            evidence.states,
+            model.action_dim,
+            -task.action_bound,
+            task.action_bound,
+            ValueConfig(gamma=args.value_gamma),
+        )
+        value_info = dynamics.value.info
     # what adapting to this evidence cost: encoding it and conditioning the GPs (the offline
     # counterpart of a swap), or fine-tuning the neural baseline on it
     adaptation_s = time.monotonic() - adapt_started
@@ -130,6 +147,7 @@ def run_evaluation(args) -> int:
         + f", {args.posterior} posterior"
         + (f" ({args.inducing_points} inducing points)" if args.posterior == "sparse" else "")
         + (f"; neural baseline {args.neural}" if args.neural else "")
+        + (f", terminal value gamma {args.value_gamma}" if args.value_gamma else "")
         + f"; adapted to the evidence in {adaptation_s:.2f} s",
         flush=True,
     )
@@ -175,6 +193,8 @@ def run_evaluation(args) -> int:
         "ilqr_iterations": args.ilqr_iterations,
         "terminal_weight": args.terminal_weight,
         "coast_steps": args.coast_steps,
+        "value_gamma": args.value_gamma,
+        "value": value_info,
         "plan_budget": args.plan_budget or None,
         "reward_samples": args.reward_samples,
         "posterior": args.posterior,
