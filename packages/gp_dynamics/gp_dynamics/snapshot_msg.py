@@ -58,6 +58,9 @@ def snapshot_msg(version, checkpoint_id: str, posterior: str, latent_dim: int, a
         reward=means_to_msg(version.reward),
         reward_source="dense" if success is None else "labels",
         success_model="" if success is None else json.dumps(success.to_dict()),
+        value=""
+        if getattr(version, "value", None) is None
+        else json.dumps(version.value.to_dict()),
     )
 
 
@@ -78,3 +81,19 @@ def msg_to_success(msg: DynamicsSnapshot):
     if not np.isfinite(numbers).all() or not (model.scale != 0).all():
         raise ValueError("success_model holds non-finite weights or a zero scale")
     return model
+
+
+def msg_to_value(msg: DynamicsSnapshot):
+    """The snapshot's terminal value, None when it has none; ValueError for one that cannot be
+    read or does not fit the snapshot's latent size."""
+    from gp_dynamics.value import ValueFunction
+
+    if not msg.value:
+        return None
+    try:
+        value = ValueFunction.from_dict(json.loads(msg.value))
+    except (ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"value is not a usable terminal value: {exc}") from None
+    if value.latent_dim != msg.latent_dim:
+        raise ValueError(f"value of latent size {value.latent_dim}, snapshot {msg.latent_dim}")
+    return value

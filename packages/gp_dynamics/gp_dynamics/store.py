@@ -28,9 +28,10 @@ from gp_dynamics.evidence import (
     save_evidence,
     without_rewards,
 )
+from gp_dynamics.labelled import LabelledMean
 from gp_dynamics.live import LiveEpisode
 from gp_dynamics.model import POSTERIORS, LoadedModel, mean_snapshots
-from gp_dynamics.posterior import MeanSnapshot
+from gp_dynamics.posterior import FusedMean, MeanSnapshot
 from gp_dynamics.success import (
     CURVATURE,
     SuccessModel,
@@ -38,6 +39,7 @@ from gp_dynamics.success import (
     labelled_latents,
     load_success_record,
 )
+from gp_dynamics.value import ValueFunction, evidence_value
 
 WHICH = ("both", "transition", "reward")
 REWARDS = ("dense", "labels")
@@ -92,6 +94,7 @@ class GPDynamicsConfig:
     grow_live: bool = False
     reward: str = "dense"
     success_model: str = ""
+    value_gamma: float = 0.0
 
     def __post_init__(self) -> None:
         if not self.evidence:
@@ -111,6 +114,10 @@ class GPDynamicsConfig:
             )
         if not self.heartbeat_period > 0:
             raise ValueError(f"heartbeat_period must be > 0 s, got {self.heartbeat_period}")
+        if not 0 <= self.value_gamma < 1:
+            raise ValueError(
+                f"value_gamma must be in [0, 1) (0 = no value), got {self.value_gamma}"
+            )
         if self.reward not in REWARDS:
             raise ValueError(f"reward must be one of {REWARDS}, got {self.reward!r}")
 
@@ -144,6 +151,9 @@ DESCRIPTIONS = {
     "planners score states with the success model learned from sparse labels; no recorded "
     "reward is read, the reward GP is not conditioned, and a SwapEvidence with model 'reward' "
     "refits the success model to the bags' labels)",
+    "value_gamma": "discount of the terminal value fitted on every evidence version and "
+    "published with its snapshot (value iteration on the GP means over the evidence states, a "
+    "few seconds per swap; planners add it at each plan's final state); 0 = none",
     "success_model": "reward labels: the success.json to start from ('' = the model folder's "
     "success.json, written by `dlgpd train-reward` or `dlgpd improve`)",
     "max_evidence_transitions": "growth (SwapEvidence mode 'append') keeps at most this many "
@@ -166,6 +176,7 @@ class EvidenceVersion:
     grown: bool = False  # holds live episodes (restored from the state file's evidence copy)
     success: SuccessModel | None = None  # reward labels: what planners score states with
     success_bags: tuple[str, ...] = ()  # the labelled bags it was fitted to (() = the file's)
+    value: ValueFunction | None = None  # terminal value for the planners (value_gamma > 0)
 
     @property
     def evidence_id(self) -> str:
@@ -330,6 +341,18 @@ class EvidenceStore:
             if not (torch.isfinite(snap.weights).all() and torch.isfinite(snap.points).all()):
                 raise SwapError("the evidence gives non-finite GP weights; not installed")
         current = self._current
+        success = (current.success if current else self._start_success) if labels else None
+        value = None
+        if self.config.value_gamma:
+            fused = (
+                FusedMean(transition, reward)
+                if success is None
+                else LabelledMean(transition, reward, success)
+            )
+            try:
+                value = evidence_value(fused, evidence, self.config.value_gamma)
+            except Exception as exc:  # noqa: BLE001 (non-finite predictions, a failed solve)
+                raise SwapError(f"cannot fit the terminal value on this evidence: {exc}") from None
         return EvidenceVersion(
             evidence,
             transition,
@@ -339,8 +362,9 @@ class EvidenceStore:
             time.monotonic() - started,
             time.time(),
             grown,
-            success=(current.success if current else self._start_success) if labels else None,
+            success=success,
             success_bags=(current.success_bags if current else self._start_bags) if labels else (),
+            value=value,
         )
 
     def prepare_growth(

@@ -269,3 +269,18 @@ def fit_value(
         config.eps,
         info,
     )
+
+
+def evidence_value(fused, evidence, gamma: float, seed: int = 0) -> ValueFunction:
+    """The terminal value of the snapshot ``fused`` conditioned on ``evidence``
+    (``gp_dynamics.evidence.Evidence``): support states from its transition states, the action
+    box spanned by its actions (what the GPs know the dynamics of), discount ``gamma``."""
+    actions = evidence.actions.double()
+    return fit_value(
+        fused,
+        evidence.states,
+        actions.shape[1],
+        actions.min(0).values.numpy(),
+        actions.max(0).values.numpy(),
+        ValueConfig(gamma=gamma, seed=seed),
+    )

@@ -152,3 +152,37 @@ def test_reward_labels_use_no_recorded_reward_and_a_reward_swap_refits_the_succe
         make_store(loaded, root, reward="labels", success_model=str(other))
     with pytest.raises(ValueError, match="not a usable success.json"):
         make_store(loaded, root, reward="labels", success_model=str(tmp_path / "none.json"))
+
+
+def test_terminal_value_is_fitted_per_version_and_travels_in_the_snapshot(loaded, evidence_bags):
+    import json
+
+    import torch
+    from gp_dynamics.snapshot_msg import msg_to_value, snapshot_msg
+
+    model = loaded.model
+    store = make_store(loaded, evidence_bags["root"], max_rollouts=4, value_gamma=0.9)
+    version, _ = store.start()
+    value = version.value
+    assert value is not None and value.latent_dim == model.latent_dim
+    assert value.info["config"]["gamma"] == 0.9
+    msg = snapshot_msg(version, loaded.checkpoint_id, "sparse", model.latent_dim, 1)
+    back = msg_to_value(msg)
+    states = version.evidence.states[:20]
+    torch.testing.assert_close(back(states), value(states))
+    swapped = store.swap(["explore_mass_1.5"], 4)
+    assert swapped.value is not None and not torch.equal(swapped.value(states), value(states))
+    for text, reason in (("{", "not a usable"), ('{"points": [[1.0]]}', "not a usable")):
+        msg.value = text
+        with pytest.raises(ValueError, match=reason):
+            msg_to_value(msg)
+    small = value.to_dict() | {"points": [p[:2] for p in value.to_dict()["points"]]}
+    small["lengthscale"] = small["lengthscale"][:2]
+    msg.value = json.dumps(small)
+    with pytest.raises(ValueError, match="latent size 2"):
+        msg_to_value(msg)
+    plain, _ = make_store(loaded, evidence_bags["root"], max_rollouts=4).start()
+    assert plain.value is None
+    assert msg_to_value(snapshot_msg(plain, "", "sparse", model.latent_dim, 1)) is None
+    with pytest.raises(ValueError, match="value_gamma"):
+        GPDynamicsConfig(value_gamma=1.0)

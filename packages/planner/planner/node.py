@@ -159,7 +159,7 @@ class Planner(TotalNode):
         self.get_logger().info(f"method {old} -> {method}, from the next plan on")
 
     def _on_snapshot(self, msg: DynamicsSnapshot) -> None:
-        from gp_dynamics.snapshot_msg import msg_to_success
+        from gp_dynamics.snapshot_msg import msg_to_success, msg_to_value
 
         problem = self._snapshot_problem(msg)
         try:
@@ -176,6 +176,8 @@ class Planner(TotalNode):
                 fused = self._FusedMean(
                     self._msg_to_means(msg.transition), self._msg_to_means(msg.reward)
                 )
+            if not problem:
+                fused.value = msg_to_value(msg)  # terminal value of this evidence version
         except (ValueError, RuntimeError, IndexError) as exc:
             problem = str(exc)
         if problem:
@@ -194,7 +196,13 @@ class Planner(TotalNode):
         self.controller.on_snapshot(snapshot, time.monotonic())
         self.get_logger().info(
             f"dynamics snapshot {msg.evidence_id} ({msg.posterior}, reward "
-            f"{msg.reward_source or 'dense'}) in use"
+            f"{msg.reward_source or 'dense'}"
+            + (
+                ""
+                if fused.value is None
+                else f", terminal value of {fused.value.points.shape[0]} support states"
+            )
+            + ") in use"
         )
 
     def _on_evidence(self, msg: EvidenceInfo) -> None:

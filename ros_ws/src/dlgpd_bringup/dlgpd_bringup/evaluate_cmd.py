@@ -102,21 +102,14 @@ def run_evaluation(args) -> int:
             *mean_snapshots(model, evidence, args.posterior, args.inducing_points)
         )
     if args.value_gamma is None:
-        args.value_gamma = 0.0
+        args.value_gamma = GPDynamicsConfig.value_gamma  # the live graph's default
     value_info = None
     if args.value_gamma:
         if not isinstance(dynamics, FusedMean):
             raise SystemExit("--value-gamma needs the GP mean snapshot (no --reward-samples)")
-        from gp_dynamics.value import ValueConfig, fit_value
+        from gp_dynamics.value import evidence_value
 
-        dynamics.value = fit_value(
-            dynamics,
-            evidence.states,
-            model.action_dim,
-            -task.action_bound,
-            task.action_bound,
-            ValueConfig(gamma=args.value_gamma),
-        )
+        dynamics.value = evidence_value(dynamics, evidence, args.value_gamma)
         value_info = dynamics.value.info
     # what adapting to this evidence cost: encoding it and conditioning the GPs (the offline
     # counterpart of a swap), or fine-tuning the neural baseline on it

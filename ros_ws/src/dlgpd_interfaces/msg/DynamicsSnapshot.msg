@@ -12,3 +12,5 @@ GPMeans reward            # one GP, constant prior: reward mean
 string reward_source      # "dense" (plan on the reward GP) or "labels" (plan on success_model)
 string success_model      # reward "labels": the success model as gp_dynamics.success JSON
                           # (SuccessModel.to_dict); the reward GP is then not evaluated
+string value               # terminal value as gp_dynamics.value JSON (ValueFunction.to_dict), added
+                           # by planners at each plan's final state; "" = none

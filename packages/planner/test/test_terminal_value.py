@@ -1,0 +1,71 @@
+"""A terminal value lets a short-horizon planner leave a local optimum (real GP snapshots)."""
+
+import numpy as np
+import pytest
+import torch
+from gp_dynamics.posterior import FusedMean, GPHyper, GPPosterior, snapshot
+from gp_dynamics.value import ValueConfig, fit_value
+
+from planner.cem import CEMConfig
+from planner.ilqr import ILQRConfig
+from planner.methods import MethodPlanner
+
+
+def reward_of(z: torch.Tensor) -> torch.Tensor:
+    """A local optimum at 0 and, beyond a dip, a far better one at 2.5."""
+    return -(z**2) + 12.0 * torch.exp(-0.5 * ((z - 2.5) / 0.3) ** 2)
+
+
+def trap() -> FusedMean:
+    """GPs of z' = z + 0.1 a (a in [-1, 1]) and of ``reward_of``, conditioned on a grid."""
+    z, a = torch.meshgrid(
+        torch.linspace(-1.0, 3.5, 46, dtype=torch.float64),
+        torch.linspace(-1.0, 1.0, 5, dtype=torch.float64),
+        indexing="ij",
+    )
+    x = torch.stack([z.reshape(-1), a.reshape(-1)], dim=1)
+    th = GPHyper(
+        torch.tensor([[1.0, 2.0]]), torch.tensor([0.05]), torch.tensor([1e-5]), "identity"
+    )
+    rh = GPHyper(
+        torch.tensor([[0.25, 5.0]]),
+        torch.tensor([30.0]),
+        torch.tensor([1e-4]),
+        "constant",
+        torch.tensor([-3.0]),
+    )
+    nxt = x[:, :1] + 0.1 * x[:, 1:]
+    return FusedMean(
+        snapshot(GPPosterior(th, x, nxt.T)),
+        snapshot(GPPosterior(rh, x, reward_of(x[:, 0])[None])),
+        dtype=torch.float64,
+    )
+
+
+def closed_loop(fused: FusedMean, method: str, steps: int = 40) -> float:
+    cem = CEMConfig(
+        horizon=5,
+        candidates=60,
+        elites=6,
+        iterations=4,
+        warm_start=True,
+        action_low=-1.0,
+        action_high=1.0,
+    )
+    ilqr = ILQRConfig(horizon=5, iterations=2, action_low=-1.0, action_high=1.0)
+    planner = MethodPlanner(cem, ilqr, 1, seed=0)
+    z = np.zeros(1)
+    for _ in range(steps):
+        plan = planner.plan(method, fused, z)
+        assert np.all(np.abs(plan.actions) <= 1.0 + 1e-9)
+        z = z + 0.1 * plan.actions[0]
+    return float(z[0])
+
+
+@pytest.mark.parametrize("method", ["cem", "ilqr", "cem_ilqr"])
+def test_terminal_value_leads_out_of_a_local_optimum(method):
+    fused = trap()
+    assert abs(closed_loop(fused, method)) < 0.3  # 5 steps cannot see past the dip: it stays
+    states = torch.linspace(-1.0, 3.5, 300, dtype=torch.float64).reshape(-1, 1)
+    fused.value = fit_value(fused, states, 1, -1.0, 1.0, ValueConfig(gamma=0.95))
+    assert closed_loop(fused, method) > 2.2  # with the value it crosses the dip
