@@ -259,6 +259,12 @@ def _add_control_parsers(sub) -> None:
         default=None,
         help="override the planner's coast steps (zero-action look-ahead after the horizon)",
     )
+    co.add_argument(
+        "--value-gamma",
+        type=float,
+        default=None,
+        help="override gp_dynamics' terminal value discount (0: no terminal value)",
+    )
     co.add_argument("--threads", type=int, default=1, help="planner torch threads")
     co.add_argument(
         "--method",

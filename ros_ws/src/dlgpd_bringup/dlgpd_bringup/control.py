@@ -515,6 +515,8 @@ def control(args) -> int:
     planner_config = dict(next(n.parameters for n in spec.nodes if n.name == "planner"))
     if args.inducing_points is not None:
         spec = with_parameters(spec, {"gp_dynamics": {"inducing_points": args.inducing_points}})
+    if args.value_gamma is not None:
+        spec = with_parameters(spec, {"gp_dynamics": {"value_gamma": args.value_gamma}})
     if args.success_model:  # SOLAR: plan on learned success, no dense reward leaves the sim
         labels = {"reward": "labels", "success_model": str(Path(args.success_model).resolve())}
         spec = with_parameters(

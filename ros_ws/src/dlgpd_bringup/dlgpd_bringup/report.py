@@ -142,6 +142,7 @@ def _defaults_digest() -> str:
     part of every cache key, so changed defaults compute the cells again."""
     from gp_dynamics.neural import NeuralConfig
     from gp_dynamics.store import GPDynamicsConfig
+    from gp_dynamics.value import ValueConfig
 
     from planner.policies import PlannerConfig
 
@@ -149,6 +150,8 @@ def _defaults_digest() -> str:
         {
             "planner": asdict(PlannerConfig()),
             "inducing_points": GPDynamicsConfig().inducing_points,
+            "value_gamma": GPDynamicsConfig().value_gamma,
+            "value": asdict(ValueConfig()),
             "neural": asdict(NeuralConfig()),
         },
         sort_keys=True,
