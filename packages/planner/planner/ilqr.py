@@ -14,7 +14,7 @@ per-operation overhead dominates, and numpy's is a tenth of torch's). Each itera
 the box-constrained QP per step solved by projected Newton, zero feedback on clamped
 controls), then a forward pass with a backtracking line search on the step size; ``mu``
 shrinks after an accepted step and grows after a failed one. The plan is anytime like CEM's:
-with a budget, no iteration starts that would overrun it.
+with a budget, no iteration starts that would overrun it, and no line-search step either.
 """
 
 from __future__ import annotations
@@ -272,8 +272,14 @@ class ILQR:
             if backward is None:
                 break  # not even a heavily regularised step exists
             k_ff, k_fb, dv1, dv2 = backward
-            step = None
-            for alpha in c.line_search:
+            step, cut = None, False
+            searching = time.perf_counter()
+            for n, alpha in enumerate(c.line_search):
+                if n and budget is not None:  # a deep line search must not overrun either
+                    now = time.perf_counter()
+                    if now - started + (now - searching) / n > budget:
+                        cut = True
+                        break
                 new_states, new_actions, new_cost = self._forward(
                     model, x0, states, actions, k_ff, k_fb, alpha
                 )
@@ -281,6 +287,9 @@ class ILQR:
                 if new_cost < cost and (expected <= 0 or (cost - new_cost) / expected > 1e-4):
                     step = (new_states, new_actions, new_cost)
                     break
+            if cut and step is None:  # out of time, not a failed step: keep mu
+                self.budget_stops += 1
+                break
             if step is None:
                 self.mu = min(self.mu * c.mu_factor, c.mu_max)
             else:

@@ -171,3 +171,45 @@ def test_core_imports_no_ros():
 
     code = "import sys, planner.ilqr; assert 'rclpy' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_a_deep_line_search_stops_at_the_budget(monkeypatch):
+    """Every model step costs 1 ms of a fake clock; the linearisation points uphill, so every
+    line-search step fails. The plan must end within its budget, not after all five steps."""
+    import planner.ilqr as ilqr_module
+
+    clock = {"now": 0.0}
+
+    class FakeTime:
+        @staticmethod
+        def perf_counter():
+            return clock["now"]
+
+    monkeypatch.setattr(ilqr_module, "time", FakeTime)
+    g = torch.Generator().manual_seed(0)
+    base = LinearQuadratic(
+        torch.eye(2, dtype=torch.float64)
+        + 0.1 * torch.randn(2, 2, generator=g, dtype=torch.float64),
+        torch.randn(2, 1, generator=g, dtype=torch.float64),
+        torch.eye(2, dtype=torch.float64),
+        torch.eye(1, dtype=torch.float64),
+    )
+
+    class Uphill:
+        def step(self, x, u):
+            clock["now"] += 1e-3
+            return base.step(x, u)
+
+        def linearize(self, states, actions):
+            e = base.linearize(states, actions)
+            return Expansion(e.fx, e.fu, -e.lx, -e.lu, e.lxx, e.luu, e.lux)
+
+    config = ILQRConfig(horizon=30, iterations=3, warm_start=False)
+    x0 = np.array([1.0, -1.0])
+    unbounded = ILQR(config, 1)
+    unbounded.plan(Uphill(), x0)
+    assert clock["now"] >= 0.030 * 6 - 1e-9  # the rollout, then five failed steps
+    clock["now"] = 0.0
+    bounded = ILQR(config, 1)
+    bounded.plan(Uphill(), x0, budget=0.1)
+    assert clock["now"] <= 0.1 + 1e-9 and bounded.budget_stops == 1
