@@ -324,7 +324,8 @@ print(json.dumps(out))
 
 def bench_methods(rollouts: int = 50, plans: int = 40) -> dict:
     """ROS-free: ms per plan of each planning method (live settings, sparse means, 1 thread),
-    with the live budget (planner default) and without one, from encoded evidence states."""
+    with the live budget (planner default) and without one, without and with a terminal value
+    (gamma 0.97; its fit's seconds too), from encoded evidence states."""
     code = f"""
 import json, time, torch, numpy as np
 from gp_dynamics.data import load_rollouts, select_rollouts
@@ -338,9 +339,14 @@ loaded = load_model("models/pendulum"); m = loaded.model
 pool = load_rollouts(["bags/pendulum_evidence"], m.network.resolution)
 ev = build_evidence(m, select_rollouts(pool, {rollouts}, 0), checkpoint_id=loaded.checkpoint_id)
 fused = FusedMean(*mean_snapshots(m, ev, "sparse"))
+from gp_dynamics.value import evidence_value
 config = PlannerConfig(policy="cem")
 out = {{}}
-for budget in (config.plan_budget, None):
+t = time.perf_counter()
+value = evidence_value(fused, ev, 0.97)
+out["value_fit_s"] = time.perf_counter() - t
+for budget, terminal in [(b, v) for v in (None, value) for b in (config.plan_budget, None)]:
+    fused.value = terminal
     for method in METHODS:
         planner = MethodPlanner(config.cem(), config.ilqr(), 1, seed=0)
         times = []
@@ -350,7 +356,7 @@ for budget in (config.plan_budget, None):
             t = time.perf_counter()
             planner.plan(method, fused, ev.states[k].double().numpy(), budget)
             times.append(1e3 * (time.perf_counter() - t))
-        key = f"{{method}}_{{'budget' if budget else 'unbounded'}}"
+        key = f"{{method}}_{{'budget' if budget else 'unbounded'}}{{'_value' if terminal else ''}}"
         out[key] = {{"p50_ms": float(np.percentile(times, 50)),
                      "p95_ms": float(np.percentile(times, 95))}}
 print(json.dumps(out))

@@ -39,7 +39,7 @@ from gp_dynamics.success import (
     labelled_latents,
     load_success_record,
 )
-from gp_dynamics.value import ValueFunction, evidence_value
+from gp_dynamics.value import ValueConfig, ValueFunction, evidence_value
 
 WHICH = ("both", "transition", "reward")
 REWARDS = ("dense", "labels")
@@ -94,7 +94,7 @@ class GPDynamicsConfig:
     grow_live: bool = False
     reward: str = "dense"
     success_model: str = ""
-    value_gamma: float = 0.0
+    value_gamma: float = ValueConfig.gamma  # README, "Terminal value"
 
     def __post_init__(self) -> None:
         if not self.evidence:

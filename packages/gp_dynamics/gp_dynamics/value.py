@@ -284,3 +284,10 @@ def evidence_value(fused, evidence, gamma: float, seed: int = 0) -> ValueFunctio
         actions.max(0).values.numpy(),
         ValueConfig(gamma=gamma, seed=seed),
     )
+
+
+def attach_value(fused, evidence, gamma: float):
+    """``fused`` with the terminal value of ``evidence`` set (``gamma`` 0: none), as gp_dynamics
+    publishes it; for offline tools that build their own snapshot."""
+    fused.value = evidence_value(fused, evidence, gamma) if gamma else None
+    return fused

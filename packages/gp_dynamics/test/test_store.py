@@ -181,7 +181,7 @@ def test_terminal_value_is_fitted_per_version_and_travels_in_the_snapshot(loaded
     msg.value = json.dumps(small)
     with pytest.raises(ValueError, match="latent size 2"):
         msg_to_value(msg)
-    plain, _ = make_store(loaded, evidence_bags["root"], max_rollouts=4).start()
+    plain, _ = make_store(loaded, evidence_bags["root"], max_rollouts=4, value_gamma=0.0).start()
     assert plain.value is None
     assert msg_to_value(snapshot_msg(plain, "", "sparse", model.latent_dim, 1)) is None
     with pytest.raises(ValueError, match="value_gamma"):

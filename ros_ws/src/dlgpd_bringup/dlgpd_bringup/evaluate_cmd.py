@@ -17,6 +17,7 @@ from gp_dynamics.model import Dynamics, load_model, mean_snapshots
 from gp_dynamics.neural import NeuralConfig, NeuralMean, finetune, load_ensemble, transition_data
 from gp_dynamics.posterior import FusedMean
 from gp_dynamics.store import GPDynamicsConfig
+from gp_dynamics.value import attach_value
 
 from dlgpd_bringup.evaluation import run_trial, summary
 from planner.cem import CEMConfig
@@ -101,16 +102,13 @@ def run_evaluation(args) -> int:
         dynamics = FusedMean(
             *mean_snapshots(model, evidence, args.posterior, args.inducing_points)
         )
-    if args.value_gamma is None:
-        args.value_gamma = GPDynamicsConfig.value_gamma  # the live graph's default
+    if args.value_gamma is None:  # the live graph's default, where a snapshot can carry one
+        args.value_gamma = GPDynamicsConfig.value_gamma if isinstance(dynamics, FusedMean) else 0.0
     value_info = None
     if args.value_gamma:
         if not isinstance(dynamics, FusedMean):
             raise SystemExit("--value-gamma needs the GP mean snapshot (no --reward-samples)")
-        from gp_dynamics.value import evidence_value
-
-        dynamics.value = evidence_value(dynamics, evidence, args.value_gamma)
-        value_info = dynamics.value.info
+        value_info = attach_value(dynamics, evidence, args.value_gamma).value.info
     # what adapting to this evidence cost: encoding it and conditioning the GPs (the offline
     # counterpart of a swap), or fine-tuning the neural baseline on it
     adaptation_s = time.monotonic() - adapt_started

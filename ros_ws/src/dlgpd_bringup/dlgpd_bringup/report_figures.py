@@ -272,6 +272,7 @@ def trial_animation(plan, loaded, variant: str, rollouts: int, path: Path, steps
     from gp_dynamics.model import mean_snapshots
     from gp_dynamics.posterior import FusedMean
     from gp_dynamics.store import GPDynamicsConfig
+    from gp_dynamics.value import attach_value
     from PIL import Image, ImageDraw
 
     from dlgpd_bringup.evaluate_cmd import CEM_PRESETS
@@ -282,7 +283,11 @@ def trial_animation(plan, loaded, variant: str, rollouts: int, path: Path, steps
     pool = load_rollouts([plan.bags[variant]], model.network.resolution)
     chosen = select_rollouts(pool, rollouts, 0)
     evidence = build_evidence(model, chosen, checkpoint_id=loaded.checkpoint_id)
-    fused = FusedMean(*mean_snapshots(model, evidence, "sparse", GPDynamicsConfig.inducing_points))
+    fused = attach_value(
+        FusedMean(*mean_snapshots(model, evidence, "sparse", GPDynamicsConfig.inducing_points)),
+        evidence,
+        GPDynamicsConfig.value_gamma,
+    )
     frames: list[tuple[np.ndarray, list[np.ndarray]]] = []
     pending: dict = {}
 
