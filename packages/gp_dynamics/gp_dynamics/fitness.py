@@ -57,8 +57,9 @@ def margin(latent_rmse: float, image_mae: float) -> float:
 # A fit verdict is necessary, not sufficient: three retrains it judges fit swung up <= 3/9.
 FIT_CAVEAT = (
     "open-loop prediction is good, which control needs but which does not promise it (of the 8 "
-    "models of issue 15's study this rule judges fit, three swung up 3/9 or less: the "
-    "planner's 30-step horizon can trap a good model): evaluate before relying on the model"
+    "models of issue 15's study this rule judges fit, three swung up 3/9 or less without a "
+    "terminal value: the planner's 30-step horizon can trap a good model; with the default "
+    "terminal value the one re-measured swung up 9/9): evaluate before relying on the model"
 )
 
 
