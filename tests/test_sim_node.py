@@ -107,8 +107,17 @@ def test_bad_reset_requests_fail_cleanly(sim):
         sim.reset, ResetEpisode.Request(initial_state=[0.3, -1.0], variant="mass_1.5")
     )
     assert response.success and response.episode == 1
-    sim.commands.publish(Float64MultiArray(data=[0.0]))  # wakes the lockstep wait
-    sim.probe.wait_for(lambda: any(s.episode == 1 for s in sim.steps), 10, "episode 1")
+    # wake the lockstep wait; a command that arrives before the new episode's first frame is
+    # not its answer (a slow machine), so send again until episode 1 steps
+    for _ in range(50):
+        sim.commands.publish(Float64MultiArray(data=[0.0]))
+        try:
+            sim.probe.wait_for(lambda: any(s.episode == 1 for s in sim.steps), 0.4, "ep 1")
+            break
+        except TimeoutError:
+            continue
+    else:
+        raise TimeoutError("episode 1 never stepped")
     truncated = [s for s in sim.steps if s.episode == 0 and s.episode_end]
     assert truncated and truncated[0].truncated
     sim.probe.wait_for(
