@@ -86,12 +86,14 @@ class MeanModel:
         if not self._has_terminal():
             return np.zeros(d), np.zeros((d, d))
         states, _ = self._coast(x)
-        rest = np.zeros((len(states), self.fused.input_dim - d))
-        query = torch.from_numpy(np.concatenate([states, rest], axis=1))
-        _, _, jac, grad, hessian = (t.numpy() for t in self.fused.expansion(query))
         w = self.terminal_weight
-        vx = -w * grad[-1, :d]
-        vxx = self._positive(-w * hessian[-1, :d, :d]) if w else np.zeros((d, d))
+        vx, vxx = np.zeros(d), np.zeros((d, d))
+        if w or self.coast_steps:  # a value alone needs no GP expansion
+            rest = np.zeros((len(states), self.fused.input_dim - d))
+            query = torch.from_numpy(np.concatenate([states, rest], axis=1))
+            _, _, jac, grad, hessian = (t.numpy() for t in self.fused.expansion(query))
+            vx = -w * grad[-1, :d]
+            vxx = self._positive(-w * hessian[-1, :d, :d]) if w else vxx
         if self.fused.value is not None:
             _, value_grad, value_hessian = self.fused.value.expansion(states[-1])
             vx = vx - value_grad
