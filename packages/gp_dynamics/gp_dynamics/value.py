@@ -11,13 +11,14 @@ Value iteration with a kernel averager over support states S (fitted value itera
 averager keeps every backup a gamma-contraction, so it converges, Gordon 1995):
 
     V_k(z) = (sum_n k(z, s_n) y_k(s_n) + eps c) / (sum_n k(z, s_n) + eps)
-    y_{k+1}(s) = max_{a in A} r(s, a) + gamma V_k(f(s, a))       for s in S
+    y_{k+1}(s) = max_{a in A} R(s, a) + gamma^m V_k(f^m(s, a))       for s in S
 
-with k a Gaussian kernel (per-dimension lengthscales), f and r the snapshot's mean transition
+with R and f^m the discounted reward and the state of m steps holding action a (m = ``hold``),
+k a Gaussian kernel (per-dimension lengthscales), f and r the snapshot's mean transition
 and reward, A a fixed action set (the action box's corners, its centre and seeded uniform
 draws), S the states the snapshot was conditioned on, thinned by farthest-point sampling, and
 c = min y: far from every support state a state is worth as little as the worst one known, so
-no plan is drawn off the data. f(S, A) and its kernel rows are computed once, so a backup is
+no plan is drawn off the data. f^m(S, A) and its kernel rows are computed once, so a backup is
 one matrix product and refitting after an evidence swap costs seconds. The lengthscales are a
 factor times the support's spread per dimension, the factor chosen by leave-one-out error on
 the first pass's values; a second pass runs with it.
@@ -42,7 +43,11 @@ class ValueConfig:
     under a swing-up); ``support_points``: support states kept; ``actions``: size of the action
     set per backup; ``iterations``: at most this many backups per pass, stopping when no value
     changes by more than ``tol`` x the values' spread; ``eps``: the prior's weight in the
-    averager (against kernel weights <= 1 per support state)."""
+    averager (against kernel weights <= 1 per support state); ``hold``: steps each action of
+    the set is held for in one backup (its rewards summed with their discounts, the next state
+    ``hold`` steps on). The averager blurs V a little at every backup and the fixed point
+    amplifies that by 1 / (1 - gamma^hold), so holding 3 steps (0.15 s at 20 Hz) lifts the
+    upright pendulum's value from -107 to -9 (README, "Terminal value")."""
 
     gamma: float = 0.97
     support_points: int = 600
@@ -50,13 +55,16 @@ class ValueConfig:
     iterations: int = 400
     tol: float = 1e-4
     eps: float = 1e-3
+    hold: int = 3
     seed: int = 0
 
     def __post_init__(self) -> None:
         if not 0 < self.gamma < 1:
             raise ValueError(f"gamma must be in (0, 1), got {self.gamma}")
-        if self.support_points < 2 or self.actions < 1 or self.iterations < 1:
-            raise ValueError("support_points >= 2, actions >= 1 and iterations >= 1 required")
+        if self.support_points < 2 or self.actions < 1 or self.iterations < 1 or self.hold < 1:
+            raise ValueError(
+                "support_points >= 2, actions >= 1, iterations >= 1 and hold >= 1 required"
+            )
 
 
 @dataclass
@@ -226,13 +234,18 @@ def fit_value(
     actions = action_set(low, high, config.actions, config.seed)
     n, a = support.shape[0], actions.shape[0]
     query = torch.cat([support.repeat_interleave(a, 0), actions.repeat(n, 1)], dim=1)
+    nxt, reward = query[:, : support.shape[1]], torch.zeros(n * a, dtype=torch.float64)
     with torch.no_grad():
-        nxt, reward = step(query)  # (N A) x D, state-major
-    nxt, reward = nxt.double(), reward.double().reshape(n, a)
+        for j in range(config.hold):  # each action held for `hold` steps
+            nxt, r = step(torch.cat([nxt, query[:, support.shape[1] :]], dim=1))
+            nxt = nxt.double()
+            reward = reward + config.gamma**j * r.double()
+    reward = reward.reshape(n, a)
+    discount = config.gamma**config.hold
     if not (torch.isfinite(nxt).all() and torch.isfinite(reward).all()):
         raise ValueError("value: the dynamics predict non-finite states or rewards")
     spread = support.std(0).clamp_min(1e-3)
-    y = reward.max(1).values / (1 - config.gamma)  # the best one-step reward forever
+    y = reward.max(1).values / (1 - discount)  # the best first reward forever
     passes, factor = [], 0.2
     for p in range(2):
         weights = _averager(nxt, support, 1.0 / (factor * spread), config.eps)
@@ -241,7 +254,7 @@ def fit_value(
             iterations += 1
             c = float(y.min())
             future = (weights @ torch.cat([y, y.new_tensor([c])])).reshape(n, a)
-            new = (reward + config.gamma * future).max(1).values
+            new = (reward + discount * future).max(1).values
             change = float((new - y).abs().max())
             y = new
             if change <= config.tol * float(y.std().clamp_min(1e-6)):

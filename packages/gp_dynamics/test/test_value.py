@@ -34,6 +34,36 @@ def test_value_iteration_finds_the_discounted_steps_to_the_goal():
     assert value.info["passes"][-1]["iterations"] < ValueConfig().iterations  # converged
 
 
+def test_holding_actions_sums_the_discounted_rewards_and_blurs_less():
+    """Moves smaller than the kernel: each backup blurs the peak at z = 1 (worth 0: stay there)
+    and the fixed point amplifies it; a backup over 3 held steps (their rewards added with
+    their discounts) blurs less."""
+    gamma = 0.97
+
+    def valley(query: torch.Tensor):
+        z, a = query[:, :1], query[:, 1:]
+        return (z + 0.02 * a).clamp(0.0, 2.0), -(z[:, 0] - 1.0).abs()
+
+    def exact(z: float) -> float:
+        total = 0.0
+        for t in range(2000):  # the optimal policy: move towards 1 at full speed
+            total += gamma**t * -abs(z - 1.0)
+            z += float(np.clip(1.0 - z, -0.02, 0.02))
+        return total
+
+    states = torch.linspace(0, 2, 41).reshape(-1, 1)
+    z = [0.0, 0.5, 0.8, 1.0, 1.3]
+    want = np.array([exact(x) for x in z])
+    errors = {}
+    for hold in (1, 3):
+        config = ValueConfig(gamma=gamma, support_points=41, hold=hold)
+        got = fit_value(valley, states, 1, -1.0, 1.0, config)(torch.tensor(z)[:, None])
+        errors[hold] = np.abs(got.numpy() - want)
+    assert errors[1].max() > 1.0  # one-step backups: upright's value more than 1 too low
+    assert errors[3].max() < 0.6 * errors[1].max()
+    assert errors[3][3] < 0.6  # the peak
+
+
 def test_far_from_every_support_state_a_state_is_worth_the_worst_known_value():
     states = torch.linspace(0, 2, 101).reshape(-1, 1)
     value = fit_value(corridor(), states, 1, -1.0, 1.0, ValueConfig(gamma=0.9))
