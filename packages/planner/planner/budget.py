@@ -12,3 +12,42 @@ def overruns(started: float, iterations_done: int, budget: float | None) -> bool
         return False
     elapsed = time.perf_counter() - started
     return elapsed * (iterations_done + 1) / iterations_done > budget
+
+
+class BudgetTracker:
+    """Keeps whole plans inside their budget when the machine is loaded.
+
+    The optimisers stop before an iteration that would overrun, but each plan also spends time
+    they do not budget: the first iteration always runs, iLQR refines after CEM's share, the
+    two plans are compared, and a process preempted by its neighbours on a busy machine loses
+    wall-clock time mid-iteration. On a loaded 2-core machine that made live plans with a 35 ms
+    budget take 42 ms (p50) and 57 ms (p95). The tracker measures each plan's excess over the
+    budget it was given and hands the optimisers ``budget`` minus the ``quantile`` of the last
+    ``window`` excesses, never less than ``floor`` x ``budget``: so ``quantile`` of whole plans
+    end within ``budget``, on a fast machine the margin is about a millisecond, and an
+    unloaded period after a loaded one gives the time back within one window."""
+
+    def __init__(
+        self, window: int = 40, quantile: float = 0.9, floor: float = 0.3, warmup: int = 5
+    ) -> None:
+        if window < 1 or not 0 < quantile <= 1 or not 0 < floor <= 1 or warmup < 1:
+            raise ValueError("window >= 1, quantile and floor in (0, 1], warmup >= 1 required")
+        self.window, self.quantile, self.floor, self.warmup = window, quantile, floor, warmup
+        self._excess: list[float] = []
+        self.margin = 0.0  # seconds taken off the next plan's budget
+
+    def budget(self, budget: float | None) -> float | None:
+        """The optimisers' share of a plan of ``budget`` seconds (None: unlimited)."""
+        if budget is None:
+            return None
+        return max(self.floor * budget, budget - self.margin)
+
+    def record(self, given: float | None, elapsed: float) -> None:
+        """A plan given ``given`` seconds (``budget``'s answer) took ``elapsed``."""
+        if given is None:
+            return
+        self._excess = (self._excess + [elapsed - given])[-self.window :]
+        if len(self._excess) >= self.warmup:
+            ordered = sorted(self._excess)
+            index = min(len(ordered) - 1, int(self.quantile * len(ordered)))
+            self.margin = max(0.0, ordered[index])

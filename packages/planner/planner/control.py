@@ -124,6 +124,8 @@ class Controller:
         self.counters["plans_cut_by_budget"] = (
             self.planner.cem.budget_stops + self.planner.ilqr.budget_stops
         )
+        # what the budget keeps back for work outside the optimisers (planner.budget)
+        self.counters["plan_budget_margin_us"] = round(self.planner.budget.margin * 1e6)
         self.counters["plans"] += 1
         self.counters[f"plans_{method}"] += 1
         return Decision(

@@ -19,6 +19,7 @@ import torch
 from gp_dynamics.objective import make_mean_objective
 from gp_dynamics.posterior import FusedMean
 
+from planner.budget import BudgetTracker
 from planner.cem import CEM, CEMConfig
 from planner.gp_model import MeanModel
 from planner.ilqr import ILQR, ILQRConfig
@@ -55,6 +56,7 @@ class MethodPlanner:
         self.cem = CEM(cem, action_dim, seed)
         self.ilqr = ILQR(ilqr, action_dim)
         self.cem_share = cem_share
+        self.budget = BudgetTracker()  # whole plans within their budget (planner.budget)
         self._mean_model: MeanModel | None = None  # of the snapshot planned on last
 
     def reset(self) -> None:
@@ -71,9 +73,24 @@ class MethodPlanner:
     def plan(
         self, method: str, fused: FusedMean, latent: np.ndarray, budget: float | None = None
     ) -> Plan:
+        """Plan from ``latent``; with ``budget`` (seconds) the whole plan, not only its
+        optimisers' iterations, ends within it (``BudgetTracker``: at least 9 in 10 plans)."""
         if method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {method!r}")
         started = time.perf_counter()
+        given = self.budget.budget(budget)
+        plan = self._plan(method, fused, latent, given, started)
+        self.budget.record(given, time.perf_counter() - started)
+        return plan
+
+    def _plan(
+        self,
+        method: str,
+        fused: FusedMean,
+        latent: np.ndarray,
+        budget: float | None,
+        started: float,
+    ) -> Plan:
         start = torch.as_tensor(latent, dtype=torch.float64)
         if method == "ilqr":
             result = self.ilqr.plan(self._model(fused), start.numpy(), budget)

@@ -1,0 +1,89 @@
+"""What is a pendulum state worth to the terminal value? (diagnosis, ground-truth states)
+
+Conditions the model's GPs on one evidence draw as gp_dynamics does (sparse posterior), fits
+the terminal value with the given settings, and prints V and the averager's kernel mass (how
+well the support states cover it; below about 0.3 the value leans on its neighbours and the
+prior) at rendered pendulum states: angle (0 = upright) / velocity. The README's "Terminal
+value" numbers (upright at rest -107 with 1-step backups, -9 with 3) come from it.
+
+usage: python tools/value_probe.py MODEL [--bag B] [--variant V] [--draw D] [SETTING ...]
+  SETTING: ValueConfig fields, e.g. hold=1 or gamma=0.98,hold=3 (one fit per setting;
+  none: the defaults)
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+import numpy as np
+import torch
+from gp_dynamics.data import load_rollouts, select_rollouts
+from gp_dynamics.evidence import build_evidence
+from gp_dynamics.model import load_model, mean_snapshots
+from gp_dynamics.posterior import FusedMean
+from gp_dynamics.value import ValueConfig, fit_value
+from latent_encoder.preprocess import FrameStacker
+
+from sim_bridge.tasks import TaskEnv
+
+STATES = [(0.0, 0.0), (0.5, -2.0), (1.0, -3.0), (1.5, 0.0), (2.0, -3.0), (2.5, -5.0)]
+STATES += [(2.5, 0.0), (3.0, -6.0), (3.0, -1.0), (3.14, 0.0)]
+
+
+def parse_setting(text: str) -> ValueConfig:
+    kinds = {f.name: f.type for f in dataclasses.fields(ValueConfig)}
+    values = {}
+    for item in filter(None, text.split(",")):
+        name, _, raw = item.partition("=")
+        if name not in kinds:
+            raise SystemExit(f"unknown ValueConfig field {name!r}; fields: {sorted(kinds)}")
+        values[name] = float(raw) if kinds[name] in (float, "float") else int(raw)
+    return ValueConfig(**values)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("model")
+    parser.add_argument("settings", nargs="*", default=[""])
+    parser.add_argument("--bag", default="bags/pendulum_evidence")
+    parser.add_argument("--variant", default="standard")
+    parser.add_argument("--draw", type=int, default=0, help="evidence draw (--evidence-seed)")
+    parser.add_argument("--rollouts", type=int, default=50)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    loaded = load_model(args.model)
+    model = loaded.model
+    pool = load_rollouts([args.bag], model.network.resolution, task="pendulum")
+    evidence = build_evidence(
+        model, select_rollouts(pool, args.rollouts, args.draw), checkpoint_id=loaded.checkpoint_id
+    )
+    fused = FusedMean(*mean_snapshots(model, evidence, "sparse", 384))
+    env = TaskEnv("pendulum", args.variant, image_size=64, seed=0)
+    latents = []
+    for angle, velocity in STATES:
+        env.reset((np.array([angle]), np.array([velocity])))
+        stack = FrameStacker(model.network.resolution)
+        stack.push(env.render())
+        env.step(np.zeros(1))
+        with torch.no_grad():
+            latents.append(model.encode_mean(stack.push(env.render())[None])[0])
+    z = torch.stack(latents).double()
+    actions = evidence.actions.double()
+    low, high = actions.min(0).values.numpy(), actions.max(0).values.numpy()
+    print(f"{evidence.states.shape[0]} evidence states, {args.variant}, draw {args.draw}")
+    for text in args.settings:
+        config = parse_setting(text)
+        value = fit_value(fused, evidence.states, actions.shape[1], low, high, config)
+        mass = (-0.5 * torch.cdist(z * value._inv_t, value._points_t).pow(2)).exp().sum(1)
+        factors = [p["lengthscale_factor"] for p in value.info["passes"]]
+        print(
+            f"{text or 'defaults'}: fit {value.info['seconds']:.1f} s, lengthscale factors "
+            f"{factors}, worst value {value.constant:.0f}"
+        )
+        for (angle, velocity), v, k in zip(STATES, value(z).numpy(), mass.numpy(), strict=True):
+            print(f"  {angle:4.2f} rad {velocity:+4.1f} rad/s: V {v:7.1f}  kernel mass {k:.2f}")
+
+
+if __name__ == "__main__":
+    main()
