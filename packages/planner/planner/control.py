@@ -49,12 +49,19 @@ class Controller:
         ilqr: ILQRConfig | None = None,
         terminal_weight: float = 0.0,
         coast_steps: int = 0,
+        budget_quantile: float = 0.0,
     ) -> None:
         ilqr = ilqr or ILQRConfig(
             horizon=cem.horizon, action_low=cem.action_low, action_high=cem.action_high
         )
         self.planner = MethodPlanner(
-            cem, ilqr, action_dim, seed, terminal_weight=terminal_weight, coast_steps=coast_steps
+            cem,
+            ilqr,
+            action_dim,
+            seed,
+            terminal_weight=terminal_weight,
+            coast_steps=coast_steps,
+            budget_quantile=budget_quantile,
         )
         self.cem = self.planner.cem
         self.method = ""
@@ -124,8 +131,8 @@ class Controller:
         self.counters["plans_cut_by_budget"] = (
             self.planner.cem.budget_stops + self.planner.ilqr.budget_stops
         )
-        # what the budget keeps back for work outside the optimisers (planner.budget)
-        self.counters["plan_budget_margin_us"] = round(self.planner.budget.margin * 1e6)
+        if self.planner.budget is not None:  # kept back for work outside the optimisers
+            self.counters["plan_budget_margin_us"] = round(self.planner.budget.margin * 1e6)
         self.counters["plans"] += 1
         self.counters[f"plans_{method}"] += 1
         return Decision(

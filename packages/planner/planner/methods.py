@@ -45,6 +45,7 @@ class MethodPlanner:
         cem_share: float = 0.6,
         terminal_weight: float = 0.0,
         coast_steps: int = 0,
+        budget_quantile: float = 0.0,
     ) -> None:
         if not 0 < cem_share < 1:
             raise ValueError(f"cem_share must be in (0, 1), got {cem_share}")
@@ -56,7 +57,9 @@ class MethodPlanner:
         self.cem = CEM(cem, action_dim, seed)
         self.ilqr = ILQR(ilqr, action_dim)
         self.cem_share = cem_share
-        self.budget = BudgetTracker()  # whole plans within their budget (planner.budget)
+        # budget_quantile > 0: whole plans within their budget (planner.budget), else the
+        # optimisers' iterations alone
+        self.budget = BudgetTracker(quantile=budget_quantile) if budget_quantile else None
         self._mean_model: MeanModel | None = None  # of the snapshot planned on last
 
     def reset(self) -> None:
@@ -73,11 +76,13 @@ class MethodPlanner:
     def plan(
         self, method: str, fused: FusedMean, latent: np.ndarray, budget: float | None = None
     ) -> Plan:
-        """Plan from ``latent``; with ``budget`` (seconds) the whole plan, not only its
-        optimisers' iterations, ends within it (``BudgetTracker``: at least 9 in 10 plans)."""
+        """Plan from ``latent``; ``budget`` (seconds) bounds the optimisers' iterations, and
+        with a ``budget_quantile`` whole plans (``BudgetTracker``: that share of them)."""
         if method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {method!r}")
         started = time.perf_counter()
+        if self.budget is None:
+            return self._plan(method, fused, latent, budget, started)
         given = self.budget.budget(budget)
         plan = self._plan(method, fused, latent, given, started)
         self.budget.record(given, time.perf_counter() - started)

@@ -100,6 +100,7 @@ class Planner(TotalNode):
             c.ilqr(),
             c.terminal_weight,
             c.coast_steps,
+            c.budget_quantile,
         )
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._last_latent: float | None = None

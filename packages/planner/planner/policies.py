@@ -37,6 +37,7 @@ class PlannerConfig:
     terminal_weight: float = 0.0
     coast_steps: int = 0
     plan_budget: float = 0.035  # 20 Hz: 50 ms per step, ~5 ms transport and encoding
+    budget_quantile: float = 0.0  # planner.budget.BudgetTracker; 0 = off (README)
     latent_timeout: float = 0.25
     dynamics_timeout: float = 1.5
     threads: int = 1
@@ -54,6 +55,8 @@ class PlannerConfig:
             raise ValueError("latent_timeout and dynamics_timeout must be > 0 s")
         if self.plan_budget < 0:
             raise ValueError(f"plan_budget must be >= 0 s, got {self.plan_budget}")
+        if not 0 <= self.budget_quantile <= 1:
+            raise ValueError(f"budget_quantile must be in [0, 1], got {self.budget_quantile}")
         if self.threads < 1:
             raise ValueError(f"threads must be >= 1, got {self.threads}")
         if self.method not in METHODS:
@@ -125,6 +128,9 @@ DESCRIPTIONS = {
     "bottom)",
     "plan_budget": "cem: seconds of planning per control step; CEM stops early rather than "
     "overrun it (0 = always run every iteration)",
+    "budget_quantile": "cem: > 0 makes plan_budget bound whole plans, not only the optimisers' "
+    "iterations: this quantile of the recent plans' excess over their optimisers' share is kept "
+    "back from the next plan (0 = off)",
     "latent_timeout": "cem: seconds without a latent after which zero effort is commanded",
     "dynamics_timeout": "cem: seconds without a gp_dynamics heartbeat after which the planner "
     "holds zero effort",

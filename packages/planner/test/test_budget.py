@@ -59,6 +59,7 @@ def test_the_method_planner_hands_its_optimisers_the_budget_less_the_measured_ex
         CEMConfig(horizon=5, action_low=-2.0, action_high=2.0),
         ILQRConfig(horizon=5, action_low=-2.0, action_high=2.0),
         1,
+        budget_quantile=0.9,
     )
     given = []
 
@@ -78,3 +79,13 @@ def test_the_method_planner_hands_its_optimisers_the_budget_less_the_measured_ex
     assert totals[-1] == pytest.approx(0.035)
     planner.plan("cem", None, np.zeros(3), None)
     assert given[-1] is None
+    # budget_quantile 0 (the default): the optimisers get the budget, whatever plans take
+    planner = methods.MethodPlanner(
+        CEMConfig(horizon=5, action_low=-2.0, action_high=2.0),
+        ILQRConfig(horizon=5, action_low=-2.0, action_high=2.0),
+        1,
+    )
+    monkeypatch.setattr(planner, "_plan", fake_plan)
+    for _ in range(10):
+        planner.plan("cem", None, np.zeros(3), 0.035)
+    assert planner.budget is None and given[-1] == pytest.approx(0.035)

@@ -260,6 +260,12 @@ def _add_control_parsers(sub) -> None:
         help="override the planner's coast steps (zero-action look-ahead after the horizon)",
     )
     co.add_argument(
+        "--budget-quantile",
+        type=float,
+        default=None,
+        help="override the planner's budget_quantile (> 0: plan_budget bounds whole plans)",
+    )
+    co.add_argument(
         "--value-gamma",
         type=float,
         default=None,
@@ -618,6 +624,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="steps at zero action predicted after each plan's horizon, rewards added "
         "(default: the planner's)",
+    )
+    ev.add_argument(
+        "--budget-quantile",
+        type=float,
+        default=None,
+        help="> 0: --plan-budget bounds whole plans, as the planner's budget_quantile "
+        "(default: the planner's; methods other than cem)",
     )
     ev.add_argument(
         "--value-gamma",

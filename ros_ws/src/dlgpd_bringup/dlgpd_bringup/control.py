@@ -478,6 +478,7 @@ def control(args) -> int:
             ("iterations", args.iterations),
             ("method", args.method),
             ("coast_steps", args.coast_steps),
+            ("budget_quantile", args.budget_quantile),
         )
         if v is not None
     }

@@ -124,6 +124,8 @@ def run_evaluation(args) -> int:
         args.terminal_weight = PlannerConfig.terminal_weight
     if args.coast_steps is None:
         args.coast_steps = PlannerConfig.coast_steps
+    if args.budget_quantile is None:
+        args.budget_quantile = PlannerConfig.budget_quantile
     if args.ilqr_iterations is None:
         args.ilqr_iterations = PlannerConfig.ilqr_iterations
     if args.plan_budget is None:
@@ -159,6 +161,7 @@ def run_evaluation(args) -> int:
             task=task.name,
             terminal_weight=args.terminal_weight,
             coast_steps=args.coast_steps,
+            budget_quantile=args.budget_quantile,
         )
         trials.append(trial)
         print(
@@ -184,6 +187,7 @@ def run_evaluation(args) -> int:
         "ilqr_iterations": args.ilqr_iterations,
         "terminal_weight": args.terminal_weight,
         "coast_steps": args.coast_steps,
+        "budget_quantile": args.budget_quantile,
         "value_gamma": args.value_gamma,
         "value": value_info,
         "plan_budget": args.plan_budget or None,

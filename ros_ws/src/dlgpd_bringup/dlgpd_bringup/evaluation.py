@@ -96,12 +96,14 @@ def run_trial(
     on_plan: Callable[[np.ndarray, np.ndarray], None] | None = None,
     terminal_weight: float = PlannerConfig.terminal_weight,
     coast_steps: int = PlannerConfig.coast_steps,
+    budget_quantile: float = PlannerConfig.budget_quantile,
 ) -> Trial:
     """One trial of ``task`` from its evaluation start (``swingup``; the pendulum's: theta = pi
     +- 0.05, theta_dot = +-0.05, seeded), ``steps`` planned steps.
 
     ``method`` cem | ilqr | cem_ilqr (``planner.methods``; ilqr needs a FusedMean snapshot);
-    ``plan_budget`` (seconds) cuts each plan as the live planner's anytime budget does.
+    ``plan_budget`` (seconds) cuts each plan as the live planner's anytime budget does (with
+    ``budget_quantile`` as the live planner's ``budget_quantile``; methods other than cem).
     ``on_frame(latent, action, state, image)`` is called for every planned frame: the latent
     planned from, the action applied after it, the true state the frame shows (the joints'
     positions, then velocities: the pendulum's (theta, theta_dot)) and the rendered frame.
@@ -133,6 +135,7 @@ def run_trial(
             seed=seed,
             terminal_weight=terminal_weight,
             coast_steps=coast_steps,
+            budget_quantile=budget_quantile,
         )
     trial = Trial(seed, task=task)
     try:
