@@ -23,9 +23,11 @@ class BudgetTracker:
     wall-clock time mid-iteration. On a loaded 2-core machine that made live plans with a 35 ms
     budget take 42 ms (p50) and 57 ms (p95). The tracker measures each plan's excess over the
     budget it was given and hands the optimisers ``budget`` minus the ``quantile`` of the last
-    ``window`` excesses, never less than ``floor`` x ``budget``: so ``quantile`` of whole plans
-    end within ``budget``, on a fast machine the margin is about a millisecond, and an
-    unloaded period after a loaded one gives the time back within one window."""
+    ``window`` excesses, never less than ``floor`` x ``budget``: so about ``quantile`` of whole
+    plans end within ``budget`` (on that machine the margin was about 4 ms offline and 10-20 ms
+    live), and an unloaded period after a loaded one gives the time back within one window.
+    Planner parameter ``budget_quantile`` (0 = no tracker; README, "Whole plans within the
+    budget")."""
 
     def __init__(
         self, window: int = 40, quantile: float = 0.9, floor: float = 0.3, warmup: int = 5
