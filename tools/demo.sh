@@ -6,8 +6,13 @@
 #     motor; mass_1.5 for a heavier pole): the controller struggles;
 #  3. record an exploration bag on the changed system and swap the GP evidence with one service
 #     call while the graph keeps running; 4. swing up the changed pendulum again.
+# DEMO_TASK (default pendulum; cartpole) runs the same story on another task's shipped model
+# (models/TASK; its variants: README, "Tasks").
 set -euo pipefail
 cd "$(dirname "$0")/.."
+task="${DEMO_TASK:-pendulum}"
+model="models/$task"
+[ -f "$model/model.json" ] || { echo "demo: no shipped model for task $task ($model); shipped: $(ls models | tr '\n' ' ')" >&2; exit 2; }
 variant="${DEMO_VARIANT:-inverted_action}"
 run="demo-$(date +%Y%m%d-%H%M%S)"
 dir="bags/$run"
@@ -16,11 +21,11 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST
 mkdir -p "$dir"
 started=$(date +%s)
 
-echo "== 1/5 record 200 random-exploration episodes of the standard pendulum -> $dir/evidence_standard"
-./dlgpd explore --episodes 200 --bag "$dir/evidence_standard" --seed 2
+echo "== 1/5 record 200 random-exploration episodes of the standard $task -> $dir/evidence_standard"
+./dlgpd explore --task "$task" --episodes 200 --bag "$dir/evidence_standard" --seed 2
 
 echo "== 2/5 start the control graph (real time, 20 Hz) on 50 of them; domain $ROS_DOMAIN_ID"
-./dlgpd control --model models/pendulum --evidence "$dir/evidence_standard" --max-rollouts 50 \
+./dlgpd control --model "$model" --evidence "$dir/evidence_standard" --max-rollouts 50 \
   --evidence-seed 0 --realtime --episodes 0 --serve --bag "$dir/control" > "$dir/control.log" 2>&1 &
 control=$!
 # SIGTERM: a background job of a script ignores SIGINT
@@ -37,19 +42,19 @@ echo "== 3/5 the sim switches to $variant; same evidence"
 ./dlgpd trials --variant "$variant" --episodes 2 --seed 0 --json "$dir/2_${variant}_before.json"
 
 echo "== 4/5 record 100 exploration episodes on $variant, swap the evidence (graph keeps running)"
-./dlgpd explore --episodes 100 --bag "$dir/evidence_$variant" --variant "$variant" --seed 7
+./dlgpd explore --task "$task" --episodes 100 --bag "$dir/evidence_$variant" --variant "$variant" --seed 7
 ./dlgpd swap-evidence --bags "$run/evidence_$variant" --max-rollouts 100
 
 echo "== 5/5 $variant again, on the swapped evidence"
 ./dlgpd trials --variant "$variant" --episodes 2 --seed 0 --json "$dir/3_${variant}_after.json"
 
-python3 - "$dir" "$variant" <<'PY'
+python3 - "$dir" "$variant" "$task" <<'PY'
 import json, sys
-d, v = sys.argv[1], sys.argv[2]
-rows = [("standard pendulum, standard evidence", "1_standard"),
+d, v, task = sys.argv[1], sys.argv[2], sys.argv[3]
+rows = [(f"standard {task}, standard evidence", "1_standard"),
         (f"{v}, standard evidence", f"2_{v}_before"),
         (f"{v}, {v} evidence (swapped)", f"3_{v}_after")]
-print("\nsummary (2 trials each, 150 steps at 20 Hz; success = last 25 rewards > -1)")
+print(f"\nsummary (2 trials each, 150 steps at 20 Hz; success: the {task}'s rule, README \"Tasks\")")
 for label, name in rows:
     r = json.load(open(f"{d}/{name}.json"))
     rets = ", ".join(f"{e['return']:.0f}" for e in r["episodes"])
