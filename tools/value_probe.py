@@ -25,6 +25,7 @@ from gp_dynamics.posterior import FusedMean
 from gp_dynamics.value import ValueConfig, fit_value
 from latent_encoder.preprocess import FrameStacker
 
+from sim_bridge.pendulum import DT
 from sim_bridge.tasks import TaskEnv
 
 STATES = [(0.0, 0.0), (0.5, -2.0), (1.0, -3.0), (1.5, 0.0), (2.0, -3.0), (2.5, -5.0)]
@@ -62,12 +63,12 @@ def main() -> None:
     env = TaskEnv("pendulum", args.variant, image_size=64, seed=0)
     latents = []
     for angle, velocity in STATES:
-        env.reset((np.array([angle]), np.array([velocity])))
         stack = FrameStacker(model.network.resolution)
-        stack.push(env.render())
-        env.step(np.zeros(1))
+        for shown in (angle - velocity * DT, angle):  # the previous frame one step back
+            env.reset((np.array([shown]), np.array([velocity])))
+            obs = stack.push(env.render())
         with torch.no_grad():
-            latents.append(model.encode_mean(stack.push(env.render())[None])[0])
+            latents.append(model.encode_mean(obs[None])[0])
     z = torch.stack(latents).double()
     actions = evidence.actions.double()
     low, high = actions.min(0).values.numpy(), actions.max(0).values.numpy()

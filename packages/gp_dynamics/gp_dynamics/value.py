@@ -233,11 +233,11 @@ def fit_value(
     high = np.broadcast_to(np.asarray(action_high, dtype=np.float64), (action_dim,))
     actions = action_set(low, high, config.actions, config.seed)
     n, a = support.shape[0], actions.shape[0]
-    query = torch.cat([support.repeat_interleave(a, 0), actions.repeat(n, 1)], dim=1)
-    nxt, reward = query[:, : support.shape[1]], torch.zeros(n * a, dtype=torch.float64)
+    nxt, held = support.repeat_interleave(a, 0), actions.repeat(n, 1)  # state-major
+    reward = torch.zeros(n * a, dtype=torch.float64)
     with torch.no_grad():
         for j in range(config.hold):  # each action held for `hold` steps
-            nxt, r = step(torch.cat([nxt, query[:, support.shape[1] :]], dim=1))
+            nxt, r = step(torch.cat([nxt, held], dim=1))
             nxt = nxt.double()
             reward = reward + config.gamma**j * r.double()
     reward = reward.reshape(n, a)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections import deque
 
 
 def overruns(started: float, iterations_done: int, budget: float | None) -> bool:
@@ -35,7 +36,7 @@ class BudgetTracker:
         if window < 1 or not 0 < quantile <= 1 or not 0 < floor <= 1 or warmup < 1:
             raise ValueError("window >= 1, quantile and floor in (0, 1], warmup >= 1 required")
         self.window, self.quantile, self.floor, self.warmup = window, quantile, floor, warmup
-        self._excess: list[float] = []
+        self._excess: deque[float] = deque(maxlen=window)
         self.margin = 0.0  # seconds taken off the next plan's budget
 
     def budget(self, budget: float | None) -> float | None:
@@ -48,7 +49,7 @@ class BudgetTracker:
         """A plan given ``given`` seconds (``budget``'s answer) took ``elapsed``."""
         if given is None:
             return
-        self._excess = (self._excess + [elapsed - given])[-self.window :]
+        self._excess.append(elapsed - given)
         if len(self._excess) >= self.warmup:
             ordered = sorted(self._excess)
             index = min(len(ordered) - 1, int(self.quantile * len(ordered)))
