@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The issue's quality check: 3 evidence draws x 3 start seeds, 50 evidence rollouts each.
 # usage: tools/eval_matrix.sh MODEL OUTDIR [VARIANT] [EVIDENCE_BAG] [extra evaluate args...]
+# env: DRAWS (evidence draws, default "0 1 2"; e.g. "5 6 7" to check on draws not tuned on)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 model="$1"; out="$2"; variant="${3:-standard}"; evidence="${4:-bags/pendulum_evidence}"
@@ -8,7 +9,7 @@ shift $(( $# < 4 ? $# : 4 ))
 mkdir -p "$out"
 export OMP_NUM_THREADS=1
 pids=()
-for draw in 0 1 2; do
+for draw in ${DRAWS:-0 1 2}; do
   ./dlgpd evaluate --model "$model" --evidence "$evidence" --max-rollouts 50 --evidence-seed "$draw" \
     --variant "$variant" --episodes 3 --seed 0 --cem fast --json "$out/draw$draw.json" "$@" \
     > "$out/draw$draw.log" 2>&1 &
