@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from gp_dynamics.posterior import FusedMean
 
+from planner.actor import PolicyRuntime
 from planner.cem import CEMConfig
 from planner.ilqr import ILQRConfig
 from planner.methods import METHODS, MethodPlanner
@@ -30,7 +31,7 @@ class Snapshot:
 @dataclass
 class Decision:
     action: np.ndarray
-    method: str  # "cem", "ilqr", "cem_ilqr" or "zero"
+    method: str  # "cem", "ilqr", "cem_ilqr", "policy" or "zero"
     evidence_id: str = ""
     predicted_return: float = float("nan")
     planned: np.ndarray | None = None  # H x K
@@ -50,6 +51,7 @@ class Controller:
         terminal_weight: float = 0.0,
         coast_steps: int = 0,
         budget_quantile: float = 0.0,
+        policy: PolicyRuntime | None = None,
     ) -> None:
         ilqr = ilqr or ILQRConfig(
             horizon=cem.horizon, action_low=cem.action_low, action_high=cem.action_high
@@ -64,6 +66,7 @@ class Controller:
             budget_quantile=budget_quantile,
         )
         self.cem = self.planner.cem
+        self.planner.policy = policy
         self.method = ""
         self.set_method(method)
         self.plan_budget = plan_budget or None
@@ -75,10 +78,17 @@ class Controller:
         self.counters: Counter[str] = Counter()
 
     def set_method(self, method: str) -> None:
-        """Switch the planning method; takes effect on the next plan (ValueError if unknown)."""
+        """Switch the planning method; takes effect on the next plan (ValueError if unknown, or
+        policy without a policy set)."""
         if method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+        if method == "policy" and self.planner.policy is None:
+            raise ValueError("method policy needs a policy: set the planner's policy_file")
         self.method = method
+
+    def set_policy(self, policy: PolicyRuntime) -> None:
+        """The actor of method policy (``planner.actor.load_policy``)."""
+        self.planner.policy = policy
 
     def on_snapshot(self, snapshot: Snapshot, now: float) -> None:
         if self.snapshot is None or snapshot.evidence_id != self.snapshot.evidence_id:
@@ -122,10 +132,17 @@ class Controller:
             return self.zero(
                 f"latent of size {latent.shape[0]}, dynamics expect {snapshot.fused.latent_dim}"
             )
+        method = self.method  # one method per plan, even if a switch arrives meanwhile
+        policy = self.planner.policy
+        if method == "policy" and snapshot.checkpoint_id not in ("", policy.checkpoint_id):
+            self.counters["latents_other_policy"] += 1
+            return self.zero(
+                f"policy of model {policy.checkpoint_id}, dynamics of model "
+                f"{snapshot.checkpoint_id}"
+            )
         if step == 0 or episode != self._episode:
             self.planner.reset()
         self._episode = episode
-        method = self.method  # one method per plan, even if a switch arrives meanwhile
         with torch.no_grad():
             plan = self.planner.plan(method, snapshot.fused, latent, self.plan_budget)
         self.counters["plans_cut_by_budget"] = (

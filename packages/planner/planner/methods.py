@@ -5,6 +5,8 @@
   GP's gradient and Hessian (``planner.ilqr``, ``planner.gp_model.MeanModel``).
 * ``cem_ilqr``: CEM proposes (``cem_share`` of the budget), iLQR refines its mean plan; the
   better of the two by the same objective is executed.
+* ``policy``: no planning; the actor learned in imagination (``planner.actor``, set as
+  ``policy``) maps the latent to the action, its critic gives the predicted return.
 
 Every method returns the plan ``H x K`` and its predicted return (sum of mean rewards).
 """
@@ -19,6 +21,7 @@ import torch
 from gp_dynamics.objective import make_mean_objective
 from gp_dynamics.posterior import FusedMean
 
+from planner.actor import PolicyRuntime
 from planner.budget import BudgetTracker
 from planner.cem import CEM, CEMConfig
 from planner.gp_model import MeanModel
@@ -61,6 +64,7 @@ class MethodPlanner:
         # optimisers' iterations alone
         self.budget = BudgetTracker(quantile=budget_quantile) if budget_quantile else None
         self._mean_model: MeanModel | None = None  # of the snapshot planned on last
+        self.policy: PolicyRuntime | None = None  # method policy's actor
 
     def reset(self) -> None:
         self.cem.reset()
@@ -96,6 +100,11 @@ class MethodPlanner:
         budget: float | None,
         started: float,
     ) -> Plan:
+        if method == "policy":
+            if self.policy is None:
+                raise ValueError("method policy needs a policy (planner.actor.load_policy)")
+            z = np.asarray(latent, dtype=np.float64)
+            return Plan(self.policy.act(z)[None], self.policy.value(z), method)
         start = torch.as_tensor(latent, dtype=torch.float64)
         if method == "ilqr":
             result = self.ilqr.plan(self._model(fused), start.numpy(), budget)

@@ -90,6 +90,20 @@ class Planner(TotalNode):
         c = self.config
         torch.set_num_threads(c.threads)
         self._FusedMean, self._msg_to_means, self._Snapshot = FusedMean, msg_to_means, Snapshot
+        policy = None
+        if c.policy_file:  # a bad file stops the start with its reason (spin_node logs it)
+            from planner.actor import load_policy
+
+            policy = load_policy(c.policy_file)
+            if policy.action_dim != c.action_dim:
+                raise ValueError(
+                    f"policy_file {c.policy_file} commands {policy.action_dim} actions, this "
+                    f"planner {c.action_dim}"
+                )
+            self.get_logger().info(
+                f"policy {policy.policy_id} for model {policy.checkpoint_id} loaded from "
+                f"{c.policy_file}"
+            )
         self.controller = Controller(
             c.cem(),
             c.action_dim,
@@ -101,6 +115,7 @@ class Planner(TotalNode):
             c.terminal_weight,
             c.coast_steps,
             c.budget_quantile,
+            policy,
         )
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._last_latent: float | None = None

@@ -7,7 +7,8 @@ from dataclasses import dataclass
 import numpy as np
 
 POLICIES = ("random", "zero", "cem")
-METHODS = ("cem", "ilqr", "cem_ilqr")  # planning methods of policy cem (planner.methods)
+# planning methods of policy cem (planner.methods); policy: a learned actor (planner.actor)
+METHODS = ("cem", "ilqr", "cem_ilqr", "policy")
 
 
 @dataclass(frozen=True)
@@ -41,6 +42,7 @@ class PlannerConfig:
     latent_timeout: float = 0.25
     dynamics_timeout: float = 1.5
     threads: int = 1
+    policy_file: str = ""  # method policy: the actor (dlgpd train-policy), .safetensors
 
     def __post_init__(self) -> None:
         if self.policy not in POLICIES:
@@ -65,6 +67,8 @@ class PlannerConfig:
             raise ValueError(f"coast_steps must be >= 0, got {self.coast_steps}")
         if self.terminal_weight < 0:
             raise ValueError(f"terminal_weight must be >= 0, got {self.terminal_weight}")
+        if self.method == "policy" and not self.policy_file:
+            raise ValueError("method policy needs policy_file (learn one: dlgpd train-policy)")
         if self.ilqr_iterations < 1:
             raise ValueError(f"ilqr_iterations must be >= 1, got {self.ilqr_iterations}")
         if self.policy == "cem":
@@ -117,7 +121,7 @@ DESCRIPTIONS = {
     "smooth, temporally correlated action sequences, as in iCEM)",
     "dynamics": "cem: name of the gp_dynamics node whose ~/snapshot and ~/evidence are used",
     "method": "cem: the planning method on the GP snapshot, cem | ilqr | cem_ilqr (CEM "
-    "proposes, iLQR refines); changeable while the node runs (ros2 param set /planner method "
+    "proposes, iLQR refines) | policy (the actor of policy_file, no planning); changeable while the node runs (ros2 param set /planner method "
     "ilqr), effective from the next plan",
     "ilqr_iterations": "ilqr, cem_ilqr: at most this many iLQR iterations per control step",
     "terminal_weight": "cem, ilqr: a plan's predicted return adds this many times the reward of "
@@ -135,6 +139,8 @@ DESCRIPTIONS = {
     "dynamics_timeout": "cem: seconds without a gp_dynamics heartbeat after which the planner "
     "holds zero effort",
     "threads": "cem: torch threads for planning",
+    "policy_file": "cem: a latent policy learned in imagination (dlgpd train-policy; "
+    "NAME.safetensors + NAME.json) for method policy; '' = none",
 }
 
 

@@ -93,6 +93,12 @@ def _cmd_bag_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_train_policy(args: argparse.Namespace) -> int:
+    from dlgpd_bringup.policy_cmd import run_train_policy
+
+    return run_train_policy(args)
+
+
 def _cmd_train_reward(args: argparse.Namespace) -> int:
     from dlgpd_bringup.reward_cmd import run_train_reward
 
@@ -275,9 +281,14 @@ def _add_control_parsers(sub) -> None:
     co.add_argument(
         "--method",
         default=None,
-        choices=["cem", "ilqr", "cem_ilqr"],
+        choices=["cem", "ilqr", "cem_ilqr", "policy"],
         help="the planner's method at start (default cem_ilqr; changeable while running: "
-        "planner parameter 'method')",
+        "planner parameter 'method'; policy needs --policy)",
+    )
+    co.add_argument(
+        "--policy",
+        default=None,
+        help="a policy file (dlgpd train-policy) loaded by the planner, for method policy",
     )
     co.add_argument("--graph", default="control", help="graph YAML (default: the shipped one)")
     co.add_argument("--log-dir", default=None, help="per-node logs (default bags/logs/BAGNAME)")
@@ -603,8 +614,12 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument(
         "--method",
         default=None,
-        choices=["cem", "ilqr", "cem_ilqr"],
-        help="planning method (cem_ilqr: CEM proposes, iLQR refines; default: the planner's)",
+        choices=["cem", "ilqr", "cem_ilqr", "policy"],
+        help="planning method (cem_ilqr: CEM proposes, iLQR refines; policy: the actor of "
+        "--policy; default: the planner's)",
+    )
+    ev.add_argument(
+        "--policy", default=None, help="method policy: the policy file (dlgpd train-policy)"
     )
     ev.add_argument(
         "--ilqr-iterations",
@@ -763,6 +778,48 @@ def build_parser() -> argparse.ArgumentParser:
     tn.add_argument("--members", type=int, default=None, help="ensemble members")
     tn.add_argument("--seed", type=int, default=None, help="initialisation and shuffle seed")
     tn.set_defaults(func=_cmd_train_neural)
+
+    tp = sub.add_parser(
+        "train-policy",
+        help="learn a latent actor-critic in imagination on a model's GPs (method policy)",
+        description="Conditions the model's GPs on evidence rollouts (as evaluate does), then "
+        "trains an actor (latent -> action) and a critic on imagined rollouts from the "
+        "evidence's encoded states (Dream to Explore's actor-critic in imagination, on the "
+        "DLGPD GP means). Writes OUT.safetensors, OUT.json (provenance, learning curve) and "
+        "OUT.png. The policy acts for this model and was learned on this evidence: after an "
+        "evidence swap it does not adapt until learned again.",
+    )
+    tp.add_argument("--model", required=True, help="model folder")
+    tp.add_argument("--evidence", nargs="+", required=True, help="evidence bag directories")
+    tp.add_argument("--max-rollouts", type=int, default=50, help="evidence rollouts (0 = all)")
+    tp.add_argument(
+        "--evidence-seed",
+        type=int,
+        default=-1,
+        help="draw the rollouts at random with this seed (-1: the first N)",
+    )
+    tp.add_argument(
+        "--posterior", default="sparse", choices=["exact", "sparse"], help="GP means to learn on"
+    )
+    tp.add_argument(
+        "--inducing-points",
+        type=int,
+        default=None,
+        help="for --posterior sparse (default: gp_dynamics')",
+    )
+    tp.add_argument(
+        "--success-model",
+        default=None,
+        help="learn on this success.json's log-probability of success (reward: labels) "
+        "instead of the reward GP",
+    )
+    tp.add_argument("--out", default=None, help="policy file (default: MODEL/policy)")
+    tp.add_argument("--updates", type=int, default=None, help="actor-critic updates")
+    tp.add_argument("--horizon", type=int, default=None, help="imagined steps per rollout")
+    tp.add_argument("--gamma", type=float, default=None, help="discount")
+    tp.add_argument("--temperature", type=float, default=None, help="entropy weight")
+    tp.add_argument("--seed", type=int, default=None, help="initialisation and sampling seed")
+    tp.set_defaults(func=_cmd_train_policy)
 
     rw = sub.add_parser(
         "train-reward",

@@ -479,6 +479,7 @@ def control(args) -> int:
             ("method", args.method),
             ("coast_steps", args.coast_steps),
             ("budget_quantile", args.budget_quantile),
+            ("policy_file", str(Path(args.policy).resolve()) if args.policy else None),
         )
         if v is not None
     }

@@ -118,6 +118,18 @@ def run_evaluation(args) -> int:
     )
     if args.method is None:  # iLQR needs the mean snapshot, not sampled rewards
         args.method = "cem" if args.reward_samples or args.neural else PlannerConfig.method
+    policy = None
+    if args.method == "policy":
+        from planner.actor import PolicyError, load_policy
+
+        if not args.policy:
+            raise SystemExit("evaluate: --method policy needs --policy FILE (dlgpd train-policy)")
+        try:
+            policy = load_policy(args.policy, loaded.checkpoint_id)
+        except PolicyError as exc:
+            raise SystemExit(f"evaluate: {exc}") from None
+    elif args.policy:
+        raise SystemExit("evaluate: --policy is used by --method policy only")
     if args.neural and args.method != "cem":
         raise SystemExit("--neural plans with CEM only (iLQR needs the GP mean's expansions)")
     if args.terminal_weight is None:
@@ -133,7 +145,9 @@ def run_evaluation(args) -> int:
     print(
         f"evaluate: model {args.model} ({loaded.checkpoint_id}), evidence {evidence.rollouts} "
         f"rollouts / {evidence.transitions} transitions of {list(evidence.variants)} "
-        f"(id {evidence.evidence_id}), variant {args.variant}, method {args.method}, CEM "
+        f"(id {evidence.evidence_id}), variant {args.variant}, method {args.method}"
+        + (f" ({args.policy}, policy {policy.policy_id})" if policy else "")
+        + ", CEM "
         f"{config.candidates} x "
         f"{config.iterations} h{config.horizon}"
         + (f" (budget {args.plan_budget * 1e3:.0f} ms)" if args.plan_budget else "")
@@ -162,6 +176,7 @@ def run_evaluation(args) -> int:
             terminal_weight=args.terminal_weight,
             coast_steps=args.coast_steps,
             budget_quantile=args.budget_quantile,
+            policy=policy,
         )
         trials.append(trial)
         print(
@@ -184,6 +199,9 @@ def run_evaluation(args) -> int:
         "variant": args.variant,
         "cem": dataclasses.asdict(config),
         "method": args.method,
+        "policy": None
+        if policy is None
+        else {"path": str(args.policy), "policy_id": policy.policy_id, "record": policy.record},
         "ilqr_iterations": args.ilqr_iterations,
         "terminal_weight": args.terminal_weight,
         "coast_steps": args.coast_steps,

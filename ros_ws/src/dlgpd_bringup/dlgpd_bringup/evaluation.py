@@ -18,6 +18,7 @@ from gp_dynamics.objective import make_mean_objective, make_objective
 from gp_dynamics.posterior import FusedMean
 from latent_encoder.preprocess import FrameStacker
 
+from planner.actor import PolicyRuntime
 from planner.cem import CEM, CEMConfig
 from planner.ilqr import ILQRConfig
 from planner.methods import MethodPlanner
@@ -97,11 +98,13 @@ def run_trial(
     terminal_weight: float = PlannerConfig.terminal_weight,
     coast_steps: int = PlannerConfig.coast_steps,
     budget_quantile: float = PlannerConfig.budget_quantile,
+    policy: PolicyRuntime | None = None,
 ) -> Trial:
     """One trial of ``task`` from its evaluation start (``swingup``; the pendulum's: theta = pi
     +- 0.05, theta_dot = +-0.05, seeded), ``steps`` planned steps.
 
-    ``method`` cem | ilqr | cem_ilqr (``planner.methods``; ilqr needs a FusedMean snapshot);
+    ``method`` cem | ilqr | cem_ilqr | policy (``planner.methods``; ilqr needs a FusedMean
+    snapshot, policy the ``policy``);
     ``plan_budget`` (seconds) cuts each plan as the live planner's anytime budget does (with
     ``budget_quantile`` as the live planner's ``budget_quantile``; methods other than cem).
     ``on_frame(latent, action, state, image)`` is called for every planned frame: the latent
@@ -137,6 +140,7 @@ def run_trial(
             coast_steps=coast_steps,
             budget_quantile=budget_quantile,
         )
+        planner.policy = policy
     trial = Trial(seed, task=task)
     try:
         for _ in range(steps):
