@@ -47,7 +47,7 @@ class ActorConfig:
     lam: float = 0.95  # lambda of the lambda-returns
     temperature: float = 0.01  # entropy weight, in reward units (D2E: 1)
     batch: int = 256  # imagined rollouts per update
-    updates: int = 2000
+    updates: int = 3000
     actor_lr: float = 3e-4
     critic_lr: float = 1e-3
     target_every: int = 50  # updates between copies of the critic into the target critic

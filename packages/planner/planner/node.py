@@ -122,6 +122,8 @@ class Planner(TotalNode):
         self._last_header = None
         self._timed_out = False
         self._last_reason = ""
+        # this episode's decision and publication times (s), for the diagnostics
+        self._times: tuple[int, list[float], list[float]] = (-1, [], [])
         self.create_subscription(
             Latent,
             "latent",
@@ -231,6 +233,7 @@ class Planner(TotalNode):
         decision = self.controller.act(
             latent, int(msg.episode), int(msg.step), time.monotonic(), msg.model_id
         )
+        decided = time.perf_counter()
         self._report(decision.reason)
         self._publish(
             decision.action,
@@ -241,6 +244,10 @@ class Planner(TotalNode):
             decision.predicted_return,
             decision.planned if decision.planned is not None else decision.action,
         )
+        if self._times[0] != msg.episode:
+            self._times = (int(msg.episode), [], [])
+        self._times[1].append(decided - start)
+        self._times[2].append(time.perf_counter() - decided)
 
     def _report(self, reason: str, quiet: bool = False) -> None:
         """Log each change of state once (not every control step)."""
@@ -269,6 +276,12 @@ class Planner(TotalNode):
         snapshot = self.controller.snapshot
         values = dict(sorted(self.controller.counters.items()))
         values["evidence_id"] = snapshot.evidence_id if snapshot else ""
+        episode, decide, publish = self._times
+        if decide:  # this episode's: the decision alone, and publishing command and PlanInfo
+            values["times_episode"] = episode
+            values["decide_us_p50"] = round(float(np.percentile(decide, 50)) * 1e6)
+            values["decide_us_p95"] = round(float(np.percentile(decide, 95)) * 1e6)
+            values["publish_us_p95"] = round(float(np.percentile(publish, 95)) * 1e6)
         publish_counters(
             self,
             self.diag_pub,

@@ -57,6 +57,11 @@ class EpisodeRecord(TaskScore):
     task: str = "pendulum"
     # per step: the task's solved rule on the ground truth the frame showed (joint_states)
     solved: list[bool] = dataclasses.field(default_factory=list)
+    # per answered frame: the planner's own compute time (PlanInfo.compute_time)
+    compute_ms: list[float] = dataclasses.field(default_factory=list)
+    # the planner's diagnostics at the episode's end: its decision time alone (controller, no
+    # publishing) p50 / p95 and the time to publish command and PlanInfo, p95 (microseconds)
+    planner_times: dict = dataclasses.field(default_factory=dict)
 
     @property
     def success(self) -> bool:
@@ -95,7 +100,8 @@ class GraphClient:
         # every frame, and the true reward of a sim that does not publish its reward
         # (publish_reward false, runs that learn from labels)
         self.truth: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        self.plans: dict[int, tuple[float, str, str]] = {}  # stamp -> (arrival, method, id)
+        # stamp -> (arrival, method, evidence id, planner compute s)
+        self.plans: dict[int, tuple[float, str, str, float]] = {}
         self.evidence = None
         # (arrival, stamp, method, evidence id, first action) of recent PlanInfo, for checks
         self.plan_log: deque = deque(maxlen=20000)
@@ -160,7 +166,7 @@ class GraphClient:
         first = msg.planned_actions[0] if len(msg.planned_actions) else float("nan")
         with self._lock:
             # the first answer per frame (a later latent-timeout zero reuses the last stamp)
-            self.plans.setdefault(stamp, (now, msg.method, msg.evidence_id))
+            self.plans.setdefault(stamp, (now, msg.method, msg.evidence_id, msg.compute_time))
             self.plan_log.append((now, stamp, msg.method, msg.evidence_id, float(first)))
 
     def _on_step(self, msg) -> None:
@@ -264,8 +270,14 @@ class GraphClient:
         with self._lock:
             infos = list(self.steps.pop(episode, []))
         after = self.fresh_diag("sim_bridge", after=ended_at)
+        planner = self.fresh_diag("planner", after=ended_at)
+        planner_times = (
+            {k: int(planner[k]) for k in ("decide_us_p50", "decide_us_p95", "publish_us_p95")}
+            if planner.get("times_episode") == str(episode)
+            else {}
+        )
         stamps = [stamp_ns(s.header.stamp) for s in infos if len(s.effort)]
-        latency, zeros, ids = [], 0, []
+        latency, compute, zeros, ids = [], [], 0, []
         time.sleep(0.05)  # the PlanInfo of the last frame
         with self._lock:
             for t in stamps:
@@ -275,6 +287,7 @@ class GraphClient:
                     continue
                 if arrived is not None:
                     latency.append((plan[0] - arrived) * 1e3)
+                compute.append(plan[3] * 1e3)
                 zeros += plan[1] == "zero"
                 if plan[2] and (not ids or ids[-1] != plan[2]):
                     ids.append(plan[2])
@@ -298,6 +311,8 @@ class GraphClient:
             lost=lost,
             task=infos[-1].task if infos else "pendulum",
             solved=solved,
+            compute_ms=compute,
+            planner_times=planner_times,
         )
 
     def wait_for_recorder(self, timeout: float = 10.0) -> bool:
@@ -345,6 +360,8 @@ def print_episode(k: int, r: EpisodeRecord) -> None:
     print(
         f"  episode {k} (seed {r.seed}, {r.variant}): return {r.total:9.1f}  success "
         f"{str(r.success):5}  latency p50 {lat['p50']:.1f} ms p95 {lat['p95']:.1f} ms  "
+        f"planner compute p95 {_percentiles(r.compute_ms)['p95']:.2f} ms (deciding "
+        f"{r.planner_times.get('decide_us_p95', float('nan')) / 1e3:.2f})  "
         f"deadline misses {r.deadline_misses}  zero plans {r.zero_plans}  evidence "
         f"{','.join(r.evidence_ids) or '-'}" + (f"  LOST: {r.lost}" if r.lost else ""),
         flush=True,
@@ -364,6 +381,8 @@ def summary(records: list[EpisodeRecord], extra: dict) -> dict:
                 "variant": r.variant,
                 "solved_steps": int(sum(r.solved)),
                 "latency_ms": _percentiles(r.latency_ms),
+                "compute_ms": _percentiles(r.compute_ms),
+                "planner_times_us": r.planner_times,
                 "deadline_misses": r.deadline_misses,
                 "command_timeouts": r.command_timeouts,
                 "zero_plans": r.zero_plans,
