@@ -59,6 +59,45 @@ def test_control_cli_runs_a_recorded_lockstep_episode(evidence_bags, tmp_path, r
     assert {p.evidence_id for p in planned} == set(episode["evidence_ids"])
 
 
+def test_control_with_a_learned_policy(evidence_bags, tmp_path, ros_domain):
+    """train-policy on the test evidence, then the live graph runs method policy: every plan
+    is the actor's, and the planner reports its decision time apart from publishing."""
+    root = evidence_bags["root"]
+    policy = tmp_path / "policy"
+    learn = [str(REPO / "dlgpd"), "train-policy", "--model", MODEL, "--out", str(policy)]
+    learn += ["--evidence", str(root / "explore_standard"), "--max-rollouts", "8"]
+    proc = subprocess.run([*learn, "--updates", "30"], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    out, bag = tmp_path / "run.json", tmp_path / "bag"
+    command = control_command(root, bag, out, 20) + ["--method", "policy", "--policy", str(policy)]
+    proc = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    (episode,) = json.loads(out.read_text())["episodes"]
+    assert len(episode["rewards"]) == 20 and episode["zero_plans"] == 0
+    times = episode["planner_times_us"]
+    assert 0 < times["decide_us_p50"] <= times["decide_us_p95"] and times["publish_us_p95"] > 0
+    from recording.bag import read_messages
+    from recording.types import typestore
+
+    store = typestore()
+    plans = [
+        store.deserialize_cdr(m.data, m.msgtype)
+        for m in read_messages(bag)
+        if m.topic == "/planner/info"
+    ]
+    used = [p for p in plans if p.method != "zero"]
+    assert len(used) >= 20 and {p.method for p in used} == {"policy"}
+    assert all(len(p.planned_actions) == 1 for p in used)
+    proc = subprocess.run(
+        control_command(root, tmp_path / "bag2", tmp_path / "r2.json", 5) + ["--method", "policy"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,  # refused before any node starts
+    )
+    assert proc.returncode != 0 and "--method policy needs --policy" in proc.stderr
+
+
 def test_swap_during_an_episode_and_failed_swaps(evidence_bags, run_graph, client, tmp_path):
     root = evidence_bags["root"]
     (root / "broken").mkdir(exist_ok=True)
@@ -227,6 +266,8 @@ def test_planner_method_switch_while_running_and_a_bad_value_is_refused(
         time.sleep(0.05)
     refused = set_method("mppi")
     assert not refused.successful and "method must be one of" in refused.reason
+    refused = set_method("policy")  # no policy_file given
+    assert not refused.successful and "needs policy_file" in refused.reason
     answer = set_method("ilqr")
     assert answer.successful, answer.reason
     switched = time.monotonic()

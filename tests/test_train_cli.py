@@ -66,6 +66,23 @@ def test_tiny_train_and_evaluate_end_to_end(tmp_path, ros_domain):
     data = json.loads(report.read_text())
     assert len(data["episodes"]) == 1 and len(data["episodes"][0]["rewards"]) == 10
     assert data["successes"] in (0, 1) and data["mean_return"] == data["episodes"][0]["return"]
+    # method policy: an actor-critic learned in imagination on these GPs, then run by evaluate
+    policy = tmp_path / "policy"
+    common = ("--model", out, "--evidence", bag, "--max-rollouts", "5")
+    result = dlgpd("train-policy", *common, "--updates", "20", "--out", policy)
+    assert result.returncode == 0, result.stderr[-2000:]
+    learned = json.loads(policy.with_suffix(".json").read_text())
+    assert learned["checkpoint_id"] == record["checkpoint_id"] and learned["latent_dim"] == 3
+    assert learned["evidence"]["rollouts"] == 5 and len(learned["history"]) == 1
+    assert policy.with_suffix(".png").stat().st_size > 1000
+    run = ("evaluate", *common, "--episodes", "1", "--steps", "10", "--method", "policy")
+    result = dlgpd(*run, "--policy", policy, "--json", tmp_path / "policy_eval.json")
+    assert result.returncode == 0, result.stderr[-2000:]
+    data = json.loads((tmp_path / "policy_eval.json").read_text())
+    assert data["method"] == "policy" and data["policy"]["policy_id"] == learned["policy_id"]
+    assert len(data["episodes"][0]["rewards"]) == 10
+    result = dlgpd(*run)
+    assert result.returncode != 0 and "needs --policy" in result.stderr
     # the verdict set: the held-out episodes and the training episodes after the GP evidence
     judged = record["validation"]["verdict_set"]
     assert judged["held_out"] == 10 and judged["episodes"] == 10  # 2 training < 50 evidence

@@ -444,16 +444,25 @@ def _relative_bags(bags: list[str], root: Path) -> list[str]:
     return out
 
 
-def _preflight(model: str, bags: list[Path]) -> Task:
+def _preflight(model: str, bags: list[Path], method: str | None, policy: str | None) -> Task:
     """Fail in a second, not after the start timeout, when a node could only crash-loop;
     returns the model's task (models from before the task layer: the pendulum)."""
     from gp_dynamics.fitness import unfit_warning
     from latent_encoder.checkpoint import CheckpointError, read_checkpoint
 
+    from planner.actor import PolicyError, load_policy
+
     try:
         record, _ = read_checkpoint(model)
     except CheckpointError as exc:
         raise SystemExit(f"dlgpd control: {exc}") from None
+    if method == "policy" and not policy:
+        raise SystemExit("dlgpd control: --method policy needs --policy FILE (train-policy)")
+    if policy:
+        try:
+            load_policy(policy, record["checkpoint_id"])
+        except PolicyError as exc:
+            raise SystemExit(f"dlgpd control: {exc}") from None
     warning = unfit_warning(record, model)
     if warning:
         print(f"dlgpd control: {warning}", file=sys.stderr, flush=True)
@@ -481,7 +490,7 @@ def control(args) -> int:
     prepare_environment(args.domain_id)
     root = Path(args.bag_root).resolve()
     evidence = _relative_bags(args.evidence, root)
-    task = _preflight(args.model, [root / e for e in evidence])
+    task = _preflight(args.model, [root / e for e in evidence], args.method, args.policy)
     task.variant(args.variant)
     stamp = time.strftime("%Y%m%d-%H%M%S")
     bag = Path(args.bag or f"bags/control-{stamp}").resolve()
