@@ -345,10 +345,20 @@ out = {{}}
 t = time.perf_counter()
 value = evidence_value(fused, ev, 0.97)
 out["value_fit_s"] = time.perf_counter() - t
+from planner.actor import ActorConfig, PolicyRuntime, save_policy, train_policy
+import tempfile, pathlib
+t = time.perf_counter()  # decision times do not depend on how long the policy learned
+trained = train_policy(fused, ev.states, [-2.0], [2.0], ActorConfig(updates=100))
+out["policy_100_updates_s"] = time.perf_counter() - t
+from planner.actor import load_policy
+path = pathlib.Path(tempfile.mkdtemp()) / "policy"
+save_policy(path, trained, {{}})
+policy = load_policy(path)
 for budget, terminal in [(b, v) for v in (None, value) for b in (config.plan_budget, None)]:
     fused.value = terminal
     for method in METHODS:
         planner = MethodPlanner(config.cem(), config.ilqr(), 1, seed=0)
+        planner.policy = policy
         times = []
         for k in range({plans}):  # consecutive states of evidence rollouts, warm-started
             if k % 28 == 0:
@@ -392,18 +402,34 @@ def bench_live_methods(episodes: int = 3) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix="dlgpd-methods-"))
     env = os.environ | {"ROS_DOMAIN_ID": "232"}
     out = {}
+    policy = tmp / "policy"  # method policy: learned on the same evidence draw (0)
+    subprocess.run(
+        [str(REPO / "dlgpd"), "train-policy", "--model", "models/pendulum", "--evidence"]
+        + ["bags/pendulum_evidence", "--evidence-seed", "0", "--out", str(policy)],
+        check=True,
+        capture_output=True,
+        cwd=REPO,
+    )
     for method in METHODS:
-        r = _control_run(tmp, method, ["--max-rollouts", "50", "--method", method], episodes, env)
+        extra = ["--max-rollouts", "50", "--method", method]
+        extra += ["--policy", str(policy)] if method == "policy" else []
+        r = _control_run(tmp, method, extra, episodes, env)
         out[method] = {
             "latency_ms": r["latency_ms"],
             "deadline_misses": r["deadline_misses"],
             "mean_return": r["mean_return"],
             "successes": r["successes"],
             "episodes": episodes,
+            "decide_us_p95": max(
+                e.get("planner_times_us", {}).get("decide_us_p95", -1) for e in r["episodes"]
+            ),
         }
         print(f"  {method}: {out[method]}", flush=True)
     shutil.rmtree(tmp, ignore_errors=True)
-    return out | {"target": "p95 <= 40 ms for every method, ilqr <= 15 ms, no missed deadlines"}
+    return out | {
+        "target": "p95 <= 40 ms for every method, ilqr <= 15 ms, no missed deadlines; policy: "
+        "decision p95 <= 2 ms"
+    }
 
 
 def bench_control(sizes=(25, 50, 100, 200), episodes: int = 3) -> dict:
@@ -420,6 +446,9 @@ def bench_control(sizes=(25, 50, 100, 200), episodes: int = 3) -> dict:
             "mean_return": r["mean_return"],
             "successes": r["successes"],
             "episodes": episodes,
+            "decide_us_p95": max(
+                e.get("planner_times_us", {}).get("decide_us_p95", -1) for e in r["episodes"]
+            ),
         }
         print(f"  {n} rollouts: {curve[str(n)]}", flush=True)
     # swap times through the service, against a serving graph

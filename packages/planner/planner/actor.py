@@ -54,10 +54,19 @@ class ActorConfig:
     grad_clip: float = 100.0
     init_std: float = 0.5  # the actor's initial std in tanh space
     eval_every: int = 100  # updates between learning-curve points
+    eval_steps: int = 100  # model steps of the learning curve's deterministic rollouts
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("hidden", "horizon", "batch", "updates", "target_every", "eval_every"):
+        for name in (
+            "hidden",
+            "horizon",
+            "batch",
+            "updates",
+            "target_every",
+            "eval_every",
+            "eval_steps",
+        ):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not 0 < self.gamma < 1 or not 0 <= self.lam <= 1:
@@ -167,16 +176,14 @@ def imagine(
     return torch.stack(states, 1), torch.stack(rewards, 1), torch.stack(log_probs, 1)
 
 
-def greedy_return(
-    actor: Actor, step: Step, starts: torch.Tensor, horizon: int, gamma: float
-) -> float:
-    """Mean discounted return of the deterministic actor over ``horizon`` model steps."""
+def greedy_return(actor: Actor, step: Step, starts: torch.Tensor, steps: int) -> float:
+    """Mean return (undiscounted) of the deterministic actor over ``steps`` model steps."""
     with torch.no_grad():
         z, total = starts, torch.zeros(starts.shape[0], dtype=starts.dtype)
-        for t in range(horizon):
+        for _ in range(steps):
             z, r = step(torch.cat([z, actor.act(z).to(z.dtype)], dim=1))
             z = z.to(starts.dtype)
-            total += gamma**t * r.to(starts.dtype)
+            total += r.to(starts.dtype)
     return float(total.mean())
 
 
@@ -242,7 +249,7 @@ def train_policy(
         if update % config.eval_every == 0 or update == config.updates:
             point = {
                 "update": update,
-                "imagined_return": greedy_return(actor, step, probe, config.horizon, config.gamma),
+                "imagined_return": greedy_return(actor, step, probe, config.eval_steps),
                 "soft_return": float(returns[:, 0].detach().mean()),
                 "critic_loss": float(critic_loss.detach()),
                 "entropy": float(-log_probs.detach().mean()),

@@ -26,7 +26,7 @@ from planner.actor import ActorConfig, save_policy, train_policy
 from sim_bridge.tasks import task_of_record
 
 
-def _plot(path: Path, history: list[dict]) -> None:
+def _plot(path: Path, history: list[dict], steps: int) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -35,7 +35,7 @@ def _plot(path: Path, history: list[dict]) -> None:
     fig, ax = plt.subplots(figsize=(6, 3.5))
     ax.plot([h["update"] for h in history], [h["imagined_return"] for h in history], "o-")
     ax.set_xlabel("actor-critic update")
-    ax.set_ylabel("imagined discounted return\n(deterministic actor, model steps)")
+    ax.set_ylabel(f"imagined return of {steps} model steps\n(deterministic actor)")
     ax.set_title(path.stem)
     ax.grid(alpha=0.3)
     fig.tight_layout()
@@ -116,7 +116,7 @@ def run_train_policy(args: argparse.Namespace) -> int:
             "success_model": str(args.success_model) if args.success_model else None,
         },
     )
-    _plot(out.with_suffix(".png"), trained.history)
+    _plot(out.with_suffix(".png"), trained.history, config.eval_steps)
     print(
         f"train-policy: {config.updates} updates in {time.monotonic() - started:.1f} s, "
         f"imagined return {trained.history[0]['imagined_return']:.2f} -> "
