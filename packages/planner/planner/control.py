@@ -86,10 +86,6 @@ class Controller:
             raise ValueError("method policy needs a policy: set the planner's policy_file")
         self.method = method
 
-    def set_policy(self, policy: PolicyRuntime) -> None:
-        """The actor of method policy (``planner.actor.load_policy``)."""
-        self.planner.policy = policy
-
     def on_snapshot(self, snapshot: Snapshot, now: float) -> None:
         if self.snapshot is None or snapshot.evidence_id != self.snapshot.evidence_id:
             self.counters["snapshots"] += 1
@@ -134,7 +130,8 @@ class Controller:
             )
         method = self.method  # one method per plan, even if a switch arrives meanwhile
         policy = self.planner.policy
-        if method == "policy" and snapshot.checkpoint_id not in ("", policy.checkpoint_id):
+        known = snapshot.checkpoint_id and policy is not None and policy.checkpoint_id
+        if method == "policy" and known and snapshot.checkpoint_id != policy.checkpoint_id:
             self.counters["latents_other_policy"] += 1
             return self.zero(
                 f"policy of model {policy.checkpoint_id}, dynamics of model "

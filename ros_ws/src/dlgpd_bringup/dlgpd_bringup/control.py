@@ -270,7 +270,7 @@ class GraphClient:
         with self._lock:
             infos = list(self.steps.pop(episode, []))
         after = self.fresh_diag("sim_bridge", after=ended_at)
-        planner = self.fresh_diag("planner", after=ended_at)
+        planner = self.fresh_diag("planner", after=ended_at, timeout=1.5)  # 1 Hz diagnostics
         planner_times = (
             {k: int(planner[k]) for k in ("decide_us_p50", "decide_us_p95", "publish_us_p95")}
             if planner.get("times_episode") == str(episode)
