@@ -93,6 +93,19 @@ def _cmd_bag_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _model_and_evidence_args(parser: argparse.ArgumentParser) -> None:
+    """--model and the evidence draw, as evaluate and train-policy share them."""
+    parser.add_argument("--model", required=True, help="model folder")
+    parser.add_argument("--evidence", nargs="+", required=True, help="evidence bag directories")
+    parser.add_argument("--max-rollouts", type=int, default=50, help="evidence rollouts (0 = all)")
+    parser.add_argument(
+        "--evidence-seed",
+        type=int,
+        default=-1,
+        help="draw the rollouts at random with this seed (-1: the first N)",
+    )
+
+
 def _cmd_train_policy(args: argparse.Namespace) -> int:
     from dlgpd_bringup.policy_cmd import run_train_policy
 
@@ -570,15 +583,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Swing-up trials in the ROS-free env from pixels, planning "
         "with CEM on the model conditioned on evidence rollouts.",
     )
-    ev.add_argument("--model", required=True, help="model folder")
-    ev.add_argument("--evidence", nargs="+", required=True, help="evidence bag directories")
-    ev.add_argument("--max-rollouts", type=int, default=50, help="evidence rollouts (0 = all)")
-    ev.add_argument(
-        "--evidence-seed",
-        type=int,
-        default=-1,
-        help="draw the rollouts at random with this seed (-1: the first N)",
-    )
+    _model_and_evidence_args(ev)
     ev.add_argument("--variant", default="standard", help="variant of the simulated pendulum")
     ev.add_argument("--episodes", type=int, default=3, help="number of trials")
     ev.add_argument("--seed", type=int, default=0, help="start-state seed of the first trial")
@@ -789,15 +794,7 @@ def build_parser() -> argparse.ArgumentParser:
         "OUT.png. The policy acts for this model and was learned on this evidence: after an "
         "evidence swap it does not adapt until learned again.",
     )
-    tp.add_argument("--model", required=True, help="model folder")
-    tp.add_argument("--evidence", nargs="+", required=True, help="evidence bag directories")
-    tp.add_argument("--max-rollouts", type=int, default=50, help="evidence rollouts (0 = all)")
-    tp.add_argument(
-        "--evidence-seed",
-        type=int,
-        default=-1,
-        help="draw the rollouts at random with this seed (-1: the first N)",
-    )
+    _model_and_evidence_args(tp)
     tp.add_argument(
         "--posterior", default="sparse", choices=["exact", "sparse"], help="GP means to learn on"
     )
