@@ -219,6 +219,7 @@ def train_policy(
     critic = Critic(d, config, reward_scale / (1 - config.gamma))
     target = Critic(d, config, reward_scale / (1 - config.gamma))
     target.load_state_dict(critic.state_dict())
+    target.requires_grad_(False)  # bootstraps only; its copies come from the critic
     actor_opt = torch.optim.Adam(actor.parameters(), lr=config.actor_lr)
     critic_opt = torch.optim.Adam(critic.parameters(), lr=config.critic_lr)
     discounts = config.gamma ** torch.arange(config.horizon, dtype=torch.float32)
@@ -228,8 +229,6 @@ def train_policy(
         idx = torch.randint(starts.shape[0], (config.batch,), generator=generator)
         states, rewards, log_probs = imagine(actor, step, starts[idx], config.horizon, generator)
         soft = rewards - config.temperature * log_probs
-        for p in target.parameters():
-            p.requires_grad_(False)
         returns = lambda_returns(soft, target(states), config.gamma, config.lam)
         actor_loss = -(discounts * returns).mean() / critic.scale
         actor_opt.zero_grad()

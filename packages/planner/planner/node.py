@@ -7,6 +7,7 @@ the gp_dynamics snapshot; without fresh latents or a live gp_dynamics it command
 from __future__ import annotations
 
 import time
+from collections import deque
 
 import numpy as np
 import torch
@@ -25,6 +26,7 @@ from dlgpd_common.total import TotalNode
 from planner.policies import DESCRIPTIONS, PlannerConfig, make_policy
 
 MAX_LATENT_DIM = 64
+TIMES_KEPT = 6000  # 5 minutes of steps at 20 Hz
 MAX_SNAPSHOT_POINTS = 100_000  # per GP group; the shipped evidence has at most ~6000
 
 LATCHED = QoSProfile(
@@ -122,8 +124,10 @@ class Planner(TotalNode):
         self._last_header = None
         self._timed_out = False
         self._last_reason = ""
-        # this episode's decision and publication times (s), for the diagnostics
-        self._times: tuple[int, list[float], list[float]] = (-1, [], [])
+        # this episode's decision and publication times (s), for the diagnostics: the newest
+        # TIMES_KEPT, so a graph that never resets stays bounded in memory and in its 1 Hz
+        # percentiles
+        self._times: tuple[int, deque, deque] = (-1, deque(), deque())
         self.create_subscription(
             Latent,
             "latent",
@@ -245,7 +249,7 @@ class Planner(TotalNode):
             decision.planned if decision.planned is not None else decision.action,
         )
         if self._times[0] != msg.episode:
-            self._times = (int(msg.episode), [], [])
+            self._times = (int(msg.episode), deque(maxlen=TIMES_KEPT), deque(maxlen=TIMES_KEPT))
         self._times[1].append(decided - start)
         self._times[2].append(time.perf_counter() - decided)
 
