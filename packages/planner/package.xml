@@ -13,6 +13,7 @@
   <exec_depend>dlgpd_interfaces</exec_depend>
   <exec_depend>dlgpd_common</exec_depend>
   <exec_depend>gp_dynamics</exec_depend>
+  <exec_depend>latent_encoder</exec_depend>
   <test_depend>python3-pytest</test_depend>
   <export>
     <build_type>ament_python</build_type>

@@ -28,30 +28,49 @@ class CheckpointError(RuntimeError):
 def read_checkpoint(folder: str | Path) -> tuple[dict, dict[str, torch.Tensor]]:
     """(record, tensors) of a model folder whose weights match the record's checkpoint id."""
     folder = Path(folder)
-    weights, record_path = folder / WEIGHTS, folder / RECORD
+    return read_hashed(
+        folder / WEIGHTS,
+        folder / RECORD,
+        FORMAT,
+        "checkpoint_id",
+        f"train a model with `dlgpd train --out {folder}`",
+        name=folder,
+    )
+
+
+def read_hashed(
+    weights: Path,
+    record_path: Path,
+    fmt: str,
+    id_key: str,
+    hint: str,
+    error: type[Exception] = CheckpointError,
+    name: str | Path | None = None,
+) -> tuple[dict, dict[str, torch.Tensor]]:
+    """(record, tensors) of a safetensors file and its JSON record: both present (else
+    ``error`` with ``hint``), the record of format ``fmt``, and the first 16 hex digits of the
+    file's sha256 equal to the record's ``id_key``. ``name``: what the format error names."""
     for path in (weights, record_path):
         if not path.is_file():
-            raise CheckpointError(
-                f"{path} is missing; train a model with `dlgpd train --out {folder}`"
-            )
+            raise error(f"{path} is missing; {hint}")
     try:
         record = json.loads(record_path.read_text())
     except json.JSONDecodeError as exc:
-        raise CheckpointError(f"{record_path} is not valid JSON: {exc}") from None
-    if record.get("format") != FORMAT:
-        raise CheckpointError(
-            f"{folder} has format {record.get('format')!r}, this code reads {FORMAT!r}"
+        raise error(f"{record_path} is not valid JSON: {exc}") from None
+    if record.get("format") != fmt:
+        raise error(
+            f"{name or weights} has format {record.get('format')!r}, this code reads {fmt!r}"
         )
     digest = hashlib.sha256(weights.read_bytes()).hexdigest()[:16]
-    if digest != record.get("checkpoint_id"):
-        raise CheckpointError(
+    if digest != record.get(id_key):
+        raise error(
             f"{weights} does not match its record (hash {digest}, expected "
-            f"{record.get('checkpoint_id')}): the file is corrupted or was replaced"
+            f"{record.get(id_key)}): the file is corrupted or was replaced"
         )
     try:
         tensors = load_file(str(weights))
     except Exception as exc:  # noqa: BLE001 (safetensors raises several types)
-        raise CheckpointError(f"{weights} cannot be read: {exc}") from None
+        raise error(f"{weights} cannot be read: {exc}") from None
     return record, tensors
 
 

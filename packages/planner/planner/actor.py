@@ -28,7 +28,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
+from latent_encoder.checkpoint import read_hashed
+from safetensors.torch import save_file
 from torch import nn
 
 FORMAT = "dlgpd-policy/1"
@@ -323,31 +324,21 @@ def load_policy(path: str | Path, checkpoint_id: str | None = None) -> PolicyRun
     """The policy at ``path`` (.safetensors, record beside it), checked against its record and,
     when given, the model ``checkpoint_id`` it must act for."""
     path = Path(path).with_suffix(".safetensors")
-    record_path = path.with_suffix(".json")
-    for p in (path, record_path):
-        if not p.is_file():
-            raise PolicyError(
-                f"{p} is missing; learn a policy with `dlgpd train-policy --out {path}`"
-            )
-    try:
-        record = json.loads(record_path.read_text())
-    except json.JSONDecodeError as exc:
-        raise PolicyError(f"{record_path} is not valid JSON: {exc}") from None
-    if record.get("format") != FORMAT:
-        raise PolicyError(f"{path} has format {record.get('format')!r}, expected {FORMAT!r}")
-    digest = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
-    if digest != record.get("policy_id"):
-        raise PolicyError(
-            f"{path} does not match its record (hash {digest}, expected "
-            f"{record.get('policy_id')}): the file is corrupted or was replaced"
-        )
+    record, raw = read_hashed(
+        path,
+        path.with_suffix(".json"),
+        FORMAT,
+        "policy_id",
+        f"learn a policy with `dlgpd train-policy --out {path}`",
+        PolicyError,
+    )
     if checkpoint_id and record.get("checkpoint_id") not in ("", None, checkpoint_id):
         raise PolicyError(
             f"{path} acts in the latent space of model {record.get('checkpoint_id')}, not "
             f"{checkpoint_id}; learn one for this model with `dlgpd train-policy`"
         )
     try:
-        tensors = {k: v.double().numpy() for k, v in load_file(str(path)).items()}
+        tensors = {k: v.double().numpy() for k, v in raw.items()}
         return PolicyRuntime(tensors, record)
     except (KeyError, ValueError, RuntimeError) as exc:
         raise PolicyError(f"{path} cannot be read as a policy: {exc}") from None
