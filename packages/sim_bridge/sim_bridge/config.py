@@ -24,6 +24,7 @@ class SimConfig:
     command_timeout: float = 1.0
     autostart: bool = True
     wait_for_subscribers: int = 0
+    wait_for_recorder: bool = False
     start_timeout: float = 30.0
     realtime_factor: float = 1.0
     qos_depth: int = 1000
@@ -75,7 +76,12 @@ DESCRIPTIONS: dict[str, str] = {
     "autostart": "start the first episode at once; false: stay idle until a ~/reset call",
     "wait_for_subscribers": "before the first frame, wait for this many image subscribers "
     "(and, in lockstep, one command publisher)",
-    "start_timeout": "seconds to wait for the subscribers before starting anyway (logged)",
+    "wait_for_recorder": "before the first frame, wait until the recorder (the node publishing "
+    "recorder/progress) reads every topic this sim publishes and each of these publishers has "
+    "matched every reader it can see, so the bag holds the first frame's image, joint state, "
+    "step and clock alike (a reader seen but not yet matched would miss it)",
+    "start_timeout": "seconds to wait for the subscribers (and the recorder) before starting "
+    "anyway (logged and counted)",
     "realtime_factor": "realtime: wall-clock speed-up (1.0 = 20 Hz for dt = 0.05)",
     "qos_depth": "history depth of the reliable publishers (a lagging subscriber loses nothing "
     "until it is this many messages behind)",

@@ -70,6 +70,14 @@ class SimBridge(TotalNode):
         self.joint_pub = self.create_publisher(JointState, "joint_states", qos)
         self.step_pub = self.create_publisher(StepInfo, "sim/step", qos)
         self.clock_pub = self.create_publisher(Clock, "/clock", qos)
+        # what a recorder must hear from the first frame on (wait_for_recorder)
+        self._data_pubs = (
+            self.image_pub,
+            self.info_pub,
+            self.joint_pub,
+            self.step_pub,
+            self.clock_pub,
+        )
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.command_sub = self.create_subscription(
             Float64MultiArray, "effort_controller/commands", self._on_command, qos
@@ -207,6 +215,41 @@ class SimBridge(TotalNode):
                 return
             time.sleep(0.05)
 
+    def _recorder_unmatched(self) -> list[str]:
+        """The topics the recorder does not yet read, or that have a reader not yet matched."""
+        progress = self.resolve_topic_name("recorder/progress")
+        recorders = {
+            (info.node_namespace, info.node_name)
+            for info in self.get_publishers_info_by_topic(progress)
+        }
+        if not recorders:
+            return [f"no recorder ({progress} has no publisher)"]
+        unmatched = []
+        for pub in self._data_pubs:
+            readers = self.get_subscriptions_info_by_topic(pub.topic_name)
+            recorded = any((r.node_namespace, r.node_name) in recorders for r in readers)
+            if not recorded or pub.get_subscription_count() < len(readers):
+                unmatched.append(pub.topic_name)
+        return unmatched
+
+    def _wait_for_recorder(self) -> None:
+        if not self.config.wait_for_recorder:
+            return
+        deadline = time.monotonic() + self.config.start_timeout
+        while not self._stop.is_set():
+            unmatched = self._recorder_unmatched()
+            if not unmatched:
+                return
+            if time.monotonic() > deadline:
+                self.counters["recorder_unmatched_starts"] += 1
+                self.get_logger().warning(
+                    f"recorder not matched on {', '.join(unmatched)} after "
+                    f"{self.config.start_timeout} s; starting anyway (the bag may miss the "
+                    "first frames of these topics)"
+                )
+                return
+            time.sleep(0.05)
+
     def _start_episode(self) -> None:
         with self._lock:
             request, self._pending_reset = self._pending_reset, None
@@ -232,6 +275,7 @@ class SimBridge(TotalNode):
                 self._start_episode()
             elif not self._idle_until_reset():
                 return
+            self._wait_for_recorder()  # the first frame is published after this
             if self.config.mode == "lockstep":
                 self._run_lockstep()
             else:
@@ -435,6 +479,7 @@ class SimBridge(TotalNode):
             "resets_rejected",
             "loop_errors",
             "recorder_waits",
+            "recorder_unmatched_starts",
         )
         publish_counters(
             self,

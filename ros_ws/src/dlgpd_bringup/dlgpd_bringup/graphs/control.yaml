@@ -12,6 +12,7 @@ nodes:
       episode_frames: 151
       max_episodes: 1     # one trial per ~/reset, idle in between
       autostart: false
+      wait_for_recorder: true  # the bag gets the first frame on every topic
       command_timeout: 2.0
   - name: latent_encoder
     package: latent_encoder

@@ -9,6 +9,7 @@ nodes:
       initial_state: random
       episode_frames: 30
       autostart: false
+      wait_for_recorder: true  # the bag gets the first frame on every topic
       command_timeout: 2.0
       recorder_lag_max: 200  # a slow (loaded) recorder paces the sim instead of losing frames
   - name: planner
