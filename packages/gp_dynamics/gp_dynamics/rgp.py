@@ -1,0 +1,181 @@
+"""Dream to Explore's recurrent GP (paper 001, section 3.2.1): sparse variational GPs on lagged
+latent states and actions.
+
+The transition GP predicts the latent step z_{t+1} - z_t from the lagged input
+x_t = (z_t, z_{t-1}, .., z_{t-L+1}, a_t, a_{t-1}, .., a_{t-L+1}) (lag L on states and actions,
+D2E: L = 2), one independent GP per latent dimension with its own inducing points (Titsias's
+sparse variational bound, gpytorch's ``VariationalStrategy``); the reward GP predicts r_t from
+the same input. Before an episode's first step the history is the first latent repeated and zero
+actions, so an input never mixes two episodes (``pad_history``).
+
+The model-predictive planner and the actor see the lag-stacked state
+s_t = (z_t, .., z_{t-L+1}, a_{t-1}, .., a_{t-L+1}) (``state_dim`` = L D + (L - 1) K), whose step
+is the GP's mean for the new latent and a shift for the history (``RGPDynamics.step``).
+
+No ROS imports.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import gpytorch
+import torch
+from gpytorch.constraints import GreaterThan
+
+
+@dataclass(frozen=True)
+class RGPConfig:
+    lag: int = 2
+    inducing: int = 64
+    noise_init: float = 0.01
+
+    def __post_init__(self) -> None:
+        if self.lag < 1:
+            raise ValueError(f"lag must be >= 1, got {self.lag}")
+        if self.inducing < 2:
+            raise ValueError(f"inducing must be >= 2, got {self.inducing}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def input_dim(latent_dim: int, action_dim: int, lag: int) -> int:
+    return lag * (latent_dim + action_dim)
+
+
+def state_dim(latent_dim: int, action_dim: int, lag: int) -> int:
+    """Size of the lag-stacked planner state (z_t .. z_{t-L+1}, a_{t-1} .. a_{t-L+1})."""
+    return lag * latent_dim + (lag - 1) * action_dim
+
+
+def pad_history(
+    latents: torch.Tensor, actions: torch.Tensor, lag: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Prepend the history before an episode's first step: ``lag - 1`` copies of the first latent
+    and zero actions. ``latents ... x N x D``, ``actions ... x (N-1) x K`` (whole episodes,
+    from their first step) -> ``... x (N + lag - 1) x D``, ``... x (N + lag - 2) x K``."""
+    if lag == 1:
+        return latents, actions
+    first = latents[..., :1, :].expand(*latents.shape[:-2], lag - 1, latents.shape[-1])
+    zeros = actions.new_zeros(*actions.shape[:-2], lag - 1, actions.shape[-1])
+    return torch.cat([first, latents], dim=-2), torch.cat([zeros, actions], dim=-2)
+
+
+def lagged_inputs(latents: torch.Tensor, actions: torch.Tensor, lag: int) -> torch.Tensor:
+    """Inputs for the steps that have a full history: ``latents ... x N x D`` and ``actions
+    ... x (N-1) x K`` (a_t between z_t and z_{t+1}) -> ``... x (N - lag) x lag (D + K)``, row j
+    the input of step t = j + lag - 1: (z_t, z_{t-1}, .., a_t, a_{t-1}, ..) (newest first).
+    Use ``pad_history`` first to get a row for every step of an episode."""
+    n = latents.shape[-2]
+    if actions.shape[-2] != n - 1:
+        raise ValueError(f"{n} latents need {n - 1} actions between them, got {actions.shape[-2]}")
+    if n <= lag:
+        raise ValueError(f"{n} latents give no step with a history of {lag}")
+    steps = n - lag  # t = lag-1 .. n-2
+    zs = [latents[..., lag - 1 - i : lag - 1 - i + steps, :] for i in range(lag)]
+    acts = [actions[..., lag - 1 - i : lag - 1 - i + steps, :] for i in range(lag)]
+    return torch.cat(zs + acts, dim=-1)
+
+
+def step_targets(latents: torch.Tensor, lag: int) -> torch.Tensor:
+    """The transition targets z_{t+1} - z_t of the rows of ``lagged_inputs``."""
+    return latents[..., lag:, :] - latents[..., lag - 1 : -1, :]
+
+
+class SparseGP(gpytorch.models.ApproximateGP):
+    """``outputs`` independent sparse variational GPs (zero mean, RBF-ARD, own inducing points)
+    on ``in_dim`` inputs, predicting ``N x outputs``; ``outputs`` = None: one GP predicting
+    ``N``."""
+
+    def __init__(self, in_dim: int, outputs: int | None, inducing: torch.Tensor) -> None:
+        batch = torch.Size([outputs]) if outputs else torch.Size([])
+        if inducing.ndim != 2 or inducing.shape[1] != in_dim:
+            raise ValueError(f"inducing points must be M x {in_dim}, got {tuple(inducing.shape)}")
+        z = inducing.expand(*batch, *inducing.shape).clone()
+        dist = gpytorch.variational.CholeskyVariationalDistribution(
+            inducing.shape[0], batch_shape=batch
+        )
+        strategy = gpytorch.variational.VariationalStrategy(
+            self, z, dist, learn_inducing_locations=True
+        )
+        if outputs:
+            strategy = gpytorch.variational.IndependentMultitaskVariationalStrategy(
+                strategy, num_tasks=outputs
+            )
+        super().__init__(strategy)
+        self.outputs = outputs
+        self.mean_module = gpytorch.means.ZeroMean(batch_shape=batch)
+        self.covar_module = gpytorch.kernels.ScaleKernel(
+            gpytorch.kernels.RBFKernel(ard_num_dims=in_dim, batch_shape=batch),
+            batch_shape=batch,
+        )
+
+    def forward(self, x: torch.Tensor) -> gpytorch.distributions.MultivariateNormal:
+        return gpytorch.distributions.MultivariateNormal(self.mean_module(x), self.covar_module(x))
+
+
+class RGPDynamics(torch.nn.Module):
+    """Transition and reward GPs of the RGP, their likelihoods, and the lagged planner step."""
+
+    def __init__(
+        self, latent_dim: int, action_dim: int, config: RGPConfig, inducing: torch.Tensor
+    ) -> None:
+        super().__init__()
+        self.latent_dim, self.action_dim, self.config = latent_dim, action_dim, config
+        d_in = input_dim(latent_dim, action_dim, config.lag)
+        self.transition = SparseGP(d_in, latent_dim, inducing)
+        self.reward = SparseGP(d_in, None, inducing)
+        noise = GreaterThan(1e-5)
+        self.transition_likelihood = gpytorch.likelihoods.MultitaskGaussianLikelihood(
+            num_tasks=latent_dim, has_global_noise=False, noise_constraint=noise
+        )
+        self.reward_likelihood = gpytorch.likelihoods.GaussianLikelihood(noise_constraint=noise)
+        self.transition_likelihood.task_noises = torch.full((latent_dim,), config.noise_init)
+        self.reward_likelihood.noise = config.noise_init
+
+    @property
+    def state_dim(self) -> int:
+        return state_dim(self.latent_dim, self.action_dim, self.config.lag)
+
+    def elbo(
+        self, inputs: torch.Tensor, steps: torch.Tensor, rewards: torch.Tensor, num_data: int
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-datum variational ELBOs (transition, reward) of a batch ``N x in_dim`` with
+        targets ``N x D`` and ``N`` (the KL to the inducing prior scaled by N / ``num_data``)."""
+        t_mll = gpytorch.mlls.VariationalELBO(
+            self.transition_likelihood, self.transition, num_data=num_data
+        )
+        r_mll = gpytorch.mlls.VariationalELBO(
+            self.reward_likelihood, self.reward, num_data=num_data
+        )
+        return t_mll(self.transition(inputs), steps), r_mll(self.reward(inputs), rewards)
+
+    def predict(self, inputs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Predictive means: latent steps ``N x D`` and rewards ``N``."""
+        return self.transition(inputs).mean, self.reward(inputs).mean
+
+    def to_input(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Lag-stacked state ``N x state_dim`` and action ``N x K`` -> GP input ``N x in_dim``."""
+        lag, d = self.config.lag, self.latent_dim
+        return torch.cat([state[:, : lag * d], action, state[:, lag * d :]], dim=-1)
+
+    def step(self, state: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """One imagined step of the lag-stacked state: (next state, reward), predictive means."""
+        lag, d, k = self.config.lag, self.latent_dim, self.action_dim
+        step, reward = self.predict(self.to_input(state, action))
+        z_next = state[:, :d] + step
+        history_z = state[:, : (lag - 1) * d]
+        history_a = torch.cat([action, state[:, lag * d :]], dim=-1)[:, : (lag - 1) * k]
+        return torch.cat([z_next, history_z, history_a], dim=-1), reward
+
+    @staticmethod
+    def initial_state(latents: torch.Tensor, actions: torch.Tensor, lag: int) -> torch.Tensor:
+        """The lag-stacked state of the newest step of histories ``B x n x D`` (n >= 1) with the
+        ``B x (n-1) x K`` actions between them; a short history is padded as at an episode start."""
+        n = latents.shape[1]
+        if n < lag:
+            latents, actions = pad_history(latents, actions, lag - n + 1)
+        zs = [latents[:, -1 - i] for i in range(lag)]
+        acts = [actions[:, -1 - i] for i in range(lag - 1)]
+        return torch.cat(zs + acts, dim=-1)

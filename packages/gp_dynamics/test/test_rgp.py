@@ -1,0 +1,117 @@
+"""The recurrent GP's lagged inputs, the lag-stacked planner state, and a sparse fit."""
+
+import pytest
+import torch
+from gp_dynamics.rgp import (
+    RGPConfig,
+    RGPDynamics,
+    input_dim,
+    lagged_inputs,
+    pad_history,
+    state_dim,
+    step_targets,
+)
+
+
+def episodes(e=2, n=6, d=3, k=2):
+    """Latents and actions whose values name their episode and step: z[e, t] = 100 e + t."""
+    base = torch.arange(e, dtype=torch.float64)[:, None, None] * 100
+    z = base + torch.arange(n, dtype=torch.float64)[None, :, None] + torch.zeros(e, n, d)
+    z = z + torch.arange(d, dtype=torch.float64) * 0.1
+    a = (
+        base
+        + 0.5
+        + torch.arange(n - 1, dtype=torch.float64)[None, :, None]
+        + torch.zeros(e, n - 1, k)
+    )
+    return z, a
+
+
+def test_lagged_inputs_at_episode_starts_repeat_the_first_latent_and_zero_actions():
+    z, a = episodes()
+    zp, ap = pad_history(z, a, lag=2)
+    x = lagged_inputs(zp, ap, lag=2)
+    assert x.shape == (2, 5, input_dim(3, 2, 2))  # one row per transition of each episode
+    for e in range(2):
+        # first step: (z_0, z_0, a_0, 0)
+        torch.testing.assert_close(
+            x[e, 0], torch.cat([z[e, 0], z[e, 0], a[e, 0], torch.zeros(2, dtype=torch.float64)])
+        )
+        for t in range(1, 5):
+            torch.testing.assert_close(
+                x[e, t], torch.cat([z[e, t], z[e, t - 1], a[e, t], a[e, t - 1]])
+            )
+        # nothing of the other episode leaks in (its values are 100 apart; the pad is zero)
+        assert torch.all((x[e, 1:] - 100 * e).abs() < 50)
+    torch.testing.assert_close(step_targets(zp, 2), z[:, 1:] - z[:, :-1])
+    with pytest.raises(ValueError, match="actions"):
+        lagged_inputs(z, a[:, :-1], lag=2)
+
+
+def test_lag_three_and_lag_one():
+    z, a = episodes(e=1, n=5)
+    x3 = lagged_inputs(*pad_history(z, a, 3), lag=3)
+    zero = torch.zeros(2, dtype=torch.float64)
+    torch.testing.assert_close(
+        x3[0, 0], torch.cat([z[0, 0], z[0, 0], z[0, 0], a[0, 0], zero, zero])
+    )
+    torch.testing.assert_close(
+        x3[0, 2], torch.cat([z[0, 2], z[0, 1], z[0, 0], a[0, 2], a[0, 1], a[0, 0]])
+    )
+    x1 = lagged_inputs(*pad_history(z, a, 1), lag=1)
+    torch.testing.assert_close(x1[0], torch.cat([z[0, :-1], a[0]], dim=-1))
+
+
+def test_the_planner_state_steps_like_the_lagged_inputs():
+    torch.manual_seed(0)
+    d, k, lag = 3, 2, 2
+    z, a = episodes(e=1, n=6, d=d, k=k)
+    model = RGPDynamics(
+        d, k, RGPConfig(lag=lag, inducing=4), torch.randn(4, input_dim(d, k, lag))
+    ).double()
+    x = lagged_inputs(*pad_history(z, a, lag), lag=lag)[0]
+    state = RGPDynamics.initial_state(z[:, :1], a[:, :0], lag)
+    assert state.shape == (1, state_dim(d, k, lag))
+    for t in range(5):
+        torch.testing.assert_close(model.to_input(state, a[:, t])[0], x[t])
+        with torch.no_grad():
+            predicted, _ = model.step(state, a[:, t])
+        # the history of the next state is the real one; only the new latent is predicted
+        state = torch.cat([z[:, t + 1], predicted[:, d:]], dim=-1)
+        torch.testing.assert_close(
+            state, RGPDynamics.initial_state(z[:, : t + 2], a[:, : t + 1], lag)
+        )
+
+
+def test_a_sparse_fit_learns_a_lagged_system():
+    """x_{t+1} = x_t + 0.5 (x_t - x_{t-1}) + 0.3 a_t is not a function of (x_t, a_t) alone."""
+    g = torch.Generator().manual_seed(1)
+    e, n = 40, 12
+    a = torch.rand(e, n - 1, 1, generator=g) * 2 - 1
+    x = torch.zeros(e, n, 1)
+    x[:, 0] = torch.rand(e, 1, generator=g) - 0.5
+    for t in range(n - 1):
+        prev = x[:, t - 1] if t > 0 else x[:, 0]
+        x[:, t + 1] = x[:, t] + 0.5 * (x[:, t] - prev) + 0.3 * a[:, t]
+    rewards = -(x[:, :-1, 0] ** 2)
+    torch.manual_seed(2)
+    zp, ap = pad_history(x, a, 2)
+    inputs = lagged_inputs(zp, ap, 2).reshape(-1, 4)
+    steps = step_targets(zp, 2).reshape(-1, 1)
+    model = RGPDynamics(
+        1, 1, RGPConfig(lag=2, inducing=32), inputs[torch.randperm(len(inputs))[:32]]
+    )
+    opt = torch.optim.Adam(model.parameters(), lr=0.05)
+    losses = []
+    for _ in range(150):
+        opt.zero_grad()
+        t_elbo, r_elbo = model.elbo(inputs, steps, rewards.reshape(-1), len(inputs))
+        loss = -(t_elbo + r_elbo)
+        loss.backward()
+        opt.step()
+        losses.append(float(loss))
+    assert losses[-1] < losses[0] - 1.0
+    with torch.no_grad():
+        step, _ = model.predict(inputs)
+    rmse = float((step - steps).pow(2).mean().sqrt())
+    assert rmse < 0.3 * float(steps.std()), rmse
