@@ -81,10 +81,20 @@ class Encoder(nn.Module):
         self.mean = nn.Linear(flat, config.latent_dim)
         self.std = nn.Linear(flat, config.latent_dim)
 
+    @property
+    def feature_dim(self) -> int:
+        return self.mean.in_features
+
+    def features(self, obs: torch.Tensor) -> torch.Tensor:
+        """``B x 6 x R x R`` -> the flattened conv features ``B x feature_dim``."""
+        return self.conv(obs).flatten(1)
+
+    def heads(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.mean(h), F.softplus(self.std(h) + STD_OFFSET) + STD_FLOOR
+
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``B x 6 x R x R`` -> (mean ``B x D``, std ``B x D``)."""
-        h = self.conv(obs).flatten(1)
-        return self.mean(h), F.softplus(self.std(h) + STD_OFFSET) + STD_FLOOR
+        return self.heads(self.features(obs))
 
     @torch.no_grad()
     def start_std_at(self, sigma: float) -> None:

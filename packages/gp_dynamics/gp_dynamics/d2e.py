@@ -1,0 +1,218 @@
+"""The Dream to Explore world model (paper 001, sections 3 and 9): an iGMM-VAE (image encoder and
+decoder with the infinite Gaussian-mixture prior, ``latent_encoder.igmm``) and the recurrent GP
+(``gp_dynamics.rgp``), learned jointly on chunks of episodes.
+
+One update (the paper's): ``chunks`` chunks of ``chunk`` steps drawn from the replay episodes,
+loss = the iGMM-VAE's negative ELBO per observation + the RGP's negative transition and reward
+ELBOs per transition (weighted), Adam (1e-3, eps 1e-4), gradients clipped at norm 1000. The RGP
+sees reparameterised latent samples, so its gradient shapes the encoder too. ``prior:
+"gaussian"`` replaces the mixture by N(0, I) (the ablation of the paper's Figure 4).
+
+A chunk starting at step s also encodes the ``lag - 1`` observations before it (the RGP's
+history); before an episode's first step the history is the first latent and zero actions,
+exactly as ``rgp.pad_history`` builds it for whole episodes.
+
+No ROS imports. Not yet wired into ``dlgpd train`` / the planner (see the README).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import torch
+from latent_encoder.igmm import IGMMConfig, IGMMPrior, kl_gaussians, used_components
+from latent_encoder.networks import Decoder, Encoder, NetworkConfig
+from torch import nn
+from torch.nn import functional as F
+
+from gp_dynamics.data import Rollouts
+from gp_dynamics.rgp import RGPConfig, RGPDynamics, input_dim, lagged_inputs, step_targets
+
+PRIORS = ("igmm", "gaussian")
+# D2E's network: 64x64 frames, 4 conv layers and the fully connected heads, latent size 10
+D2E_NETWORK = NetworkConfig("paper", 64, (32, 64, 128, 256), 10, (128, 64, 32, 6))
+
+
+@dataclass(frozen=True)
+class D2EConfig:
+    prior: str = "igmm"
+    igmm: IGMMConfig = field(default_factory=IGMMConfig)
+    rgp: RGPConfig = field(default_factory=RGPConfig)
+    chunk: int = 10
+    chunks: int = 50
+    learning_rate: float = 1e-3
+    adam_eps: float = 1e-4
+    grad_clip: float = 1000.0
+    transition_weight: float = 1.0
+    reward_weight: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.prior not in PRIORS:
+            raise ValueError(f"prior must be one of {PRIORS}, got {self.prior!r}")
+        if self.chunk < 1 or self.chunks < 1:
+            raise ValueError(f"chunk and chunks must be >= 1, got {self.chunk}, {self.chunks}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class D2EModel(nn.Module):
+    def __init__(
+        self,
+        network: NetworkConfig,
+        action_dim: int,
+        config: D2EConfig,
+        inducing: torch.Tensor | None = None,
+    ) -> None:
+        super().__init__()
+        self.network, self.action_dim, self.config = network, action_dim, config
+        d = network.latent_dim
+        self.encoder = Encoder(network)
+        self.decoder = Decoder(network)
+        self.prior = (
+            IGMMPrior(d, self.encoder.feature_dim, config.igmm) if config.prior == "igmm" else None
+        )
+        if inducing is None:  # a spread-out start; ``initialise_inducing`` places them on data
+            g = torch.Generator().manual_seed(0)
+            inducing = torch.randn(
+                config.rgp.inducing, input_dim(d, action_dim, config.rgp.lag), generator=g
+            )
+        self.dynamics = RGPDynamics(d, action_dim, config.rgp, inducing)
+
+    @property
+    def latent_dim(self) -> int:
+        return self.network.latent_dim
+
+    def vae_terms(self, obs: torch.Tensor, generator: torch.Generator | None = None) -> dict:
+        """Per-observation terms for ``N x 6 x R x R``: the latent sample ``z``, ``reconstruction``
+        (Bernoulli negative log-likelihood, summed over pixels) and the KL terms (``kl``, their
+        sum; with the mixture prior also ``kl_w``, ``kl_v``, ``kl_z``, ``kl_c``, ``responsibilities``)."""
+        h = self.encoder.features(obs)
+        mean, std = self.encoder.heads(h)
+        eps = torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
+        z = mean + std * eps
+        logits = self.decoder(z)
+        out = {
+            "z": z,
+            "mean": mean,
+            "reconstruction": F.binary_cross_entropy_with_logits(logits, obs, reduction="none")
+            .flatten(1)
+            .sum(-1),
+        }
+        if self.prior is None:
+            out["kl"] = kl_gaussians(mean, std, torch.zeros_like(mean), torch.ones_like(std))
+            return out
+        terms = self.prior.kl_terms(z, mean, std, self.prior.posterior(h), generator)
+        out |= {f"kl_{k}": terms[k] for k in ("w", "v", "z", "c")}
+        out["kl"] = terms["w"] + terms["v"] + terms["z"] + terms["c"]
+        out["responsibilities"] = terms["responsibilities"]
+        return out
+
+
+@dataclass
+class Chunks:
+    """A batch of chunks: observations ``B x (lag - 1 + L + 1)`` with the history first,
+    ``real`` marks the observations that exist (False: before the episode's first step),
+    actions ``B x (lag - 1 + L) x K`` (zero before the episode), rewards ``B x L``."""
+
+    obs: torch.Tensor
+    real: torch.Tensor
+    actions: torch.Tensor
+    rewards: torch.Tensor
+
+
+def sample_chunks(
+    rollouts: Rollouts, chunk: int, count: int, lag: int, generator: torch.Generator
+) -> Chunks:
+    """``count`` chunks of ``chunk`` transitions, uniformly over episodes and start steps."""
+    e, t = rollouts.actions.shape[:2]
+    if chunk > t:
+        raise ValueError(f"chunks of {chunk} steps do not fit episodes of {t} transitions")
+    episodes = torch.randint(e, (count,), generator=generator)
+    starts = torch.randint(t - chunk + 1, (count,), generator=generator)
+    offsets = torch.arange(-(lag - 1), chunk + 1)  # observation steps relative to the start
+    obs_idx = starts[:, None] + offsets[None]
+    real = obs_idx >= 0
+    frame_idx = obs_idx.clamp_min(0)  # observation k = frames k and k + 1
+    frames = rollouts.frames
+    obs = torch.cat(
+        [frames[episodes[:, None], frame_idx], frames[episodes[:, None], frame_idx + 1]], dim=2
+    )
+    act_idx = obs_idx[:, :-1]
+    actions = rollouts.actions[episodes[:, None], act_idx.clamp_min(0)] * real[:, :-1, None]
+    rewards = rollouts.rewards[episodes[:, None], starts[:, None] + torch.arange(chunk)[None]]
+    return Chunks(obs, real, actions.float(), rewards.float())
+
+
+def chunk_loss(
+    model: D2EModel, batch: Chunks, num_data: int, generator: torch.Generator | None = None
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """The joint loss of a batch and its parts (per observation / per transition means)."""
+    cfg = model.config
+    lag = cfg.rgp.lag
+    b, n = batch.obs.shape[:2]
+    terms = model.vae_terms(batch.obs.reshape(b * n, *batch.obs.shape[2:]), generator)
+    real = batch.real.reshape(-1)
+    vae = (terms["reconstruction"] + terms["kl"])[real].mean()
+    z = terms["z"].reshape(b, n, -1)
+    first = (~batch.real).sum(1)  # index of the first real observation in each chunk
+    z_first = z[torch.arange(b), first]
+    z = torch.where(batch.real[..., None], z, z_first[:, None])  # history = the first latent
+    inputs = lagged_inputs(z, batch.actions, lag)
+    inputs = inputs.reshape(-1, inputs.shape[-1])
+    steps = step_targets(z, lag).reshape(-1, model.latent_dim)
+    t_elbo, r_elbo = model.dynamics.elbo(inputs, steps, batch.rewards.reshape(-1), num_data)
+    loss = vae - cfg.transition_weight * t_elbo - cfg.reward_weight * r_elbo
+    parts = {
+        "loss": float(loss),
+        "reconstruction": float(terms["reconstruction"][real].mean()),
+        "kl": float(terms["kl"][real].mean()),
+        "transition_elbo": float(t_elbo),
+        "reward_elbo": float(r_elbo),
+    }
+    if "responsibilities" in terms:
+        parts["used_components"] = used_components(terms["responsibilities"][real].detach())
+    return loss, parts
+
+
+def optimiser(model: D2EModel) -> torch.optim.Optimizer:
+    c = model.config
+    return torch.optim.Adam(model.parameters(), lr=c.learning_rate, eps=c.adam_eps)
+
+
+def update(
+    model: D2EModel,
+    opt: torch.optim.Optimizer,
+    rollouts: Rollouts,
+    generator: torch.Generator,
+) -> dict[str, float]:
+    """One world-model update on ``config.chunks`` freshly drawn chunks."""
+    c = model.config
+    batch = sample_chunks(rollouts, c.chunk, c.chunks, c.rgp.lag, generator)
+    opt.zero_grad()
+    loss, parts = chunk_loss(model, batch, rollouts.transitions, generator)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), c.grad_clip)
+    opt.step()
+    return parts
+
+
+@torch.no_grad()
+def initialise_inducing(model: D2EModel, rollouts: Rollouts, generator: torch.Generator) -> None:
+    """Place the RGP's inducing inputs on encoded data: lagged inputs of random chunks."""
+    c = model.config
+    m = c.rgp.inducing
+    batch = sample_chunks(
+        rollouts, min(c.chunk, rollouts.actions.shape[1]), m, c.rgp.lag, generator
+    )
+    b, n = batch.obs.shape[:2]
+    mean, _ = model.encoder(batch.obs.reshape(b * n, *batch.obs.shape[2:]))
+    z = mean.reshape(b, n, -1)
+    first = (~batch.real).sum(1)
+    z = torch.where(batch.real[..., None], z, z[torch.arange(b), first][:, None])
+    x = lagged_inputs(z, batch.actions, c.rgp.lag)
+    rows = x[torch.arange(b), torch.randint(x.shape[1], (b,), generator=generator)]
+    for gp in (model.dynamics.transition, model.dynamics.reward):
+        points = gp.variational_strategy
+        points = getattr(points, "base_variational_strategy", points)
+        points.inducing_points.copy_(rows.expand_as(points.inducing_points))

@@ -1,0 +1,87 @@
+"""The D2E world model: chunks with their RGP history, and a tiny joint run that learns."""
+
+import numpy as np
+import pytest
+import torch
+from gp_dynamics import d2e
+from gp_dynamics.data import from_episodes
+from gp_dynamics.rgp import RGPConfig
+from latent_encoder.igmm import IGMMConfig
+from latent_encoder.networks import NetworkConfig
+
+from recording.dataset import Episode
+
+TINY = NetworkConfig("tiny", 16, (8, 8), 3, (8, 8))
+
+
+def moving_dot(transitions: int, seed: int) -> Episode:
+    """A dot moving along a row with random pushes: learnable frames and dynamics."""
+    rng = np.random.default_rng(seed)
+    n = transitions + 2
+    actions = rng.uniform(-1, 1, n - 1)
+    x = np.zeros(n)
+    x[0] = rng.uniform(3, 12)
+    for t in range(n - 1):
+        x[t + 1] = np.clip(x[t] + actions[t], 1, 14)
+    frames = np.full((n, 16, 16, 3), 255, dtype=np.uint8)
+    for t in range(n):
+        c = int(round(x[t]))
+        frames[t, 6:10, c - 1 : c + 2] = 0
+    return Episode(
+        bag="b",
+        episode=seed,
+        task="pendulum",
+        variant="standard",
+        frames=frames,
+        actions=actions[1:, None],
+        rewards=-np.abs(x[1:-1] - 8) / 8,
+        states=np.stack([x, np.zeros(n)], 1),
+        stamps=np.arange(n),
+        first_action=actions[:1],
+    )
+
+
+@pytest.fixture(scope="module")
+def rollouts():
+    return from_episodes([moving_dot(12, s) for s in range(16)], 16, ["b"], window=12)
+
+
+def test_chunks_carry_their_history_and_zero_it_before_the_episode(rollouts):
+    g = torch.Generator().manual_seed(0)
+    batch = d2e.sample_chunks(rollouts, chunk=5, count=200, lag=2, generator=g)
+    assert batch.obs.shape == (200, 1 + 5 + 1, 6, 16, 16)
+    assert batch.actions.shape == (200, 1 + 5, 1) and batch.rewards.shape == (200, 5)
+    starts = (~batch.real).sum(1)
+    assert set(starts.tolist()) <= {0, 1} and 0 < int(starts.sum()) < 200  # some at step 0
+    # before the episode: no action; the padded observation repeats step 0's
+    assert torch.all(batch.actions[starts == 1, 0] == 0)
+    torch.testing.assert_close(batch.obs[starts == 1, 0], batch.obs[starts == 1, 1])
+    with pytest.raises(ValueError, match="do not fit"):
+        d2e.sample_chunks(rollouts, chunk=13, count=2, lag=2, generator=g)
+
+
+@pytest.mark.parametrize("prior", ["igmm", "gaussian"])
+def test_a_tiny_joint_run_lowers_its_loss(rollouts, prior):
+    torch.manual_seed(0)
+    config = d2e.D2EConfig(
+        prior=prior,
+        igmm=IGMMConfig(components=5, style_dim=2),
+        rgp=RGPConfig(inducing=16),
+        chunk=5,
+        chunks=16,
+        learning_rate=3e-3,
+    )
+    model = d2e.D2EModel(TINY, 1, config)
+    g = torch.Generator().manual_seed(1)
+    d2e.initialise_inducing(model, rollouts, g)
+    opt = d2e.optimiser(model)
+    logs = [d2e.update(model, opt, rollouts, g) for _ in range(60)]
+    first = np.mean([p["loss"] for p in logs[:5]])
+    last = np.mean([p["loss"] for p in logs[-5:]])
+    assert last < first - 0.1 * abs(first), (first, last)
+    assert np.mean([p["reconstruction"] for p in logs[-5:]]) < np.mean(
+        [p["reconstruction"] for p in logs[:5]]
+    )
+    if prior == "igmm":
+        assert 1 <= logs[-1]["used_components"] <= 5
+    assert all(np.isfinite(p["loss"]) for p in logs)
