@@ -216,3 +216,147 @@ def initialise_inducing(model: D2EModel, rollouts: Rollouts, generator: torch.Ge
         points = gp.variational_strategy
         points = getattr(points, "base_variational_strategy", points)
         points.inducing_points.copy_(rows.expand_as(points.inducing_points))
+
+
+# -- checkpoint, validation and the offline training loop ---------------------------------------
+FAMILY = "d2e"
+
+
+def _identity_normalisation(model: D2EModel) -> None:
+    """D2E's GPs work on the raw latents: the checkpoint's normalisation is the identity, so the
+    latent_encoder node (which reads any model folder's encoder) publishes them unchanged."""
+    d = model.latent_dim
+    model.register_buffer("latent_mean", torch.zeros(d))
+    model.register_buffer("latent_std", torch.ones(d))
+
+
+def save_model(model: D2EModel, folder, record: dict) -> str:
+    """Write ``model.safetensors`` and ``model.json`` (format as DLGPD's, ``family: d2e``);
+    returns the checkpoint id."""
+    import hashlib
+    import json
+    from pathlib import Path
+
+    from latent_encoder.checkpoint import FORMAT, RECORD, WEIGHTS
+    from safetensors.torch import save_file
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    tensors = {k: v.detach().contiguous().clone() for k, v in model.state_dict().items()}
+    save_file(tensors, str(folder / WEIGHTS), metadata={"format": FORMAT})
+    digest = hashlib.sha256((folder / WEIGHTS).read_bytes()).hexdigest()[:16]
+    full = {
+        "format": FORMAT,
+        "family": FAMILY,
+        "checkpoint_id": digest,
+        "network": model.network.to_dict(),
+        "action_dim": model.action_dim,
+        "d2e": model.config.to_dict(),
+    } | record
+    (folder / RECORD).write_text(json.dumps(full, indent=2))
+    return digest
+
+
+def config_from_dict(d: dict) -> D2EConfig:
+    d = dict(d)
+    d["igmm"] = IGMMConfig(**d["igmm"])
+    d["rgp"] = RGPConfig(**d["rgp"])
+    return D2EConfig(**d)
+
+
+def load_model(folder) -> tuple[D2EModel, dict]:
+    """A D2E model folder, checked like every checkpoint (hash, format, architecture)."""
+    from latent_encoder.checkpoint import CheckpointError, load_state, read_checkpoint
+
+    record, tensors = read_checkpoint(folder)
+    if record.get("family") != FAMILY:
+        raise CheckpointError(
+            f"{folder} is a {record.get('family', 'dlgpd')} model, not a {FAMILY} model"
+        )
+    network = NetworkConfig.from_dict(record["network"])
+    model = D2EModel(network, int(record["action_dim"]), config_from_dict(record["d2e"]))
+    _identity_normalisation(model)
+    load_state(model, tensors, f"{folder} does not fit the d2e {network.name} architecture")
+    model.eval()
+    return model, record
+
+
+@torch.no_grad()
+def validate(model: D2EModel, val_set: Rollouts, horizon: int = 10) -> dict:
+    """Open-loop prediction on held-out episodes: from each episode's first step (history
+    padded as at an episode start) the RGP mean is rolled ``horizon`` steps with the recorded
+    actions; latent RMSE in units of the latents' per-dimension spread, image MAE of the decoded
+    prediction, reward RMSE along the way, and the mixture components the data use."""
+    model.eval()
+    obs = val_set.observations(slice(None))
+    e, t1 = obs.shape[:2]
+    flat = obs.reshape(e * t1, *obs.shape[2:])
+    mean, _ = model.encoder(flat)
+    truth = mean.reshape(e, t1, -1)
+    spread = truth.reshape(-1, model.latent_dim).std(0).clamp_min(1e-6)
+    horizon = min(horizon, t1 - 1)
+    lag = model.config.rgp.lag
+    state = RGPDynamics.initial_state(truth[:, :1], val_set.actions[:, :0].float(), lag)
+    latent_rmse, image_mae, reward_rmse = [], [], []
+    for h in range(horizon):
+        action = val_set.actions[:, h].float()
+        state, reward = model.dynamics.step(state, action)
+        z = state[:, : model.latent_dim]
+        latent_rmse.append(float((((z - truth[:, h + 1]) / spread) ** 2).mean().sqrt()))
+        image = torch.sigmoid(model.decoder(z))
+        image_mae.append(float((image - obs[:, h + 1]).abs().mean()))
+        reward_rmse.append(float((reward - val_set.rewards[:, h].float()).pow(2).mean().sqrt()))
+    out = {
+        "episodes": e,
+        "horizon": horizon,
+        "latent_rmse": latent_rmse,
+        "image_mae": image_mae,
+        "reward_rmse_open_loop": reward_rmse,
+    }
+    if model.prior is not None:
+        h = model.encoder.features(flat)
+        z_mean, z_std = model.encoder.heads(h)
+        terms = model.prior.kl_terms(z_mean, z_mean, z_std, model.prior.posterior(h))
+        share = terms["responsibilities"].mean(0)
+        out["component_share"] = [round(float(s), 4) for s in share]
+        out["used_components"] = used_components(terms["responsibilities"])
+    model.train()
+    return out
+
+
+def train(
+    rollouts: Rollouts,
+    network: NetworkConfig,
+    config: D2EConfig,
+    updates: int,
+    seed: int = 0,
+    validation_episodes: int = 10,
+    validate_every: int = 100,
+    progress=None,
+) -> tuple[D2EModel, list[dict], list[dict]]:
+    """Train the world model offline for ``updates`` paper updates on all but the last
+    ``validation_episodes`` rollouts, validating on those every ``validate_every`` updates.
+    Returns (model, per-update logs, validations)."""
+    if rollouts.episodes <= validation_episodes:
+        raise ValueError(
+            f"{rollouts.episodes} rollouts leave nothing to train on beside "
+            f"{validation_episodes} validation episodes"
+        )
+    torch.manual_seed(seed)
+    g = torch.Generator().manual_seed(seed)
+    order = torch.randperm(rollouts.episodes, generator=g)
+    val_set = rollouts.subset(order[:validation_episodes].tolist())
+    train_set = rollouts.subset(order[validation_episodes:].tolist())
+    model = D2EModel(network, int(rollouts.actions.shape[-1]), config)
+    _identity_normalisation(model)
+    initialise_inducing(model, train_set, g)
+    opt = optimiser(model)
+    logs, validations = [], []
+    for k in range(1, updates + 1):
+        logs.append(update(model, opt, train_set, g))
+        if k % validate_every == 0 or k == updates:
+            validations.append({"update": k} | validate(model, val_set))
+        if progress is not None:
+            progress(k, logs[-1])
+    model.eval()
+    return model, logs, validations

@@ -111,6 +111,12 @@ class LoadedModel:
 def load_model(folder: str | Path) -> LoadedModel:
     """Load a model folder safely (safetensors, no pickle); clear errors when it is not usable."""
     record, tensors = read_checkpoint(folder)
+    family = record.get("family", "dlgpd")
+    if family != "dlgpd":
+        raise CheckpointError(
+            f"{folder} is a {family} model; this command runs DLGPD models only so far "
+            "(a d2e model is not yet supported by evaluate, control, the planner or train-policy)"
+        )
     network = NetworkConfig.from_dict(record["network"])
     model = DLGPDModel(network, int(record["action_dim"]))
     load_state(model, tensors, f"{folder} does not fit the {network.name} architecture")

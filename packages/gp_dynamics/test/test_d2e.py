@@ -85,3 +85,36 @@ def test_a_tiny_joint_run_lowers_its_loss(rollouts, prior):
     if prior == "igmm":
         assert 1 <= logs[-1]["used_components"] <= 5
     assert all(np.isfinite(p["loss"]) for p in logs)
+
+
+def test_train_saves_a_checkpoint_that_loads_validates_and_is_refused_as_dlgpd(rollouts, tmp_path):
+    from gp_dynamics.model import CheckpointError
+    from gp_dynamics.model import load_model as load_dlgpd
+    from latent_encoder.checkpoint import load_encoder
+
+    config = d2e.D2EConfig(
+        igmm=IGMMConfig(components=4, style_dim=2), rgp=RGPConfig(inducing=8), chunk=5, chunks=8
+    )
+    model, logs, validations = d2e.train(
+        rollouts, TINY, config, updates=20, seed=3, validation_episodes=4, validate_every=10
+    )
+    assert len(logs) == 20 and [v["update"] for v in validations] == [10, 20]
+    last = validations[-1]
+    assert last["episodes"] == 4 and len(last["latent_rmse"]) == last["horizon"] == 10
+    assert abs(sum(last["component_share"]) - 1) < 1e-3 and 1 <= last["used_components"] <= 4
+    checkpoint = d2e.save_model(model, tmp_path / "m", {"validation": last})
+    loaded, record = d2e.load_model(tmp_path / "m")
+    assert record["checkpoint_id"] == checkpoint and record["family"] == "d2e"
+    obs = rollouts.observations(slice(0, 2)).reshape(-1, 6, 16, 16)
+    with torch.no_grad():
+        torch.testing.assert_close(loaded.encoder(obs)[0], model.encoder(obs)[0])
+    # the encoder node reads the same folder: raw latents (identity normalisation)
+    encoder = load_encoder(tmp_path / "m")
+    torch.testing.assert_close(encoder.encode(obs)[0], model.encoder(obs)[0].detach())
+    with pytest.raises(CheckpointError, match="d2e model"):
+        load_dlgpd(tmp_path / "m")
+    # the same seed trains the same model
+    again, _, _ = d2e.train(
+        rollouts, TINY, config, updates=20, seed=3, validation_episodes=4, validate_every=10
+    )
+    assert d2e.save_model(again, tmp_path / "m2", {"validation": last}) == checkpoint
