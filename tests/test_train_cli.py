@@ -220,3 +220,43 @@ def test_train_on_control_and_exploration_bags_then_kill_and_resume(tmp_path, ro
     record = json.loads((tuned / "model.json").read_text())
     assert record["init"]["checkpoint_id"] == again["checkpoint_id"]
     assert "--init" in record["command"]
+
+
+def test_train_d2e_refuses_dlgpd_flags_and_the_reverse(tmp_path):
+    result = dlgpd(
+        "train", "--bags", tmp_path, "--out", tmp_path / "m", "--config", "d2e", "--epochs", "3"
+    )
+    assert result.returncode == 2 and "--epochs apply to the DLGPD recipes" in result.stderr
+    result = dlgpd("train", "--bags", tmp_path, "--out", tmp_path / "m", "--updates", "3")
+    assert result.returncode == 2 and "--updates apply to --config d2e only" in result.stderr
+
+
+@pytest.mark.slow
+def test_tiny_d2e_train_writes_a_checkpoint_that_evaluate_refuses_by_name(tmp_path, evidence_bags):
+    out = tmp_path / "d2e"
+    result = dlgpd(
+        "train",
+        "--bags",
+        evidence_bags["standard"],
+        "--out",
+        out,
+        "--config",
+        "d2e",
+        "--updates",
+        "3",
+        "--latent-dim",
+        "4",
+        "--seed",
+        "1",
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
+    record = json.loads((out / "model.json").read_text())
+    assert record["family"] == "d2e" and record["updates"] == 3
+    assert record["command"].endswith(" --config d2e --updates 3 --seed 1 --latent-dim 4")
+    assert record["network"]["latent_dim"] == 4 and record["network"]["resolution"] == 64
+    assert 1 <= record["validation"]["used_components"] <= 12
+    for name in ("losses.png", "components.png", "model.safetensors"):
+        assert (out / name).stat().st_size > 1000
+    assert "mixture components used" in result.stdout
+    result = dlgpd("evaluate", "--model", out, "--evidence", evidence_bags["standard"])
+    assert result.returncode == 2 and "is a d2e model" in result.stderr

@@ -441,8 +441,23 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument(
         "--config",
         default="fast",
-        choices=["fast", "paper"],
-        help="recipe: fast (32x32, light CNN) or paper (64x64, 2000 epochs)",
+        choices=["fast", "paper", "d2e"],
+        help="recipe: fast (32x32, light CNN) or paper (64x64, 2000 epochs) DLGPD models, or "
+        "d2e (Dream to Explore's iGMM-VAE and recurrent GP; not yet usable for control)",
+    )
+    tr.add_argument(
+        "--updates",
+        type=int,
+        default=None,
+        metavar="N",
+        help="d2e: world-model updates (each on 50 chunks of 10 steps; default 1000)",
+    )
+    tr.add_argument(
+        "--prior",
+        choices=["igmm", "gaussian"],
+        default=None,
+        help="d2e: the VAE's prior, the infinite Gaussian mixture (default) or N(0, I) (the "
+        "ablation)",
     )
     tr.add_argument("--epochs", type=int, default=None, help="override the recipe's epochs")
     tr.add_argument("--batch", type=int, default=None, help="transitions per batch")

@@ -191,6 +191,12 @@ def run_training(args) -> None:
     verdict says unfit."""
     if args.retries < 0:
         raise ValueError(f"--retries must be >= 0, got {args.retries}")
+    d2e_only = [f for f in ("--updates", "--prior") if getattr(args, f[2:], None) is not None]
+    if args.config == "d2e":
+        _train_d2e(args)
+        return
+    if d2e_only:
+        raise ValueError(f"{', '.join(d2e_only)} apply to --config d2e only")
     if args.retries:
         _train_with_retries(args)
     else:
@@ -391,3 +397,138 @@ def _train_one(args) -> None:
     judged = verdict(validation)
     print(f"train: model judged {judged.summary()}")
     print(f"  (rule: {judged.rule})")
+
+
+D2E_DEFAULT_UPDATES = 1000
+
+
+def _train_d2e(args) -> None:
+    """``dlgpd train --config d2e``: the D2E world model (iGMM-VAE + recurrent GP) trained
+    offline on the bags; model folder with record, losses.png and components.png."""
+    from gp_dynamics import d2e
+
+    refused = [flag for flag, _ in RECIPE_FLAGS if getattr(args, _attribute(flag)) is not None]
+    refused += [f for f, v in (("--retries", args.retries), ("--init", args.init)) if v]
+    if args.resume:
+        refused.append("--resume")
+    if refused:
+        raise ValueError(f"{', '.join(refused)} apply to the DLGPD recipes, not --config d2e")
+    updates = args.updates if args.updates is not None else D2E_DEFAULT_UPDATES
+    if updates < 1:
+        raise ValueError(f"--updates must be >= 1, got {updates}")
+    out = Path(args.out)
+    _prepare_out(out, args)
+    network = d2e.D2E_NETWORK
+    if args.latent_dim is not None:
+        network = dataclasses.replace(network, latent_dim=args.latent_dim)
+    config = d2e.D2EConfig(prior=args.prior or "igmm")
+    started = time.monotonic()
+    rollouts = load_rollouts(
+        args.bags, network.resolution, args.max_rollouts, task=args.task, window=args.window
+    )
+    load_seconds = time.monotonic() - started
+    if not torch.isfinite(rollouts.rewards).all():
+        raise ValueError(f"{args.bags} hold steps without a reward; d2e learns a reward GP")
+    print(
+        f"train: d2e, {rollouts.episodes} rollouts ({rollouts.transitions} transitions) of "
+        f"{args.bags}; {updates} updates; {config}",
+        file=sys.stderr,
+        flush=True,
+    )
+    from tqdm import tqdm
+
+    bar = tqdm(total=updates, unit="update", file=sys.stderr, dynamic_ncols=True)
+
+    def progress(k, parts) -> None:
+        bar.update(1)
+        if k % 10 == 0:
+            bar.set_postfix(loss=f"{parts['loss']:.1f}", rec=f"{parts['reconstruction']:.1f}")
+
+    held_out = max(1, min(10, rollouts.episodes // 5))
+    model, logs, validations = d2e.train(
+        rollouts,
+        network,
+        config,
+        updates,
+        seed=args.seed,
+        validation_episodes=held_out,
+        progress=progress,
+    )
+    bar.close()
+    seconds = time.monotonic() - started
+    cli = command_line(args).replace(" --config d2e", f" --config d2e --updates {updates}")
+    if args.prior:
+        cli += f" --prior {args.prior}"
+    record = {
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        "command": cli,
+        "recipe": "d2e",
+        "seed": args.seed,
+        "updates": updates,
+        "duration_s": seconds,
+        "load_s": load_seconds,
+        "task": args.task,
+        "source_bags": [{"path": str(b), "sha256": bag_digest(b)} for b in args.bags],
+        "episodes": rollouts.episodes,
+        "transitions": rollouts.transitions,
+        "validation": validations[-1],
+        "validations": validations,
+        "machine": {"threads": torch.get_num_threads(), "torch": torch.__version__},
+    }
+    checkpoint = d2e.save_model(model, out, record)
+    (out / "losses.json").write_text(json.dumps(logs))
+    plot_d2e(logs, validations, out / "losses.png", out / "components.png")
+    last = validations[-1]
+    print(f"train: d2e done in {seconds / 60:.1f} min, checkpoint {checkpoint} in {out}")
+    print(
+        f"  validation ({last['episodes']} held-out episodes, open loop from their first "
+        f"step): latent RMSE h1 {last['latent_rmse'][0]:.3f} h{last['horizon']} "
+        f"{last['latent_rmse'][-1]:.3f} (units of the latents' spread); image MAE "
+        f"h{last['horizon']} {last['image_mae'][-1]:.4f}"
+        + (
+            f"; {last['used_components']} mixture components used"
+            if "used_components" in last
+            else ""
+        )
+    )
+    print("  (a d2e model cannot drive evaluate, control or the planner yet)")
+
+
+def plot_d2e(logs: list[dict], validations: list[dict], losses: Path, components: Path) -> None:
+    """Loss terms per update and the validation curve; the mixture components' shares."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps = list(range(1, len(logs) + 1))
+    fig, axes = plt.subplots(1, 3, figsize=(13.2, 3.6))
+    axes[0].plot(steps, [p["reconstruction"] for p in logs], label="reconstruction")
+    axes[0].plot(steps, [p["kl"] for p in logs], label="KL terms")
+    axes[0].set(title="iGMM-VAE per observation", xlabel="update", yscale="log")
+    axes[0].legend()
+    axes[1].plot(steps, [p["transition_elbo"] for p in logs], label="transition")
+    axes[1].plot(steps, [p["reward_elbo"] for p in logs], label="reward")
+    axes[1].set(title="RGP ELBO per transition", xlabel="update", yscale="symlog")
+    axes[1].legend()
+    axes[2].plot(
+        [v["update"] for v in validations], [v["latent_rmse"][-1] for v in validations], "o-"
+    )
+    axes[2].set(title="held-out open-loop latent RMSE, h10", xlabel="update", yscale="log")
+    fig.tight_layout()
+    fig.savefig(losses, dpi=110)
+    plt.close(fig)
+    share = validations[-1].get("component_share")
+    if share:
+        fig, ax = plt.subplots(figsize=(5.5, 3.4))
+        ax.bar(range(1, len(share) + 1), share)
+        ax.axhline(0.01, color="k", linestyle="--", label="1 %: counted as used")
+        ax.set(
+            title=f"mixture components: {validations[-1]['used_components']} used",
+            xlabel="component (stick order)",
+            ylabel="mean responsibility",
+        )
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(components, dpi=110)
+        plt.close(fig)
