@@ -2,15 +2,16 @@
 latent states and actions.
 
 The transition GP predicts the latent step z_{t+1} - z_t from the lagged input
-x_t = (z_t, z_{t-1}, .., z_{t-L+1}, a_t, a_{t-1}, .., a_{t-L+1}) (lag L on states and actions,
+x_t = (z_t, .., z_{t-L+1}, a_{t-1}, .., a_{t-L+1}, a_t) (lag L on states and actions,
 D2E: L = 2), one independent GP per latent dimension with its own inducing points (Titsias's
 sparse variational bound, gpytorch's ``VariationalStrategy``); the reward GP predicts r_t from
 the same input. Before an episode's first step the history is the first latent repeated and zero
 actions, so an input never mixes two episodes (``pad_history``).
 
 The model-predictive planner and the actor see the lag-stacked state
-s_t = (z_t, .., z_{t-L+1}, a_{t-1}, .., a_{t-L+1}) (``state_dim`` = L D + (L - 1) K), whose step
-is the GP's mean for the new latent and a shift for the history (``RGPDynamics.step``).
+s_t = (z_t, .., z_{t-L+1}, a_{t-1}, .., a_{t-L+1}) (``state_dim`` = L D + (L - 1) K), so the
+GP input is (s_t, a_t) as in DLGPD; the step is the GP's mean for the new latent and a shift
+for the history (``RGPDynamics.step``).
 
 No ROS imports.
 """
@@ -65,7 +66,8 @@ def pad_history(
 def lagged_inputs(latents: torch.Tensor, actions: torch.Tensor, lag: int) -> torch.Tensor:
     """Inputs for the steps that have a full history: ``latents ... x N x D`` and ``actions
     ... x (N-1) x K`` (a_t between z_t and z_{t+1}) -> ``... x (N - lag) x lag (D + K)``, row j
-    the input of step t = j + lag - 1: (z_t, z_{t-1}, .., a_t, a_{t-1}, ..) (newest first).
+    the input of step t = j + lag - 1: (z_t, z_{t-1}, .., a_{t-1}, a_{t-2}, .., a_t), i.e. the
+    lag-stacked state followed by the current action (newest first within each part).
     Use ``pad_history`` first to get a row for every step of an episode."""
     n = latents.shape[-2]
     if actions.shape[-2] != n - 1:
@@ -75,7 +77,7 @@ def lagged_inputs(latents: torch.Tensor, actions: torch.Tensor, lag: int) -> tor
     steps = n - lag  # t = lag-1 .. n-2
     zs = [latents[..., lag - 1 - i : lag - 1 - i + steps, :] for i in range(lag)]
     acts = [actions[..., lag - 1 - i : lag - 1 - i + steps, :] for i in range(lag)]
-    return torch.cat(zs + acts, dim=-1)
+    return torch.cat(zs + acts[1:] + acts[:1], dim=-1)  # the current action last
 
 
 def step_targets(latents: torch.Tensor, lag: int) -> torch.Tensor:
@@ -157,8 +159,7 @@ class RGPDynamics(torch.nn.Module):
 
     def to_input(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Lag-stacked state ``N x state_dim`` and action ``N x K`` -> GP input ``N x in_dim``."""
-        lag, d = self.config.lag, self.latent_dim
-        return torch.cat([state[:, : lag * d], action, state[:, lag * d :]], dim=-1)
+        return torch.cat([state, action], dim=-1)
 
     def step(self, state: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """One imagined step of the lag-stacked state: (next state, reward), predictive means."""

@@ -33,13 +33,13 @@ def test_lagged_inputs_at_episode_starts_repeat_the_first_latent_and_zero_action
     x = lagged_inputs(zp, ap, lag=2)
     assert x.shape == (2, 5, input_dim(3, 2, 2))  # one row per transition of each episode
     for e in range(2):
-        # first step: (z_0, z_0, a_0, 0)
+        # first step: (z_0, z_0, 0, a_0): the state (z_t, z_{t-1}, a_{t-1}), then a_t
         torch.testing.assert_close(
-            x[e, 0], torch.cat([z[e, 0], z[e, 0], a[e, 0], torch.zeros(2, dtype=torch.float64)])
+            x[e, 0], torch.cat([z[e, 0], z[e, 0], torch.zeros(2, dtype=torch.float64), a[e, 0]])
         )
         for t in range(1, 5):
             torch.testing.assert_close(
-                x[e, t], torch.cat([z[e, t], z[e, t - 1], a[e, t], a[e, t - 1]])
+                x[e, t], torch.cat([z[e, t], z[e, t - 1], a[e, t - 1], a[e, t]])
             )
         # nothing of the other episode leaks in (its values are 100 apart; the pad is zero)
         assert torch.all((x[e, 1:] - 100 * e).abs() < 50)
@@ -53,10 +53,10 @@ def test_lag_three_and_lag_one():
     x3 = lagged_inputs(*pad_history(z, a, 3), lag=3)
     zero = torch.zeros(2, dtype=torch.float64)
     torch.testing.assert_close(
-        x3[0, 0], torch.cat([z[0, 0], z[0, 0], z[0, 0], a[0, 0], zero, zero])
+        x3[0, 0], torch.cat([z[0, 0], z[0, 0], z[0, 0], zero, zero, a[0, 0]])
     )
     torch.testing.assert_close(
-        x3[0, 2], torch.cat([z[0, 2], z[0, 1], z[0, 0], a[0, 2], a[0, 1], a[0, 0]])
+        x3[0, 2], torch.cat([z[0, 2], z[0, 1], z[0, 0], a[0, 1], a[0, 0], a[0, 2]])
     )
     x1 = lagged_inputs(*pad_history(z, a, 1), lag=1)
     torch.testing.assert_close(x1[0], torch.cat([z[0, :-1], a[0]], dim=-1))
