@@ -29,8 +29,13 @@ from gp_dynamics.data import Rollouts
 from gp_dynamics.rgp import RGPConfig, RGPDynamics, input_dim, lagged_inputs, step_targets
 
 PRIORS = ("igmm", "gaussian")
-# D2E's network: 64x64 frames, 4 conv layers and the fully connected heads, latent size 10
-D2E_NETWORK = NetworkConfig("paper", 64, (32, 64, 128, 256), 10, (128, 64, 32, 6))
+# D2E's network: 64x64 frames, 4 conv layers and the fully connected heads, latent size 10;
+# "fast": DLGPD's 32x32 CNN with D2E's latent size (a CPU budget: see the README)
+D2E_NETWORKS = {
+    "paper": NetworkConfig("paper", 64, (32, 64, 128, 256), 10, (128, 64, 32, 6)),
+    "fast": NetworkConfig("fast", 32, (16, 32, 64), 10, (64, 32, 16)),
+}
+D2E_NETWORK = D2E_NETWORKS["paper"]
 
 
 @dataclass(frozen=True)
@@ -164,7 +169,7 @@ def chunk_loss(
     t_elbo, r_elbo = model.dynamics.elbo(inputs, steps, batch.rewards.reshape(-1), num_data)
     loss = vae - cfg.transition_weight * t_elbo - cfg.reward_weight * r_elbo
     parts = {
-        "loss": float(loss),
+        "loss": float(loss.detach()),
         "reconstruction": float(terms["reconstruction"][real].mean()),
         "kl": float(terms["kl"][real].mean()),
         "transition_elbo": float(t_elbo),
@@ -199,7 +204,16 @@ def update(
 
 @torch.no_grad()
 def initialise_inducing(model: D2EModel, rollouts: Rollouts, generator: torch.Generator) -> None:
-    """Place the RGP's inducing inputs on encoded data: lagged inputs of random chunks."""
+    """Place the RGP's inducing inputs on encoded data (lagged inputs of random chunks) and
+    scale the reward GP to the data as DLGPD does: its constant mean the smallest reward (far
+    from the data the model expects the worst, not zero), outputscale the rewards' variance,
+    noise 0.2 x that."""
+    rewards = rollouts.rewards.float()
+    variance = float(rewards.var().clamp_min(1e-4))
+    reward_gp = model.dynamics.reward
+    reward_gp.mean_module.constant.fill_(float(rewards.min()))
+    reward_gp.covar_module.outputscale = variance
+    model.dynamics.reward_likelihood.noise = 0.2 * variance
     c = model.config
     m = c.rgp.inducing
     batch = sample_chunks(

@@ -29,7 +29,7 @@ from gpytorch.constraints import GreaterThan
 class RGPConfig:
     lag: int = 2
     inducing: int = 64
-    noise_init: float = 0.01
+    noise_init: float = 0.2  # the transition GPs' noise variance at the start (DLGPD's)
 
     def __post_init__(self) -> None:
         if self.lag < 1:
@@ -88,7 +88,7 @@ def step_targets(latents: torch.Tensor, lag: int) -> torch.Tensor:
 class SparseGP(gpytorch.models.ApproximateGP):
     """``outputs`` independent sparse variational GPs (zero mean, RBF-ARD, own inducing points)
     on ``in_dim`` inputs, predicting ``N x outputs``; ``outputs`` = None: one GP predicting
-    ``N``."""
+    ``N`` with a fixed constant mean."""
 
     def __init__(self, in_dim: int, outputs: int | None, inducing: torch.Tensor) -> None:
         batch = torch.Size([outputs]) if outputs else torch.Size([])
@@ -107,7 +107,11 @@ class SparseGP(gpytorch.models.ApproximateGP):
             )
         super().__init__(strategy)
         self.outputs = outputs
-        self.mean_module = gpytorch.means.ZeroMean(batch_shape=batch)
+        if outputs:  # latent steps: zero mean (the next latent defaults to the current one)
+            self.mean_module = gpytorch.means.ZeroMean(batch_shape=batch)
+        else:  # reward: a constant, fixed (set from the data, see d2e.initialise_inducing)
+            self.mean_module = gpytorch.means.ConstantMean()
+            self.mean_module.constant.requires_grad_(False)
         self.covar_module = gpytorch.kernels.ScaleKernel(
             gpytorch.kernels.RBFKernel(ard_num_dims=in_dim, batch_shape=batch),
             batch_shape=batch,

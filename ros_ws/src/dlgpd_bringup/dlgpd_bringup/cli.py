@@ -453,6 +453,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="d2e: world-model updates (each on 50 chunks of 10 steps; default 1000)",
     )
     tr.add_argument(
+        "--network",
+        choices=["paper", "fast"],
+        default=None,
+        help="d2e: D2E's 64x64 network (default) or DLGPD's 32x32 fast CNN (about 5x less time "
+        "per update), both with latent size 10 unless --latent-dim",
+    )
+    tr.add_argument(
         "--prior",
         choices=["igmm", "gaussian"],
         default=None,

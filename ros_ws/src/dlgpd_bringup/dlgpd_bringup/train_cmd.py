@@ -191,7 +191,9 @@ def run_training(args) -> None:
     verdict says unfit."""
     if args.retries < 0:
         raise ValueError(f"--retries must be >= 0, got {args.retries}")
-    d2e_only = [f for f in ("--updates", "--prior") if getattr(args, f[2:], None) is not None]
+    d2e_only = [
+        f for f in ("--updates", "--prior", "--network") if getattr(args, f[2:], None) is not None
+    ]
     if args.config == "d2e":
         _train_d2e(args)
         return
@@ -418,7 +420,7 @@ def _train_d2e(args) -> None:
         raise ValueError(f"--updates must be >= 1, got {updates}")
     out = Path(args.out)
     _prepare_out(out, args)
-    network = d2e.D2E_NETWORK
+    network = d2e.D2E_NETWORKS[args.network or "paper"]
     if args.latent_dim is not None:
         network = dataclasses.replace(network, latent_dim=args.latent_dim)
     config = d2e.D2EConfig(prior=args.prior or "igmm")
@@ -457,8 +459,9 @@ def _train_d2e(args) -> None:
     bar.close()
     seconds = time.monotonic() - started
     cli = command_line(args).replace(" --config d2e", f" --config d2e --updates {updates}")
-    if args.prior:
-        cli += f" --prior {args.prior}"
+    for flag, value in (("--network", args.network), ("--prior", args.prior)):
+        if value:
+            cli += f" {flag} {value}"
     record = {
         "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
         "command": cli,
