@@ -248,12 +248,16 @@ def test_tiny_d2e_train_writes_a_checkpoint_that_evaluate_refuses_by_name(tmp_pa
         "4",
         "--seed",
         "1",
+        "--network",
+        "fast",
     )
     assert result.returncode == 0, result.stderr[-2000:]
     record = json.loads((out / "model.json").read_text())
     assert record["family"] == "d2e" and record["updates"] == 3
-    assert record["command"].endswith(" --config d2e --updates 3 --seed 1 --latent-dim 4")
-    assert record["network"]["latent_dim"] == 4 and record["network"]["resolution"] == 64
+    assert record["command"].endswith(
+        " --config d2e --updates 3 --seed 1 --latent-dim 4 --network fast"
+    )
+    assert record["network"]["latent_dim"] == 4 and record["network"]["resolution"] == 32
     assert 1 <= record["validation"]["used_components"] <= 12
     for name in ("losses.png", "components.png", "model.safetensors"):
         assert (out / name).stat().st_size > 1000
