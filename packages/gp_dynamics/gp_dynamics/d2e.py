@@ -247,28 +247,15 @@ def _identity_normalisation(model: D2EModel) -> None:
 def save_model(model: D2EModel, folder, record: dict) -> str:
     """Write ``model.safetensors`` and ``model.json`` (format as DLGPD's, ``family: d2e``);
     returns the checkpoint id."""
-    import hashlib
-    import json
-    from pathlib import Path
+    from latent_encoder.checkpoint import write_checkpoint
 
-    from latent_encoder.checkpoint import FORMAT, RECORD, WEIGHTS
-    from safetensors.torch import save_file
-
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    tensors = {k: v.detach().contiguous().clone() for k, v in model.state_dict().items()}
-    save_file(tensors, str(folder / WEIGHTS), metadata={"format": FORMAT})
-    digest = hashlib.sha256((folder / WEIGHTS).read_bytes()).hexdigest()[:16]
-    full = {
-        "format": FORMAT,
+    header = {
         "family": FAMILY,
-        "checkpoint_id": digest,
         "network": model.network.to_dict(),
         "action_dim": model.action_dim,
         "d2e": model.config.to_dict(),
-    } | record
-    (folder / RECORD).write_text(json.dumps(full, indent=2))
-    return digest
+    }
+    return write_checkpoint(folder, model, header | record)
 
 
 def config_from_dict(d: dict) -> D2EConfig:

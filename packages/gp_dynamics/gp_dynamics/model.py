@@ -7,8 +7,6 @@ part of the checkpoint, so a loaded model needs no training data to encode consi
 
 from __future__ import annotations
 
-import hashlib
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,9 +18,9 @@ from latent_encoder.checkpoint import (  # noqa: F401 (CheckpointError is re-exp
     CheckpointError,
     load_state,
     read_checkpoint,
+    write_checkpoint,
 )
 from latent_encoder.networks import Decoder, Encoder, NetworkConfig
-from safetensors.torch import save_file
 from torch import nn
 
 from gp_dynamics.gps import RewardGP, TransitionGP, hyperparameters
@@ -81,21 +79,13 @@ class DLGPDModel(nn.Module):
     # -- checkpoint -------------------------------------------------------------------------
     def save(self, folder: str | Path, record: dict) -> str:
         """Write weights and JSON record; returns the checkpoint id (hash of the weights)."""
-        folder = Path(folder)
-        folder.mkdir(parents=True, exist_ok=True)
-        tensors = {k: v.detach().contiguous().clone() for k, v in self.state_dict().items()}
-        save_file(tensors, str(folder / WEIGHTS), metadata={"format": FORMAT})
-        digest = hashlib.sha256((folder / WEIGHTS).read_bytes()).hexdigest()[:16]
-        full = {
-            "format": FORMAT,
-            "checkpoint_id": digest,
+        header = {
             "network": self.network.to_dict(),
             "action_dim": self.action_dim,
             "normalisation": {"mean": self.latent_mean.tolist(), "std": self.latent_std.tolist()},
             "minimum_reward": float(self.minimum_reward),
-        } | record
-        (folder / RECORD).write_text(json.dumps(full, indent=2))
-        return digest
+        }
+        return write_checkpoint(folder, self, header | record)
 
 
 @dataclass

@@ -38,6 +38,22 @@ def read_checkpoint(folder: str | Path) -> tuple[dict, dict[str, torch.Tensor]]:
     )
 
 
+def write_checkpoint(folder: str | Path, module: torch.nn.Module, record: dict) -> str:
+    """Write ``module``'s tensors to ``folder/model.safetensors`` and ``record`` (with the format
+    and the checkpoint id, the first 16 hex digits of the file's sha256, first) to
+    ``folder/model.json``; returns the checkpoint id."""
+    from safetensors.torch import save_file
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    tensors = {k: v.detach().contiguous().clone() for k, v in module.state_dict().items()}
+    save_file(tensors, str(folder / WEIGHTS), metadata={"format": FORMAT})
+    digest = hashlib.sha256((folder / WEIGHTS).read_bytes()).hexdigest()[:16]
+    full = {"format": FORMAT, "checkpoint_id": digest} | record
+    (folder / RECORD).write_text(json.dumps(full, indent=2))
+    return digest
+
+
 def read_hashed(
     weights: Path,
     record_path: Path,
