@@ -288,6 +288,7 @@ def validate(model: D2EModel, val_set: Rollouts, horizon: int = 10) -> dict:
     padded as at an episode start) the RGP mean is rolled ``horizon`` steps with the recorded
     actions; latent RMSE in units of the latents' per-dimension spread, image MAE of the decoded
     prediction, reward RMSE along the way, and the mixture components the data use."""
+    was_training = model.training
     model.eval()
     obs = val_set.observations(slice(None))
     e, t1 = obs.shape[:2]
@@ -321,7 +322,7 @@ def validate(model: D2EModel, val_set: Rollouts, horizon: int = 10) -> dict:
         share = terms["responsibilities"].mean(0)
         out["component_share"] = [round(float(s), 4) for s in share]
         out["used_components"] = used_components(terms["responsibilities"])
-    model.train()
+    model.train(was_training)
     return out
 
 
