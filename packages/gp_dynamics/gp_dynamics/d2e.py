@@ -169,11 +169,11 @@ def chunk_loss(
     t_elbo, r_elbo = model.dynamics.elbo(inputs, steps, batch.rewards.reshape(-1), num_data)
     loss = vae - cfg.transition_weight * t_elbo - cfg.reward_weight * r_elbo
     parts = {
-        "loss": float(loss.detach()),
-        "reconstruction": float(terms["reconstruction"][real].mean()),
-        "kl": float(terms["kl"][real].mean()),
-        "transition_elbo": float(t_elbo),
-        "reward_elbo": float(r_elbo),
+        "loss": loss.item(),
+        "reconstruction": terms["reconstruction"][real].mean().item(),
+        "kl": terms["kl"][real].mean().item(),
+        "transition_elbo": t_elbo.item(),
+        "reward_elbo": r_elbo.item(),
     }
     if "responsibilities" in terms:
         parts["used_components"] = used_components(terms["responsibilities"][real].detach())
