@@ -510,14 +510,22 @@ def plot_d2e(logs: list[dict], validations: list[dict], losses: Path, components
     axes[0].plot(steps, [p["kl"] for p in logs], label="KL terms")
     axes[0].set(title="iGMM-VAE per observation", xlabel="update", yscale="log")
     axes[0].legend()
-    axes[1].plot(steps, [p["transition_elbo"] for p in logs], label="transition")
-    axes[1].plot(steps, [p["reward_elbo"] for p in logs], label="reward")
-    axes[1].set(title="RGP ELBO per transition", xlabel="update", yscale="symlog")
+    elbos = [(p["transition_elbo"], p["reward_elbo"]) for p in logs]
+    axes[1].plot(steps, [t for t, _ in elbos], label="transition")
+    axes[1].plot(steps, [r for _, r in elbos], label="reward")
+    later = [v for pair in elbos[len(elbos) // 10 :] for v in pair]  # past the first 10 %
+    if later:
+        low, high = min(later), max(later)
+        pad = 0.1 * (high - low) + 1e-3
+        axes[1].set_ylim(low - pad, high + pad)
+    axes[1].set(title="RGP ELBO per transition (first 10 % cut)", xlabel="update")
     axes[1].legend()
     axes[2].plot(
         [v["update"] for v in validations], [v["latent_rmse"][-1] for v in validations], "o-"
     )
-    axes[2].set(title="held-out open-loop latent RMSE, h10", xlabel="update", yscale="log")
+    axes[2].set(
+        title="held-out open-loop latent RMSE, h10", xlabel="update", ylabel="latent spreads"
+    )
     fig.tight_layout()
     fig.savefig(losses, dpi=110)
     plt.close(fig)
