@@ -99,7 +99,6 @@ class D2EModel(nn.Module):
         logits = self.decoder(z)
         out = {
             "z": z,
-            "mean": mean,
             "reconstruction": F.binary_cross_entropy_with_logits(logits, obs, reduction="none")
             .flatten(1)
             .sum(-1),
@@ -124,6 +123,13 @@ class Chunks:
     real: torch.Tensor
     actions: torch.Tensor
     rewards: torch.Tensor
+
+    def fill_history(self, z: torch.Tensor) -> torch.Tensor:
+        """Latents ``B x n x D`` of the chunks' observations with each position before its
+        episode's first step set to that step's latent (``rgp.pad_history``'s rule)."""
+        first = (~self.real).sum(1)  # index of the first real observation in each chunk
+        z_first = z[torch.arange(z.shape[0]), first]
+        return torch.where(self.real[..., None], z, z_first[:, None])
 
 
 def sample_chunks(
@@ -160,9 +166,7 @@ def chunk_loss(
     real = batch.real.reshape(-1)
     vae = (terms["reconstruction"] + terms["kl"])[real].mean()
     z = terms["z"].reshape(b, n, -1)
-    first = (~batch.real).sum(1)  # index of the first real observation in each chunk
-    z_first = z[torch.arange(b), first]
-    z = torch.where(batch.real[..., None], z, z_first[:, None])  # history = the first latent
+    z = batch.fill_history(z)
     inputs = lagged_inputs(z, batch.actions, lag)
     inputs = inputs.reshape(-1, inputs.shape[-1])
     steps = step_targets(z, lag).reshape(-1, model.latent_dim)
@@ -222,8 +226,7 @@ def initialise_inducing(model: D2EModel, rollouts: Rollouts, generator: torch.Ge
     b, n = batch.obs.shape[:2]
     mean, _ = model.encoder(batch.obs.reshape(b * n, *batch.obs.shape[2:]))
     z = mean.reshape(b, n, -1)
-    first = (~batch.real).sum(1)
-    z = torch.where(batch.real[..., None], z, z[torch.arange(b), first][:, None])
+    z = batch.fill_history(z)
     x = lagged_inputs(z, batch.actions, c.rgp.lag)
     rows = x[torch.arange(b), torch.randint(x.shape[1], (b,), generator=generator)]
     for gp in (model.dynamics.transition, model.dynamics.reward):
@@ -293,8 +296,9 @@ def validate(model: D2EModel, val_set: Rollouts, horizon: int = 10) -> dict:
     obs = val_set.observations(slice(None))
     e, t1 = obs.shape[:2]
     flat = obs.reshape(e * t1, *obs.shape[2:])
-    mean, _ = model.encoder(flat)
-    truth = mean.reshape(e, t1, -1)
+    features = model.encoder.features(flat)
+    z_mean, z_std = model.encoder.heads(features)
+    truth = z_mean.reshape(e, t1, -1)
     spread = truth.reshape(-1, model.latent_dim).std(0).clamp_min(1e-6)
     horizon = min(horizon, t1 - 1)
     lag = model.config.rgp.lag
@@ -316,9 +320,7 @@ def validate(model: D2EModel, val_set: Rollouts, horizon: int = 10) -> dict:
         "reward_rmse_open_loop": reward_rmse,
     }
     if model.prior is not None:
-        h = model.encoder.features(flat)
-        z_mean, z_std = model.encoder.heads(h)
-        terms = model.prior.kl_terms(z_mean, z_mean, z_std, model.prior.posterior(h))
+        terms = model.prior.kl_terms(z_mean, z_mean, z_std, model.prior.posterior(features))
         share = terms["responsibilities"].mean(0)
         out["component_share"] = [round(float(s), 4) for s in share]
         out["used_components"] = used_components(terms["responsibilities"])
@@ -336,8 +338,9 @@ def train(
     validate_every: int = 100,
     progress=None,
 ) -> tuple[D2EModel, list[dict], list[dict]]:
-    """Train the world model offline for ``updates`` paper updates on all but the last
-    ``validation_episodes`` rollouts, validating on those every ``validate_every`` updates.
+    """Train the world model offline for ``updates`` paper updates on all but
+    ``validation_episodes`` rollouts (drawn by the seed), validating on those every
+    ``validate_every`` updates.
     Returns (model, per-update logs, validations)."""
     if rollouts.episodes <= validation_episodes:
         raise ValueError(
