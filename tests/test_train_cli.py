@@ -104,21 +104,27 @@ def test_tiny_train_and_evaluate_end_to_end(tmp_path, ros_domain):
 
 @pytest.mark.slow
 def test_retries_train_the_next_seed_while_unfit_and_keep_the_best(tmp_path, ros_domain):
-    """One epoch is never fit: --retries 1 trains seeds 5 and 6, keeps the better verdict
-    margin in OUT with both attempts listed; the same command with --resume reuses both."""
+    """Ten epochs are never fit: --retries 1 trains seeds 5 and 1005, each stopped by a plateau
+    check no run passes, keeps the better verdict margin in OUT with both attempts listed; the
+    same command with --resume reuses both."""
     from gp_dynamics.model import load_model
 
     bag = tmp_path / "explore"
     assert dlgpd("explore", "--episodes", "12", "--bag", bag, "--seed", "4").returncode == 0
     out = tmp_path / "model"
-    args = ["train", "--bags", bag, "--out", out, "--epochs", "1", "--batch", "112"]
+    args = ["train", "--bags", bag, "--out", out, "--batch", "112", "--epochs", "12"]
+    args += ["--plateau-check", "10", "--plateau-drop", "0.99"]
     result = dlgpd(*args, "--seed", "5", "--retries", "1")
     assert result.returncode == 0, result.stderr[-2000:]
-    assert "attempt seed 5 judged NOT FIT; retrying with seed 6 (1 left)" in result.stdout
-    assert "attempt seed 6 judged NOT FIT; no retries left" in result.stdout
+    assert "attempt seed 5 judged NOT FIT; retrying with seed 1005 (1 left)" in result.stdout
+    assert "attempt seed 1005 judged NOT FIT; no retries left" in result.stdout
+    assert result.stdout.count("stuck, stopped after 10 epochs") == 2
+    assert "training stopped after epoch 10" in result.stdout
     record = json.loads((out / "model.json").read_text())
     attempts = record["attempts"]
-    assert [a["seed"] for a in attempts] == [5, 6] and not any(a["fit"] for a in attempts)
+    assert [a["seed"] for a in attempts] == [5, 1005] and not any(a["fit"] for a in attempts)
+    assert all(a["stopped_on_plateau"] for a in attempts)
+    assert "--plateau-check 10 --plateau-drop 0.99" in record["command"]
 
     from gp_dynamics.fitness import margin
 

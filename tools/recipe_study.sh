@@ -38,10 +38,13 @@ for model in sorted(glob.glob(f"{out}/models/*/model.json")):
     if not eps:
         continue
     fit = record["fitness"]
+    attempts = record.get("attempts") or [{"minutes": record["duration_s"] / 60}]
     rows.append({
         "run": run,
         "checkpoint_id": record["checkpoint_id"],
-        "train_minutes": round(record["duration_s"] / 60, 1),
+        "train_minutes": round(sum(a["minutes"] for a in attempts), 1),  # every attempt's
+        "attempts": len(attempts),
+        "kept_seed": record["seed"],
         "fit": fit["fit"],
         "latent_rmse_h10": round(fit["latent_rmse"], 3),
         "image_mae_h10": round(fit["image_mae"], 4),
@@ -57,10 +60,10 @@ summary = {
     "verdict_agrees": sum(r["fit"] == (r in good) for r in rows),
 }
 json.dump(summary, open(f"{out}/summary.json", "w"), indent=1)
-print("| run | minutes | latent RMSE h10 | image MAE h10 | verdict | epoch kept | swing-ups | mean return |")
+print("| run | minutes (attempts) | latent RMSE h10 | image MAE h10 | verdict | epoch kept | swing-ups | mean return |")
 print("|---|---|---|---|---|---|---|---|")
 for r in rows:
-    print(f"| {r['run']} | {r['train_minutes']} | {r['latent_rmse_h10']} | {r['image_mae_h10']} | "
+    print(f"| {r['run']} | {r['train_minutes']} ({r['attempts']}) | {r['latent_rmse_h10']} | {r['image_mae_h10']} | "
           f"{'fit' if r['fit'] else 'NOT FIT'} | {r['chosen_epoch']} | {r['successes']}/{r['trials']} | "
           f"{r['mean_return']} |")
 print(f"{len(good)}/{len(rows)} runs swing up >= 8/9; the verdict agrees on {summary['verdict_agrees']}/{len(rows)}")

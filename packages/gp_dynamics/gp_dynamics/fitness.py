@@ -26,7 +26,7 @@ groups. Three later runs on freshly recorded bags agree with it: 0.338 (5/9, unf
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 # Thresholds (normalised latent units, pixel intensity in [0, 1]) at the validation horizon, on
 # VERDICT_EPISODES episodes outside the GP evidence.
@@ -99,6 +99,16 @@ def verdict(validation: dict) -> Verdict:
             0,
         )
     judged = validation.get("verdict_set")
+    plateau = validation.get("plateau_check") or {}
+    if judged and plateau.get("stuck"):
+        numbers = judge(judged["latent_rmse"][-1], judged["image_mae"][-1], judged["horizon"])
+        stuck = (
+            f"training stopped after epoch {plateau['epoch']}: the reconstruction was stuck on a "
+            f"plateau ({plateau['reconstruction']:.1f} against "
+            f"{plateau['half_way_reconstruction']:.1f} at epoch {plateau['half_way_epoch']}, a "
+            f"fall under {plateau['drop']:.0%}): retrain with another --seed (or --retries)"
+        )
+        return replace(numbers, fit=False, reasons=(stuck, *numbers.reasons))
     if judged:
         return judge(judged["latent_rmse"][-1], judged["image_mae"][-1], judged["horizon"])
     return judge(

@@ -43,6 +43,35 @@ def _half_cosine(first: float, last: float, epoch: int, epochs: int) -> float:
     return last + 0.5 * (first - last) * (1.0 + math.cos(math.pi * progress))
 
 
+# epochs whose lowest reconstruction the plateau check compares (TrainConfig.plateau_check)
+PLATEAU_WINDOW = 5
+
+
+def plateau_stuck(reconstructions: list[float], check: int, drop: float) -> dict:
+    """The plateau check after epoch ``check`` (1-based) of a run's per-epoch reconstruction
+    terms: ``ratio`` = the lowest of epochs ``check - PLATEAU_WINDOW + 1 .. check`` over the
+    lowest of the ``PLATEAU_WINDOW`` epochs up to ``check // 2``; ``stuck`` when it is above
+    ``1 - drop`` (the reconstruction did not fall by ``drop`` over the second half)."""
+    if len(reconstructions) < check or check < 2 * PLATEAU_WINDOW:
+        raise ValueError(
+            f"the plateau check after epoch {check} needs {check} >= {2 * PLATEAU_WINDOW} "
+            f"epochs, got {len(reconstructions)}"
+        )
+    half = check // 2
+    recent = min(reconstructions[check - PLATEAU_WINDOW : check])
+    earlier = min(reconstructions[half - PLATEAU_WINDOW : half])
+    ratio = recent / earlier if earlier > 0 else float("inf")
+    return {
+        "epoch": check,
+        "reconstruction": recent,
+        "half_way_epoch": half,
+        "half_way_reconstruction": earlier,
+        "ratio": ratio,
+        "drop": drop,
+        "stuck": not ratio <= 1.0 - drop,
+    }
+
+
 # how the candidate phase ranks initialisations (TrainConfig.candidate_score)
 CANDIDATE_SCORES = ("verdict", "loss")
 
@@ -92,6 +121,13 @@ class TrainConfig:
     (the held-out open-loop verdict margin) or ``loss`` (the training objective of the
     candidate's last epoch: the classic best-of-restarts rule; runs that control leave the
     auto-encoder's blank plateau within a few epochs, runs that fail stay on it for 10-15).
+    ``plateau_check``: after this epoch (0: never) the run stops when its reconstruction term is
+    stuck - the lowest of its last ``PLATEAU_WINDOW`` epochs is not at least ``plateau_drop``
+    (a fraction) below the lowest of the ``PLATEAU_WINDOW`` epochs up to half-way
+    (``plateau_stuck``); a stopped run is judged unfit, so ``dlgpd train --retries`` moves on to
+    the next seed without spending the rest of the epochs. The runs of issue 15's study that
+    control all sit on a reconstruction plateau (about 250 for the pendulum) until epoch 40-55
+    and are 28-29 % below it by epoch 70; the one that never left it was 3 % below.
     """
 
     network: str = "fast"
@@ -119,6 +155,8 @@ class TrainConfig:
     sample_noise: float = 0.0
     motion_weight: float = 0.0
     initial_std: float | None = None
+    plateau_check: int = 0
+    plateau_drop: float = 0.1
 
     def __post_init__(self) -> None:
         if self.network not in CONFIGS:
@@ -166,6 +204,13 @@ class TrainConfig:
             )
         if not 0.0 <= self.select_from <= 1.0:
             raise ValueError(f"select_from must be in [0, 1], got {self.select_from}")
+        if self.plateau_check and not 2 * PLATEAU_WINDOW <= self.plateau_check <= self.epochs:
+            raise ValueError(
+                f"plateau_check must be 0 (off) or in [{2 * PLATEAU_WINDOW}, epochs = "
+                f"{self.epochs}], got {self.plateau_check}"
+            )
+        if not 0.0 < self.plateau_drop < 1.0:
+            raise ValueError(f"plateau_drop must be in (0, 1), got {self.plateau_drop}")
 
     def learning_rate_at(self, epoch: int) -> float:
         """The learning rate of ``epoch`` (0-based)."""
@@ -503,6 +548,7 @@ def train(
     selection: list[dict] = []  # the validated checkpoints: epoch and score
     best: dict | None = None  # the best of them: {"epoch", "score", "model"}
     candidates: list[dict] = []  # the candidate phase: seed and score of each
+    plateau: dict | None = None  # the plateau check's record once it ran
     first_epoch = 0
     if resume:
         if state_path is None:
@@ -516,6 +562,7 @@ def train(
         selection = state.get("selection", [])
         best = state.get("best")
         candidates = state.get("candidates", [])
+        plateau = state.get("plateau")
         first_epoch = int(state["epoch"])
         log(f"train: resumed after epoch {first_epoch} of {config.epochs} from {state_path}")
         for entry in logs:
@@ -564,7 +611,8 @@ def train(
         log(
             f"train: kept candidate {kept['index'] + 1} (seed {candidates[kept['index']]['seed']})"
         )
-    for epoch in range(first_epoch, config.epochs):
+    last_epoch = first_epoch if plateau is not None and plateau["stuck"] else config.epochs
+    for epoch in range(first_epoch, last_epoch):  # a resumed stopped run trains no further
         entry = _train_epoch(model, optimiser, generator, train_set, config, epoch)
         logs.append(entry)
         if n_val and config.selects_at(epoch + 1):
@@ -582,6 +630,17 @@ def train(
                 f"{score['margin']:.2f} (best {best['score']:.2f} at epoch {best['epoch']}; <= 1 "
                 "is fit)"
             )
+        if config.plateau_check and epoch + 1 == config.plateau_check:
+            plateau = plateau_stuck(
+                [e.reconstruction for e in logs], config.plateau_check, config.plateau_drop
+            )
+            log(
+                f"train: plateau check after epoch {epoch + 1}: reconstruction "
+                f"{plateau['reconstruction']:.1f} against {plateau['half_way_reconstruction']:.1f}"
+                f" at epoch {plateau['half_way_epoch']}, a fall of {1 - plateau['ratio']:.0%} "
+                f"(needed: {config.plateau_drop:.0%})"
+                + (": stuck on a plateau, the run stops here" if plateau["stuck"] else "")
+            )
         if state_path is not None:
             save_state(
                 state_path,
@@ -594,11 +653,14 @@ def train(
                     "selection": selection,
                     "best": best,
                     "candidates": candidates,
+                    "plateau": plateau,
                     "fingerprint": fingerprint or {},
                 },
             )
         if progress is not None:
             progress(entry)
+        if plateau is not None and plateau["stuck"]:
+            break
     if best is not None:
         model.load_state_dict(best["model"])
     model.eval()
@@ -617,6 +679,8 @@ def train(
         }
     if candidates:
         validation["candidates"] = candidates
+    if plateau is not None and n_val:
+        validation["plateau_check"] = plateau
     return model, logs, validation
 
 

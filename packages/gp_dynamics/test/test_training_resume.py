@@ -336,3 +336,67 @@ def test_candidates_can_be_ranked_by_their_training_loss(tiny_network):
     assert logs[1].loss == losses[kept]
     with pytest.raises(ValueError, match="candidate_score"):
         training.TrainConfig(candidate_score="best")
+
+
+def test_plateau_check_compares_the_lows_of_two_windows():
+    # a run that left its plateau (250) by epoch 70, and one that never did
+    left = [600.0] * 15 + [250.0] * 30 + [220.0] * 10 + [180.0] * 15
+    stayed = [600.0] * 15 + [250.0] * 45 + [244.0] * 10
+    check = training.plateau_stuck(left, 70, 0.1)
+    assert check["half_way_epoch"] == 35 and check["half_way_reconstruction"] == 250.0
+    assert check["reconstruction"] == 180.0 and check["ratio"] == pytest.approx(0.72)
+    assert not check["stuck"]
+    assert training.plateau_stuck(stayed, 70, 0.1)["stuck"]
+    assert not training.plateau_stuck(stayed, 70, 0.02)["stuck"]  # a 2.4 % fall is enough
+    # only the window lows count: one noisy epoch does not decide it
+    assert not training.plateau_stuck(left[:65] + [400.0] + left[66:], 70, 0.1)["stuck"]
+    with pytest.raises(ValueError, match="needs"):
+        training.plateau_stuck(left[:60], 70, 0.1)
+    with pytest.raises(ValueError, match="plateau_check must be 0"):
+        training.TrainConfig(epochs=100, plateau_check=5)
+    with pytest.raises(ValueError, match="plateau_check must be 0"):
+        training.TrainConfig(epochs=100, plateau_check=101)
+    with pytest.raises(ValueError, match="plateau_drop"):
+        training.TrainConfig(plateau_check=70, plateau_drop=1.0)
+
+
+def test_a_run_stuck_at_the_plateau_check_stops_unfit_and_resumes_stopped(tmp_path, tiny_network):
+    rollouts = fake(episodes=8)
+    # no run falls by 99 % between epochs 5 and 10: this one stops after epoch 10 of 14
+    stuck = training.TrainConfig(
+        **{**CONFIG.__dict__, "epochs": 14, "plateau_check": 10, "plateau_drop": 0.99}
+    )
+    lines = []
+    model, logs, validation = training.train(rollouts, stuck, log=lines.append)
+    assert [e.epoch for e in logs] == list(range(1, 11))
+    check = validation["plateau_check"]
+    assert check["stuck"] and check["epoch"] == 10 and check["half_way_epoch"] == 5
+    assert check["ratio"] == pytest.approx(
+        min(e.reconstruction for e in logs[5:]) / min(e.reconstruction for e in logs[:5])
+    )
+    assert any("stuck on a plateau, the run stops here" in line for line in lines)
+    judged = fitness.verdict(validation)
+    assert not judged.fit and judged.reasons[0].startswith("training stopped after epoch 10")
+    assert "--retries" in judged.reasons[0]
+    # a check that passes changes nothing: the run trains every epoch as without it
+    passing = training.TrainConfig(**{**stuck.__dict__, "plateau_drop": 1e-9, "epochs": 12})
+    plain = training.TrainConfig(**{**CONFIG.__dict__, "epochs": 12})
+    _, passed_logs, passed = training.train(rollouts, passing, log=lambda _: None)
+    _, plain_logs, _ = training.train(rollouts, plain, log=lambda _: None)
+    assert not passed["plateau_check"]["stuck"]
+    assert [e.loss for e in passed_logs] == [e.loss for e in plain_logs]
+    # a stopped run killed before its model was saved resumes as stopped: no more epochs
+    state = tmp_path / "train_state.pt"
+
+    def kill_at_ten(entry) -> None:
+        if entry.epoch == 10:
+            raise Killed
+
+    with pytest.raises(Killed):
+        training.train(rollouts, stuck, kill_at_ten, lambda _: None, state_path=state)
+    resumed, resumed_logs, again = training.train(
+        rollouts, stuck, None, lambda _: None, state_path=state, resume=True
+    )
+    assert len(resumed_logs) == 10 and again["plateau_check"] == check
+    for a, b in zip(model.state_dict().values(), resumed.state_dict().values(), strict=True):
+        assert torch.equal(a, b)

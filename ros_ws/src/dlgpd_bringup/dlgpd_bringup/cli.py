@@ -481,8 +481,24 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=0,
         metavar="N",
-        help="when the verdict says NOT FIT, train again with the next seed, up to N more "
-        "times (attempts in OUT/attempts/; the fit one, or else the best, is kept in OUT)",
+        help="when the verdict says NOT FIT, train again with seed + 1000, + 2000, ..., up to "
+        "N more times (attempts in OUT/attempts/; the fit one, or else the best, is kept in OUT)",
+    )
+    tr.add_argument(
+        "--plateau-check",
+        type=int,
+        default=None,
+        metavar="E",
+        help="after epoch E, stop the run (judged NOT FIT, so --retries moves on) when its "
+        "reconstruction term fell by less than --plateau-drop since epoch E/2: stuck on a "
+        "plateau (default: the recipe's, off)",
+    )
+    tr.add_argument(
+        "--plateau-drop",
+        type=float,
+        default=None,
+        metavar="F",
+        help="the fall --plateau-check needs, a fraction (default: the recipe's, 0.1)",
     )
     tr.add_argument(
         "--latent-dim",

@@ -125,6 +125,8 @@ RECIPE_FLAGS = (
     ("--candidates", "candidates"),
     ("--candidate-epochs", "candidate_epochs"),
     ("--candidate-score", "candidate_score"),
+    ("--plateau-check", "plateau_check"),
+    ("--plateau-drop", "plateau_drop"),
 )
 
 
@@ -182,6 +184,9 @@ def _prepare_out(out: Path, args) -> None:
     out.mkdir(parents=True, exist_ok=True)
 
 
+# retry k trains seed + k x this, so the retries of runs with seeds 0, 1, 2, ... never meet
+RETRY_SEED_STRIDE = 1000
+
 # copied from the kept attempt as they are; its model.json is written with the attempts list
 ATTEMPT_FILES = ("model.safetensors", "losses.json", "losses.png", "latents.png")
 
@@ -206,10 +211,10 @@ def run_training(args) -> None:
 
 
 def _train_with_retries(args) -> None:
-    """Train seed, seed + 1, ... (each attempt in OUT/attempts/seedS, a finished one reused and
-    an interrupted one resumed when the command is repeated with --resume) until one is judged
-    fit or the retries are spent; the fit one, or else the best by verdict margin, is copied
-    to OUT with the list of attempts in its model.json."""
+    """Train seed, seed + RETRY_SEED_STRIDE, ... (each attempt in OUT/attempts/seedS, a finished
+    one reused and an interrupted one resumed when the command is repeated with --resume) until
+    one is judged fit or the retries are spent; the fit one, or else the best by verdict margin,
+    is copied to OUT with the list of attempts in its model.json."""
     out = Path(args.out)
     if out.exists() and any(out.iterdir()) and not args.resume:
         if not args.force:
@@ -219,7 +224,7 @@ def _train_with_retries(args) -> None:
         raise ResumeError(f"nothing to resume in {out} (no attempts/ folder)")
     attempts = []
     for k in range(args.retries + 1):
-        seed = args.seed + k
+        seed = args.seed + RETRY_SEED_STRIDE * k
         folder = out / "attempts" / f"seed{seed}"
         if (folder / "model.json").is_file() and not (folder / STATE_FILE).is_file():
             record = json.loads((folder / "model.json").read_text())
@@ -238,7 +243,11 @@ def _train_with_retries(args) -> None:
         left = args.retries - k
         print(
             f"train: attempt seed {seed} judged NOT FIT; "
-            + (f"retrying with seed {seed + 1} ({left} left)" if left else "no retries left")
+            + (
+                f"retrying with seed {seed + RETRY_SEED_STRIDE} ({left} left)"
+                if left
+                else "no retries left"
+            )
         )
     seed, folder, record = min(
         attempts,
@@ -258,6 +267,9 @@ def _train_with_retries(args) -> None:
             "latent_rmse": r["fitness"]["latent_rmse"],
             "image_mae": r["fitness"]["image_mae"],
             "minutes": round(r["duration_s"] / 60, 2),
+            "stopped_on_plateau": bool(
+                ((r.get("validation") or {}).get("plateau_check") or {}).get("stuck")
+            ),
         }
         for s, _, r in attempts
     ]
@@ -395,6 +407,15 @@ def _train_one(args) -> None:
                 f"(held-out latent RMSE and image MAE over their limits) of "
                 f"{len(chosen['checkpoints'])} validated every "
                 f"{chosen['every']} epochs from epoch {chosen['from_epoch']}"
+            )
+        plateau = val.get("plateau_check")
+        if plateau:
+            print(
+                f"  plateau check after epoch {plateau['epoch']}: reconstruction "
+                f"{plateau['reconstruction']:.1f} against {plateau['half_way_reconstruction']:.1f}"
+                f" at epoch {plateau['half_way_epoch']} (a fall of {1 - plateau['ratio']:.0%}, "
+                f"needed {plateau['drop']:.0%}): "
+                + (f"stuck, stopped after {len(logs)} epochs" if plateau["stuck"] else "passed")
             )
     judged = verdict(validation)
     print(f"train: model judged {judged.summary()}")
