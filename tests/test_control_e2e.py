@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -204,8 +205,41 @@ def test_killed_gp_dynamics_is_respawned_while_the_planner_holds_zero(
     launcher = run_graph(control_nodes(root, mode="realtime", frames=800, dynamics_timeout=1.0))
     client.wait_ready(90.0)
     evidence = client.evidence.evidence_id
-    runner = threading.Thread(target=lambda: client.run_episode(5), daemon=True)
+    with episode_in_background(client, 5):
+        _respawn_checks(client, launcher, evidence)
+
+
+class _Stopped(Exception):
+    pass
+
+
+@contextlib.contextmanager
+def episode_in_background(client, seed: int, join: float = 30.0):
+    """Run ``client.run_episode(seed)`` in a thread; on leaving (the test passed or failed) the
+    episode's wait ends and the thread is joined, so no thread outlives its test's graph.
+    Yields the thread (``join`` it to wait for the episode's normal end)."""
+    stop = threading.Event()
+
+    def alive() -> None:
+        if stop.is_set():
+            raise _Stopped
+
+    def run() -> None:
+        try:
+            client.run_episode(seed, alive=alive)
+        except _Stopped:
+            pass
+
+    runner = threading.Thread(target=run, daemon=True)
     runner.start()
+    try:
+        yield runner
+    finally:
+        stop.set()
+        runner.join(join)
+
+
+def _respawn_checks(client, launcher, evidence) -> None:
     deadline = time.monotonic() + 60
     while sum(1 for p in client.plan_log if p[2] == "cem") < 10:
         assert time.monotonic() < deadline
@@ -258,26 +292,25 @@ def test_planner_method_switch_while_running_and_a_bad_value_is_refused(
         with client._lock:
             return [(p[0], p[2]) for p in client.plan_log]
 
-    runner = threading.Thread(target=lambda: client.run_episode(11), daemon=True)
-    runner.start()
-    deadline = time.monotonic() + 60
-    while sum(1 for _, m in methods() if m == "cem") < 20:
-        assert time.monotonic() < deadline
-        time.sleep(0.05)
-    refused = set_method("mppi")
-    assert not refused.successful and "method must be one of" in refused.reason
-    refused = set_method("policy")  # no policy_file given
-    assert not refused.successful and "needs policy_file" in refused.reason
-    answer = set_method("ilqr")
-    assert answer.successful, answer.reason
-    switched = time.monotonic()
-    while sum(1 for t, m in methods() if t > switched + 0.2) < 10:
-        assert time.monotonic() < deadline + 60, node_log(launcher, "planner")
-        time.sleep(0.05)
-    after = [m for t, m in methods() if t > switched + 0.2]
-    assert after and set(after) <= {"ilqr"}, set(after)  # from the next plan on, only ilqr
-    assert set_method("cem_ilqr").successful
-    runner.join(timeout=120)
+    with episode_in_background(client, 11) as runner:
+        deadline = time.monotonic() + 60
+        while sum(1 for _, m in methods() if m == "cem") < 20:
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        refused = set_method("mppi")
+        assert not refused.successful and "method must be one of" in refused.reason
+        refused = set_method("policy")  # no policy_file given
+        assert not refused.successful and "needs policy_file" in refused.reason
+        answer = set_method("ilqr")
+        assert answer.successful, answer.reason
+        switched = time.monotonic()
+        while sum(1 for t, m in methods() if t > switched + 0.2) < 10:
+            assert time.monotonic() < deadline + 60, node_log(launcher, "planner")
+            time.sleep(0.05)
+        after = [m for t, m in methods() if t > switched + 0.2]
+        assert after and set(after) <= {"ilqr"}, set(after)  # from the next plan on, only ilqr
+        assert set_method("cem_ilqr").successful
+        runner.join(timeout=120)  # the episode's normal end
     text = node_log(launcher, "planner")
     assert "method cem -> ilqr" in text and "method ilqr -> cem_ilqr" in text
     fixed = client._call(
