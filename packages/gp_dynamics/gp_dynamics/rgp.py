@@ -85,6 +85,18 @@ def step_targets(latents: torch.Tensor, lag: int) -> torch.Tensor:
     return latents[..., lag:, :] - latents[..., lag - 1 : -1, :]
 
 
+def shift(
+    state: torch.Tensor, action: torch.Tensor, z_step: torch.Tensor, lag: int, latent_dim: int
+) -> torch.Tensor:
+    """The next lag-stacked state: the newest latent moved by ``z_step``, the history shifted by
+    one (the current latent and ``action`` become the newest history). ``... x state_dim``."""
+    d, k = latent_dim, action.shape[-1]
+    z_next = state[..., :d] + z_step
+    history_z = state[..., : (lag - 1) * d]
+    history_a = torch.cat([action, state[..., lag * d :]], dim=-1)[..., : (lag - 1) * k]
+    return torch.cat([z_next, history_z, history_a], dim=-1)
+
+
 class SparseGP(gpytorch.models.ApproximateGP):
     """``outputs`` independent sparse variational GPs (zero mean, RBF-ARD, own inducing points)
     on ``in_dim`` inputs, predicting ``N x outputs``; ``outputs`` = None: one GP predicting
@@ -167,12 +179,8 @@ class RGPDynamics(torch.nn.Module):
 
     def step(self, state: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """One imagined step of the lag-stacked state: (next state, reward), predictive means."""
-        lag, d, k = self.config.lag, self.latent_dim, self.action_dim
         step, reward = self.predict(self.to_input(state, action))
-        z_next = state[:, :d] + step
-        history_z = state[:, : (lag - 1) * d]
-        history_a = torch.cat([action, state[:, lag * d :]], dim=-1)[:, : (lag - 1) * k]
-        return torch.cat([z_next, history_z, history_a], dim=-1), reward
+        return shift(state, action, step, self.config.lag, self.latent_dim), reward
 
     @staticmethod
     def initial_state(latents: torch.Tensor, actions: torch.Tensor, lag: int) -> torch.Tensor:
@@ -184,3 +192,80 @@ class RGPDynamics(torch.nn.Module):
         zs = [latents[:, -1 - i] for i in range(lag)]
         acts = [actions[:, -1 - i] for i in range(lag - 1)]
         return torch.cat(zs + acts, dim=-1)
+
+
+class RGPMean(torch.nn.Module):
+    """The RGP's predictive means in closed form, for planning and imagination.
+
+    A whitened sparse variational GP's predictive mean is m(x) = c + k(x, Z) L^{-T} m_u (Z the
+    inducing inputs, L the Cholesky factor of K_ZZ + jitter, m_u the variational mean; gpytorch's
+    ``VariationalStrategy``): a weighted sum of RBF bumps at the inducing points, so it is
+    evaluated here from fixed weights without gpytorch's per-call factorisation (equal to
+    ``RGPDynamics.predict`` to float precision; differentiable in the inputs). The hyperparameters
+    are copied when it is built: rebuild it after the GPs change.
+    """
+
+    def __init__(self, dynamics: RGPDynamics, dtype: torch.dtype = torch.float64) -> None:
+        super().__init__()
+        self.latent_dim, self.action_dim = dynamics.latent_dim, dynamics.action_dim
+        self.lag = dynamics.config.lag
+        parts = [_closed_form(dynamics.transition, dtype), _closed_form(dynamics.reward, dtype)]
+        names = ("points", "scales", "weights", "constants")
+        for name, values in zip(names, zip(*parts, strict=True), strict=True):
+            self.register_buffer(name, torch.cat(values))  # transition outputs, then the reward
+        self.input_dim = self.points.shape[-1]
+
+    @property
+    def state_dim(self) -> int:
+        return state_dim(self.latent_dim, self.action_dim, self.lag)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """GP inputs ``N x input_dim`` -> (latent steps ``N x D``, rewards ``N``)."""
+        u = x.to(self.points.dtype)[None] / self.scales[:, None]  # G x N x Din
+        z = self.points / self.scales[:, None]  # G x M x Din
+        sq = (u * u).sum(-1)[..., None] + (z * z).sum(-1)[:, None] - 2 * u @ z.transpose(1, 2)
+        out = (torch.exp(-0.5 * sq.clamp_min(0)) @ self.weights[..., None])[..., 0]  # G x N
+        out = out + self.constants[:, None]
+        return out[: self.latent_dim].T, out[self.latent_dim]
+
+    def step(self, state: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``RGPDynamics.step`` from the closed-form means: (next state, reward)."""
+        z_step, reward = self(torch.cat([state, action], dim=-1))
+        return shift(
+            state.to(z_step.dtype), action.to(z_step.dtype), z_step, self.lag, self.latent_dim
+        ), reward
+
+    def imagine(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``planner.actor``'s step: ``N x (state_dim + K)`` -> (next state, reward)."""
+        s = self.state_dim
+        return self.step(x[:, :s], x[:, s:])
+
+
+@torch.no_grad()
+def _closed_form(gp: SparseGP, dtype: torch.dtype):
+    """(inducing inputs ``G x M x Din``, lengthscales ``G x Din``, weights ``G x M`` with the
+    outputscale folded in, constant means ``G``) of a ``SparseGP`` (G = its outputs, or 1)."""
+    strategy = gp.variational_strategy
+    base = getattr(strategy, "base_variational_strategy", strategy)
+    if not bool(base.variational_params_initialized):
+        # gpytorch would reset the variational mean to the prior's on its first call
+        raise ValueError("the RGP was never evaluated or trained: its variational means are unset")
+    points = base.inducing_points.to(dtype)
+    mean_u = base._variational_distribution.variational_mean.to(dtype)
+    if points.ndim == 2:  # the reward GP: one output
+        points, mean_u = points[None], mean_u[None]
+    g = points.shape[0]
+    kernel = gp.covar_module
+    scales = kernel.base_kernel.lengthscale.to(dtype).reshape(g, -1)
+    outputscale = kernel.outputscale.to(dtype).reshape(g)
+    z = points / scales[:, None]
+    sq = (z * z).sum(-1)[..., None] + (z * z).sum(-1)[:, None] - 2 * z @ z.transpose(1, 2)
+    k_zz = outputscale[:, None, None] * torch.exp(-0.5 * sq.clamp_min(0))
+    jitter = base.jitter_val if base.jitter_val is not None else 1e-4
+    chol = torch.linalg.cholesky(k_zz + jitter * torch.eye(points.shape[1], dtype=dtype))
+    alpha = torch.linalg.solve_triangular(chol.transpose(1, 2), mean_u[..., None], upper=True)
+    if isinstance(gp.mean_module, gpytorch.means.ConstantMean):
+        constants = gp.mean_module.constant.to(dtype).reshape(1).expand(g)
+    else:
+        constants = torch.zeros(g, dtype=dtype)
+    return points, scales, outputscale[:, None] * alpha[..., 0], constants

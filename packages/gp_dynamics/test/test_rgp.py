@@ -5,6 +5,7 @@ import torch
 from gp_dynamics.rgp import (
     RGPConfig,
     RGPDynamics,
+    RGPMean,
     input_dim,
     lagged_inputs,
     pad_history,
@@ -115,3 +116,49 @@ def test_a_sparse_fit_learns_a_lagged_system():
         step, _ = model.predict(inputs)
     rmse = float((step - steps).pow(2).mean().sqrt())
     assert rmse < 0.3 * float(steps.std()), rmse
+    # the closed form predicts what gpytorch does, for the trained weights
+    model.eval()
+    with torch.no_grad():
+        step, reward = model.predict(inputs)
+    closed_step, closed_reward = RGPMean(model)(inputs)
+    torch.testing.assert_close(closed_step.float(), step, atol=2e-4, rtol=1e-3)
+    torch.testing.assert_close(closed_reward.float(), reward, atol=2e-4, rtol=1e-3)
+
+
+def test_the_closed_form_means_equal_gpytorch_for_several_outputs_and_step_alike():
+    torch.manual_seed(3)
+    d, k, lag = 3, 2, 2
+    din = input_dim(d, k, lag)
+    model = RGPDynamics(d, k, RGPConfig(lag=lag, inducing=16), torch.randn(16, din))
+    with pytest.raises(ValueError, match="never evaluated"):
+        RGPMean(model)  # gpytorch's first call would reset the variational means
+    with torch.no_grad():  # non-trivial hyperparameters and variational means for every GP
+        model.predict(torch.zeros(1, din))  # gpytorch initialises them on its first call
+        for gp in (model.transition, model.reward):
+            strategy = gp.variational_strategy
+            base = getattr(strategy, "base_variational_strategy", strategy)
+            base._variational_distribution.variational_mean.normal_()
+            base.inducing_points.add_(0.3 * torch.randn_like(base.inducing_points))
+            kernel = gp.covar_module
+            kernel.base_kernel.lengthscale = 0.5 + torch.rand_like(kernel.base_kernel.lengthscale)
+            kernel.outputscale = 0.5 + torch.rand_like(kernel.outputscale)
+        model.reward.mean_module.constant.fill_(-2.5)
+    model.eval()
+    closed = RGPMean(model)
+    assert closed.input_dim == din and closed.state_dim == state_dim(d, k, lag)
+    state, action = torch.randn(50, closed.state_dim), torch.rand(50, k) * 2 - 1
+    with torch.no_grad():
+        want_state, want_reward = model.step(state, action)
+    got_state, got_reward = closed.step(state, action)
+    torch.testing.assert_close(got_state.float(), want_state, atol=2e-4, rtol=1e-3)
+    torch.testing.assert_close(got_reward.float(), want_reward, atol=2e-4, rtol=1e-3)
+    assert (got_state[:, :d] - state[:, :d]).abs().max() > 0.1  # the steps are not all zero
+    # the actor's step: one N x (state_dim + K) input, differentiable in it
+    x = torch.cat([state, action], dim=1).double().requires_grad_(True)
+    nxt, reward = closed.imagine(x)
+    torch.testing.assert_close(nxt, got_state)
+    (nxt.sum() + reward.sum()).backward()
+    assert torch.isfinite(x.grad).all() and x.grad[:, d:].abs().sum() > 0
+    # the history part of the next state is a pure shift: z_t and a_t move down
+    torch.testing.assert_close(nxt[:, d : 2 * d], x[:, :d])
+    torch.testing.assert_close(nxt[:, 2 * d :], x[:, -k:])
