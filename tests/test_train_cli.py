@@ -238,7 +238,7 @@ def test_train_d2e_refuses_dlgpd_flags_and_the_reverse(tmp_path):
 
 
 @pytest.mark.slow
-def test_tiny_d2e_train_writes_a_checkpoint_that_evaluate_refuses_by_name(tmp_path, evidence_bags):
+def test_tiny_d2e_model_trains_learns_a_policy_and_runs_trials(tmp_path, evidence_bags):
     out = tmp_path / "d2e"
     result = dlgpd(
         "train",
@@ -268,5 +268,31 @@ def test_tiny_d2e_train_writes_a_checkpoint_that_evaluate_refuses_by_name(tmp_pa
     for name in ("losses.png", "components.png", "model.safetensors"):
         assert (out / name).stat().st_size > 1000
     assert "mixture components used" in result.stdout
-    result = dlgpd("evaluate", "--model", out, "--evidence", evidence_bags["standard"])
-    assert result.returncode == 2 and "is a d2e model" in result.stderr
+    bag = evidence_bags["standard"]
+    policy = tmp_path / "policy"
+    learned = dlgpd(
+        "train-policy", "--model", out, "--evidence", bag, "--updates", "20", "--out", policy
+    )
+    assert learned.returncode == 0, learned.stderr[-2000:]
+    assert "lag-stacked states (size 9)" in learned.stdout  # 2 latents of 4 and one action
+    policy_record = json.loads(policy.with_suffix(".json").read_text())
+    assert policy_record["family"] == "d2e" and policy_record["latent_dim"] == 9
+    assert policy_record["checkpoint_id"] == record["checkpoint_id"]
+    short = ["--episodes", "1", "--steps", "6", "--evidence", bag, "--json"]
+    for method, extra in (
+        ("policy", ["--policy", policy]),
+        ("cem", ["--candidates", "20", "--iterations", "2", "--horizon", "5"]),
+    ):
+        trial = dlgpd(
+            "evaluate", "--model", out, "--method", method, *extra, *short, tmp_path / method
+        )
+        assert trial.returncode == 0, trial.stderr[-2000:]
+        result = json.loads((tmp_path / method).read_text())
+        assert result["family"] == "d2e" and result["method"] == method
+        assert len(result["episodes"]) == 1 and len(result["episodes"][0]["rewards"]) == 6
+    refused = dlgpd("evaluate", "--model", out, "--evidence", bag, "--method", "ilqr")
+    assert refused.returncode != 0 and "no iLQR on the recurrent GP yet" in refused.stderr
+    refused = dlgpd("evaluate", "--model", out, "--evidence", bag, "--reward-samples", "3")
+    assert refused.returncode != 0 and "--reward-samples apply to DLGPD models" in refused.stderr
+    refused = dlgpd("judge", "--model", out, "--bags", bag)
+    assert refused.returncode == 2 and "is a d2e model" in refused.stderr

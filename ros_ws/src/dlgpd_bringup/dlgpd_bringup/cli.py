@@ -107,8 +107,11 @@ def _model_and_evidence_args(parser: argparse.ArgumentParser) -> None:
 
 
 def _cmd_train_policy(args: argparse.Namespace) -> int:
+    from dlgpd_bringup.d2e_cmd import model_family, run_train_policy_d2e
     from dlgpd_bringup.policy_cmd import run_train_policy
 
+    if model_family(args.model) == "d2e":
+        return run_train_policy_d2e(args)
     return run_train_policy(args)
 
 
@@ -185,8 +188,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from dlgpd_bringup.d2e_cmd import model_family, run_evaluation_d2e
     from dlgpd_bringup.evaluate_cmd import run_evaluation
 
+    if model_family(args.model) == "d2e":
+        return run_evaluation_d2e(args)
     return run_evaluation(args)
 
 

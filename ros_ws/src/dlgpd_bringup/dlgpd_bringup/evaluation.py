@@ -185,3 +185,65 @@ def summary(trials: list[Trial]) -> dict:
         "mean_return": float(np.mean([t.total for t in trials])) if trials else float("nan"),
         "successes": int(sum(t.success for t in trials)),
     }
+
+
+D2E_METHODS = ("cem", "policy")
+
+
+def run_d2e_trial(
+    model,
+    mean,
+    method: str,
+    cem_config: CEMConfig,
+    variant: str,
+    seed: int,
+    steps: int = TRIAL_STEPS,
+    task: str = "pendulum",
+    policy: PolicyRuntime | None = None,
+    plan_budget: float | None = None,
+    on_step: Callable[[np.ndarray, np.ndarray, np.ndarray, float], None] | None = None,
+) -> Trial:
+    """One trial on a D2E world model (``gp_dynamics.d2e``): each frame's encoder mean joins the
+    lag-stacked state (``LaggedState``), the actor (``method`` policy) or CEM on the RGP's
+    closed-form means (``mean``, an ``RGPMean``; ``method`` cem) picks the action.
+    ``on_step(image, state, action, reward)`` sees every step (the D2E loop records episodes
+    with it)."""
+    from gp_dynamics.d2e_control import LaggedState, rollout_objective
+
+    if method not in D2E_METHODS:
+        raise ValueError(f"a d2e model plans with {D2E_METHODS}, got {method!r}")
+    if method == "policy" and policy is None:
+        raise ValueError("method policy needs a policy (planner.actor.load_policy)")
+    env = TaskEnv(task, variant, image_size=64, seed=seed)
+    if env.task.action_dim != model.action_dim:
+        raise ValueError(
+            f"task {task} takes {env.task.action_dim} actions, the model {model.action_dim}"
+        )
+    env.reset("swingup")
+    stacker = FrameStacker(model.network.resolution)
+    history = LaggedState(model.latent_dim, model.action_dim, model.config.rgp.lag)
+    cem = CEM(cem_config, model.action_dim, seed=seed)
+    trial = Trial(seed, task=task)
+    try:
+        for _ in range(steps):
+            image = env.render()
+            obs = stacker.push(image)
+            trial.solved.append(env.solved())
+            started = time.perf_counter()
+            with torch.no_grad():
+                latent, _ = model.encoder(obs[None])
+            state = history.observe(latent[0].double().numpy())
+            if method == "policy":
+                action = policy.act(state)
+            else:
+                action = cem.plan(rollout_objective(mean, state), plan_budget).actions[0]
+            trial.plan_ms.append((time.perf_counter() - started) * 1e3)
+            action, _ = sanitize_action(np.asarray(action, dtype=float).reshape(-1), env.task)
+            history.acted(action)
+            reward = env.step(action).reward
+            trial.rewards.append(reward)
+            if on_step is not None:
+                on_step(image, state, action, reward)
+    finally:
+        env.close()
+    return trial

@@ -1,0 +1,217 @@
+"""`dlgpd train-policy` and `dlgpd evaluate` on a D2E model folder (``family: d2e``).
+
+A D2E model's recurrent GP is sparse and carries its own inducing points, so nothing is
+conditioned on evidence: the bags given as ``--evidence`` are the replay states the actor
+imagines from (train-policy), and are not used by evaluate. Control runs on the lag-stacked
+RGP state (``gp_dynamics.d2e_control``): method ``policy`` (the actor) or ``cem`` (CEM on the
+RGP's closed-form means); iLQR is not there yet for this family.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import time
+from pathlib import Path
+
+import torch
+from gp_dynamics.data import bag_digest, load_rollouts, select_rollouts
+
+
+def model_family(folder) -> str:
+    """The ``family`` a model folder's record names ("dlgpd" when it names none or cannot be
+    read: the DLGPD loader then says what is wrong with it)."""
+    try:
+        return json.loads((Path(folder) / "model.json").read_text()).get("family", "dlgpd")
+    except (OSError, ValueError, AttributeError):
+        return "dlgpd"
+
+
+def _load(args):
+    from gp_dynamics import d2e
+    from gp_dynamics.rgp import RGPMean
+
+    from sim_bridge.tasks import task_of_record
+
+    model, record = d2e.load_model(args.model)
+    return model, record, RGPMean(model.dynamics), task_of_record(record)
+
+
+def _refuse(args, flags: dict[str, object], command: str) -> None:
+    """Exit with a clear message when a DLGPD-only option was given for a d2e model."""
+    given = [flag for flag, default in flags.items() if getattr(args, flag, default) != default]
+    if given:
+        names = ", ".join("--" + f.replace("_", "-") for f in given)
+        raise SystemExit(
+            f"{command}: {names} apply to DLGPD models; {args.model} is a d2e model (its sparse "
+            "GPs carry their own inducing points and reward)"
+        )
+
+
+def run_train_policy_d2e(args: argparse.Namespace) -> int:
+    from gp_dynamics.d2e_control import encoded_states
+
+    from dlgpd_bringup.policy_cmd import _plot
+    from planner.actor import ActorConfig, save_policy, train_policy
+
+    _refuse(args, {"success_model": None, "inducing_points": None}, "train-policy")
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
+    model, record, mean, task = _load(args)
+    pool = load_rollouts(args.evidence, model.network.resolution, task=task.name)
+    chosen = select_rollouts(pool, args.max_rollouts, args.evidence_seed)
+    starts = encoded_states(model, chosen)
+    config = dataclasses.replace(
+        ActorConfig(),
+        **{
+            k: getattr(args, k)
+            for k in ("updates", "horizon", "gamma", "temperature", "seed")
+            if getattr(args, k) is not None
+        },
+    )
+    bound, k = task.action_bound, model.action_dim
+    out = Path(args.out or Path(args.model) / "policy").with_suffix(".safetensors")
+    print(
+        f"train-policy: d2e model {args.model} ({record['checkpoint_id']}), imagining from "
+        f"{starts.shape[0]} lag-stacked states (size {starts.shape[1]}) of {chosen.episodes} "
+        f"replay rollouts, on the RGP's means; {config}",
+        flush=True,
+    )
+    started = time.monotonic()
+
+    def progress(update: int, point: dict) -> None:
+        print(
+            f"  update {update:5d}: imagined return {point['imagined_return']:9.2f}, critic "
+            f"loss {point['critic_loss']:.4f} ({point['seconds']:.0f} s)",
+            flush=True,
+        )
+
+    trained = train_policy(
+        mean.imagine, starts, [-bound] * k, [bound] * k, config, progress=progress
+    )
+    saved = save_policy(
+        out,
+        trained,
+        {
+            "checkpoint_id": record["checkpoint_id"],
+            "model": str(args.model),
+            "family": "d2e",
+            "task": task.name,
+            "state": "lag-stacked (z_t .. z_t-L+1, a_t-1 .. a_t-L+1)",
+            "lag": model.config.rgp.lag,
+            "config": dataclasses.asdict(config),
+            "evidence": {
+                "bags": [{"path": str(b), "sha256": bag_digest(b)} for b in args.evidence],
+                "rollouts": chosen.episodes,
+                "evidence_seed": args.evidence_seed,
+                "use": "replay start states",
+            },
+            "reward": "dense",
+        },
+    )
+    _plot(out.with_suffix(".png"), trained.history, config.eval_steps)
+    print(
+        f"train-policy: {config.updates} updates in {time.monotonic() - started:.1f} s, "
+        f"imagined return {trained.history[0]['imagined_return']:.2f} -> "
+        f"{trained.history[-1]['imagined_return']:.2f}; wrote {out} (policy "
+        f"{saved['policy_id']})"
+    )
+    return 0
+
+
+def run_evaluation_d2e(args: argparse.Namespace) -> int:
+    from dlgpd_bringup.evaluate_cmd import cem_config
+    from dlgpd_bringup.evaluation import D2E_METHODS, run_d2e_trial, summary
+    from planner.actor import PolicyError, load_policy
+
+    _refuse(
+        args,
+        {
+            "reward_samples": 0,
+            "success_model": None,
+            "neural": None,
+            "value_gamma": None,
+            "terminal_weight": None,
+            "coast_steps": None,
+            "inducing_points": None,
+        },
+        "evaluate",
+    )
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
+    model, record, mean, task = _load(args)
+    task.variant(args.variant)
+    method = args.method or "cem"
+    if method not in D2E_METHODS:
+        raise SystemExit(
+            f"evaluate: a d2e model plans with --method {' or '.join(D2E_METHODS)} (no iLQR on "
+            f"the recurrent GP yet), got {method}"
+        )
+    policy = None
+    if method == "policy":
+        if not args.policy:
+            raise SystemExit("evaluate: --method policy needs --policy FILE (dlgpd train-policy)")
+        try:
+            policy = load_policy(args.policy, record["checkpoint_id"])
+        except PolicyError as exc:
+            raise SystemExit(f"evaluate: {exc}") from None
+    elif args.policy:
+        raise SystemExit("evaluate: --policy is used by --method policy only")
+    config = dataclasses.replace(
+        cem_config(args), action_low=-task.action_bound, action_high=task.action_bound
+    )
+    budget = args.plan_budget or None
+    print(
+        f"evaluate: d2e model {args.model} ({record['checkpoint_id']}), variant {args.variant}, "
+        f"method {method}"
+        + (f" ({args.policy}, policy {policy.policy_id})" if policy else "")
+        + (
+            f", CEM {config.candidates} x {config.iterations} h{config.horizon} on the RGP means"
+            if method == "cem"
+            else ""
+        )
+        + "; --evidence is not used (the RGP carries its own inducing points)",
+        flush=True,
+    )
+    trials = []
+    for k in range(args.episodes):
+        started = time.monotonic()
+        trial = run_d2e_trial(
+            model,
+            mean,
+            method,
+            config,
+            args.variant,
+            args.seed + k,
+            args.steps,
+            task=task.name,
+            policy=policy,
+            plan_budget=budget,
+        )
+        trials.append(trial)
+        print(
+            f"  episode {k} (seed {args.seed + k}): return {trial.total:9.1f}  "
+            f"success {str(trial.success):5}  ({time.monotonic() - started:.0f} s, "
+            f"plan {sum(trial.plan_ms) / len(trial.plan_ms):.1f} ms/step)",
+            flush=True,
+        )
+    result = summary(trials) | {
+        "model": str(args.model),
+        "family": "d2e",
+        "checkpoint_id": record["checkpoint_id"],
+        "task": task.name,
+        "variant": args.variant,
+        "method": method,
+        "cem": dataclasses.asdict(config) if method == "cem" else None,
+        "plan_budget": budget,
+        "policy": None
+        if policy is None
+        else {"path": str(args.policy), "policy_id": policy.policy_id, "record": policy.record},
+    }
+    print(
+        f"mean return {result['mean_return']:.1f}, successes {result['successes']}/{len(trials)}"
+    )
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(result, indent=2))
+    return 0
