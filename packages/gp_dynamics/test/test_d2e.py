@@ -1,11 +1,13 @@
-"""The D2E world model: chunks with their RGP history, and a tiny joint run that learns."""
+"""The D2E world model: chunks with their RGP history, a tiny joint run that learns, and control
+on it (the lag-stacked state of a stream, replay start states, CEM's objective)."""
 
 import numpy as np
 import pytest
 import torch
 from gp_dynamics import d2e
+from gp_dynamics.d2e_control import LaggedState, encoded_states, rollout_objective
 from gp_dynamics.data import from_episodes
-from gp_dynamics.rgp import RGPConfig
+from gp_dynamics.rgp import RGPConfig, RGPMean, lagged_inputs, pad_history
 from latent_encoder.igmm import IGMMConfig
 from latent_encoder.networks import NetworkConfig
 
@@ -118,3 +120,50 @@ def test_train_saves_a_checkpoint_that_loads_validates_and_is_refused_as_dlgpd(r
         rollouts, TINY, config, updates=20, seed=3, validation_episodes=4, validate_every=10
     )
     assert d2e.save_model(again, tmp_path / "m2", {"validation": last}) == checkpoint
+
+
+def test_the_stream_state_is_the_training_input_of_the_same_steps():
+    d, k, lag = 3, 2, 3
+    g = np.random.default_rng(0)
+    z, a = g.normal(size=(7, d)), g.normal(size=(6, k))
+    rows = lagged_inputs(*pad_history(torch.tensor(z), torch.tensor(a), lag), lag).numpy()
+    tracker = LaggedState(d, k, lag)
+    assert tracker.state_dim == rows.shape[1] - k
+    for t in range(6):
+        state = tracker.observe(z[t])
+        np.testing.assert_array_equal(state, rows[t, :-k])  # (z_t, z_t-1, z_t-2, a_t-1, a_t-2)
+        tracker.acted(a[t])
+    tracker.reset()  # a new episode: the history is its first latent again
+    np.testing.assert_array_equal(tracker.observe(z[3]), np.concatenate([z[3]] * 3 + [[0] * 4]))
+    with pytest.raises(RuntimeError, match="twice"):
+        tracker.observe(z[4])
+    with pytest.raises(ValueError, match="3 finite"):
+        LaggedState(d, k, lag).observe([0.0, np.nan, 1.0])
+    with pytest.raises(ValueError, match="2 values"):
+        tracker.acted([1.0])
+    one = LaggedState(d, k, 1)  # lag 1: the state is the latent alone
+    np.testing.assert_array_equal(one.observe(z[0]), z[0])
+
+
+def test_replay_states_and_the_cem_objective_follow_the_model():
+    rollouts = from_episodes([moving_dot(12, s) for s in range(6)], 16, ["b"], window=12)
+    config = d2e.D2EConfig(
+        igmm=IGMMConfig(components=4, style_dim=2), rgp=RGPConfig(inducing=8), chunk=5, chunks=8
+    )
+    model, _, _ = d2e.train(rollouts, TINY, config, updates=5, seed=0, validation_episodes=2)
+    states = encoded_states(model, rollouts)
+    assert states.shape == (6 * 12, 2 * 3 + 1)
+    # the first step's history is its own latent and a zero action
+    first = states[0]
+    torch.testing.assert_close(first[:3], first[3:6])
+    assert float(first[6]) == 0.0
+    mean = RGPMean(model.dynamics)
+    actions = torch.rand(4, 5, 1) * 2 - 1
+    objective = rollout_objective(mean, states[0].numpy())
+    returns = objective(actions)
+    s, total = states[:1].double().expand(4, -1), torch.zeros(4, dtype=torch.float64)
+    with torch.no_grad():
+        for t in range(5):
+            s, r = model.dynamics.step(s.float(), actions[:, t])
+            total += r.double()
+    torch.testing.assert_close(returns, total, atol=1e-3, rtol=1e-4)
