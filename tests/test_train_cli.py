@@ -296,3 +296,25 @@ def test_tiny_d2e_model_trains_learns_a_policy_and_runs_trials(tmp_path, evidenc
     assert refused.returncode != 0 and "--reward-samples apply to DLGPD models" in refused.stderr
     refused = dlgpd("judge", "--model", out, "--bags", bag)
     assert refused.returncode == 2 and "is a d2e model" in refused.stderr
+    # Dream to Explore's loop: world model, actor-critic, one real episode, per iteration
+    loop = tmp_path / "loop"
+    ran = dlgpd(
+        "d2e", "--init", out, "--bags", bag, "--out", loop, "--iterations", "2",
+        "--model-updates", "2", "--policy-updates", "3", "--steps", "30",
+    )  # fmt: skip
+    assert ran.returncode == 0, ran.stderr[-2000:]
+    curve = json.loads((loop / "curve.json").read_text())["curve"]
+    assert [c["iteration"] for c in curve] == [1, 2]
+    assert curve[1]["env_steps"] - curve[0]["env_steps"] == 30  # one real episode each
+    assert curve[1]["replay_rollouts"] == curve[0]["replay_rollouts"] + 1  # 28 transitions
+    assert (loop / "curve.png").stat().st_size > 1000
+    looped = json.loads((loop / "model" / "model.json").read_text())
+    assert (
+        looped["updates"] == 3 + 2 * 2
+        and looped["init"]["checkpoint_id"] == record["checkpoint_id"]
+    )
+    trial = dlgpd(
+        "evaluate", "--model", loop / "model", "--method", "policy", "--policy", loop / "policy",
+        *short, tmp_path / "looped",
+    )  # fmt: skip
+    assert trial.returncode == 0, trial.stderr[-2000:]

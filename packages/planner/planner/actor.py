@@ -196,10 +196,13 @@ def train_policy(
     config: ActorConfig = ActorConfig(),
     reward_scale: float | None = None,
     progress: Callable[[int, dict], None] | None = None,
+    init: TrainedPolicy | None = None,
 ) -> TrainedPolicy:
     """Actor-critic in imagination on ``step`` from start latents ``starts`` ``N x D``, actions
     in the box ``action_low``..``action_high`` (``K`` each). ``reward_scale`` (default: the mean
-    |reward| of one zero-action step from the starts) sets the critic's output unit."""
+    |reward| of one zero-action step from the starts) sets the critic's output unit. ``init``:
+    continue from this policy's actor and critic (the D2E loop's later iterations; its critic's
+    unit is kept), with fresh optimisers; its history is continued."""
     started = time.perf_counter()
     torch.manual_seed(config.seed)
     generator = torch.Generator().manual_seed(config.seed)
@@ -216,15 +219,21 @@ def train_policy(
             zero = torch.zeros(starts.shape[0], len(low))
             _, r = step(torch.cat([starts, zero], dim=1))
         reward_scale = float(r.abs().mean().clamp_min(1e-3))
-    actor = Actor(d, low, high, config)
-    critic = Critic(d, config, reward_scale / (1 - config.gamma))
-    target = Critic(d, config, reward_scale / (1 - config.gamma))
+    if init is not None:
+        if init.actor.net[0].in_features != d or init.actor.action_dim != len(low):
+            raise ValueError("init's actor does not fit these starts and actions")
+        actor, critic = init.actor, init.critic
+    else:
+        actor = Actor(d, low, high, config)
+        critic = Critic(d, config, reward_scale / (1 - config.gamma))
+    target = Critic(d, config, float(critic.scale))
     target.load_state_dict(critic.state_dict())
     target.requires_grad_(False)  # bootstraps only; its copies come from the critic
     actor_opt = torch.optim.Adam(actor.parameters(), lr=config.actor_lr)
     critic_opt = torch.optim.Adam(critic.parameters(), lr=config.critic_lr)
     discounts = config.gamma ** torch.arange(config.horizon, dtype=torch.float32)
-    history: list[dict] = []
+    history: list[dict] = list(init.history) if init is not None else []
+    done = history[-1]["update"] if history else 0  # updates of the policy continued
     probe = starts[torch.randperm(starts.shape[0], generator=generator)[:512]]
     for update in range(1, config.updates + 1):
         idx = torch.randint(starts.shape[0], (config.batch,), generator=generator)
@@ -248,7 +257,7 @@ def train_policy(
             raise ValueError(f"policy training diverged at update {update} (non-finite loss)")
         if update % config.eval_every == 0 or update == config.updates:
             point = {
-                "update": update,
+                "update": done + update,
                 "imagined_return": greedy_return(actor, step, probe, config.eval_steps),
                 "soft_return": float(returns[:, 0].detach().mean()),
                 "critic_loss": float(critic_loss.detach()),
@@ -258,17 +267,24 @@ def train_policy(
             history.append(point)
             if progress is not None:
                 progress(update, point)
-    return TrainedPolicy(actor, critic, history, time.perf_counter() - started)
+    seconds = time.perf_counter() - started + (init.seconds if init is not None else 0.0)
+    return TrainedPolicy(actor, critic, history, seconds)
 
 
 # -- files and the runtime --------------------------------------------------------------------
+def policy_tensors(trained: TrainedPolicy) -> dict[str, torch.Tensor]:
+    """The actor's and critic's weights under the names a policy file stores them."""
+    tensors = {f"actor.{k}": v.contiguous() for k, v in trained.actor.state_dict().items()}
+    return tensors | {
+        f"critic.{k}": v.contiguous() for k, v in trained.critic.state_dict().items()
+    }
+
+
 def save_policy(path: str | Path, trained: TrainedPolicy, record: dict) -> dict:
     """Write ``path`` (.safetensors) and its record beside it (.json); returns the record."""
     path = Path(path).with_suffix(".safetensors")
     path.parent.mkdir(parents=True, exist_ok=True)
-    tensors = {f"actor.{k}": v.contiguous() for k, v in trained.actor.state_dict().items()}
-    tensors |= {f"critic.{k}": v.contiguous() for k, v in trained.critic.state_dict().items()}
-    save_file(tensors, str(path))
+    save_file(policy_tensors(trained), str(path))
     record = {
         "format": FORMAT,
         "policy_id": hashlib.sha256(path.read_bytes()).hexdigest()[:16],
@@ -302,6 +318,17 @@ class PolicyRuntime:
         self._scale = float(tensors["critic.scale"])
         if self._actor[0][0].shape[1] != self.latent_dim or len(self._mid) != self.action_dim:
             raise PolicyError("the policy's weights do not match its record's dimensions")
+
+    @classmethod
+    def of(cls, trained: TrainedPolicy, policy_id: str = "unsaved") -> PolicyRuntime:
+        """The runtime of a policy in memory (as it would load once saved)."""
+        tensors = {k: v.detach().double().numpy() for k, v in policy_tensors(trained).items()}
+        record = {
+            "latent_dim": int(trained.actor.net[0].in_features),
+            "action_dim": int(trained.actor.action_dim),
+            "policy_id": policy_id,
+        }
+        return cls(tensors, record)
 
     @staticmethod
     def _run(layers, z: np.ndarray) -> np.ndarray:

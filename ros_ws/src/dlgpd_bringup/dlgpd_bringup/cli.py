@@ -115,6 +115,12 @@ def _cmd_train_policy(args: argparse.Namespace) -> int:
     return run_train_policy(args)
 
 
+def _cmd_d2e(args: argparse.Namespace) -> int:
+    from dlgpd_bringup.d2e_loop import run_d2e_loop
+
+    return run_d2e_loop(args)
+
+
 def _cmd_train_reward(args: argparse.Namespace) -> int:
     from dlgpd_bringup.reward_cmd import run_train_reward
 
@@ -861,6 +867,36 @@ def build_parser() -> argparse.ArgumentParser:
     tp.add_argument("--temperature", type=float, default=None, help="entropy weight")
     tp.add_argument("--seed", type=int, default=None, help="initialisation and sampling seed")
     tp.set_defaults(func=_cmd_train_policy)
+
+    dl = sub.add_parser(
+        "d2e",
+        help="Dream to Explore's loop offline: world model, one real episode, actor-critic",
+        description="Algorithm 1 of Dream to Explore in the ROS-free env: each iteration "
+        "updates the D2E world model (--init, from `dlgpd train --config d2e`) on the replay, "
+        "learns the actor-critic in imagination on its recurrent GP, collects one episode with "
+        "the actor and evaluates the deterministic actor from the swing-up start. Writes "
+        "OUT/curve.json and OUT/curve.png (real steps vs return) after every iteration, "
+        "OUT/model and OUT/policy at the end.",
+    )
+    dl.add_argument("--init", required=True, help="the D2E model folder to start from")
+    dl.add_argument(
+        "--bags", nargs="+", required=True, help="initial replay (e.g. exploration bags)"
+    )
+    dl.add_argument("--out", required=True, help="output folder")
+    dl.add_argument("--iterations", type=int, default=10, help="loop iterations (K)")
+    dl.add_argument(
+        "--model-updates", type=int, default=100, help="world-model updates per iteration"
+    )
+    dl.add_argument(
+        "--policy-updates", type=int, default=300, help="actor-critic updates per iteration"
+    )
+    dl.add_argument("--steps", type=int, default=150, help="steps of each real episode")
+    dl.add_argument("--seed", type=int, default=0, help="update, start-state and action seed")
+    dl.add_argument(
+        "--eval-seed", type=int, default=0, help="start-state seed of the evaluation trials"
+    )
+    dl.add_argument("--force", action="store_true", help="overwrite an existing --out folder")
+    dl.set_defaults(func=_cmd_d2e)
 
     rw = sub.add_parser(
         "train-reward",

@@ -1,0 +1,314 @@
+"""`dlgpd d2e`: Dream to Explore's loop (paper 001, Algorithm 1), offline in the ROS-free env.
+
+Each iteration: ``model_updates`` world-model updates (iGMM-VAE + recurrent GP, the paper's
+chunked update) on the replay; ``policy_updates`` actor-critic updates in imagination on the
+RGP's closed-form means from encoded replay states (continuing the previous iteration's actor
+and critic); one real episode collected by the actor's own stochastic actions (D2E acts with
+its sampled policy), appended to the replay; and a trial of the deterministic actor from the
+evaluation start, whose return is the learning curve's point. The replay starts from the
+``--bags`` (random exploration, as D2E's initial random episodes). The learning curve (real
+environment steps vs return, as the paper's figures) is written after every iteration
+(``curve.json``, ``curve.png``), the world model and the policy at the end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from gp_dynamics import d2e
+from gp_dynamics.d2e_control import encoded_states
+from gp_dynamics.data import Rollouts, bag_digest, from_episodes, load_rollouts
+from gp_dynamics.rgp import RGPMean
+
+from dlgpd_bringup.evaluation import TRIAL_STEPS, run_d2e_trial
+from planner.actor import (
+    ActorConfig,
+    PolicyRuntime,
+    TrainedPolicy,
+    load_policy,
+    save_policy,
+    train_policy,
+)
+from planner.cem import CEMConfig
+from recording.dataset import Episode
+from sim_bridge.tasks import task_of_record
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    iterations: int
+    model_updates: int = 100  # the paper's update steps per iteration
+    policy_updates: int = 300
+    episode_steps: int = TRIAL_STEPS
+    start_states: int = 200  # replay rollouts the actor imagines from (drawn each iteration)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("iterations", "model_updates", "policy_updates", "start_states"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.episode_steps < 30:
+            raise ValueError(
+                f"episode_steps must be >= 30 (one 28-transition window), got {self.episode_steps}"
+            )
+
+
+class _Sampling:
+    """The torch actor as a policy that samples (exploration: D2E acts with its stochastic
+    policy), seeded."""
+
+    def __init__(self, trained: TrainedPolicy, seed: int) -> None:
+        self.actor = trained.actor
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def act(self, state: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            z = torch.as_tensor(state, dtype=torch.float32)[None]
+            return self.actor.sample(z, self.generator)[0][0].double().numpy()
+
+
+class _Steps:
+    """``run_d2e_trial``'s ``on_step``: keeps each step's frame, action and reward."""
+
+    def __init__(self) -> None:
+        self.images, self.actions, self.rewards = [], [], []
+
+    def __call__(self, image, state, action, reward) -> None:
+        self.images.append(image)
+        self.actions.append(action)
+        self.rewards.append(reward)
+
+
+def episode_of_trial(images, actions, rewards, task: str, variant: str, index: int) -> Episode:
+    """A collected trial as a recorded episode (``recording.dataset.Episode``): step k's frame
+    i_k, the action a_k applied after it and its reward r_k = r(s_k, a_k); S steps give S - 2
+    transitions (a_0 is the first action, the last step's action has no next frame pair)."""
+    frames = np.stack(images)
+    s = len(frames)
+    return Episode(
+        bag="d2e-loop",
+        episode=index,
+        task=task,
+        variant=variant,
+        frames=frames,
+        actions=np.asarray(actions[1 : s - 1], dtype=np.float64).reshape(s - 2, -1),
+        rewards=np.asarray(rewards[1 : s - 1], dtype=np.float64),
+        states=None,
+        stamps=np.arange(s, dtype=np.int64),
+        first_action=np.asarray(actions[0], dtype=np.float64).reshape(-1),
+    )
+
+
+def concat(a: Rollouts, b: Rollouts) -> Rollouts:
+    """The rollouts of ``a`` then ``b`` (same resolution, window and action size)."""
+    width = max(a.states.shape[-1], b.states.shape[-1])
+
+    def pad(states: torch.Tensor) -> torch.Tensor:
+        missing = width - states.shape[-1]
+        return (
+            states
+            if not missing
+            else torch.cat(
+                [
+                    states,
+                    torch.full((*states.shape[:-1], missing), float("nan"), dtype=states.dtype),
+                ],
+                dim=-1,
+            )
+        )
+
+    return Rollouts(
+        torch.cat([a.frames, b.frames]),
+        torch.cat([a.actions, b.actions]),
+        torch.cat([a.rewards, b.rewards]),
+        torch.cat([pad(a.states), pad(b.states)]),
+        a.variants + b.variants,
+        a.sources + [s for s in b.sources if s not in a.sources],
+        a.dropped,
+        a.source_episodes + b.source_episodes,
+    )
+
+
+def _plot(path: Path, curve: list[dict], steps_per_episode: int) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 3.8))
+    steps = [c["env_steps"] for c in curve]
+    ax.plot(steps, [c["eval_return"] for c in curve], "o-", label="deterministic actor (trial)")
+    ax.plot(
+        steps,
+        [c["collected_return"] for c in curve],
+        "x--",
+        alpha=0.7,
+        label="collected episode (sampled actions)",
+    )
+    ax.set_xlabel("real environment steps (incl. the initial bags)")
+    ax.set_ylabel(f"return of a {steps_per_episode}-step swing-up")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    ax.set_title(path.parent.name + ": Dream to Explore loop")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def run_d2e_loop(args: argparse.Namespace) -> int:
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
+    config = LoopConfig(
+        iterations=args.iterations,
+        model_updates=args.model_updates,
+        policy_updates=args.policy_updates,
+        episode_steps=args.steps,
+        seed=args.seed,
+    )
+    out = Path(args.out)
+    if out.exists() and any(out.iterdir()) and not args.force:
+        raise FileExistsError(f"{out} exists; pass --force to overwrite it")
+    out.mkdir(parents=True, exist_ok=True)
+    model, record = d2e.load_model(args.init)
+    model.train()
+    task = task_of_record(record)
+    replay = load_rollouts(args.bags, model.network.resolution, task=task.name)
+    real_steps = replay.transitions + 2 * replay.episodes  # frames the bags' episodes lived
+    opt = d2e.optimiser(model)
+    g = torch.Generator().manual_seed(config.seed)
+    actor_config = dataclasses.replace(
+        ActorConfig(),
+        updates=config.policy_updates,
+        seed=config.seed,
+        eval_every=config.policy_updates,
+    )
+    bound, k = task.action_bound, model.action_dim
+    cem = CEMConfig(action_low=-bound, action_high=bound)
+    trained: TrainedPolicy | None = None
+    curve: list[dict] = []
+    print(
+        f"d2e: {config.iterations} iterations of {config.model_updates} world-model and "
+        f"{config.policy_updates} actor-critic updates and one {config.episode_steps}-step "
+        f"episode; init {args.init} ({record['checkpoint_id']}), replay {replay.episodes} "
+        f"rollouts of {list(map(str, args.bags))}",
+        flush=True,
+    )
+    started = time.monotonic()
+    for it in range(1, config.iterations + 1):
+        t0 = time.monotonic()
+        parts = [d2e.update(model, opt, replay, g) for _ in range(config.model_updates)]
+        model.eval()
+        mean = RGPMean(model.dynamics)
+        pick = torch.randperm(replay.episodes, generator=g)[: config.start_states]
+        starts = encoded_states(model, replay.subset(pick.tolist()))
+        trained = train_policy(
+            mean.imagine, starts, [-bound] * k, [bound] * k, actor_config, init=trained
+        )
+        steps = _Steps()
+        seed = config.seed * 1000 + it
+        collected = run_d2e_trial(
+            model,
+            mean,
+            "policy",
+            cem,
+            "standard",
+            seed,
+            config.episode_steps,
+            task.name,
+            policy=_Sampling(trained, seed),
+            on_step=steps,
+        )
+        episode = episode_of_trial(
+            steps.images, steps.actions, steps.rewards, task.name, "standard", it
+        )
+        replay = concat(replay, from_episodes([episode], model.network.resolution, ["d2e-loop"]))
+        real_steps += len(steps.images)
+        runtime = PolicyRuntime.of(trained, f"iteration{it}")
+        evaluated = run_d2e_trial(
+            model,
+            mean,
+            "policy",
+            cem,
+            "standard",
+            args.eval_seed,
+            config.episode_steps,
+            task.name,
+            policy=runtime,
+        )
+        model.train()
+        point = {
+            "iteration": it,
+            "env_steps": real_steps,
+            "collected_return": collected.total,
+            "eval_return": evaluated.total,
+            "eval_success": evaluated.success,
+            "imagined_return": trained.history[-1]["imagined_return"],
+            "reconstruction": float(np.mean([p["reconstruction"] for p in parts])),
+            "transition_elbo": float(np.mean([p["transition_elbo"] for p in parts])),
+            "replay_rollouts": replay.episodes,
+            "seconds": time.monotonic() - t0,
+        }
+        curve.append(point)
+        (out / "curve.json").write_text(
+            json.dumps({"config": dataclasses.asdict(config), "curve": curve}, indent=2)
+        )
+        _plot(out / "curve.png", curve, config.episode_steps)
+        print(
+            f"  iteration {it}: {real_steps} real steps, trial return {evaluated.total:8.1f} "
+            f"({'solved' if evaluated.success else 'not solved'}), collected "
+            f"{collected.total:8.1f}, imagined {point['imagined_return']:8.1f}, reconstruction "
+            f"{point['reconstruction']:.1f} ({point['seconds']:.0f} s)",
+            flush=True,
+        )
+    model.eval()
+    checkpoint = d2e.save_model(
+        model,
+        out / "model",
+        {
+            "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+            "command": "./dlgpd d2e " + " ".join(_command(args)),
+            "init": {"model": str(args.init), "checkpoint_id": record["checkpoint_id"]},
+            "task": task.name,
+            "source_bags": [{"path": str(b), "sha256": bag_digest(b)} for b in args.bags],
+            "loop": dataclasses.asdict(config),
+            "updates": record.get("updates", 0) + config.iterations * config.model_updates,
+            "collected_episodes": config.iterations,
+            "duration_s": time.monotonic() - started,
+        },
+    )
+    saved = save_policy(
+        out / "policy",
+        trained,
+        {
+            "checkpoint_id": checkpoint,
+            "model": str(out / "model"),
+            "family": "d2e",
+            "task": task.name,
+            "state": "lag-stacked (z_t .. z_t-L+1, a_t-1 .. a_t-L+1)",
+            "lag": model.config.rgp.lag,
+            "config": dataclasses.asdict(actor_config),
+            "reward": "dense",
+            "loop": "dlgpd d2e",
+        },
+    )
+    load_policy(out / "policy", checkpoint)  # what was written reads back
+    print(
+        f"d2e: done in {(time.monotonic() - started) / 60:.1f} min: model {out / 'model'} "
+        f"({checkpoint}), policy {out / 'policy.safetensors'} ({saved['policy_id']}), learning "
+        f"curve {out / 'curve.png'}"
+    )
+    return 0
+
+
+def _command(args) -> list[str]:
+    parts = ["--init", str(args.init), "--bags", *map(str, args.bags), "--out", str(args.out)]
+    for flag in ("iterations", "model_updates", "policy_updates", "steps", "seed", "eval_seed"):
+        parts += ["--" + flag.replace("_", "-"), str(getattr(args, flag))]
+    return parts
