@@ -12,7 +12,8 @@ A chunk starting at step s also encodes the ``lag - 1`` observations before it (
 history); before an episode's first step the history is the first latent and zero actions,
 exactly as ``rgp.pad_history`` builds it for whole episodes.
 
-No ROS imports. Not yet wired into ``dlgpd train`` / the planner (see the README).
+No ROS imports. ``dlgpd train --config d2e`` trains it, ``dlgpd train-policy`` / ``evaluate`` /
+``d2e`` control with it (``gp_dynamics.d2e_control``); the planner node does not run it yet.
 """
 
 from __future__ import annotations
