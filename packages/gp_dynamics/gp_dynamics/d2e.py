@@ -57,6 +57,9 @@ class D2EConfig:
             raise ValueError(f"prior must be one of {PRIORS}, got {self.prior!r}")
         if self.chunk < 1 or self.chunks < 1:
             raise ValueError(f"chunk and chunks must be >= 1, got {self.chunk}, {self.chunks}")
+        for name in ("learning_rate", "transition_weight", "reward_weight"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -480,7 +480,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     tr.add_argument("--epochs", type=int, default=None, help="override the recipe's epochs")
     tr.add_argument("--batch", type=int, default=None, help="transitions per batch")
-    tr.add_argument("--lr", type=float, default=None, help="Adam learning rate")
+    tr.add_argument(
+        "--lr", type=float, default=None, help="Adam learning rate (also for --config d2e)"
+    )
     tr.add_argument(
         "--final-lr",
         type=float,
@@ -533,7 +535,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="W",
         help="weight of the transition-GP marginal likelihood (default: the recipe's, 20 for "
-        "fast, 1 for paper)",
+        "fast, 1 for paper; with --config d2e the RGP's transition ELBO, default 1)",
     )
     tr.add_argument(
         "--final-transition-weight",

@@ -430,7 +430,12 @@ def _train_d2e(args) -> None:
     offline on the bags; model folder with record, losses.png and components.png."""
     from gp_dynamics import d2e
 
-    refused = [flag for flag, _ in RECIPE_FLAGS if getattr(args, _attribute(flag)) is not None]
+    shared = {"--lr": "learning_rate", "--transition-weight": "transition_weight"}
+    refused = [
+        flag
+        for flag, _ in RECIPE_FLAGS
+        if flag not in shared and getattr(args, _attribute(flag)) is not None
+    ]
     refused += [f for f, v in (("--retries", args.retries), ("--init", args.init)) if v]
     if args.resume:
         refused.append("--resume")
@@ -444,7 +449,12 @@ def _train_d2e(args) -> None:
     network = d2e.D2E_NETWORKS[args.network or "paper"]
     if args.latent_dim is not None:
         network = dataclasses.replace(network, latent_dim=args.latent_dim)
-    config = d2e.D2EConfig(prior=args.prior or "igmm")
+    overrides = {
+        field: getattr(args, _attribute(flag))
+        for flag, field in shared.items()
+        if getattr(args, _attribute(flag)) is not None
+    }
+    config = d2e.D2EConfig(prior=args.prior or "igmm", **overrides)
     started = time.monotonic()
     rollouts = load_rollouts(
         args.bags, network.resolution, args.max_rollouts, task=args.task, window=args.window
