@@ -256,13 +256,16 @@ def test_tiny_d2e_model_trains_learns_a_policy_and_runs_trials(tmp_path, evidenc
         "1",
         "--network",
         "fast",
+        "--lr",
+        "0.002",
     )
     assert result.returncode == 0, result.stderr[-2000:]
     record = json.loads((out / "model.json").read_text())
     assert record["family"] == "d2e" and record["updates"] == 3
     assert record["command"].endswith(
-        " --config d2e --updates 3 --seed 1 --latent-dim 4 --network fast"
+        " --config d2e --updates 3 --seed 1 --lr 0.002 --latent-dim 4 --network fast"
     )
+    assert record["d2e"]["learning_rate"] == 0.002 and record["d2e"]["transition_weight"] == 1
     assert record["network"]["latent_dim"] == 4 and record["network"]["resolution"] == 32
     assert 1 <= record["validation"]["used_components"] <= 12
     for name in ("losses.png", "components.png", "model.safetensors"):
