@@ -53,8 +53,8 @@ def _refuse(args, flags: dict[str, object], command: str) -> None:
 def run_train_policy_d2e(args: argparse.Namespace) -> int:
     from gp_dynamics.d2e_control import encoded_states
 
-    from dlgpd_bringup.policy_cmd import _plot
-    from planner.actor import ActorConfig, save_policy, train_policy
+    from dlgpd_bringup.policy_cmd import _plot, actor_config
+    from planner.actor import save_policy, train_policy
 
     _refuse(args, {"success_model": None, "inducing_points": None}, "train-policy")
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
@@ -62,14 +62,7 @@ def run_train_policy_d2e(args: argparse.Namespace) -> int:
     pool = load_rollouts(args.evidence, model.network.resolution, task=task.name)
     chosen = select_rollouts(pool, args.max_rollouts, args.evidence_seed)
     starts = encoded_states(model, chosen)
-    config = dataclasses.replace(
-        ActorConfig(),
-        **{
-            k: getattr(args, k)
-            for k in ("updates", "horizon", "gamma", "temperature", "seed")
-            if getattr(args, k) is not None
-        },
-    )
+    config = actor_config(args)
     bound, k = task.action_bound, model.action_dim
     out = Path(args.out or Path(args.model) / "policy").with_suffix(".safetensors")
     print(
@@ -122,7 +115,7 @@ def run_train_policy_d2e(args: argparse.Namespace) -> int:
 
 def run_evaluation_d2e(args: argparse.Namespace) -> int:
     from dlgpd_bringup.evaluate_cmd import cem_config
-    from dlgpd_bringup.evaluation import D2E_METHODS, run_d2e_trial, summary
+    from dlgpd_bringup.evaluation import D2E_METHODS, report, run_d2e_trial, summary, trial_series
     from planner.actor import PolicyError, load_policy
 
     _refuse(
@@ -173,28 +166,22 @@ def run_evaluation_d2e(args: argparse.Namespace) -> int:
         + "; --evidence is not used (the RGP carries its own inducing points)",
         flush=True,
     )
-    trials = []
-    for k in range(args.episodes):
-        started = time.monotonic()
-        trial = run_d2e_trial(
+    trials = trial_series(
+        args.episodes,
+        args.seed,
+        lambda seed: run_d2e_trial(
             model,
             mean,
             method,
             config,
             args.variant,
-            args.seed + k,
+            seed,
             args.steps,
             task=task.name,
             policy=policy,
             plan_budget=budget,
-        )
-        trials.append(trial)
-        print(
-            f"  episode {k} (seed {args.seed + k}): return {trial.total:9.1f}  "
-            f"success {str(trial.success):5}  ({time.monotonic() - started:.0f} s, "
-            f"plan {sum(trial.plan_ms) / len(trial.plan_ms):.1f} ms/step)",
-            flush=True,
-        )
+        ),
+    )
     result = summary(trials) | {
         "model": str(args.model),
         "family": "d2e",
@@ -208,10 +195,5 @@ def run_evaluation_d2e(args: argparse.Namespace) -> int:
         if policy is None
         else {"path": str(args.policy), "policy_id": policy.policy_id, "record": policy.record},
     }
-    print(
-        f"mean return {result['mean_return']:.1f}, successes {result['successes']}/{len(trials)}"
-    )
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(result, indent=2))
+    report(result, args.json)
     return 0

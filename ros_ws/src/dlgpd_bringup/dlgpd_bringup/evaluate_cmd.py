@@ -3,11 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import sys
 import time
-from pathlib import Path
 
 import torch
 from gp_dynamics.data import load_rollouts, select_rollouts
@@ -19,7 +17,7 @@ from gp_dynamics.posterior import FusedMean
 from gp_dynamics.store import GPDynamicsConfig
 from gp_dynamics.value import attach_value
 
-from dlgpd_bringup.evaluation import run_trial, summary
+from dlgpd_bringup.evaluation import report, run_trial, summary, trial_series
 from planner.cem import CEMConfig
 from planner.policies import PlannerConfig
 from sim_bridge.tasks import task_of_record
@@ -158,15 +156,15 @@ def run_evaluation(args) -> int:
         + f"; adapted to the evidence in {adaptation_s:.2f} s",
         flush=True,
     )
-    trials = []
-    for k in range(args.episodes):
-        started = time.monotonic()
-        trial = run_trial(
+    trials = trial_series(
+        args.episodes,
+        args.seed,
+        lambda seed: run_trial(
             loaded,
             dynamics,
             config,
             args.variant,
-            args.seed + k,
+            seed,
             args.steps,
             args.reward_samples,
             args.method,
@@ -177,14 +175,8 @@ def run_evaluation(args) -> int:
             coast_steps=args.coast_steps,
             budget_quantile=args.budget_quantile,
             policy=policy,
-        )
-        trials.append(trial)
-        print(
-            f"  episode {k} (seed {args.seed + k}): return {trial.total:9.1f}  "
-            f"success {str(trial.success):5}  ({time.monotonic() - started:.0f} s, "
-            f"plan {sum(trial.plan_ms) / len(trial.plan_ms):.0f} ms/step)",
-            flush=True,
-        )
+        ),
+    )
     record = summary(trials) | {
         "model": str(args.model),
         "checkpoint_id": loaded.checkpoint_id,
@@ -216,10 +208,5 @@ def run_evaluation(args) -> int:
         "neural": neural_record,
         "adaptation_s": adaptation_s,
     }
-    print(
-        f"mean return {record['mean_return']:.1f}, successes {record['successes']}/{len(trials)}"
-    )
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(record, indent=2))
+    report(record, args.json)
     return 0

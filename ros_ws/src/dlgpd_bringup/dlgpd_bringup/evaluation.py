@@ -6,9 +6,11 @@ to a latent, CEM plans on the GP posterior of the evidence, the first action is 
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -167,6 +169,33 @@ def run_trial(
     finally:
         env.close()
     return trial
+
+
+def trial_series(episodes: int, seed: int, run: Callable[[int], Trial]) -> list[Trial]:
+    """``episodes`` trials ``run(seed + k)``, each reported as it ends (return, success, time)."""
+    trials = []
+    for k in range(episodes):
+        started = time.monotonic()
+        trial = run(seed + k)
+        trials.append(trial)
+        print(
+            f"  episode {k} (seed {seed + k}): return {trial.total:9.1f}  "
+            f"success {str(trial.success):5}  ({time.monotonic() - started:.0f} s, "
+            f"plan {sum(trial.plan_ms) / max(1, len(trial.plan_ms)):.1f} ms/step)",
+            flush=True,
+        )
+    return trials
+
+
+def report(record: dict, json_path) -> None:
+    """Print an evaluation record's headline and write it to ``json_path`` (when given)."""
+    print(
+        f"mean return {record['mean_return']:.1f}, successes {record['successes']}/"
+        f"{len(record['episodes'])}"
+    )
+    if json_path:
+        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+        Path(json_path).write_text(json.dumps(record, indent=2))
 
 
 def summary(trials: list[Trial]) -> dict:

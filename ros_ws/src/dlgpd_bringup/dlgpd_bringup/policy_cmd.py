@@ -43,6 +43,18 @@ def _plot(path: Path, history: list[dict], steps: int) -> None:
     plt.close(fig)
 
 
+def actor_config(args: argparse.Namespace) -> ActorConfig:
+    """The actor-critic settings: the defaults with the options given on the command line."""
+    return dataclasses.replace(
+        ActorConfig(),
+        **{
+            k: getattr(args, k)
+            for k in ("updates", "horizon", "gamma", "temperature", "seed")
+            if getattr(args, k) is not None
+        },
+    )
+
+
 def run_train_policy(args: argparse.Namespace) -> int:
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
     loaded = load_model(args.model)
@@ -64,14 +76,7 @@ def run_train_policy(args: argparse.Namespace) -> int:
         step = LabelledMean(*snapshots, success)
     else:
         step = FusedMean(*snapshots)
-    config = dataclasses.replace(
-        ActorConfig(),
-        **{
-            k: getattr(args, k)
-            for k in ("updates", "horizon", "gamma", "temperature", "seed")
-            if getattr(args, k) is not None
-        },
-    )
+    config = actor_config(args)
     bound = task.action_bound
     k = model.action_dim
     out = Path(args.out or Path(args.model) / "policy").with_suffix(".safetensors")
