@@ -82,6 +82,20 @@ def objective_factory(
     return lambda latent: make_objective(dynamics, latent, reward_samples, generator)
 
 
+def trial_env(
+    task: str, variant: str, seed: int, action_dim: int, resolution: int
+) -> tuple[TaskEnv, FrameStacker]:
+    """The env of one trial at its evaluation start (seeded) and a frame stacker for the model."""
+    env = TaskEnv(task, variant, image_size=64, seed=seed)
+    if env.task.action_dim != action_dim:
+        env.close()
+        raise ValueError(
+            f"task {task} takes {env.task.action_dim} actions, the model {action_dim}"
+        )
+    env.reset("swingup")
+    return env, FrameStacker(resolution)
+
+
 def run_trial(
     loaded: LoadedModel,
     dynamics: Dynamics | FusedMean,
@@ -114,13 +128,7 @@ def run_trial(
     positions, then velocities: the pendulum's (theta, theta_dot)) and the rendered frame.
     ``on_plan(latent, plan)`` gets the whole planned action sequence ``H x K`` of each step."""
     model = loaded.model
-    env = TaskEnv(task, variant, image_size=64, seed=seed)
-    if env.task.action_dim != model.action_dim:
-        raise ValueError(
-            f"task {task} takes {env.task.action_dim} actions, the model {model.action_dim}"
-        )
-    env.reset("swingup")
-    stacker = FrameStacker(model.network.resolution)
+    env, stacker = trial_env(task, variant, seed, model.action_dim, model.network.resolution)
     cem = CEM(cem_config, model.action_dim, seed=seed)
     make = objective_factory(dynamics, reward_samples, seed, terminal_weight, coast_steps)
     planner = None
@@ -243,13 +251,7 @@ def run_d2e_trial(
         raise ValueError(f"a d2e model plans with {D2E_METHODS}, got {method!r}")
     if method == "policy" and policy is None:
         raise ValueError("method policy needs a policy (planner.actor.load_policy)")
-    env = TaskEnv(task, variant, image_size=64, seed=seed)
-    if env.task.action_dim != model.action_dim:
-        raise ValueError(
-            f"task {task} takes {env.task.action_dim} actions, the model {model.action_dim}"
-        )
-    env.reset("swingup")
-    stacker = FrameStacker(model.network.resolution)
+    env, stacker = trial_env(task, variant, seed, model.action_dim, model.network.resolution)
     history = LaggedState(model.latent_dim, model.action_dim, model.config.rgp.lag)
     cem = CEM(cem_config, model.action_dim, seed=seed)
     trial = Trial(seed, task=task)
