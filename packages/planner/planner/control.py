@@ -67,6 +67,8 @@ class Controller:
         )
         self.cem = self.planner.cem
         self.planner.policy = policy
+        # a policy of a recurrent model (D2E) acts on the lag-stacked state the controller keeps
+        self.history = lagged_history(policy) if policy is not None else None
         self.method = ""
         self.set_method(method)
         self.plan_budget = plan_budget or None
@@ -84,6 +86,11 @@ class Controller:
             raise ValueError(f"method must be one of {METHODS}, got {method!r}")
         if method == "policy" and self.planner.policy is None:
             raise ValueError("method policy needs a policy: set the planner's policy_file")
+        if self.history is not None and method != "policy":
+            raise ValueError(
+                "this planner runs a lag-stacked (D2E) policy: no GP snapshot serves its model, "
+                "so only method policy plans"
+            )
         self.method = method
 
     def on_snapshot(self, snapshot: Snapshot, now: float) -> None:
@@ -113,7 +120,11 @@ class Controller:
         """One decision; ``model_id`` is the encoder's checkpoint (checked when both are known)."""
         if not np.all(np.isfinite(latent)):
             self.counters["latents_nonfinite"] += 1
+            if self.history is not None:
+                self.history.reset()  # a step is missing: the history starts again
             return self.zero("non-finite latent")
+        if self.history is not None:
+            return self._act_lagged(latent, episode, step, model_id)
         problem = self.dynamics_problem(now)
         if problem:
             return self.zero(problem)
@@ -156,3 +167,48 @@ class Controller:
             plan.predicted_return,
             plan.actions,
         )
+
+    def _act_lagged(self, latent: np.ndarray, episode: int, step: int, model_id: str) -> Decision:
+        """A lag-stacked policy's decision: the latent joins the history (reset at an episode's
+        start), the actor acts on the state, the applied action joins the history."""
+        policy, history = self.planner.policy, self.history
+        if model_id and policy.checkpoint_id and model_id != policy.checkpoint_id:
+            self.counters["latents_other_policy"] += 1
+            history.reset()
+            return self.zero(
+                f"latent from model {model_id}, policy of model {policy.checkpoint_id}"
+            )
+        if latent.shape[0] != history.latent_dim:
+            self.counters["latents_wrong_size"] += 1
+            history.reset()
+            return self.zero(
+                f"latent of size {latent.shape[0]}, policy expects {history.latent_dim}"
+            )
+        if step == 0 or episode != self._episode:
+            history.reset()
+        self._episode = episode
+        state = history.observe(latent)
+        c = self.cem.config
+        action = np.clip(policy.act(state), c.action_low, c.action_high)
+        history.acted(action)
+        self.counters["plans"] += 1
+        self.counters["plans_policy"] += 1
+        return Decision(action.copy(), "policy", "", policy.value(state), action[None])
+
+
+def lagged_history(policy: PolicyRuntime):
+    """The ``LaggedState`` a policy's record asks for (a D2E policy: ``lag`` and a state of
+    ``lag`` latents and ``lag - 1`` actions), or None for a policy on the latent itself."""
+    lag = int(policy.record.get("lag", 0) or 0)
+    if lag < 1:
+        return None
+    from gp_dynamics.d2e_control import LaggedState
+
+    k = policy.action_dim
+    latent_dim, rest = divmod(policy.latent_dim - (lag - 1) * k, lag)
+    if rest or latent_dim < 1:
+        raise ValueError(
+            f"policy {policy.policy_id}: a state of {policy.latent_dim} does not split into "
+            f"{lag} latents and {lag - 1} actions of {k}"
+        )
+    return LaggedState(latent_dim, k, lag)

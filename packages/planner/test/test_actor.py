@@ -122,6 +122,52 @@ def test_method_policy_in_the_controller(trained, tmp_path):
     assert c.counters["latents_other_policy"] == 1
 
 
+def test_a_lag_stacked_policy_runs_in_the_controller_without_gp_snapshots(tmp_path):
+    """A D2E policy acts on (z_t, z_t-1, a_t-1): the controller keeps that history itself,
+    resets it at an episode's start and after a dropped latent, and runs no other method."""
+    from gp_dynamics.d2e_control import LaggedState
+
+    from planner.actor import Actor, Critic, TrainedPolicy
+
+    torch.manual_seed(0)
+    d, k, lag = 3, 2, 2
+    state = lag * d + (lag - 1) * k
+    config = ActorConfig(hidden=8)
+    actor = Actor(state, np.array([-1.0] * k), np.array([1.0] * k), config)
+    with torch.no_grad():
+        actor.net[-1].weight.normal_()  # an actor whose actions depend on the whole state
+    trained = TrainedPolicy(actor, Critic(state, config, 1.0))
+    save_policy(tmp_path / "p", trained, {"checkpoint_id": "d2e1", "family": "d2e", "lag": lag})
+    policy = load_policy(tmp_path / "p")
+    cem = CEMConfig(horizon=5, candidates=20, elites=4, iterations=2, action_low=-1.0)
+    with pytest.raises(ValueError, match="only method policy"):
+        Controller(cem, k, dynamics_timeout=1.0, method="cem", policy=policy)
+    c = Controller(cem, k, dynamics_timeout=1.0, method="policy", policy=policy)
+    with pytest.raises(ValueError, match="only method policy"):
+        c.set_method("ilqr")
+    mirror = LaggedState(d, k, lag)
+    g = np.random.default_rng(1)
+    for episode, steps in ((0, 4), (1, 3)):  # no snapshot, no heartbeat: still decides
+        mirror.reset()
+        for t in range(steps):
+            z = g.normal(size=d)
+            decision = c.act(z, episode, t, 0.0, "d2e1")
+            expected = np.clip(policy.act(mirror.observe(z)), -1, 1)
+            mirror.acted(expected)
+            assert decision.method == "policy" and np.allclose(decision.action, expected)
+    assert c.counters["plans_policy"] == 7
+    # a dropped latent restarts the history: the next state repeats the new latent
+    assert c.act(np.array([np.nan, 0, 0]), 1, 3, 0.0).method == "zero"
+    z = g.normal(size=d)
+    fresh = LaggedState(d, k, lag)
+    assert np.allclose(c.act(z, 1, 4, 0.0).action, np.clip(policy.act(fresh.observe(z)), -1, 1))
+    assert "policy expects 3" in c.act(np.zeros(4), 1, 5, 0.0).reason
+    assert "policy of model d2e1" in c.act(z, 1, 6, 0.0, "other").reason
+    with pytest.raises(ValueError, match="does not split"):
+        save_policy(tmp_path / "q", trained, {"family": "d2e", "lag": 3})
+        Controller(cem, k, 1.0, method="policy", policy=load_policy(tmp_path / "q"))
+
+
 def test_policy_learns_on_gp_means_and_gradients_flow_through_them():
     """The fused GP mean step is differentiable: the actor's gradient is not zero."""
     fused = _fused()
