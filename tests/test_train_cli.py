@@ -238,7 +238,9 @@ def test_train_d2e_refuses_dlgpd_flags_and_the_reverse(tmp_path):
 
 
 @pytest.mark.slow
-def test_tiny_d2e_model_trains_learns_a_policy_and_runs_trials(tmp_path, evidence_bags):
+def test_tiny_d2e_model_trains_learns_a_policy_and_runs_trials(
+    tmp_path, evidence_bags, ros_domain
+):
     out = tmp_path / "d2e"
     result = dlgpd(
         "train",
@@ -321,3 +323,27 @@ def test_tiny_d2e_model_trains_learns_a_policy_and_runs_trials(tmp_path, evidenc
         *short, tmp_path / "looped",
     )  # fmt: skip
     assert trial.returncode == 0, trial.stderr[-2000:]
+    # the live graph runs the loop's policy: no gp_dynamics, every plan the actor's
+    refused = dlgpd("control", "--model", loop / "model", "--episodes", "1")
+    assert refused.returncode != 0 and "is a d2e model" in refused.stderr
+    run, bag = tmp_path / "live.json", tmp_path / "live_bag"
+    live = dlgpd(
+        "control", "--model", loop / "model", "--method", "policy", "--policy", loop / "policy",
+        "--episodes", "1", "--steps", "20", "--bag", bag, "--json", run,
+    )  # fmt: skip
+    assert live.returncode == 0, live.stdout[-2000:] + live.stderr[-2000:]
+    assert "no gp_dynamics" in live.stdout
+    result = json.loads(run.read_text())
+    assert result["family"] == "d2e" and result["evidence"] is None
+    (episode,) = result["episodes"]
+    assert len(episode["rewards"]) == 20 and episode["zero_plans"] == 0
+    from recording.bag import read_messages
+    from recording.types import typestore
+
+    store = typestore()
+    methods = [
+        store.deserialize_cdr(m.data, m.msgtype).method
+        for m in read_messages(bag)
+        if m.topic == "/planner/info"
+    ]
+    assert len(methods) >= 20 and set(methods) == {"policy"}

@@ -214,8 +214,9 @@ class GraphClient:
         infos = self.node.get_subscriptions_info_by_topic(self.topic(relative))
         return {i.node_name for i in infos}
 
-    def wait_ready(self, timeout: float, alive=lambda: None) -> None:
-        """Until the sim, encoder, planner and gp_dynamics are connected and planning is possible."""
+    def wait_ready(self, timeout: float, alive=lambda: None, evidence: bool = True) -> None:
+        """Until the sim, encoder, planner and gp_dynamics are connected and planning is possible
+        (``evidence`` False: a graph without gp_dynamics, a D2E policy's)."""
         deadline = time.monotonic() + timeout
         while True:
             alive()
@@ -225,8 +226,11 @@ class GraphClient:
                 and "latent_encoder" in self._subscribers("camera/image_raw")
                 and "planner" in self._subscribers("latent")
                 and "sim_bridge" in self._subscribers("effort_controller/commands")
-                and self.evidence is not None
-                and planner.get("evidence_id", "") == self.evidence.evidence_id
+                and (
+                    not evidence
+                    or self.evidence is not None
+                    and planner.get("evidence_id", "") == self.evidence.evidence_id
+                )
             )
             if ready:
                 time.sleep(0.5)  # seen from here; give the nodes' own endpoints time to match
@@ -444,9 +448,11 @@ def _relative_bags(bags: list[str], root: Path) -> list[str]:
     return out
 
 
-def _preflight(model: str, bags: list[Path], method: str | None, policy: str | None) -> Task:
+def _preflight(
+    model: str, bags: list[Path], method: str | None, policy: str | None
+) -> tuple[Task, dict]:
     """Fail in a second, not after the start timeout, when a node could only crash-loop;
-    returns the model's task (models from before the task layer: the pendulum)."""
+    returns the model's task (models from before the task layer: the pendulum) and record."""
     from gp_dynamics.fitness import unfit_warning
     from latent_encoder.checkpoint import CheckpointError, read_checkpoint
 
@@ -458,6 +464,11 @@ def _preflight(model: str, bags: list[Path], method: str | None, policy: str | N
         raise SystemExit(f"dlgpd control: {exc}") from None
     if method == "policy" and not policy:
         raise SystemExit("dlgpd control: --method policy needs --policy FILE (train-policy)")
+    if record.get("family") == "d2e" and (method != "policy" or not policy):
+        raise SystemExit(
+            f"dlgpd control: {model} is a d2e model: the live graph runs it by --method policy "
+            "--policy FILE (dlgpd train-policy on it); no GP snapshot serves its recurrent GP"
+        )
     if policy:
         try:
             load_policy(policy, record["checkpoint_id"])
@@ -466,10 +477,10 @@ def _preflight(model: str, bags: list[Path], method: str | None, policy: str | N
     warning = unfit_warning(record, model)
     if warning:
         print(f"dlgpd control: {warning}", file=sys.stderr, flush=True)
-    for bag in bags:
+    for bag in bags if record.get("family") != "d2e" else []:  # d2e: no evidence is read
         if not bag.is_dir() or not any(bag.glob("*.mcap")):
             raise SystemExit(f"dlgpd control: evidence bag {bag} does not exist or has no .mcap")
-    return task_of_record(record)  # task_parameters refuses one the planner cannot bound
+    return task_of_record(record), record  # task_parameters refuses what it cannot bound
 
 
 def task_parameters(task: Task) -> dict[str, dict]:
@@ -490,8 +501,24 @@ def control(args) -> int:
     prepare_environment(args.domain_id)
     root = Path(args.bag_root).resolve()
     evidence = _relative_bags(args.evidence, root)
-    task = _preflight(args.model, [root / e for e in evidence], args.method, args.policy)
+    task, model_record = _preflight(
+        args.model, [root / e for e in evidence], args.method, args.policy
+    )
     task.variant(args.variant)
+    d2e = model_record.get("family") == "d2e"  # a lag-stacked policy, no gp_dynamics
+    if d2e:
+        given = [
+            flag
+            for flag, value in (
+                ("--grow-evidence", args.grow_evidence),
+                ("--success-model", args.success_model),
+                ("--value-gamma", args.value_gamma),
+                ("--inducing-points", args.inducing_points),
+            )
+            if value
+        ]
+        if given:
+            raise SystemExit(f"dlgpd control: {', '.join(given)} need gp_dynamics (a DLGPD model)")
     stamp = time.strftime("%Y%m%d-%H%M%S")
     bag = Path(args.bag or f"bags/control-{stamp}").resolve()
     if bag.exists() and any(bag.iterdir()):
@@ -542,6 +569,10 @@ def control(args) -> int:
         },
     )
     spec = with_parameters(spec, task_parameters(task))
+    if d2e:
+        spec = dataclasses.replace(
+            spec, nodes=tuple(n for n in spec.nodes if n.name != "gp_dynamics")
+        )
     planner_config = dict(next(n.parameters for n in spec.nodes if n.name == "planner"))
     if args.inducing_points is not None:
         spec = with_parameters(spec, {"gp_dynamics": {"inducing_points": args.inducing_points}})
@@ -571,13 +602,16 @@ def control(args) -> int:
     code = 0
     try:
         client = GraphClient(args.namespace or spec.namespace)
-        client.wait_ready(args.start_timeout, alive)
+        client.wait_ready(args.start_timeout, alive, evidence=not d2e)
         ev = client.evidence
-        print(
-            f"control: evidence {ev.evidence_id} in force ({ev.rollouts} rollouts, "
-            f"{ev.transitions} transitions, {ev.posterior} posterior)",
-            flush=True,
-        )
+        if d2e:
+            print("control: d2e policy on the lag-stacked state (no gp_dynamics)", flush=True)
+        else:
+            print(
+                f"control: evidence {ev.evidence_id} in force ({ev.rollouts} rollouts, "
+                f"{ev.transitions} transitions, {ev.posterior} posterior)",
+                flush=True,
+            )
         records = run_trials(
             client, args.episodes, args.seed, args.variant, alive, grow=args.grow_evidence
         )
@@ -585,8 +619,11 @@ def control(args) -> int:
             records,
             {
                 "model": args.model,
-                "checkpoint_id": ev.checkpoint_id,
-                "evidence": {
+                "family": model_record.get("family", "dlgpd"),
+                "checkpoint_id": model_record["checkpoint_id"],
+                "evidence": None
+                if d2e
+                else {
                     "bags": list(args.evidence),
                     "rollouts": int(ev.rollouts),
                     "evidence_seed": args.evidence_seed,
