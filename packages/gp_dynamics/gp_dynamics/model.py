@@ -105,7 +105,7 @@ def load_model(folder: str | Path) -> LoadedModel:
     if family != "dlgpd":
         raise CheckpointError(
             f"{folder} is a {family} model; this command runs DLGPD models only so far "
-            "(a d2e model runs in train-policy and evaluate, not yet in control or the planner)"
+            "(a d2e model runs in train-policy, evaluate, d2e and control --method policy)"
         )
     network = NetworkConfig.from_dict(record["network"])
     model = DLGPDModel(network, int(record["action_dim"]))
