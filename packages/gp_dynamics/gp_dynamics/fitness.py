@@ -32,11 +32,15 @@ from dataclasses import asdict, dataclass, replace
 # VERDICT_EPISODES episodes outside the GP evidence.
 MAX_LATENT_RMSE = 0.3
 MAX_IMAGE_MAE = 0.02
+# the reward GP's open-loop RMSE at the horizon, in units of the judged rewards' standard
+# deviation (records that carry it: trained or judged from 2026-12-17 on)
+MAX_REWARD_RMSE = 0.25
 VERDICT_EPISODES = 150
 RULE = (
     f"open-loop prediction of up to {VERDICT_EPISODES} recorded episodes outside the GP "
-    f"evidence at the validation horizon: normalised latent RMSE <= {MAX_LATENT_RMSE} and "
-    f"decoded-image MAE <= {MAX_IMAGE_MAE}"
+    f"evidence at the validation horizon: normalised latent RMSE <= {MAX_LATENT_RMSE}, "
+    f"decoded-image MAE <= {MAX_IMAGE_MAE} and the reward's RMSE <= {MAX_REWARD_RMSE} x the "
+    "rewards' standard deviation"
 )
 # Records written before the verdict set existed: the 10 held-out episodes, judged by the
 # thresholds of that time.
@@ -72,6 +76,7 @@ class Verdict:
     horizon: int
     rule: str = RULE
     max_latent_rmse: float = MAX_LATENT_RMSE
+    reward_rmse: float | None = None  # open-loop, in rewards' standard deviations (if known)
 
     def as_dict(self) -> dict:
         return asdict(self) | {"reasons": list(self.reasons)}
@@ -82,6 +87,11 @@ class Verdict:
             f"latent RMSE h{self.horizon} {self.latent_rmse:.3f} (max {self.max_latent_rmse}), "
             f"image MAE h{self.horizon} {self.image_mae:.4f} (max {MAX_IMAGE_MAE})"
         )
+        if self.reward_rmse is not None:
+            numbers += (
+                f", reward RMSE h{self.horizon} {self.reward_rmse:.3f} reward spreads (max "
+                f"{MAX_REWARD_RMSE})"
+            )
         if self.fit:
             return f"{head}: {numbers}; {FIT_CAVEAT}"
         return f"{head}: {numbers}; {'; '.join(self.reasons)}"
@@ -101,7 +111,7 @@ def verdict(validation: dict) -> Verdict:
     judged = validation.get("verdict_set")
     plateau = validation.get("plateau_check") or {}
     if judged and plateau.get("stuck"):
-        numbers = judge(judged["latent_rmse"][-1], judged["image_mae"][-1], judged["horizon"])
+        numbers = judge_record(judged)
         stuck = (
             f"training stopped after epoch {plateau['epoch']}: the reconstruction was stuck on a "
             f"plateau ({plateau['reconstruction']:.1f} against "
@@ -110,7 +120,7 @@ def verdict(validation: dict) -> Verdict:
         )
         return replace(numbers, fit=False, reasons=(stuck, *numbers.reasons))
     if judged:
-        return judge(judged["latent_rmse"][-1], judged["image_mae"][-1], judged["horizon"])
+        return judge_record(judged)
     return judge(
         validation["latent_rmse"][-1],
         validation["image_mae"][-1],
@@ -120,16 +130,40 @@ def verdict(validation: dict) -> Verdict:
     )
 
 
+def judge_record(judged: dict) -> Verdict:
+    """The verdict on a verdict-set or ``dlgpd judge`` record (``training.validate``'s keys);
+    the reward is judged when the record has the rewards' spread (``reward_std``)."""
+    return judge(
+        judged["latent_rmse"][-1],
+        judged["image_mae"][-1],
+        judged["horizon"],
+        reward_rmse=(judged.get("reward_rmse_open_loop") or [None])[-1],
+        reward_std=judged.get("reward_std"),
+    )
+
+
 def judge(
     latent: float,
     image: float,
     horizon: int,
     max_latent: float = MAX_LATENT_RMSE,
     rule: str = RULE,
+    reward_rmse: float | None = None,
+    reward_std: float | None = None,
 ) -> Verdict:
-    """The verdict on one set's open-loop numbers at ``horizon``."""
+    """The verdict on one set's open-loop numbers at ``horizon`` (the reward's too when both
+    ``reward_rmse`` and the judged rewards' ``reward_std`` are given)."""
     latent, image = float(latent), float(image)
     reasons = []
+    reward = None
+    if reward_rmse is not None and reward_std is not None:
+        reward = float(reward_rmse) / max(float(reward_std), 1e-9)
+        if not reward <= MAX_REWARD_RMSE:
+            reasons.append(
+                f"the predicted reward drifts (open-loop RMSE {float(reward_rmse):.3f}, "
+                f"{reward:.2f} x the rewards' spread > {MAX_REWARD_RMSE} after {horizon} "
+                "steps): the planner would chase rewards the model invents; retrain"
+            )
     if not latent <= max_latent:  # NaN fails too
         reasons.append(
             f"the latent prediction drifts (RMSE {latent:.3f} > {max_latent} after "
@@ -140,7 +174,9 @@ def judge(
             f"predicted images are off (MAE {image:.4f} > {MAX_IMAGE_MAE}): the decoder or "
             "the dynamics did not converge"
         )
-    return Verdict(not reasons, tuple(reasons), latent, image, int(horizon), rule, max_latent)
+    return Verdict(
+        not reasons, tuple(reasons), latent, image, int(horizon), rule, max_latent, reward
+    )
 
 
 def recorded_verdict(record: dict) -> Verdict | None:
@@ -149,8 +185,7 @@ def recorded_verdict(record: dict) -> Verdict | None:
     verdicts existed get one too); None without either."""
     judgements = record.get("judgements")
     if judgements:
-        last = judgements[-1]
-        return judge(last["latent_rmse"][-1], last["image_mae"][-1], last["horizon"])
+        return judge_record(judgements[-1])
     validation = record.get("validation")
     return verdict(validation) if validation else None
 

@@ -702,6 +702,7 @@ def verdict_record(validation: dict, held_out: int) -> dict:
     return {k: validation[k] for k in keys} | {
         "held_out": held_out,
         "reward_rmse_open_loop": validation["reward_rmse_open_loop"],
+        "reward_std": validation["reward_std"],
     }
 
 
@@ -795,6 +796,7 @@ def validate(
         "image_mae": image_mae,
         "reward_rmse_open_loop": reward_rmse,
         "reward_rmse_one_step": float(reward_err.pow(2).mean().sqrt()),
+        "reward_std": float(val_set.rewards.double().std()),
     }
 
 

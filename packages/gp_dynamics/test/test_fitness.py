@@ -7,6 +7,7 @@ import pytest
 from gp_dynamics.fitness import (
     LEGACY_MAX_LATENT_RMSE,
     MAX_LATENT_RMSE,
+    MAX_REWARD_RMSE,
     recorded_verdict,
     verdict,
 )
@@ -99,3 +100,27 @@ def test_the_verdict_set_is_the_held_out_episodes_then_training_ones_outside_the
     assert picked[10:].tolist() == order[60:200].tolist()
     assert verdict_order(order[:40], 10, TrainConfig()).tolist() == order[:10].tolist()
     assert len(verdict_order(order, 0, TrainConfig())) == 0
+
+
+@pytest.mark.parametrize(
+    ("latent", "image", "reward", "fit"),
+    [  # verdict-set numbers of issue 15's study (reward RMSE at h10; rewards' spread 4.1)
+        (0.103, 0.0098, 0.44, True),  # train_s81 seed 0: 8/9
+        (0.245, 0.0147, 2.09, False),  # train_s81 seed 1: 6/9, its reward GP drifts
+        (0.702, 0.0356, 4.90, False),  # train_s82 seed 0: 0/9
+    ],
+)
+def test_a_drifting_reward_prediction_makes_a_model_unfit(latent, image, reward, fit):
+    validation = _validation(latent, image)
+    judged = validation["verdict_set"]
+    judged["reward_rmse_open_loop"] = _curve(reward)
+    v = verdict(validation)  # a record without the rewards' spread: the reward is not judged
+    assert v.reward_rmse is None and v.fit is (latent <= 0.3 and image <= 0.02)
+    judged["reward_std"] = 4.1
+    v = verdict(validation)
+    assert v.reward_rmse == pytest.approx(reward / 4.1) and v.fit is fit
+    assert fit is (latent <= 0.3 and image <= 0.02 and reward / 4.1 <= MAX_REWARD_RMSE)
+    assert ("the predicted reward drifts" in " ".join(v.reasons)) is (reward / 4.1 > 0.25)
+    assert "reward spreads" in v.summary()
+    # a judgement with the spread judges the reward as well
+    assert recorded_verdict({"judgements": [judged]}).fit is v.fit

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import torch
 from gp_dynamics.data import bag_digest, load_rollouts
-from gp_dynamics.fitness import RULE, judge
+from gp_dynamics.fitness import RULE, judge_record
 from gp_dynamics.model import load_model
 from gp_dynamics.training import TrainConfig, validate
 from latent_encoder.checkpoint import RECORD
@@ -46,7 +46,7 @@ def run_judge(args: argparse.Namespace) -> int:
     started = time.monotonic()
     with torch.no_grad():
         v = validate(model, evidence, judged, config)
-    verdict = judge(v["latent_rmse"][-1], v["image_mae"][-1], v["horizon"])
+    verdict = judge_record(v)
     print(
         f"judge: {args.model} ({loaded.checkpoint_id}) on {v['episodes']} episodes of "
         f"{', '.join(map(str, args.bags))}, GP evidence {v['evidence_rollouts']} rollouts: "
@@ -72,6 +72,7 @@ def run_judge(args: argparse.Namespace) -> int:
             "latent_rmse": v["latent_rmse"],
             "image_mae": v["image_mae"],
             "reward_rmse_open_loop": v["reward_rmse_open_loop"],
+            "reward_std": v["reward_std"],
             "fitness": verdict.as_dict(),
             "judged_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         }
