@@ -22,6 +22,16 @@ failed (9 swung up 0/9; 2 failed their first two trials and were stopped), the f
 rule misjudges; the evidence draw does not explain it). The latent threshold sits between the
 groups. Three later runs on freshly recorded bags agree with it: 0.338 (5/9, unfit), 0.291
 (9/9, fit), 0.469 (3/9, unfit).
+
+The reward GP is judged too (from 2026-12-17; records that carry the judged rewards' spread,
+``reward_std``): its open-loop RMSE at the horizon, in units of that spread, must be <=
+``MAX_REWARD_RMSE``. The planner maximises predicted reward, so a reward prediction that drifts
+misleads it even when the latent does not: ``train_s81`` seed 1 (latent 0.245, image 0.0147:
+fit by the two other numbers) swung up 6/9 and its reward drifts 0.51 spreads on its verdict set
+and 0.68 on ``bags/pendulum_evidence``, which it never saw; the models that control drift
+0.09-0.11 there (the shipped model, ``train_s81`` seed 0, the ``train_s41`` R2 model) and
+the 0/9 ``train_s82`` seed 0 1.37. The limit sits in that gap; it was set after seeing these
+five models, so the next runs are its test.
 """
 
 from __future__ import annotations
