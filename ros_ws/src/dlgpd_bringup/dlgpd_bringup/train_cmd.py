@@ -525,7 +525,9 @@ def _train_d2e(args) -> None:
             else ""
         )
     )
-    print("  (a d2e model cannot drive evaluate, control or the planner yet)")
+    print(
+        "  (next: dlgpd train-policy, evaluate --method policy|cem, d2e, control --method policy)"
+    )
 
 
 def plot_d2e(logs: list[dict], validations: list[dict], losses: Path, components: Path) -> None:
