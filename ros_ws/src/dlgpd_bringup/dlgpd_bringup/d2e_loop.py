@@ -208,8 +208,13 @@ def run_d2e_loop(args: argparse.Namespace) -> int:
         mean = RGPMean(model.dynamics)
         pick = torch.randperm(replay.episodes, generator=g)[: config.start_states]
         starts = encoded_states(model, replay.subset(pick.tolist()))
-        trained = train_policy(
-            mean.imagine, starts, [-bound] * k, [bound] * k, actor_config, init=trained
+        trained = train_policy(  # each iteration's imagination draws its own noise
+            mean.imagine,
+            starts,
+            [-bound] * k,
+            [bound] * k,
+            dataclasses.replace(actor_config, seed=config.seed * 1000 + it),
+            init=trained,
         )
         steps = _Steps()
         seed = config.seed * 1000 + it
