@@ -53,7 +53,7 @@ def _refuse(args, flags: dict[str, object], command: str) -> None:
 def run_train_policy_d2e(args: argparse.Namespace) -> int:
     from gp_dynamics.d2e_control import encoded_states
 
-    from dlgpd_bringup.policy_cmd import _plot, actor_config
+    from dlgpd_bringup.policy_cmd import _plot, actor_config, progress
     from planner.actor import save_policy, train_policy
 
     _refuse(args, {"success_model": None, "inducing_points": None}, "train-policy")
@@ -72,13 +72,6 @@ def run_train_policy_d2e(args: argparse.Namespace) -> int:
         flush=True,
     )
     started = time.monotonic()
-
-    def progress(update: int, point: dict) -> None:
-        print(
-            f"  update {update:5d}: imagined return {point['imagined_return']:9.2f}, critic "
-            f"loss {point['critic_loss']:.4f} ({point['seconds']:.0f} s)",
-            flush=True,
-        )
 
     trained = train_policy(
         mean.imagine, starts, [-bound] * k, [bound] * k, config, progress=progress

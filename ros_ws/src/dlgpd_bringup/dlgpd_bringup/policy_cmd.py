@@ -43,6 +43,16 @@ def _plot(path: Path, history: list[dict], steps: int) -> None:
     plt.close(fig)
 
 
+def progress(update: int, point: dict) -> None:
+    """Print one learning-curve point of ``train_policy``."""
+    print(
+        f"  update {update:5d}: imagined return {point['imagined_return']:9.2f}, critic "
+        f"loss {point['critic_loss']:.4f}, entropy {point['entropy']:6.2f} "
+        f"({point['seconds']:.0f} s)",
+        flush=True,
+    )
+
+
 def actor_config(args: argparse.Namespace) -> ActorConfig:
     """The actor-critic settings: the defaults with the options given on the command line."""
     return dataclasses.replace(
@@ -89,14 +99,6 @@ def run_train_policy(args: argparse.Namespace) -> int:
         flush=True,
     )
     started = time.monotonic()
-
-    def progress(update: int, point: dict) -> None:
-        print(
-            f"  update {update:5d}: imagined return {point['imagined_return']:9.2f}, critic "
-            f"loss {point['critic_loss']:.4f}, entropy {point['entropy']:6.2f} "
-            f"({point['seconds']:.0f} s)",
-            flush=True,
-        )
 
     trained = train_policy(
         step, evidence.states, [-bound] * k, [bound] * k, config, progress=progress
