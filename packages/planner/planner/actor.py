@@ -214,7 +214,7 @@ def train_policy(
     if low.shape != high.shape or not (low < high).all():
         raise ValueError(f"need action_low < action_high elementwise, got {low}, {high}")
     d = starts.shape[1]
-    if reward_scale is None:
+    if reward_scale is None and init is None:  # a continued critic keeps its unit
         with torch.no_grad():
             zero = torch.zeros(starts.shape[0], len(low))
             _, r = step(torch.cat([starts, zero], dim=1))
