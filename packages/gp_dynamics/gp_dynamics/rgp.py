@@ -214,6 +214,9 @@ class RGPMean(torch.nn.Module):
         for name, values in zip(names, zip(*parts, strict=True), strict=True):
             self.register_buffer(name, torch.cat(values))  # transition outputs, then the reward
         self.input_dim = self.points.shape[-1]
+        # the inducing points in lengthscale units and their squared norms, fixed per build
+        self.register_buffer("scaled", self.points / self.scales[:, None])  # G x M x Din
+        self.register_buffer("scaled_sq", (self.scaled * self.scaled).sum(-1)[:, None])
 
     @property
     def state_dim(self) -> int:
@@ -222,8 +225,7 @@ class RGPMean(torch.nn.Module):
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """GP inputs ``N x input_dim`` -> (latent steps ``N x D``, rewards ``N``)."""
         u = x.to(self.points.dtype)[None] / self.scales[:, None]  # G x N x Din
-        z = self.points / self.scales[:, None]  # G x M x Din
-        sq = (u * u).sum(-1)[..., None] + (z * z).sum(-1)[:, None] - 2 * u @ z.transpose(1, 2)
+        sq = (u * u).sum(-1)[..., None] + self.scaled_sq - 2 * u @ self.scaled.transpose(1, 2)
         out = (torch.exp(-0.5 * sq.clamp_min(0)) @ self.weights[..., None])[..., 0]  # G x N
         out = out + self.constants[:, None]
         return out[: self.latent_dim].T, out[self.latent_dim]
