@@ -87,10 +87,13 @@ class _Steps:
         self.rewards.append(reward)
 
 
-def episode_of_trial(images, actions, rewards, task: str, variant: str, index: int) -> Episode:
+def episode_of_trial(
+    images, actions, rewards, task: str, variant: str, index: int, state_width: int
+) -> Episode:
     """A collected trial as a recorded episode (``recording.dataset.Episode``): step k's frame
     i_k, the action a_k applied after it and its reward r_k = r(s_k, a_k); S steps give S - 2
-    transitions (a_0 is the first action, the last step's action has no next frame pair)."""
+    transitions (a_0 is the first action, the last step's action has no next frame pair). The
+    ground truth is not kept: NaN states ``state_width`` wide (the replay's)."""
     frames = np.stack(images)
     s = len(frames)
     return Episode(
@@ -101,35 +104,19 @@ def episode_of_trial(images, actions, rewards, task: str, variant: str, index: i
         frames=frames,
         actions=np.asarray(actions[1 : s - 1], dtype=np.float64).reshape(s - 2, -1),
         rewards=np.asarray(rewards[1 : s - 1], dtype=np.float64),
-        states=None,
+        states=np.full((s, state_width), np.nan),
         stamps=np.arange(s, dtype=np.int64),
         first_action=np.asarray(actions[0], dtype=np.float64).reshape(-1),
     )
 
 
 def concat(a: Rollouts, b: Rollouts) -> Rollouts:
-    """The rollouts of ``a`` then ``b`` (same resolution, window and action size)."""
-    width = max(a.states.shape[-1], b.states.shape[-1])
-
-    def pad(states: torch.Tensor) -> torch.Tensor:
-        missing = width - states.shape[-1]
-        return (
-            states
-            if not missing
-            else torch.cat(
-                [
-                    states,
-                    torch.full((*states.shape[:-1], missing), float("nan"), dtype=states.dtype),
-                ],
-                dim=-1,
-            )
-        )
-
+    """The rollouts of ``a`` then ``b`` (same resolution, window, action size and joints)."""
     return Rollouts(
         torch.cat([a.frames, b.frames]),
         torch.cat([a.actions, b.actions]),
         torch.cat([a.rewards, b.rewards]),
-        torch.cat([pad(a.states), pad(b.states)]),
+        torch.cat([a.states, b.states]),
         a.variants + b.variants,
         a.sources + [s for s in b.sources if s not in a.sources],
         a.dropped,
@@ -231,7 +218,13 @@ def run_d2e_loop(args: argparse.Namespace) -> int:
             on_step=steps,
         )
         episode = episode_of_trial(
-            steps.images, steps.actions, steps.rewards, task.name, "standard", it
+            steps.images,
+            steps.actions,
+            steps.rewards,
+            task.name,
+            "standard",
+            it,
+            replay.states.shape[-1],
         )
         replay = concat(replay, from_episodes([episode], model.network.resolution, ["d2e-loop"]))
         real_steps += len(steps.images)
