@@ -124,9 +124,7 @@ def verdict(validation: dict) -> Verdict:
         numbers = judge_record(judged)
         stuck = (
             f"training stopped after epoch {plateau['epoch']}: the reconstruction was stuck on a "
-            f"plateau ({plateau['reconstruction']:.1f} against "
-            f"{plateau['half_way_reconstruction']:.1f} at epoch {plateau['half_way_epoch']}, a "
-            f"fall under {plateau['drop']:.0%}): retrain with another --seed (or --retries)"
+            f"plateau ({plateau_summary(plateau)}): retrain with another --seed (or --retries)"
         )
         return replace(numbers, fit=False, reasons=(stuck, *numbers.reasons))
     if judged:
@@ -137,6 +135,15 @@ def verdict(validation: dict) -> Verdict:
         validation["horizon"],
         LEGACY_MAX_LATENT_RMSE,
         LEGACY_RULE,
+    )
+
+
+def plateau_summary(plateau: dict) -> str:
+    """A plateau check's numbers (``training.plateau_stuck``) in words, for logs and verdicts."""
+    return (
+        f"reconstruction {plateau['reconstruction']:.1f} against "
+        f"{plateau['half_way_reconstruction']:.1f} at epoch {plateau['half_way_epoch']}, a fall "
+        f"of {1 - plateau['ratio']:.0%} (needed {plateau['drop']:.0%})"
     )
 
 

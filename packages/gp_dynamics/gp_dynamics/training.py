@@ -29,7 +29,7 @@ from torch.nn import functional as F
 
 from gp_dynamics.data import Rollouts
 from gp_dynamics.evidence import build_evidence, encode_rollouts
-from gp_dynamics.fitness import VERDICT_EPISODES, margin
+from gp_dynamics.fitness import VERDICT_EPISODES, margin, plateau_summary
 from gp_dynamics.gps import enforce_noise_floor, hyperparameters, snr_penalty
 from gp_dynamics.model import DLGPDModel, Dynamics
 from gp_dynamics.posterior import MEAN_IDENTITY, GPHyper, GPPosterior
@@ -635,10 +635,7 @@ def train(
                 [e.reconstruction for e in logs], config.plateau_check, config.plateau_drop
             )
             log(
-                f"train: plateau check after epoch {epoch + 1}: reconstruction "
-                f"{plateau['reconstruction']:.1f} against {plateau['half_way_reconstruction']:.1f}"
-                f" at epoch {plateau['half_way_epoch']}, a fall of {1 - plateau['ratio']:.0%} "
-                f"(needed: {config.plateau_drop:.0%})"
+                f"train: plateau check after epoch {epoch + 1}: {plateau_summary(plateau)}"
                 + (": stuck on a plateau, the run stops here" if plateau["stuck"] else "")
             )
         if state_path is not None:

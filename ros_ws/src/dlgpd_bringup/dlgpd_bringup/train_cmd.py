@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 from gp_dynamics.data import bag_digest, load_rollouts
 from gp_dynamics.evidence import encode_rollouts
-from gp_dynamics.fitness import margin, verdict
+from gp_dynamics.fitness import margin, plateau_summary, verdict
 from gp_dynamics.model import load_model
 from gp_dynamics.training import PRESETS, STATE_FILE, ResumeError, train
 
@@ -411,10 +411,7 @@ def _train_one(args) -> None:
         plateau = val.get("plateau_check")
         if plateau:
             print(
-                f"  plateau check after epoch {plateau['epoch']}: reconstruction "
-                f"{plateau['reconstruction']:.1f} against {plateau['half_way_reconstruction']:.1f}"
-                f" at epoch {plateau['half_way_epoch']} (a fall of {1 - plateau['ratio']:.0%}, "
-                f"needed {plateau['drop']:.0%}): "
+                f"  plateau check after epoch {plateau['epoch']}: {plateau_summary(plateau)}: "
                 + (f"stuck, stopped after {len(logs)} epochs" if plateau["stuck"] else "passed")
             )
     judged = verdict(validation)
