@@ -6,6 +6,7 @@ import subprocess
 
 import numpy as np
 import pytest
+from gp_dynamics.store import EvidenceStore, GPDynamicsConfig
 from gp_dynamics.success import SuccessModel
 
 from conftest import MODEL, REPO
@@ -35,6 +36,9 @@ def test_each_iteration_labels_its_episodes_refits_and_grows_the_evidence(labell
     assert run.returncode == 0, run.stdout + run.stderr
     history = json.loads((out / "improve.json").read_text())["iterations"]
     assert [h["iteration"] for h in history] == [1, 2]
+    # every iteration plans with the terminal value of its own success model, as gp_dynamics
+    assert all(h["value_gamma"] == GPDynamicsConfig.value_gamma > 0 for h in history)
+    assert run.stdout.count("terminal value gamma") == 2
     first, second = history
     # frame mode: every planned frame of every episode got a label (solved or not)
     labelled = sum(first["new_labels"].values())
@@ -61,7 +65,6 @@ def test_each_iteration_labels_its_episodes_refits_and_grows_the_evidence(labell
     assert all(e.labels is not None and e.states.shape == (STEPS, 2) for e in dataset.episodes)
     # it is reward evidence for a labels-mode gp_dynamics (a reward swap refits on its labels)
     from gp_dynamics.model import load_model
-    from gp_dynamics.store import EvidenceStore, GPDynamicsConfig
 
     config = GPDynamicsConfig(
         model=MODEL,

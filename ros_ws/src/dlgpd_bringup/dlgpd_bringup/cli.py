@@ -989,6 +989,13 @@ def build_parser() -> argparse.ArgumentParser:
     im.add_argument("--method", default="cem_ilqr", choices=["cem", "ilqr", "cem_ilqr"])
     im.add_argument("--ilqr-iterations", type=int, default=None)
     im.add_argument(
+        "--value-gamma",
+        type=float,
+        default=None,
+        help="terminal value discount, fitted on every iteration's success model as gp_dynamics "
+        "fits it (0: none; default: gp_dynamics')",
+    )
+    im.add_argument(
         "--plan-budget",
         type=float,
         default=0.0,

@@ -34,6 +34,7 @@ from gp_dynamics.live import LiveEpisode
 from gp_dynamics.model import LoadedModel, load_model, mean_snapshots
 from gp_dynamics.store import GPDynamicsConfig
 from gp_dynamics.success import CURVATURE, SuccessModel, fit_success, labelled_latents
+from gp_dynamics.value import attach_value
 from labeler.core import LabelConfig, Labeler
 from labeler.scripted import ScriptedConfig, ScriptedJudge, replay_episode
 
@@ -138,10 +139,13 @@ def improve(
     steps: int = TRIAL_STEPS,
     log=print,
     bag=None,
+    value_gamma: float = GPDynamicsConfig.value_gamma,
 ) -> tuple[SuccessModel, list[dict]]:
     """Run the loop; returns the final success model and one record per iteration. ``bag``
     (a ``recording.offline.OfflineBag``): every episode is recorded there, frames, ground
-    truth, efforts and the labels sent (no reward)."""
+    truth, efforts and the labels sent (no reward). ``value_gamma`` > 0: every iteration's
+    snapshot carries the terminal value of its success model, fitted as gp_dynamics fits it
+    on each evidence version (0: none)."""
     success = labels.fit(config)
     judge = ScriptedJudge(
         ScriptedConfig(delay=config.delay, flip_rate=config.flip_rate, seed=config.seed),
@@ -153,9 +157,19 @@ def improve(
     for iteration in range(config.iterations):
         started = time.monotonic()
         model = loaded.model
-        dynamics = LabelledMean(
-            *mean_snapshots(model, evidence, posterior, inducing_points), success
+        dynamics = attach_value(
+            LabelledMean(*mean_snapshots(model, evidence, posterior, inducing_points), success),
+            evidence,
+            value_gamma,
         )
+        value_seconds = time.monotonic() - started
+        if dynamics.value is not None:
+            info = dynamics.value.info
+            log(
+                f"improve: iteration {iteration + 1}: terminal value gamma {value_gamma} on "
+                f"{info['support_points']} evidence states, values {info['value_min']:.1f} to "
+                f"{info['value_max']:.1f} ({info['seconds']:.1f} s)"
+            )
         used = labels.counts
         trials, parts, new = [], [], {"solved": 0, "failed": 0}
         for m in range(config.episodes):
@@ -213,6 +227,8 @@ def improve(
             "new_labels": new,
             "labels_late": judge.late,
             "labels_flipped": judge.flipped,
+            "value_gamma": value_gamma,
+            "snapshot_seconds": value_seconds,  # GP conditioning and the terminal value's fit
             "seconds": 0.0,
         }
         success = labels.fit(config)
@@ -310,6 +326,8 @@ def run_improve(args) -> int:
     )
     if args.ilqr_iterations is None:
         args.ilqr_iterations = PlannerConfig.ilqr_iterations
+    if args.value_gamma is None:  # the live graph's default
+        args.value_gamma = GPDynamicsConfig.value_gamma
     with OfflineBag(
         out / "episodes", DT, TASK_NAME, (JOINT_NAME,), "scripted"
     ) as bag:  # every controlled episode, as a recording: labels, frames, ground truth
@@ -327,6 +345,7 @@ def run_improve(args) -> int:
             args.steps,
             log=lambda m: print(m, flush=True),
             bag=bag,
+            value_gamma=args.value_gamma,
         )
     record = {
         "format": "dlgpd-success/1",
@@ -347,7 +366,14 @@ def run_improve(args) -> int:
     }
     (out / SUCCESS_FILE).write_text(json.dumps(record, indent=1))
     (out / "improve.json").write_text(
-        json.dumps({"config": dataclasses.asdict(config), "iterations": history}, indent=1)
+        json.dumps(
+            {
+                "config": dataclasses.asdict(config),
+                "value_gamma": args.value_gamma,
+                "iterations": history,
+            },
+            indent=1,
+        )
     )
     plot(history, out / "improve.png")
     print(
