@@ -92,3 +92,47 @@ def test_the_keyboard_labeller_is_refused_offline_with_the_way_to_label(labelled
     run = improve(labelled_bag, tmp_path / "keyboard", "--labeller", "keyboard")
     assert run.returncode != 0
     assert "dlgpd label" in run.stderr and "Traceback" not in run.stderr
+
+
+def test_the_live_loop_labels_through_the_graph_and_refits(labelled_bag, tmp_path, ros_domain):
+    """`improve --live`: each iteration a `dlgpd control` run with the scripted labeller node;
+    its recorded labels refit the success model the next iteration plans on."""
+    out = tmp_path / "live"
+    run = subprocess.run(
+        [str(REPO / "dlgpd"), "improve", "--live", "--model", MODEL, "--labels", str(labelled_bag)]
+        + ["--evidence", str(labelled_bag), "--bag-root", str(labelled_bag.parent)]
+        + ["--max-rollouts", "3", "--out", str(out), "--iterations", "2"]
+        + ["--episodes", str(EPISODES), "--steps", str(STEPS), "--mode", "episode"],
+        capture_output=True,
+        text=True,
+        timeout=900,
+        env=os.environ | {"OMP_NUM_THREADS": "1"},
+    )
+    assert run.returncode == 0, run.stdout + run.stderr
+    history = json.loads((out / "improve.json").read_text())["iterations"]
+    assert [h["iteration"] for h in history] == [1, 2]
+    first, second = history
+    # episode mode: the labeller labels the last 5 frames of every episode it saw
+    assert all(h["labelled_episodes"] == EPISODES for h in history)
+    assert all(sum(h["new_labels"].values()) == 5 * EPISODES for h in history)
+    assert sum(second["labels_used"].values()) == sum(first["labels_used"].values()) + 5 * EPISODES
+    assert [s for h in history for s in h["seeds"]] == list(range(2 * EPISODES))
+    planned = [json.loads((out / f"iter{k}" / "success_planned.json").read_text()) for k in (1, 2)]
+    assert sum(planned[1]["labels"].values()) == sum(planned[0]["labels"].values()) + 5 * EPISODES
+    assert planned[0]["success_model"] != planned[1]["success_model"]  # refitted
+    final = json.loads((out / "success.json").read_text())
+    assert sum(final["labels"].values()) == sum(planned[1]["labels"].values()) + 5 * EPISODES
+    assert final["improve"]["live"] and final["improve"]["labeller"] == "scripted"
+    SuccessModel.from_dict(final["success_model"])
+    # the iterations' bags: no dense reward anywhere, the labels recorded with the frames
+    for k in (1, 2):
+        episodes = load_episodes(out / f"iter{k}" / "bag").episodes
+        assert len(episodes) == EPISODES
+        assert all(np.isnan(e.rewards).all() and (e.labels >= 0).sum() == 5 for e in episodes)
+    assert (out / "improve.png").stat().st_size > 10_000
+
+
+def test_the_live_loop_refuses_offline_settings(labelled_bag, tmp_path):
+    run = improve(labelled_bag, tmp_path / "refused", "--live", "--grow-evidence")
+    assert run.returncode != 0
+    assert "--grow-evidence" in run.stderr and "Traceback" not in run.stderr

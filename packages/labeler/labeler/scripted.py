@@ -38,6 +38,13 @@ class ScriptedConfig:
             raise ValueError(f"flip_rate must be in [0, 1], got {self.flip_rate}")
 
 
+# The stand-in person of the SOLAR experiments (issue 9: 0.2 s to react, one label in ten
+# flipped, a press on every solved frame): `dlgpd improve` and `dlgpd control --labeller
+# scripted` default to it.
+EXPERIMENT = ScriptedConfig(delay=0.2, flip_rate=0.1)
+EXPERIMENT_MODE = "frame"
+
+
 def is_solved(theta: float, theta_dot: float, config: ScriptedConfig) -> bool:
     upright = abs((theta + math.pi) % (2 * math.pi) - math.pi)
     return upright <= config.angle and abs(theta_dot) <= config.velocity

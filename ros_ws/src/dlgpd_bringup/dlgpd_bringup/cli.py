@@ -254,6 +254,25 @@ def _graph_client_args(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _label_args(p: argparse.ArgumentParser) -> None:
+    """The scripted labeller's settings of `control --labeller scripted` (defaults: the SOLAR
+    experiments' stand-in person, labeler.scripted.EXPERIMENT)."""
+    from labeler.scripted import EXPERIMENT, EXPERIMENT_MODE
+
+    p.add_argument(
+        "--label-mode", choices=["episode", "frame"], default=EXPERIMENT_MODE, help="label mode"
+    )
+    p.add_argument(
+        "--label-delay", type=float, default=EXPERIMENT.delay, help="reaction delay (s)"
+    )
+    p.add_argument(
+        "--label-flip-rate",
+        type=float,
+        default=EXPERIMENT.flip_rate,
+        help="labels flipped (fraction)",
+    )
+
+
 def _add_control_parsers(sub) -> None:
     co = sub.add_parser(
         "control",
@@ -339,6 +358,21 @@ def _add_control_parsers(sub) -> None:
         help="reward labels (SOLAR): gp_dynamics gives the planner this success model instead "
         "of the reward GP, and the sim publishes no reward (the trials' true returns come from "
         "the ground truth)",
+    )
+    co.add_argument(
+        "--labeller",
+        default=None,
+        choices=["scripted", "keyboard"],
+        help="sparse labels of the trials, recorded: scripted (a labeller node judges the "
+        "ground truth, standing in for a person) or keyboard (the trials wait until a person "
+        "runs `dlgpd label` in another terminal)",
+    )
+    _label_args(co)
+    co.add_argument(
+        "--labeller-timeout",
+        type=float,
+        default=600.0,
+        help="seconds to wait for the labeller (keyboard: for the person to start it)",
     )
     co.add_argument("--verbose", action="store_true", help="show the nodes' output")
     _graph_client_args(co)
@@ -931,14 +965,26 @@ def build_parser() -> argparse.ArgumentParser:
     im = sub.add_parser(
         "improve",
         help="SOLAR's loop offline: control on the success model, label, refit, repeat",
-        description="Each iteration runs --episodes swing-ups in the ROS-free env planning on "
-        "the success model (reward: labels; no dense reward is used), has the scripted "
-        "labeller judge them (its delay, flips and mode as the live node's), refits the "
-        "success model on all labels and appends the episodes to the GP evidence. Writes "
-        "OUT/success.json, OUT/improve.json and the learning curve OUT/improve.png; the true "
-        "returns there are the simulator's, for evaluation only.",
+        description="Each iteration runs --episodes swing-ups planning on the success model "
+        "(reward: labels; no dense reward is used) - in the ROS-free env, or with --live through "
+        "the live graph (one `dlgpd control` run per iteration, its labels recorded) - has a "
+        "labeller label them (the scripted one with its delay, flips and mode, or with --live a "
+        "person), refits the success model on all labels and (offline, --grow-evidence) appends "
+        "the episodes to the GP evidence. Writes OUT/success.json, OUT/improve.json and the "
+        "learning curve OUT/improve.png; the true returns there are the simulator's, for "
+        "evaluation only.",
     )
     im.add_argument("--model", required=True, help="model folder (its encoder is used frozen)")
+    im.add_argument(
+        "--live",
+        action="store_true",
+        help="run the loop through the live graph: each iteration a `dlgpd control` run with a "
+        "labeller (scripted node, or a person: --labeller keyboard and `dlgpd label` in "
+        "another terminal), its own bag OUT/iterK/bag, the success model refitted on the "
+        "recorded labels",
+    )
+    im.add_argument("--realtime", action="store_true", help="--live: 20 Hz wall clock")
+    im.add_argument("--bag-root", default="bags", help="--live: gp_dynamics' bag root")
     im.add_argument(
         "--labels", nargs="+", required=True, help="labelled bags to start from (goal images)"
     )
@@ -959,11 +1005,20 @@ def build_parser() -> argparse.ArgumentParser:
         "--labeller",
         default="scripted",
         choices=["scripted", "keyboard"],
-        help="who labels (offline: scripted; a person labels live runs with `dlgpd label`)",
+        help="who labels: scripted (stands in for a person), or keyboard (--live only: a person "
+        "runs `dlgpd label` in another terminal)",
     )
-    im.add_argument("--mode", choices=["episode", "frame"], default="frame", help="label mode")
-    im.add_argument("--delay", type=float, default=0.2, help="labeller reaction delay (s)")
-    im.add_argument("--flip-rate", type=float, default=0.1, help="labels flipped (fraction)")
+    from labeler.scripted import EXPERIMENT, EXPERIMENT_MODE
+
+    im.add_argument(
+        "--mode", choices=["episode", "frame"], default=EXPERIMENT_MODE, help="label mode"
+    )
+    im.add_argument(
+        "--delay", type=float, default=EXPERIMENT.delay, help="labeller reaction delay (s)"
+    )
+    im.add_argument(
+        "--flip-rate", type=float, default=EXPERIMENT.flip_rate, help="labels flipped (fraction)"
+    )
     im.add_argument("--seed", type=int, default=0, help="start seed of the first episode")
     im.add_argument("--steps", type=int, default=150, help="planned steps per episode")
     im.add_argument(
@@ -1001,6 +1056,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.0,
         help="seconds per plan, cut as the live planner cuts it (0: full iterations)",
     )
+    _graph_client_args(im)
     im.set_defaults(func=_cmd_improve)
 
     lab = sub.add_parser(

@@ -214,9 +214,19 @@ class GraphClient:
         infos = self.node.get_subscriptions_info_by_topic(self.topic(relative))
         return {i.node_name for i in infos}
 
-    def wait_ready(self, timeout: float, alive=lambda: None, evidence: bool = True) -> None:
+    def labeller_ready(self) -> bool:
+        """A labeller follows the sim's steps and the recorder records its labels (a labeller or
+        recorder that joins late misses labels)."""
+        return "labeler" in self._subscribers("sim/step") and "recorder" in self._subscribers(
+            "labeler/sparse_reward"
+        )
+
+    def wait_ready(
+        self, timeout: float, alive=lambda: None, evidence: bool = True, labeller: bool = False
+    ) -> None:
         """Until the sim, encoder, planner and gp_dynamics are connected and planning is possible
-        (``evidence`` False: a graph without gp_dynamics, a D2E policy's)."""
+        (``evidence`` False: a graph without gp_dynamics, a D2E policy's; ``labeller``: and a
+        labeller node is on the graph, ``labeller_ready``)."""
         deadline = time.monotonic() + timeout
         while True:
             alive()
@@ -231,6 +241,7 @@ class GraphClient:
                     or self.evidence is not None
                     and planner.get("evidence_id", "") == self.evidence.evidence_id
                 )
+                and (not labeller or self.labeller_ready())
             )
             if ready:
                 time.sleep(0.5)  # seen from here; give the nodes' own endpoints time to match
@@ -238,7 +249,13 @@ class GraphClient:
             if time.monotonic() > deadline:
                 raise TimeoutError(
                     f"graph not ready after {timeout:.0f} s (evidence "
-                    f"{'received' if self.evidence else 'missing'}, planner {planner or 'silent'})"
+                    f"{'received' if self.evidence else 'missing'}, planner {planner or 'silent'}"
+                    + (
+                        f", labeller {'ready' if self.labeller_ready() else 'missing'}"
+                        if labeller
+                        else ""
+                    )
+                    + ")"
                 )
             time.sleep(0.05)
 
@@ -483,6 +500,29 @@ def _preflight(
     return task_of_record(record), record  # task_parameters refuses what it cannot bound
 
 
+def scripted_labeller(args, task: Task):
+    """The scripted labeller node of `dlgpd control --labeller scripted` (labeler.scripted: the
+    pendulum's solved band, judged from joint_states, with a reaction delay and flips)."""
+    from dlgpd_bringup.launcher import NodeSpec
+
+    if task.name != "pendulum":
+        raise SystemExit(
+            f"dlgpd control: the scripted labeller judges the pendulum's angle; task {task.name}"
+        )
+    return NodeSpec(
+        name="labeler",
+        package="labeler",
+        executable="labeler",
+        parameters={
+            "source": "scripted",
+            "mode": args.label_mode,
+            "delay": args.label_delay,
+            "flip_rate": args.label_flip_rate,
+            "seed": args.seed,
+        },
+    )
+
+
 def task_parameters(task: Task) -> dict[str, dict]:
     """The graph's parameters that follow from the model's task (one source: the task)."""
     return {
@@ -583,6 +623,11 @@ def control(args) -> int:
         spec = with_parameters(
             spec, {"gp_dynamics": labels, "sim_bridge": {"publish_reward": False}}
         )
+    labeller = getattr(args, "labeller", None)
+    if labeller == "scripted":  # stands in for a person: judges from the ground truth
+        spec = dataclasses.replace(
+            spec, nodes=tuple(spec.nodes) + (scripted_labeller(args, task),)
+        )
     launcher = Launcher(
         spec,
         str(log_dir),
@@ -603,6 +648,17 @@ def control(args) -> int:
     try:
         client = GraphClient(args.namespace or spec.namespace)
         client.wait_ready(args.start_timeout, alive, evidence=not d2e)
+        if labeller == "keyboard":  # a person labels from another terminal
+            print(
+                f"control: waiting for a labeller: run `ROS_DOMAIN_ID="
+                f"{os.environ['ROS_DOMAIN_ID']} ./dlgpd label"
+                + (f" --namespace {args.namespace}" if args.namespace else "")
+                + "` in another terminal",
+                flush=True,
+            )
+        if labeller:
+            client.wait_ready(args.labeller_timeout, alive, evidence=not d2e, labeller=True)
+            print("control: labeller on the graph; its labels are recorded", flush=True)
         ev = client.evidence
         if d2e:
             print("control: d2e policy on the lag-stacked state (no gp_dynamics)", flush=True)

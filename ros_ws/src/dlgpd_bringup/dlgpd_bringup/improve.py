@@ -36,7 +36,13 @@ from gp_dynamics.store import GPDynamicsConfig
 from gp_dynamics.success import CURVATURE, SuccessModel, fit_success, labelled_latents
 from gp_dynamics.value import attach_value
 from labeler.core import LabelConfig, Labeler
-from labeler.scripted import ScriptedConfig, ScriptedJudge, replay_episode
+from labeler.scripted import (
+    EXPERIMENT,
+    EXPERIMENT_MODE,
+    ScriptedConfig,
+    ScriptedJudge,
+    replay_episode,
+)
 
 from dlgpd_bringup.evaluation import TRIAL_STEPS, run_trial
 from dlgpd_bringup.reward_cmd import SUCCESS_FILE
@@ -50,11 +56,11 @@ from sim_bridge.pendulum import DT, JOINT_NAME, TASK_NAME
 class ImproveConfig:
     iterations: int = 5
     episodes: int = 10
-    mode: str = "frame"  # the labeller's mode (labeler.core.MODES)
+    mode: str = EXPERIMENT_MODE  # the labeller's mode (labeler.core.MODES)
     last_n: int = 5
     window: float = 0.5
-    delay: float = 0.2
-    flip_rate: float = 0.1
+    delay: float = EXPERIMENT.delay
+    flip_rate: float = EXPERIMENT.flip_rate
     seed: int = 0  # start states (seed + episode index) and the labeller's flips
     grow_evidence: bool = False  # growing it with the loop's episodes made control worse
     max_evidence_transitions: int = GPDynamicsConfig.max_evidence_transitions
@@ -247,7 +253,7 @@ def improve(
     return success, history
 
 
-def plot(history: list[dict], path: Path) -> None:
+def plot(history: list[dict], path: Path, where: str = "offline, scripted labeller") -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -265,24 +271,15 @@ def plot(history: list[dict], path: Path) -> None:
     axes[2].plot(it, [h["labels_used"]["failed"] for h in history], "o-", label="failed")
     axes[2].set(xlabel="iteration", ylabel="labels planned on", yscale="log")
     axes[2].legend()
-    fig.suptitle("dlgpd improve: SOLAR loop (scripted labeller)")
+    fig.suptitle(f"dlgpd improve: SOLAR loop ({where})")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
 
 
-def run_improve(args) -> int:
-    import argparse
-
-    from dlgpd_bringup.evaluate_cmd import cem_config
-    from planner.policies import PlannerConfig
-
-    if args.labeller != "scripted":
-        raise ValueError(
-            "offline `dlgpd improve` runs the scripted labeller (the simulator judges); a person "
-            "labels a live run with `dlgpd label` and `dlgpd train-reward`"
-        )
-    config = ImproveConfig(
+def improve_config(args) -> ImproveConfig:
+    """The loop's settings from `dlgpd improve`'s arguments (offline and live)."""
+    return ImproveConfig(
         iterations=args.iterations,
         episodes=args.episodes,
         mode=args.mode,
@@ -295,12 +292,68 @@ def run_improve(args) -> int:
         else args.max_evidence_transitions,
         curvature=CURVATURE if args.curvature is None else args.curvature,
     )
+
+
+def start_labels(loaded: LoadedModel, bags, unlabelled: str) -> LabelSet:
+    """The labels the loop starts from (goal images, labelled exploration), on the frozen
+    encoder's latents."""
+    episodes = [e for bag in bags for e in load_episodes(bag).episodes]
+    return LabelSet(*labelled_latents(loaded.model, episodes, unlabelled == "failed"))
+
+
+def success_record(
+    loaded: LoadedModel,
+    label_bags,
+    labels: LabelSet,
+    config: ImproveConfig,
+    success: SuccessModel,
+    unlabelled: str,
+    episodes_bag,
+) -> dict:
+    """``success.json`` of the loop (the format `train-reward` writes, usable by `evaluate`,
+    `control` and gp_dynamics), with the loop's settings."""
+    return {
+        "format": "dlgpd-success/1",
+        "model_checkpoint_id": loaded.checkpoint_id,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        "command": " ".join(sys.argv),
+        "source_bags": [{"path": str(b), "sha256": bag_digest(b)} for b in label_bags],
+        "labels": labels.counts,
+        "l2": config.l2,
+        "curvature": config.curvature,
+        # how a reward swap refits it: the loop counts the unlabelled frames of its frame-mode
+        # episodes as failed, and those of --labels as --unlabelled says
+        "unlabelled": unlabelled,
+        "episodes_bag": str(episodes_bag),
+        "improve": dataclasses.asdict(config),
+        "reward": "log p(f = 1 | s, a) (gp_dynamics.success)",
+        "success_model": success.to_dict(),
+    }
+
+
+def run_improve(args) -> int:
+    import argparse
+
+    from dlgpd_bringup.evaluate_cmd import cem_config
+    from planner.policies import PlannerConfig
+
+    if args.live:
+        from dlgpd_bringup.improve_live import run_improve_live
+
+        return run_improve_live(args)
+    if args.labeller != "scripted":
+        raise ValueError(
+            "offline `dlgpd improve` runs the scripted labeller (the simulator judges); a person "
+            "labels through the live graph: `dlgpd improve --live --labeller keyboard` with "
+            "`dlgpd label` in another terminal"
+        )
+    if args.realtime:
+        raise ValueError("--realtime applies to --live (the live graph at 20 Hz)")
+    config = improve_config(args)
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
     loaded = load_model(args.model)
     model = loaded.model
-    episodes = [e for bag in args.labels for e in load_episodes(bag).episodes]
-    s, a, y = labelled_latents(model, episodes, args.unlabelled == "failed")
-    labels = LabelSet(s, a, y)
+    labels = start_labels(loaded, args.labels, args.unlabelled)
     pool = load_rollouts(args.evidence, model.network.resolution)
     evidence = build_evidence(
         model,
@@ -347,23 +400,10 @@ def run_improve(args) -> int:
             bag=bag,
             value_gamma=args.value_gamma,
         )
-    record = {
-        "format": "dlgpd-success/1",
-        "model_checkpoint_id": loaded.checkpoint_id,
-        "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
-        "command": " ".join(sys.argv),
-        "source_bags": [{"path": str(b), "sha256": bag_digest(b)} for b in args.labels],
-        "labels": labels.counts,
-        "l2": config.l2,
-        "curvature": config.curvature,
-        # how a reward swap refits it: the loop counts the unlabelled frames of its frame-mode
-        # episodes as failed, and those of --labels as --unlabelled says
-        "unlabelled": args.unlabelled,
-        "episodes_bag": str(out / "episodes"),
-        "improve": dataclasses.asdict(config) | {"iterations_run": len(history)},
-        "reward": "log p(f = 1 | s, a) (gp_dynamics.success)",
-        "success_model": success.to_dict(),
-    }
+    record = success_record(
+        loaded, args.labels, labels, config, success, args.unlabelled, out / "episodes"
+    )
+    record["improve"]["iterations_run"] = len(history)
     (out / SUCCESS_FILE).write_text(json.dumps(record, indent=1))
     (out / "improve.json").write_text(
         json.dumps(
