@@ -136,3 +136,61 @@ def test_the_live_loop_refuses_offline_settings(labelled_bag, tmp_path):
     run = improve(labelled_bag, tmp_path / "refused", "--live", "--grow-evidence")
     assert run.returncode != 0
     assert "--grow-evidence" in run.stderr and "Traceback" not in run.stderr
+
+
+def test_a_person_labels_the_live_loop_from_another_terminal(labelled_bag, tmp_path, ros_domain):
+    """`improve --live --labeller keyboard` waits for `dlgpd label` in a second (pseudo-)
+    terminal; the keys typed there during the trials are the labels the loop refits on."""
+    import pty
+    import select
+    import signal
+    import threading
+    import time
+
+    out, lines = tmp_path / "keyboard", []
+    loop = subprocess.Popen(
+        [str(REPO / "dlgpd"), "improve", "--live", "--labeller", "keyboard", "--model", MODEL]
+        + ["--labels", str(labelled_bag), "--evidence", str(labelled_bag)]
+        + ["--bag-root", str(labelled_bag.parent), "--max-rollouts", "3", "--out", str(out)]
+        + ["--iterations", "1", "--episodes", "2", "--steps", "60", "--mode", "episode"]
+        + ["--realtime"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=os.environ | {"OMP_NUM_THREADS": "1"},
+    )
+    reader = threading.Thread(target=lambda: lines.extend(loop.stdout), daemon=True)
+    reader.start()
+
+    def wait_line(text: str, timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        while not any(text in line for line in lines):
+            assert loop.poll() is None, "".join(lines)
+            assert time.monotonic() < deadline, f"no {text!r} in:\n" + "".join(lines)
+            time.sleep(0.1)
+
+    wait_line("waiting for a labeller", 180)
+    assert "dlgpd label" in "".join(lines)  # it tells the person what to run
+    pid, master = pty.fork()
+    if pid == 0:  # the person's terminal
+        os.execv(str(REPO / "dlgpd"), [str(REPO / "dlgpd"), "label", "--mode", "episode"])
+    try:
+        wait_line("labeller on the graph", 120)
+        while loop.poll() is None:  # the person holds "solved" through both trials
+            os.write(master, b"s")
+            if select.select([master], [], [], 0.25)[0]:
+                os.read(master, 4096)
+        reader.join(10)
+        assert loop.returncode == 0, "".join(lines)
+    finally:
+        if loop.poll() is None:
+            loop.kill()
+        os.kill(pid, signal.SIGTERM)
+        os.waitpid(pid, 0)
+    (entry,) = json.loads((out / "improve.json").read_text())["iterations"]
+    assert entry["labelled_episodes"] == 2
+    assert entry["new_labels"] == {"solved": 10, "failed": 0}  # the last 5 frames of each
+    episodes = load_episodes(out / "iter1" / "bag").episodes
+    assert [int((e.labels == 1).sum()) for e in episodes] == [5, 5]
+    final = json.loads((out / "success.json").read_text())
+    assert final["improve"]["labeller"] == "keyboard"
