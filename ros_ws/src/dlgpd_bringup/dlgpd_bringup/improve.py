@@ -271,6 +271,10 @@ def plot(history: list[dict], path: Path, where: str = "offline, scripted labell
     axes[2].plot(it, [h["labels_used"]["failed"] for h in history], "o-", label="failed")
     axes[2].set(xlabel="iteration", ylabel="labels planned on", yscale="log")
     axes[2].legend()
+    from matplotlib.ticker import MaxNLocator
+
+    for ax in axes:
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # iterations are whole
     fig.suptitle(f"dlgpd improve: SOLAR loop ({where})")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
