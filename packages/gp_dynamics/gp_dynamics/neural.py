@@ -241,6 +241,16 @@ class NeuralMean:
         self.net = net
         self.dtype = torch.float32
         self.latent_dim = net.latent_dim
+        # terminal value of the final state (gp_dynamics.value.ValueFunction, fitted on this
+        # model's own predictions as the GP snapshot's is on its means), or None
+        self.value = None
+
+    @torch.no_grad()
+    def __call__(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Queries ``M x (D + K)`` -> (next states ``M x D``, rewards ``M``), the ensemble mean:
+        the step ``gp_dynamics.value.fit_value`` iterates on."""
+        out = self.net(x.to(self.dtype))
+        return x[:, : self.latent_dim].to(self.dtype) + out[:, :-1], out[:, -1]
 
     @torch.no_grad()
     def rollout_returns(
@@ -265,6 +275,8 @@ class NeuralMean:
             state = state + out[:, :-1]
         if terminal_weight:
             total += terminal_weight * self.net(torch.cat([state, rest], 1))[:, -1]
+        if self.value is not None:
+            total += self.value(state.double()).to(self.dtype)
         return total
 
 

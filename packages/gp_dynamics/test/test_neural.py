@@ -84,6 +84,31 @@ def test_rollout_returns_follow_the_mean_prediction(base):
     torch.testing.assert_close(got, total)
 
 
+def test_a_terminal_value_on_its_own_predictions(base):
+    """fit_value iterates the ensemble's step; the plan's return adds V at its final state."""
+    from gp_dynamics.value import ValueConfig, fit_value
+
+    net, _ = base
+    mean = NeuralMean(net)
+    x, _ = _data(200, seed=4)
+    nxt, reward = mean(x)
+    with torch.no_grad():
+        out = net(x)
+    torch.testing.assert_close(nxt, x[:, :D] + out[:, :-1])
+    torch.testing.assert_close(reward, out[:, -1])
+    value = fit_value(mean, x[:, :D], K, -2.0, 2.0, ValueConfig(gamma=0.9, support_points=100))
+    start, actions = torch.randn(D), torch.rand(6, 4, K) * 2 - 1
+    plain = mean.rollout_returns(start, actions)
+    mean.value = value
+    state = start.expand(6, D)
+    with torch.no_grad():
+        for t in range(4):
+            state = state + net(torch.cat([state, actions[:, t]], 1))[:, :-1]
+    torch.testing.assert_close(mean.rollout_returns(start, actions), plain + value(state).float())
+    # near the origin (the reward's peak) the value is higher than far out
+    assert float(value(torch.zeros(1, D))) > float(value(torch.full((1, D), 2.0)))
+
+
 def test_files_round_trip_and_refuse_another_encoder(base, tmp_path):
     net, record = base
     path = tmp_path / "neural.pt"

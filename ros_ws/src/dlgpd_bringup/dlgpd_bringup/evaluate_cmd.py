@@ -100,11 +100,14 @@ def run_evaluation(args) -> int:
         dynamics = FusedMean(
             *mean_snapshots(model, evidence, args.posterior, args.inducing_points)
         )
+    # the terminal value: on the GP mean snapshot (as the live graph's), and on the neural
+    # baseline's own predictions, so both plan the same objective
+    valued = isinstance(dynamics, (FusedMean, NeuralMean))
     if args.value_gamma is None:  # the live graph's default, where a snapshot can carry one
-        args.value_gamma = GPDynamicsConfig.value_gamma if isinstance(dynamics, FusedMean) else 0.0
+        args.value_gamma = GPDynamicsConfig.value_gamma if valued else 0.0
     value_info = None
     if args.value_gamma:
-        if not isinstance(dynamics, FusedMean):
+        if not valued:
             raise SystemExit("--value-gamma needs the GP mean snapshot (no --reward-samples)")
         value_info = attach_value(dynamics, evidence, args.value_gamma).value.info
     # what adapting to this evidence cost: encoding it and conditioning the GPs (the offline

@@ -153,6 +153,8 @@ def _defaults_digest() -> str:
             "value_gamma": GPDynamicsConfig().value_gamma,
             "value": asdict(ValueConfig()),
             "neural": asdict(NeuralConfig()),
+            # the neural baseline plans with a terminal value of its own since 2026-12-17
+            "neural_objective": "returns + terminal value",
         },
         sort_keys=True,
     )
