@@ -32,7 +32,7 @@ def improve(bag, out, *extra):
 
 def test_each_iteration_labels_its_episodes_refits_and_grows_the_evidence(labelled_bag, tmp_path):
     out = tmp_path / "loop"
-    run = improve(labelled_bag, out, "--grow-evidence")
+    run = improve(labelled_bag, out, "--grow-evidence", "--mode", "frame")
     assert run.returncode == 0, run.stdout + run.stderr
     history = json.loads((out / "improve.json").read_text())["iterations"]
     assert [h["iteration"] for h in history] == [1, 2]

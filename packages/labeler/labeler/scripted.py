@@ -39,10 +39,12 @@ class ScriptedConfig:
 
 
 # The stand-in person of the SOLAR experiments (issue 9: 0.2 s to react, one label in ten
-# flipped, a press on every solved frame): `dlgpd improve` and `dlgpd control --labeller
-# scripted` default to it.
+# flipped) and SOLAR's rule (episode mode: the last frames of each episode labelled by whether
+# it was solved): `dlgpd improve` and `dlgpd control --labeller scripted` default to them. In
+# frame mode the loop's own labels (about 80 per controlled episode, the frames nobody pressed
+# for counted failed) outweighed the starting ones and its success models got worse (README).
 EXPERIMENT = ScriptedConfig(delay=0.2, flip_rate=0.1)
-EXPERIMENT_MODE = "frame"
+EXPERIMENT_MODE = "episode"
 
 
 def is_solved(theta: float, theta_dot: float, config: ScriptedConfig) -> bool:
