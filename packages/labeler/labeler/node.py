@@ -40,6 +40,7 @@ class LabelerParams:
     delay: float = 0.2
     flip_rate: float = 0.0
     seed: int = 0
+    fall: float = 1.0
 
     def __post_init__(self) -> None:
         if self.source not in SOURCES:
@@ -51,7 +52,9 @@ class LabelerParams:
         return LabelConfig(self.mode, self.last_n, self.window)
 
     def scripted_config(self) -> ScriptedConfig:
-        return ScriptedConfig(self.angle, self.velocity, self.delay, self.flip_rate, self.seed)
+        return ScriptedConfig(
+            self.angle, self.velocity, self.delay, self.flip_rate, self.seed, self.fall
+        )
 
 
 DESCRIPTIONS = {
@@ -66,6 +69,8 @@ DESCRIPTIONS = {
     "delay": "scripted: reaction time in seconds",
     "flip_rate": "scripted: probability that a label is sent flipped (seeded)",
     "seed": "scripted: seed of the label flips",
+    "fall": "scripted, episode mode: after a solved press it presses failed when the pendulum "
+    "is more than this (rad) from upright again (a person withdrawing the press)",
 }
 
 

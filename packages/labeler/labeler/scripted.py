@@ -5,8 +5,11 @@ when the pendulum is up and nearly still: ``|wrap(theta)| <= angle`` and ``|thet
 velocity`` (defaults 0.3 rad = 17 degrees and 1.5 rad/s; a trial that ends in the evaluation's
 success band, reward > -1 over its last 25 steps, is inside it). Like a person it reacts late
 (``delay`` seconds after seeing it) and sometimes gets it wrong: each label it sends is flipped
-with probability ``flip_rate`` (seeded). In ``episode`` mode it presses once per episode, at the
-first solved frame; in ``frame`` mode on every solved frame. Its clock is the sim's (frame
+with probability ``flip_rate`` (seeded). In ``episode`` mode it presses "solved" when the
+pendulum first gets up, and - as a person watching does - "failed" when it falls again (more
+than ``fall`` = 1 rad from upright), "solved" when it is back up, and so on: the episode's label
+is what it saw last, so the last frames of an episode that fell are not labelled solved. In
+``frame`` mode it presses on every solved frame. Its clock is the sim's (frame
 stamps), so its delay means the same in a lockstep recording as in a live 20 Hz run; a press
 due after its episode ended is dropped, as a person's would be.
 """
@@ -18,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from labeler.core import SOLVED, Label, Labeler
+from labeler.core import FAILED, SOLVED, Label, Labeler
 
 
 @dataclass(frozen=True)
@@ -28,10 +31,13 @@ class ScriptedConfig:
     delay: float = 0.2
     flip_rate: float = 0.0
     seed: int = 0
+    fall: float = 1.0
 
     def __post_init__(self) -> None:
         if not (self.angle > 0 and self.velocity > 0):
             raise ValueError("angle and velocity thresholds must be > 0")
+        if not self.fall > self.angle:
+            raise ValueError(f"fall must be > angle ({self.angle} rad), got {self.fall}")
         if self.delay < 0:
             raise ValueError(f"delay must be >= 0 s, got {self.delay}")
         if not 0.0 <= self.flip_rate <= 1.0:
@@ -47,9 +53,12 @@ EXPERIMENT = ScriptedConfig(delay=0.2, flip_rate=0.1)
 EXPERIMENT_MODE = "episode"
 
 
+def _from_upright(theta: float) -> float:
+    return abs((theta + math.pi) % (2 * math.pi) - math.pi)
+
+
 def is_solved(theta: float, theta_dot: float, config: ScriptedConfig) -> bool:
-    upright = abs((theta + math.pi) % (2 * math.pi) - math.pi)
-    return upright <= config.angle and abs(theta_dot) <= config.velocity
+    return _from_upright(theta) <= config.angle and abs(theta_dot) <= config.velocity
 
 
 class ScriptedJudge:
@@ -58,28 +67,37 @@ class ScriptedJudge:
     def __init__(self, config: ScriptedConfig, mode: str) -> None:
         self.config, self.mode = config, mode
         self._rng = np.random.default_rng(config.seed)
-        self._scheduled: list[tuple[float, int]] = []  # (press time in s, its episode)
+        # (press time in s, its episode, SOLVED or FAILED)
+        self._scheduled: list[tuple[float, int, str]] = []
         self.late = 0  # presses that came after their episode had ended (dropped)
-        self._pressed_episode: int | None = None
+        self._episode: int | None = None  # episode mode: the one watched, and whether the
+        self._up = False  # last press for it said solved
         self.flipped = 0
 
     def on_state(self, episode: int | None, theta: float, theta_dot: float, now: float) -> None:
-        if episode is None or not is_solved(theta, theta_dot, self.config):
+        if episode is None:
             return
+        solved = is_solved(theta, theta_dot, self.config)
         if self.mode == "episode":
-            if self._pressed_episode == episode:
-                return
-            self._pressed_episode = episode
-        self._scheduled.append((now + self.config.delay, episode))
+            if self._episode != episode:
+                self._episode, self._up = episode, False
+            if solved and not self._up:
+                self._up = True
+                self._scheduled.append((now + self.config.delay, episode, SOLVED))
+            elif self._up and _from_upright(theta) > self.config.fall:  # it fell again
+                self._up = False
+                self._scheduled.append((now + self.config.delay, episode, FAILED))
+        elif solved:
+            self._scheduled.append((now + self.config.delay, episode, SOLVED))
 
     def due(self, now: float, episode: int | None) -> list[tuple[str, float]]:
         """The presses (kind, press time) whose reaction time has come, for ``episode`` (the
         one in progress); a press meant for an episode that has ended is dropped and counted
         in ``late``."""
-        ready = [(t, e) for t, e in self._scheduled if t <= now]
-        self._scheduled = [(t, e) for t, e in self._scheduled if t > now]
-        self.late += sum(1 for _, e in ready if e != episode)
-        return [(SOLVED, t) for t, e in ready if e == episode]
+        ready = [p for p in self._scheduled if p[0] <= now]
+        self._scheduled = [p for p in self._scheduled if p[0] > now]
+        self.late += sum(1 for _, e, _ in ready if e != episode)
+        return [(kind, t) for t, e, kind in ready if e == episode]
 
     def flip(self, labels: list[Label]) -> list[Label]:
         out = []

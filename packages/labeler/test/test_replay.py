@@ -37,6 +37,28 @@ def test_episode_mode_labels_the_last_frames_by_whether_solved_was_pressed(solve
     assert judge.late == (1 if solved_from == 38 else 0)
 
 
+@pytest.mark.parametrize(
+    "phases, expected",
+    [
+        ([(10, 0.02), (20, 1.5)], 0),  # up at 10, fell at 20 (1.5 rad from upright): failed
+        ([(10, 0.02), (20, 0.8)], 1),  # wobbles to 0.8 rad, inside the fall limit: solved
+        ([(10, 0.02), (20, 2.0), (28, 0.02)], 1),  # fell, and back up before the end: solved
+    ],
+)
+def test_episode_mode_withdraws_solved_when_the_pendulum_falls_again(phases, expected):
+    """A person watching presses "failed" when a solved pendulum falls; the episode's label is
+    what the judge saw last, so the last frames of a fallen episode are not labelled solved."""
+    states = []
+    for k in range(40):
+        angle = next((a for start, a in reversed(phases) if k >= start), math.pi)
+        states.append((angle, 0.1))
+    judge = ScriptedJudge(ScriptedConfig(delay=0.2), "episode")
+    labels = replay_episode(states, DT, 0, judge, Labeler(LabelConfig("episode", last_n=5)))
+    assert [round(label.stamp_ns / 1e9 / DT) for label in labels] == [35, 36, 37, 38, 39]
+    assert {label.label for label in labels} == {expected}
+    assert judge.late == 0
+
+
 def test_flips_follow_the_rate_and_the_seed():
     def run(seed):
         judge = ScriptedJudge(ScriptedConfig(delay=0.0, flip_rate=0.3, seed=seed), "frame")
