@@ -65,7 +65,8 @@ def main() -> None:
                 for c, (pic, what) in enumerate(((flat[k], "true"), (images[k], "decoded"))):
                     a = ax[2 * j + c]
                     a.imshow(pic[3 * f : 3 * f + 3].permute(1, 2, 0).numpy())
-                    a.set_title(f"{folder.rstrip('/').split('/')[-1]} {what} f{f + 1}", fontsize=6)
+                    name = folder.rstrip("/").split("/")[-1] + "\n" if j == c == 0 else ""
+                    a.set_title(f"{name}{what} f{f + 1}", fontsize=7)
                     a.axis("off")
     fig.tight_layout()
     fig.savefig(args.png, dpi=90)

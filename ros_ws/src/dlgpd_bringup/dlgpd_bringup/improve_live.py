@@ -14,6 +14,7 @@ returns come from the ground truth (``joint_states``), for evaluation only.
 from __future__ import annotations
 
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -112,6 +113,13 @@ def run_improve_live(args) -> int:
         code = control(parser.parse_args(control_argv(args, config, iteration, folder, planned)))
         if code:
             raise RuntimeError(f"iteration {iteration + 1}: dlgpd control failed (exit {code})")
+        if not (folder / "control.json").is_file():  # control stops quietly on Ctrl-C
+            print(
+                f"improve --live: stopped during iteration {iteration + 1} (its trials did not "
+                f"finish; what was recorded is in {folder / 'bag'})",
+                file=sys.stderr,
+            )
+            return 130
         trials = json.loads((folder / "control.json").read_text())["episodes"]
         episodes = load_episodes(folder / "bag").episodes
         # frame mode: frames nobody pressed for count as failed (as the offline loop's)
