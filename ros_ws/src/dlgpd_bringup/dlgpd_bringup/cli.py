@@ -254,19 +254,20 @@ def _graph_client_args(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _label_args(p: argparse.ArgumentParser) -> None:
-    """The scripted labeller's settings of `control --labeller scripted` (defaults: the SOLAR
-    experiments' stand-in person, labeler.scripted.EXPERIMENT)."""
+def _label_args(p: argparse.ArgumentParser, prefix: str) -> None:
+    """The scripted labeller's mode, delay and flip rate as ``{prefix}mode``, ``{prefix}delay``,
+    ``{prefix}flip-rate`` (`control --label-*`, `improve --*`); defaults: the SOLAR
+    experiments' stand-in person, labeler.scripted.EXPERIMENT."""
     from labeler.scripted import EXPERIMENT, EXPERIMENT_MODE
 
     p.add_argument(
-        "--label-mode", choices=["episode", "frame"], default=EXPERIMENT_MODE, help="label mode"
+        f"{prefix}mode", choices=["episode", "frame"], default=EXPERIMENT_MODE, help="label mode"
     )
     p.add_argument(
-        "--label-delay", type=float, default=EXPERIMENT.delay, help="reaction delay (s)"
+        f"{prefix}delay", type=float, default=EXPERIMENT.delay, help="labeller reaction delay (s)"
     )
     p.add_argument(
-        "--label-flip-rate",
+        f"{prefix}flip-rate",
         type=float,
         default=EXPERIMENT.flip_rate,
         help="labels flipped (fraction)",
@@ -367,7 +368,7 @@ def _add_control_parsers(sub) -> None:
         "ground truth, standing in for a person) or keyboard (the trials wait until a person "
         "runs `dlgpd label` in another terminal)",
     )
-    _label_args(co)
+    _label_args(co, "--label-")
     co.add_argument(
         "--labeller-timeout",
         type=float,
@@ -964,7 +965,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     im = sub.add_parser(
         "improve",
-        help="SOLAR's loop offline: control on the success model, label, refit, repeat",
+        help="SOLAR's loop (offline, or --live through the graph): control on the success "
+        "model, label, refit, repeat",
         description="Each iteration runs --episodes swing-ups planning on the success model "
         "(reward: labels; no dense reward is used) - in the ROS-free env, or with --live through "
         "the live graph (one `dlgpd control` run per iteration, its labels recorded) - has a "
@@ -1008,17 +1010,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="who labels: scripted (stands in for a person), or keyboard (--live only: a person "
         "runs `dlgpd label` in another terminal)",
     )
-    from labeler.scripted import EXPERIMENT, EXPERIMENT_MODE
-
-    im.add_argument(
-        "--mode", choices=["episode", "frame"], default=EXPERIMENT_MODE, help="label mode"
-    )
-    im.add_argument(
-        "--delay", type=float, default=EXPERIMENT.delay, help="labeller reaction delay (s)"
-    )
-    im.add_argument(
-        "--flip-rate", type=float, default=EXPERIMENT.flip_rate, help="labels flipped (fraction)"
-    )
+    _label_args(im, "--")
     im.add_argument("--seed", type=int, default=0, help="start seed of the first episode")
     im.add_argument("--steps", type=int, default=150, help="planned steps per episode")
     im.add_argument(

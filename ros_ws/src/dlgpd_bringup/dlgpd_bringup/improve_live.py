@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from gp_dynamics.model import load_model
+from gp_dynamics.store import GPDynamicsConfig
 from gp_dynamics.success import labelled_latents
 
 from dlgpd_bringup.improve import (
@@ -73,7 +74,7 @@ def run_improve_live(args) -> int:
             ("--horizon", args.horizon is not None),
             ("--posterior", args.posterior != "sparse"),
             ("--ilqr-iterations", args.ilqr_iterations is not None),
-            ("--inducing-points", args.inducing_points != 384),
+            ("--inducing-points", args.inducing_points != GPDynamicsConfig.inducing_points),
         )
         if given
     ]
