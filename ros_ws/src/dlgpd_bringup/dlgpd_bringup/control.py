@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from dlgpd_bringup.evaluation import TaskScore
-from dlgpd_bringup.explore import _check_alive, with_parameters
+from dlgpd_bringup.explore import _check_alive, scripted_labeller_node, with_parameters
 from dlgpd_bringup.graphs import graph_path
 from dlgpd_bringup.launcher import Launcher, load_graph
 from dlgpd_common.stamps import stamp_ns
@@ -503,23 +503,15 @@ def _preflight(
 def scripted_labeller(args, task: Task):
     """The scripted labeller node of `dlgpd control --labeller scripted` (labeler.scripted: the
     pendulum's solved band, judged from joint_states, with a reaction delay and flips)."""
-    from dlgpd_bringup.launcher import NodeSpec
-
     if task.name != "pendulum":
         raise SystemExit(
             f"dlgpd control: the scripted labeller judges the pendulum's angle; task {task.name}"
         )
-    return NodeSpec(
-        name="labeler",
-        package="labeler",
-        executable="labeler",
-        parameters={
-            "source": "scripted",
-            "mode": args.label_mode,
-            "delay": args.label_delay,
-            "flip_rate": args.label_flip_rate,
-            "seed": args.seed,
-        },
+    return scripted_labeller_node(
+        mode=args.label_mode,
+        delay=args.label_delay,
+        flip_rate=args.label_flip_rate,
+        seed=args.seed,
     )
 
 

@@ -45,6 +45,17 @@ def prepare_environment(domain_id: int | None = None) -> None:
     os.environ["ROS_DOMAIN_ID"] = str(private_domain_id() if domain_id is None else domain_id)
 
 
+def scripted_labeller_node(**parameters) -> NodeSpec:
+    """The labeler node with ``source: scripted`` and these parameters (labeler.node's), the
+    stand-in person of `explore --goal-images` and `control --labeller scripted`."""
+    return NodeSpec(
+        name="labeler",
+        package="labeler",
+        executable="labeler",
+        parameters={"source": "scripted", **parameters},
+    )
+
+
 def with_parameters(graph: GraphSpec, overrides: dict[str, dict]) -> GraphSpec:
     nodes = []
     for node in graph.nodes:
@@ -227,20 +238,7 @@ def explore(
         spec = dataclasses.replace(
             spec,
             nodes=list(spec.nodes)
-            + [
-                NodeSpec(
-                    name="labeler",
-                    package="labeler",
-                    executable="labeler",
-                    parameters={
-                        "source": "scripted",
-                        "mode": "frame",
-                        "delay": 0.0,
-                        "window": 0.001,
-                        "seed": seed,
-                    },
-                )
-            ],
+            + [scripted_labeller_node(mode="frame", delay=0.0, window=0.001, seed=seed)],
         )
     log_dir = log_dir or str(bag_path.parent / "logs" / f"{bag_path.name}")
     # the sim's own default when the graph file does not set it (one source of truth)
