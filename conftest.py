@@ -106,6 +106,16 @@ def node_log(launcher, name: str) -> str:
         return ""
 
 
+def graph_logs(launcher, tail: int = 40) -> str:
+    """The last ``tail`` lines of every node's log, each under its name (for failure messages
+    that must say which node stopped, not only the one the test watched)."""
+    parts = []
+    for name in launcher.pids():
+        lines = node_log(launcher, name).splitlines()[-tail:]
+        parts.append(f"--- {name} (last {len(lines)} lines) ---\n" + "\n".join(lines))
+    return "\n".join(parts)
+
+
 @pytest.fixture(scope="session")
 def evidence_bags(tmp_path_factory) -> dict[str, Path]:
     """Small exploration bags recorded by the real `dlgpd explore` (standard and mass_1.5),

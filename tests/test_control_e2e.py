@@ -12,7 +12,15 @@ import time
 
 import pytest
 
-from conftest import REPO, control_command, control_nodes, empty_bag, node_log, other_task_bag
+from conftest import (
+    REPO,
+    control_command,
+    control_nodes,
+    empty_bag,
+    graph_logs,
+    node_log,
+    other_task_bag,
+)
 
 MODEL = str(REPO / "models" / "pendulum")
 pytestmark = pytest.mark.slow
@@ -259,12 +267,18 @@ def _respawn_checks(client, launcher, evidence) -> None:
             None,
         )
 
+    def stuck(what: str) -> str:
+        plans = [(round(p[0] - killed, 2), p[2], p[3]) for p in list(client.plan_log)[-5:]]
+        return f"{what}; last plans (s after the kill, method, evidence): {plans}\n" + graph_logs(
+            launcher
+        )
+
     while first(killed, "zero") is None:
-        assert time.monotonic() < deadline, "planner never held zero"
+        assert time.monotonic() < deadline, stuck("planner never held zero")
         time.sleep(0.05)
     first_zero = first(killed, "zero")[0]
     while first(first_zero, "cem", evidence) is None:  # planning again on the same evidence
-        assert time.monotonic() < deadline, node_log(launcher, "gp_dynamics")
+        assert time.monotonic() < deadline, stuck("planner never planned again")
         time.sleep(0.1)
     zeros = [p for p in client.plan_log if p[0] > killed and p[2] == "zero"]
     assert all(p[4] == 0.0 for p in zeros)
