@@ -34,6 +34,7 @@ ACTION_LIMIT = 1.0
 GEAR = 10.0  # newtons per unit action
 GRAVITY = 9.81
 POLE_LENGTH = 1.0
+POLE_RADIUS = 0.2  # drawn only (the inertia is given): 2.7 px wide in the 32 px frames
 RAIL = 1.5  # the cart's soft limits, metres either side of the centre
 TIMESTEP = 0.01
 SUBSTEPS = 5
@@ -151,13 +152,13 @@ def mjcf(variant: Variant, image_size: int = 64) -> str:
       <joint name="slider" type="slide" axis="1 0 0" limited="true" range="-{RAIL} {RAIL}"
              damping="{SLIDER_DAMPING}" armature="0"/>
       <inertial pos="0 0 0" mass="{big}" diaginertia="1e-3 1e-3 1e-3"/>
-      <geom name="cart" type="box" size="0.3 0.1 0.15" rgba="0.1 0.3 0.8 1" mass="0"/>
+      <geom name="cart" type="box" size="0.4 0.1 0.25" rgba="0.1 0.3 0.8 1" mass="0"/>
       <body name="pole" pos="0 -0.15 0">
         <joint name="hinge" type="hinge" axis="0 1 0" damping="{HINGE_DAMPING}" armature="0"
                limited="false"/>
         <inertial pos="0 0 {length / 2}" mass="{m}"
                   diaginertia="{pole_inertia} {pole_inertia} 1e-6"/>
-        <geom name="pole" type="capsule" fromto="0 0 0 0 0 {length}" size="0.1"
+        <geom name="pole" type="capsule" fromto="0 0 0 0 0 {length}" size="{POLE_RADIUS}"
               rgba="0.8 0.1 0.1 1" mass="0"/>
       </body>
     </body>
