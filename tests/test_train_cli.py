@@ -128,7 +128,8 @@ def test_retries_train_the_next_seed_while_unfit_and_keep_the_best(tmp_path, ros
 
     from gp_dynamics.fitness import margin
 
-    best = min(attempts, key=lambda a: margin(a["latent_rmse"], a["image_mae"]))
+    assert all(a["reward_rmse"] is not None for a in attempts)  # ranked by the reward too
+    best = min(attempts, key=lambda a: margin(a["latent_rmse"], a["image_mae"], a["reward_rmse"]))
     assert record["checkpoint_id"] == best["checkpoint_id"] and record["seed"] == best["seed"]
     assert load_model(out).checkpoint_id == best["checkpoint_id"]  # weights and record agree
     for a in attempts:

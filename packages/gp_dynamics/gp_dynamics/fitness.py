@@ -62,10 +62,12 @@ LEGACY_RULE = (
 )
 
 
-def margin(latent_rmse: float, image_mae: float) -> float:
-    """The verdict's worst normalised number: the larger of each over its limit (<= 1: fit;
-    lower is better). Checkpoint selection, candidates and ``--retries`` rank by it."""
-    return max(latent_rmse / MAX_LATENT_RMSE, image_mae / MAX_IMAGE_MAE)
+def margin(latent_rmse: float, image_mae: float, reward_rmse: float | None = None) -> float:
+    """The verdict's worst normalised number: the largest of each over its limit (<= 1: fit;
+    lower is better); the reward's (in reward spreads) when known. Checkpoint selection and
+    candidates rank by latent and image; ``--retries`` by all three."""
+    worst = max(latent_rmse / MAX_LATENT_RMSE, image_mae / MAX_IMAGE_MAE)
+    return worst if reward_rmse is None else max(worst, reward_rmse / MAX_REWARD_RMSE)
 
 
 # A fit verdict is necessary, not sufficient: three retrains it judges fit swung up <= 3/9.

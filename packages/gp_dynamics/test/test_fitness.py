@@ -6,8 +6,10 @@ from pathlib import Path
 import pytest
 from gp_dynamics.fitness import (
     LEGACY_MAX_LATENT_RMSE,
+    MAX_IMAGE_MAE,
     MAX_LATENT_RMSE,
     MAX_REWARD_RMSE,
+    margin,
     recorded_verdict,
     verdict,
 )
@@ -124,3 +126,12 @@ def test_a_drifting_reward_prediction_makes_a_model_unfit(latent, image, reward,
     assert "reward spreads" in v.summary()
     # a judgement with the spread judges the reward as well
     assert recorded_verdict({"judgements": [judged]}).fit is v.fit
+
+
+def test_the_margin_ranks_by_the_reward_when_it_is_known():
+    # train_s81 seed 1 (6/9) beats train_s82 seed 0 (0/9) by latent and image alone; its
+    # drifting reward only counts when given
+    assert margin(0.245, 0.0147) == pytest.approx(0.245 / MAX_LATENT_RMSE)
+    assert margin(0.245, 0.0147, 0.51) == pytest.approx(0.51 / MAX_REWARD_RMSE)
+    assert margin(0.103, 0.0098, 0.107) == pytest.approx(0.0098 / MAX_IMAGE_MAE)  # fit: < 1
+    assert margin(0.245, 0.0147, 0.51) > margin(0.245, 0.0147) > margin(0.103, 0.0098, 0.107)

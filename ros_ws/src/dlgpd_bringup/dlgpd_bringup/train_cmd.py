@@ -213,8 +213,9 @@ def run_training(args) -> None:
 def _train_with_retries(args) -> None:
     """Train seed, seed + RETRY_SEED_STRIDE, ... (each attempt in OUT/attempts/seedS, a finished
     one reused and an interrupted one resumed when the command is repeated with --resume) until
-    one is judged fit or the retries are spent; the fit one, or else the best by verdict margin,
-    is copied to OUT with the list of attempts in its model.json."""
+    one is judged fit or the retries are spent; the fit one, or else the best by verdict margin
+    (latent, image and - when recorded - reward), is copied to OUT with the list of attempts
+    in its model.json."""
     out = Path(args.out)
     if out.exists() and any(out.iterdir()) and not args.resume:
         if not args.force:
@@ -253,7 +254,11 @@ def _train_with_retries(args) -> None:
         attempts,
         key=lambda a: (
             not a[2]["fitness"]["fit"],
-            margin(a[2]["fitness"]["latent_rmse"], a[2]["fitness"]["image_mae"]),
+            margin(
+                a[2]["fitness"]["latent_rmse"],
+                a[2]["fitness"]["image_mae"],
+                a[2]["fitness"].get("reward_rmse"),
+            ),
         ),
     )
     for name in ATTEMPT_FILES:
@@ -266,6 +271,7 @@ def _train_with_retries(args) -> None:
             "fit": r["fitness"]["fit"],
             "latent_rmse": r["fitness"]["latent_rmse"],
             "image_mae": r["fitness"]["image_mae"],
+            "reward_rmse": r["fitness"].get("reward_rmse"),
             "minutes": round(r["duration_s"] / 60, 2),
             "stopped_on_plateau": bool(
                 ((r.get("validation") or {}).get("plateau_check") or {}).get("stuck")
