@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from labeler.core import FAILED, SOLVED, Label, Labeler
+from sim_bridge.pendulum import angle_normalize
 
 
 @dataclass(frozen=True)
@@ -54,7 +55,7 @@ EXPERIMENT_MODE = "episode"
 
 
 def _from_upright(theta: float) -> float:
-    return abs((theta + math.pi) % (2 * math.pi) - math.pi)
+    return abs(float(angle_normalize(theta)))
 
 
 def is_solved(theta: float, theta_dot: float, config: ScriptedConfig) -> bool:
