@@ -24,7 +24,7 @@ from pathlib import Path
 import gpytorch
 import numpy as np
 import torch
-from latent_encoder.networks import CONFIGS, STD_FLOOR, NetworkConfig
+from latent_encoder.networks import CONFIGS, STD_FLOOR, NetworkConfig, combine_codes
 from torch.nn import functional as F
 
 from gp_dynamics.data import Rollouts
@@ -98,6 +98,9 @@ class TrainConfig:
     ``transition_warmup`` (0: the full weight from the start), so the reconstruction shapes the
     latent space before the GP term pulls on it.
     ``latent_dim``: the latent size (0: the network's, 3 for ``fast`` and ``paper``).
+    ``frame_code``: M > 0 makes the network's latent the position-and-difference one
+    (``NetworkConfig.frame_code``: each frame's code of size M and its change, latent size 2M;
+    ``latent_dim`` must then be 0 or 2M); 0: the stacked-frame encoder.
     ``final_transition_weight``: the transition-GP weight decays along a half cosine from
     ``transition_weight`` at the first epoch to this at the last (None: constant).
     ``sample_noise``: the reparametrised latent sample's standard deviation is at least this
@@ -157,6 +160,7 @@ class TrainConfig:
     initial_std: float | None = None
     plateau_check: int = 0
     plateau_drop: float = 0.1
+    frame_code: int = 0
 
     def __post_init__(self) -> None:
         if self.network not in CONFIGS:
@@ -170,6 +174,15 @@ class TrainConfig:
             raise ValueError(f"final_learning_rate must be > 0, got {self.final_learning_rate}")
         if self.latent_dim < 0:
             raise ValueError(f"latent_dim must be >= 0 (0: the network's), got {self.latent_dim}")
+        if self.frame_code < 0:
+            raise ValueError(f"frame_code must be >= 0 (0: off), got {self.frame_code}")
+        if self.frame_code and self.latent_dim not in (0, 2 * self.frame_code):
+            raise ValueError(
+                f"frame_code {self.frame_code} makes the latent {2 * self.frame_code} wide; "
+                f"latent_dim {self.latent_dim} does not fit (leave it 0)"
+            )
+        if self.frame_code and self.motion_weight:
+            raise ValueError("motion_weight is for the stacked-frame encoder, not frame_code")
         if not self.transition_weight > 0:
             raise ValueError(f"transition_weight must be > 0, got {self.transition_weight}")
         if self.final_transition_weight is not None and not self.final_transition_weight > 0:
@@ -221,6 +234,10 @@ class TrainConfig:
     def network_config(self) -> NetworkConfig:
         """The architecture: the named network, with ``latent_dim`` when set (0: its own)."""
         network = CONFIGS[self.network]
+        if self.frame_code:
+            return dataclasses.replace(
+                network, frame_code=self.frame_code, latent_dim=2 * self.frame_code
+            )
         if self.latent_dim:
             network = dataclasses.replace(network, latent_dim=self.latent_dim)
         return network
@@ -309,25 +326,27 @@ def batch_loss(
 ):
     """Loss terms of one batch: ``obs`` E x (T+1) x 6 x R x R, ``actions`` E x T x K, ``rewards`` E x T."""
     e, t1 = obs.shape[:2]
-    flat = obs.reshape(e * t1, *obs.shape[2:])
-    mean, std = model.encoder(flat)
-    sample = reparametrised_sample(mean, std, sample_noise)
-    latent = sample.reshape(e, t1, -1)
+    n = e * (t1 - 1)
+    if model.network.frame_code:
+        latent, reconstruction, entropy = _frame_code_terms(model, obs, sample_noise)
+    else:
+        flat = obs.reshape(e * t1, *obs.shape[2:])
+        mean, std = model.encoder(flat)
+        sample = reparametrised_sample(mean, std, sample_noise)
+        latent = sample.reshape(e, t1, -1)
+        # (I) reconstruction of O' and (II) entropy of q(S' | O')
+        next_idx = torch.arange(e * t1).reshape(e, t1)[:, 1:].reshape(-1)
+        logits = model.decoder(sample[next_idx])
+        target = flat[next_idx]
+        weight = motion_weights(target, motion_weight) if motion_weight else None
+        reconstruction = (
+            F.binary_cross_entropy_with_logits(logits, target, weight=weight, reduction="sum") / n
+        )
+        entropy = std[next_idx].log().sum(-1).mean()
     s = latent[:, :-1].reshape(-1, model.latent_dim)
     s2 = latent[:, 1:].reshape(-1, model.latent_dim)
     a = actions.reshape(-1, model.action_dim)
     r = rewards.reshape(-1)
-    n = s.shape[0]
-
-    # (I) reconstruction of O' and (II) entropy of q(S' | O')
-    next_idx = torch.arange(e * t1).reshape(e, t1)[:, 1:].reshape(-1)
-    logits = model.decoder(sample[next_idx])
-    target = flat[next_idx]
-    weight = motion_weights(target, motion_weight) if motion_weight else None
-    reconstruction = (
-        F.binary_cross_entropy_with_logits(logits, target, weight=weight, reduction="sum") / n
-    )
-    entropy = std[next_idx].log().sum(-1).mean()
 
     # (III) transition GPs on batch-standardised latents
     sn, s2n = _standardise(s, s2)
@@ -360,6 +379,35 @@ def batch_loss(
         "snr": snr.item(),
         "multistep": multistep.item(),
     }
+
+
+def _frame_code_terms(model: DLGPDModel, obs: torch.Tensor, sample_noise: float):
+    """Latent samples ``E x (T+1) x 2M``, (I) and (II) of a ``frame_code`` network.
+
+    Each of the episode's T + 2 frames is encoded once and its code sampled once, so the
+    latents of neighbouring observations share the sample of their common frame. (I) is the
+    same sum as the stacked network's - over the two frames of every O'_t, t = 1..T, so the
+    inner frames count twice - divided by the T transitions per episode; (II) is the entropy
+    of q(S'_t | O'_t), the sum of both frames' log sigmas (the latent is a volume-preserving
+    linear map of the two codes), averaged over t.
+    """
+    e, t1 = obs.shape[:2]
+    m = model.network.frame_code
+    frames = torch.cat([obs[:, :1, :3], obs[:, :, 3:]], dim=1)  # E x (T+2) x 3 x R x R
+    flat = frames.reshape(-1, *frames.shape[2:])
+    mean, std = model.encoder.encode_frames(flat)
+    codes = reparametrised_sample(mean, std, sample_noise).view(e, t1 + 1, m)
+    latent = combine_codes(codes[:, :-1], codes[:, 1:])
+    logits = model.decoder.decode_frames(codes[:, 1:].reshape(-1, m))
+    target = frames[:, 1:].reshape(-1, *frames.shape[2:])
+    per_frame = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
+    per_frame = per_frame.sum((1, 2, 3)).view(e, t1)
+    counts = torch.full((t1,), 2.0)
+    counts[0] = counts[-1] = 1.0
+    reconstruction = (per_frame * counts).sum() / (e * (t1 - 1))
+    log_sigma = std.log().sum(-1).view(e, t1 + 1)
+    entropy = (log_sigma[:, 1:-1] + log_sigma[:, 2:]).mean()
+    return latent, reconstruction, entropy
 
 
 def multistep_loss(gp, latent: torch.Tensor, actions: torch.Tensor, horizon: int) -> torch.Tensor:

@@ -557,6 +557,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="latent size (default: the network's, 3); the planner and GPs follow the model",
     )
     tr.add_argument(
+        "--frame-code",
+        type=int,
+        default=None,
+        metavar="M",
+        help="encode each frame to a code of size M and use [code of the newer frame, its "
+        "change] as the latent (size 2M; default: the recipe's, 0 = the stacked-frame encoder)",
+    )
+    tr.add_argument(
         "--transition-warmup",
         type=int,
         default=None,

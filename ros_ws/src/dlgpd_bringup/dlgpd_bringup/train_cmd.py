@@ -127,6 +127,7 @@ RECIPE_FLAGS = (
     ("--candidate-score", "candidate_score"),
     ("--plateau-check", "plateau_check"),
     ("--plateau-drop", "plateau_drop"),
+    ("--frame-code", "frame_code"),
 )
 
 
@@ -297,6 +298,7 @@ def _train_one(args) -> None:
     if init is not None:
         overrides["network"] = init.model.network.name
         overrides["latent_dim"] = init.model.latent_dim
+        overrides["frame_code"] = init.model.network.frame_code
         if args.latent_dim not in (None, init.model.latent_dim):
             raise ValueError(
                 f"--latent-dim {args.latent_dim} does not fit --init {args.init} "
