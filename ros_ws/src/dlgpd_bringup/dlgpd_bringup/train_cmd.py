@@ -72,34 +72,40 @@ def plot_losses(logs, path: Path, selection: dict | None = None) -> None:
 
 def plot_latents(model, rollouts, path: Path) -> None:
     """Latent means coloured by the true angle and angular velocity (cf. DLGPD fig. 3; of the
-    first joint when there are several)."""
+    first joint when there are several). A ``frame_code`` model shows its two parts apart: the
+    newer frame's code coloured by angle, its change coloured by velocity."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
 
+    def principal(points):  # at most three principal directions of a larger space
+        if points.shape[1] <= 3:
+            return points, False
+        centred = points - points.mean(0)
+        return centred @ np.linalg.svd(centred, full_matrices=False)[2][:3].T, True
+
     s, _, _, _ = encode_rollouts(model, rollouts)
     width = rollouts.states.shape[-1]  # joint positions, then velocities
     states = rollouts.states[:, 1:-1].reshape(-1, width).numpy()
     s = s.numpy()
-    projected = s.shape[1] > 3
-    if projected:  # the three principal directions of a larger latent space
-        centred = s - s.mean(0)
-        s = centred @ np.linalg.svd(centred, full_matrices=False)[2][:3].T
+    m = model.network.frame_code
+    parts = (s[:, :m], s[:, m:]) if m else (s, s)
+    names = ("newer frame's code", "code change") if m else ("latent means", "latent means")
     angle = (states[:, 0] + np.pi) % (2 * np.pi) - np.pi
-    fig = plt.figure(figsize=(11, 5))
+    fig = plt.figure(figsize=(11, 5.6))
     for i, (values, name, cmap) in enumerate(
         (
             (angle, "angle [rad]", "twilight"),
             (states[:, width // 2], "angular velocity [rad/s]", "coolwarm"),
         )
     ):
-        ax = fig.add_subplot(1, 2, i + 1, projection="3d" if s.shape[1] >= 3 else None)
-        coords = [s[:, j] for j in range(min(3, s.shape[1]))]
-        sc = ax.scatter(*coords, c=values, cmap=cmap, s=2)
+        points, projected = principal(parts[i])
+        ax = fig.add_subplot(1, 2, i + 1, projection="3d" if points.shape[1] >= 3 else None)
+        sc = ax.scatter(*[points[:, j] for j in range(points.shape[1])], c=values, cmap=cmap, s=2)
         ax.set_title(
-            f"latent means{' (first 3 principal axes)' if projected else ''} coloured by {name}"
+            f"{names[i]}{' (first 3 principal axes)' if projected else ''}\ncoloured by {name}"
         )
         fig.colorbar(sc, ax=ax, shrink=0.7)
     fig.tight_layout()
