@@ -21,6 +21,9 @@ explore train_s41 500 41 standard
 explore train_s42 500 42 standard
 explore train_s81 500 81 standard  # the 10-run study with the 3-step value planner
 explore train_s82 500 82 standard
+# the position-and-difference latent (--frame-code; README "Training"): fresh bags for its study
+explore train_s91 500 91 standard
+explore train_s92 500 92 standard
 # SOLAR labels (README "Sparse labels"): exploration + goal images labelled by the scripted judge
 [ -f bags/labels_s51/metadata.yaml ] || ./dlgpd explore --bag bags/labels_s51 --episodes 200 --seed 51 --goal-images 200
 # more tasks (issue 10; README "Tasks"): training data and a separate evidence pool each

@@ -89,3 +89,8 @@ def test_a_frame_code_model_trains_saves_and_loads(tmp_path):
     loaded = load_model(tmp_path / "m").model
     obs = rollouts.observations(0)[0]
     torch.testing.assert_close(loaded.encode_mean(obs), model.encode_mean(obs))
+    # the latent_encoder node's loader gives the same latent
+    from latent_encoder.checkpoint import load_encoder
+
+    node_mean, _ = load_encoder(tmp_path / "m").encode(obs)
+    torch.testing.assert_close(node_mean, model.encode_mean(obs))
