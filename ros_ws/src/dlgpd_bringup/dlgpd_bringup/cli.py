@@ -305,6 +305,13 @@ def _add_control_parsers(sub) -> None:
     co.add_argument("--candidates", type=int, default=None, help="override CEM candidates")
     co.add_argument("--iterations", type=int, default=None, help="override CEM iterations")
     co.add_argument(
+        "--noise-beta",
+        type=float,
+        default=None,
+        help="override the CEM noise exponent beta (1/f^beta sampling noise; the planner's default 2 "
+        "is smooth, 0 white: frame-code models hold the top only with 0, README)",
+    )
+    co.add_argument(
         "--coast-steps",
         type=int,
         default=None,
@@ -691,6 +698,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ev.add_argument("--candidates", type=int, default=None, help="override CEM candidates")
     ev.add_argument("--iterations", type=int, default=None, help="override CEM iterations")
+    ev.add_argument(
+        "--noise-beta",
+        type=float,
+        default=None,
+        help="override the CEM noise exponent beta (1/f^beta sampling noise; the planner's default 2 "
+        "is smooth, 0 white: frame-code models hold the top only with 0, README)",
+    )
     ev.add_argument("--horizon", type=int, default=None, help="override the planning horizon")
     ev.add_argument(
         "--reward-samples",

@@ -563,6 +563,7 @@ def control(args) -> int:
             ("horizon", args.horizon),
             ("candidates", args.candidates),
             ("iterations", args.iterations),
+            ("noise_beta", args.noise_beta),
             ("method", args.method),
             ("coast_steps", args.coast_steps),
             ("budget_quantile", args.budget_quantile),

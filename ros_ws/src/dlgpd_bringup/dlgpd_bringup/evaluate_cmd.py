@@ -35,8 +35,8 @@ def cem_config(args) -> CEMConfig:
     config = CEM_PRESETS[args.cem]
     overrides = {
         k: getattr(args, k)
-        for k in ("candidates", "iterations", "horizon")
-        if getattr(args, k) is not None
+        for k in ("candidates", "iterations", "horizon", "noise_beta")
+        if getattr(args, k, None) is not None
     }
     if "candidates" in overrides:
         overrides["elites"] = max(1, overrides["candidates"] // 10)
@@ -150,7 +150,7 @@ def run_evaluation(args) -> int:
         + (f" ({args.policy}, policy {policy.policy_id})" if policy else "")
         + ", CEM "
         f"{config.candidates} x "
-        f"{config.iterations} h{config.horizon}"
+        f"{config.iterations} h{config.horizon} noise beta {config.noise_beta:g}"
         + (f" (budget {args.plan_budget * 1e3:.0f} ms)" if args.plan_budget else "")
         + f", {args.posterior} posterior"
         + (f" ({args.inducing_points} inducing points)" if args.posterior == "sparse" else "")
