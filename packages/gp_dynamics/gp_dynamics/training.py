@@ -232,7 +232,8 @@ class TrainConfig:
         return _half_cosine(self.learning_rate, self.final_learning_rate, epoch, self.epochs)
 
     def network_config(self) -> NetworkConfig:
-        """The architecture: the named network, with ``latent_dim`` when set (0: its own)."""
+        """The architecture: the named network, with ``frame_code`` M when set (latent 2M), else
+        with ``latent_dim`` when set (0: its own)."""
         network = CONFIGS[self.network]
         if self.frame_code:
             return dataclasses.replace(
