@@ -59,7 +59,6 @@ def test_frame_code_terms_equal_the_stacked_sums():
     target = obs[:, 1:].reshape(-1, 6, 16, 16)
     expected = F.binary_cross_entropy_with_logits(logits, target, reduction="sum") / (e * 4)
     torch.testing.assert_close(reconstruction, expected)
-    _, std = model.encoder(obs[:, 1:].reshape(-1, 6, 16, 16))
     (_, _), (s1, s2) = model.encoder.frame_codes(obs[:, 1:].reshape(-1, 6, 16, 16))
     torch.testing.assert_close(entropy, (s1.log().sum(-1) + s2.log().sum(-1)).mean())
 

@@ -274,6 +274,12 @@ def _label_args(p: argparse.ArgumentParser, prefix: str) -> None:
     )
 
 
+NOISE_BETA_HELP = (
+    "override the CEM noise exponent beta (1/f^beta sampling noise; the planner's default 2 is "
+    "smooth, 0 white: white held the frame-code models' top better at full iterations, README)"
+)
+
+
 def _add_control_parsers(sub) -> None:
     co = sub.add_parser(
         "control",
@@ -308,8 +314,7 @@ def _add_control_parsers(sub) -> None:
         "--noise-beta",
         type=float,
         default=None,
-        help="override the CEM noise exponent beta (1/f^beta sampling noise; the planner's default 2 "
-        "is smooth, 0 white: frame-code models hold the top only with 0, README)",
+        help=NOISE_BETA_HELP,
     )
     co.add_argument(
         "--coast-steps",
@@ -702,8 +707,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--noise-beta",
         type=float,
         default=None,
-        help="override the CEM noise exponent beta (1/f^beta sampling noise; the planner's default 2 "
-        "is smooth, 0 white: frame-code models hold the top only with 0, README)",
+        help=NOISE_BETA_HELP,
     )
     ev.add_argument("--horizon", type=int, default=None, help="override the planning horizon")
     ev.add_argument(
