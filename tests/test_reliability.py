@@ -18,11 +18,13 @@ import pytest
 
 from conftest import REPO, control_nodes, node_log
 from dlgpd_common.stamps import stamp_ns
+from planner.policies import PlannerConfig
 
 pytestmark = pytest.mark.slow
 
 TRIAL_SEEDS = (1, 2, 3)
-LIVE_CEM = {"candidates": 100, "elites": 10, "iterations": 10, "horizon": 30}  # planner defaults
+_LIVE = PlannerConfig()
+LIVE_CEM = {k: getattr(_LIVE, k) for k in ("candidates", "elites", "iterations", "horizon")}
 NODES = ("sim_bridge", "latent_encoder", "gp_dynamics", "planner", "recorder")
 
 

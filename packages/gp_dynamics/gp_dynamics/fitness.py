@@ -74,8 +74,8 @@ def margin(latent_rmse: float, image_mae: float, reward_rmse: float | None = Non
 FIT_CAVEAT = (
     "open-loop prediction is good, which control needs but which does not promise it (of the 8 "
     "models of issue 15's study this rule judges fit, three swung up 3/9 or less without a "
-    "terminal value: the planner's 30-step horizon can trap a good model; with the default "
-    "terminal value the one re-measured swung up 9/9): evaluate before relying on the model"
+    "terminal value: a 30-step horizon can trap a good model; with the default terminal value "
+    "the one re-measured swung up 9/9): evaluate before relying on the model"
 )
 
 

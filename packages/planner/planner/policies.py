@@ -20,8 +20,11 @@ class PlannerConfig:
     action_dim: int = 1
     action_low: float = -2.0
     action_high: float = 2.0
-    # cem: plans on the snapshot published by the gp_dynamics node
-    horizon: int = 30
+    # cem: plans on the snapshot published by the gp_dynamics node. Horizon 15 with the terminal
+    # value (gp_dynamics value_gamma) carrying what lies beyond: a 30-step open-loop plan near the
+    # unstable top amplifies the model's small errors (the frame-code models swung up and fell);
+    # 10 steps let the stacked model fall into the hanging trap (README, "Planning horizon").
+    horizon: int = 15
     # iCEM-style: few candidates, many iterations, kept elites, smooth noise. On this 2-core
     # machine one 300-candidate iteration costs ~18 ms, so 300 x 5 ran 1 iteration in the 35 ms
     # budget; 100 candidates cost ~8 ms per iteration (README, "Planning methods").
@@ -127,9 +130,8 @@ DESCRIPTIONS = {
     "terminal_weight": "cem, ilqr: a plan's predicted return adds this many times the reward of "
     "its final state (after the coast steps) at rest",
     "coast_steps": "cem, ilqr: after the planned horizon, this many steps at zero action are "
-    "predicted and their rewards added (a terminal value that knows the final velocity: "
-    "without it a 30-step horizon barely tells a swing-up from pushing at full torque near the "
-    "bottom)",
+    "predicted and their rewards added (a look-ahead that knows the final velocity; the learned "
+    "terminal value is gp_dynamics' value_gamma)",
     "plan_budget": "cem: seconds of planning per control step; CEM stops early rather than "
     "overrun it (0 = always run every iteration)",
     "budget_quantile": "cem: > 0 makes plan_budget bound whole plans, not only the optimisers' "

@@ -11,6 +11,8 @@ import threading
 import time
 from pathlib import Path
 
+from planner.policies import PlannerConfig
+
 
 def _cmd_up(args: argparse.Namespace) -> int:
     from dlgpd_bringup.graphs import graph_path
@@ -276,8 +278,9 @@ def _label_args(p: argparse.ArgumentParser, prefix: str) -> None:
 
 NOISE_BETA_HELP = (
     "override the CEM noise exponent beta (1/f^beta sampling noise; the planner's default 2 is "
-    "smooth, 0 white: white held the frame-code models' top better at full iterations, README)"
+    "smooth, 0 white: white held the frame-code models' top better at horizon 30, README)"
 )
+LIVE = PlannerConfig()  # the live planner's defaults, quoted in help texts
 
 
 def _add_control_parsers(sub) -> None:
@@ -699,7 +702,8 @@ def build_parser() -> argparse.ArgumentParser:
         default="paper",
         choices=["paper", "fast"],
         help="paper: 1000 x 30 iterations, horizon 20; fast: the live planner's CEM (planner "
-        "defaults: 100 x <= 10, horizon 30, warm start, kept elites, smooth noise)",
+        f"defaults: {LIVE.candidates} x <= {LIVE.iterations}, horizon {LIVE.horizon}, warm start, "
+        "kept elites, smooth noise)",
     )
     ev.add_argument("--candidates", type=int, default=None, help="override CEM candidates")
     ev.add_argument("--iterations", type=int, default=None, help="override CEM iterations")
@@ -855,8 +859,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--cem",
         default="fast",
         choices=["paper", "fast"],
-        help="fast: the live planner's CEM (100 x 10, horizon 30; no time budget: the perfect "
-        "model is cheap); paper: 1000 x 30, horizon 20",
+        help=f"fast: the live planner's CEM ({LIVE.candidates} x {LIVE.iterations}, horizon "
+        f"{LIVE.horizon}; no time budget: the perfect model is cheap); paper: 1000 x 30, horizon 20",
     )
     ys.add_argument("--horizon", type=int, default=None, help="override the planning horizon")
     ys.add_argument("--steps", type=int, default=150, help="planned steps per trial")

@@ -24,9 +24,8 @@ from sim_bridge.tasks import task_of_record
 
 CEM_PRESETS = {
     "paper": CEMConfig(),
-    # the live planner's CEM (planner defaults: one source of truth); horizon 30, because with
-    # horizon 20 the learned model let 3 of 9 trials settle into holding the pole at ~160
-    # degrees (return ~ -1140).
+    # the live planner's CEM (planner defaults: one source of truth; its horizon and why:
+    # PlannerConfig.horizon)
     "fast": PlannerConfig(policy="cem").cem(),
 }
 
