@@ -12,6 +12,9 @@ import json
 import time
 from pathlib import Path
 
+from planner.policies import PlannerConfig
+
+_LIVE = PlannerConfig()
 METHODS = (
     ("gp", "matching", "GP, matching evidence"),
     ("gp", "standard", "GP, standard evidence"),
@@ -19,7 +22,10 @@ METHODS = (
     ("neural", "standard", "neural, fine-tuned on standard"),
 )
 YARDSTICKS = (
-    ("perfect_fast", "perfect model, live CEM (100 x <= 10, h30)"),
+    (
+        "perfect_fast",
+        f"perfect model, live CEM ({_LIVE.candidates} x <= {_LIVE.iterations}, h{_LIVE.horizon})",
+    ),
     ("perfect_paper", "perfect model, paper CEM (1000 x 30, h20)"),
     ("still", "hanging still (zero torque)"),
 )
