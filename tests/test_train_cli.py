@@ -6,6 +6,7 @@ import subprocess
 import pytest
 
 from conftest import REPO
+from planner.policies import PlannerConfig
 from recording.bag import BagWriter, TopicSpec
 
 
@@ -36,9 +37,11 @@ def test_tiny_train_and_evaluate_end_to_end(tmp_path, ros_domain):
     bag = tmp_path / "explore"
     assert dlgpd("explore", "--episodes", "12", "--bag", bag, "--seed", "3").returncode == 0
     out = tmp_path / "model"
-    result = dlgpd("train", "--bags", bag, "--out", out, "--epochs", "3", "--batch", "112")
+    train = ("train", "--bags", bag, "--out", out, "--epochs", "3", "--batch", "112")
+    result = dlgpd(*train, "--threads", "1")
     assert result.returncode == 0, result.stderr[-2000:]
     record = json.loads((out / "model.json").read_text())
+    assert record["train_config"]["threads"] == 1 and record["machine"]["threads"] == 1
     assert record["source_bags"][0]["sha256"] and record["episodes"] == 12
     assert record["command"].startswith("./dlgpd train --bags")
     assert len(record["normalisation"]["mean"]) == 3
@@ -68,6 +71,7 @@ def test_tiny_train_and_evaluate_end_to_end(tmp_path, ros_domain):
     data = json.loads(report.read_text())
     assert len(data["episodes"]) == 1 and len(data["episodes"][0]["rewards"]) == 10
     assert data["cem"]["noise_beta"] == 0.0 and data["cem"]["candidates"] == 100
+    assert data["cem"]["horizon"] == PlannerConfig().horizon  # --cem fast: the live planner's
     assert data["successes"] in (0, 1) and data["mean_return"] == data["episodes"][0]["return"]
     # method policy: an actor-critic learned in imagination on these GPs, then run by evaluate
     policy = tmp_path / "policy"

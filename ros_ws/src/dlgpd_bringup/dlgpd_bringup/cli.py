@@ -531,6 +531,14 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--epochs", type=int, default=None, help="override the recipe's epochs")
     tr.add_argument("--batch", type=int, default=None, help="transitions per batch")
     tr.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        metavar="N",
+        help="torch threads for training (default: the recipe's 2; 1 lets two runs share two "
+        "cores)",
+    )
+    tr.add_argument(
         "--lr", type=float, default=None, help="Adam learning rate (also for --config d2e)"
     )
     tr.add_argument(

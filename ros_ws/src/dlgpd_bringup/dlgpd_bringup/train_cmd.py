@@ -134,6 +134,7 @@ RECIPE_FLAGS = (
     ("--plateau-check", "plateau_check"),
     ("--plateau-drop", "plateau_drop"),
     ("--frame-code", "frame_code"),
+    ("--threads", "threads"),
 )
 
 
