@@ -24,6 +24,7 @@ explore train_s82 500 82 standard
 # the position-and-difference latent (--frame-code; README "Training"): fresh bags for its study
 explore train_s91 500 91 standard
 explore train_s92 500 92 standard
+explore study_evidence 200 93 standard  # the frame-code study's evaluation pool (README "Planning horizon")
 # SOLAR labels (README "Sparse labels"): exploration + goal images labelled by the scripted judge
 [ -f bags/labels_s51/metadata.yaml ] || ./dlgpd explore --bag bags/labels_s51 --episodes 200 --seed 51 --goal-images 200
 # more tasks (issue 10; README "Tasks"): training data and a separate evidence pool each

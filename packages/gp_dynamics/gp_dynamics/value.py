@@ -3,9 +3,10 @@
 A plan of H steps sees H steps of reward. From a pendulum at rest near hanging, a swing-up pays
 off after more than 30 steps, so without a value the plan that pushes against gravity for the
 whole horizon ranks as high as one that swings (README, "Terminal value"), and a model with small
-errors ranks it higher and is trapped there; with it the planner's horizon is 15 steps. The value V(z) of a latent state is the discounted return
-of acting greedily on the snapshot's mean dynamics from z; a planner adds V at its plan's final
-state, so what happens after the horizon counts.
+errors ranks it higher and is trapped there. The value V(z) of a latent state is the discounted
+return of acting greedily on the snapshot's mean dynamics from z; a planner adds V at its plan's
+final state, so what happens after the horizon counts, and the horizon can stay short
+(``PlannerConfig.horizon``).
 
 Value iteration with a kernel averager over support states S (fitted value iteration; an
 averager keeps every backup a gamma-contraction, so it converges, Gordon 1995):
