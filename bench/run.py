@@ -261,9 +261,19 @@ def bench_train() -> dict:
 
 
 # issue 15's study: fresh training bags x seeds with the candidate recipe (opt-in: hours)
-STUDY_BAGS = "bags/train_s41 bags/train_s42"
+# (the position-and-difference latent, README "Planning horizon"; evaluated at the live budget on
+# a pool recorded for it)
+STUDY_BAGS = "bags/train_s91 bags/train_s92"
 STUDY_SEEDS = os.environ.get("STUDY_SEEDS", "0 1 2 3 4")
-STUDY_RECIPE = ["--epochs", "220", "--final-lr", "3e-4", "--select-every", "10"]
+STUDY_RECIPE = [
+    *("--epochs", "140", "--final-lr", "3e-4", "--select-every", "10"),
+    *("--frame-code", "2", "--initial-std", "0.0101"),
+]
+STUDY_EVAL = {
+    "EVIDENCE": "bags/study_evidence",
+    "BUDGET": "0.035",
+    "EVAL_ARGS": "--posterior sparse",
+}
 
 
 def bench_recipe_study() -> dict:
@@ -282,9 +292,15 @@ def bench_recipe_study() -> dict:
         ],
         check=True,
         cwd=REPO,
+        env=os.environ | STUDY_EVAL,
     )
     summary = json.loads((out / "summary.json").read_text())
-    return summary | {"recipe": STUDY_RECIPE, "bags": STUDY_BAGS, "seeds": STUDY_SEEDS}
+    return summary | {
+        "recipe": STUDY_RECIPE,
+        "bags": STUDY_BAGS,
+        "seeds": STUDY_SEEDS,
+        "evaluation": STUDY_EVAL,
+    }
 
 
 def _plan_times(sizes: list[int]) -> dict:

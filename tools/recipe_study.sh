@@ -7,6 +7,7 @@
 #   BUDGET=0 (default): plans run their full iterations (load-independent, so the study can run
 #   beside other work); BUDGET=0.035 cuts them like the live planner (needs an idle machine).
 #   EVAL_ARGS: extra dlgpd evaluate args (e.g. "--posterior sparse", the live graph's posterior).
+#   EVIDENCE: the evaluation's evidence pool (default bags/pendulum_evidence).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out="$1"; bags="$2"; seeds="$3"; shift 3
@@ -20,7 +21,7 @@ for seed in $seeds; do  # every bag's seed 0 first: a stopped study still covers
       ./dlgpd train --bags "$bag" --out "$model" --seed "$seed" --force "$@" > "$out/$run.train.log" 2>&1
     fi
     if [ ! -f "$out/eval/$run/draw2.json" ]; then
-      tools/eval_matrix.sh "$model" "$out/eval/$run" standard bags/pendulum_evidence \
+      tools/eval_matrix.sh "$model" "$out/eval/$run" standard "${EVIDENCE:-bags/pendulum_evidence}" \
         --plan-budget "$budget" ${EVAL_ARGS:-} > "$out/eval/$run.log" 2>&1
     fi
     tail -1 "$out/eval/$run.log"
