@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 FIGURE_DPI = 100
-HORIZONS_SHOWN = (1, 5, 10, 20)  # planned-future steps drawn beside each camera frame
+HORIZONS_SHOWN = (1, 5, 10, 15)  # planned-future steps drawn beside each camera frame
 
 
 def _episodes(record: dict) -> list[dict]:
