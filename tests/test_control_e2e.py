@@ -56,12 +56,17 @@ def test_control_cli_runs_a_recorded_lockstep_episode(evidence_bags, tmp_path, r
     from recording.bag import read_messages
     from recording.types import typestore
 
-    store, counts, plans = typestore(), {}, []
+    store, counts, plans, stamps = typestore(), {}, [], {}
     for m in read_messages(bag):
         counts[m.topic] = counts.get(m.topic, 0) + 1
         if m.topic == "/planner/info":
             plans.append(store.deserialize_cdr(m.data, m.msgtype))
-    assert counts["/camera/image_raw"] == 31 and counts["/latent"] == 31
+        if m.topic in ("/camera/image_raw", "/latent"):
+            header = store.deserialize_cdr(m.data, m.msgtype).header
+            stamps.setdefault(m.topic, set()).add((header.stamp.sec, header.stamp.nanosec))
+    # 31 frames for 30 steps; lockstep publishes a frame again (same stamp) when no command
+    # answers it within command_timeout (a slow plan on a loaded machine), so count stamps
+    assert len(stamps["/camera/image_raw"]) == 31 and len(stamps["/latent"]) == 31
     assert counts["/gp_dynamics/snapshot"] == 1
     planned = [p for p in plans if p.method == "cem_ilqr"]  # the planner's default method
     assert len(planned) >= 30
