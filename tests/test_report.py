@@ -9,7 +9,7 @@ import pytest
 from PIL import Image
 
 from conftest import REPO
-from dlgpd_bringup.report_figures import HORIZONS_SHOWN
+from dlgpd_bringup.report_figures import horizons_shown
 from planner.policies import PlannerConfig
 
 pytestmark = pytest.mark.slow
@@ -55,7 +55,7 @@ def test_report_computes_every_cell_once_and_writes_pages(tmp_path):
     anim = data["figures"]["animations"]["mass_1.5"]
     with Image.open(out / anim["path"]) as gif:
         assert gif.format == "GIF" and gif.n_frames == 12 == anim["frames"]
-        shown = [h for h in HORIZONS_SHOWN if h <= PlannerConfig().horizon]
+        shown = horizons_shown(PlannerConfig().horizon)
         assert len(shown) == 4 and gif.width == 128 * 5  # camera + planned-future tiles
     page = (out / "index.html").read_text()
     for rel in [data["figures"][n] for n in ("returns", "success", "latent", "timing")]:

@@ -19,7 +19,12 @@ import numpy as np
 import torch
 
 FIGURE_DPI = 100
-HORIZONS_SHOWN = (1, 5, 10, 15)  # planned-future steps drawn beside each camera frame
+
+
+def horizons_shown(horizon: int) -> list[int]:
+    """The planned-future steps drawn beside each camera frame: the first, a third, two thirds
+    and the last step of a plan of ``horizon`` steps (1, 5, 10, 15 for 15)."""
+    return sorted({1, *(max(1, round(horizon * k / 3)) for k in (1, 2, 3))})
 
 
 def _episodes(record: dict) -> list[dict]:
@@ -266,7 +271,7 @@ def figure_latent(loaded, bag: str, path: Path, rollouts: int = 100) -> None:
 def trial_animation(plan, loaded, variant: str, rollouts: int, path: Path, steps: int) -> dict:
     """(f): one offline trial (ROS-free env, the live planner's settings, start seed 0,
     matching evidence draw 0) as an animated GIF: each camera frame beside the decoder's
-    images of the plan's predicted future at HORIZONS_SHOWN steps ahead."""
+    images of the plan's predicted future at ``horizons_shown`` steps ahead."""
     from gp_dynamics.data import load_rollouts, select_rollouts
     from gp_dynamics.evidence import build_evidence
     from gp_dynamics.model import mean_snapshots
@@ -288,6 +293,8 @@ def trial_animation(plan, loaded, variant: str, rollouts: int, path: Path, steps
         evidence,
         GPDynamicsConfig.value_gamma,
     )
+    cem = CEM_PRESETS["fast"]
+    shown = horizons_shown(cem.horizon)
     frames: list[tuple[np.ndarray, list[np.ndarray]]] = []
     pending: dict = {}
 
@@ -299,7 +306,7 @@ def trial_animation(plan, loaded, variant: str, rollouts: int, path: Path, steps
                 state, _ = fused(
                     torch.cat([state, torch.from_numpy(action).float().reshape(1, -1)], 1)
                 )
-                if h in HORIZONS_SHOWN:
+                if h in shown:
                     image = torch.sigmoid(model.decoder(model.denormalise(state)))[0]
                     future.append(image[3:6].permute(1, 2, 0).numpy())  # the newer frame
         pending["future"] = future
@@ -307,12 +314,10 @@ def trial_animation(plan, loaded, variant: str, rollouts: int, path: Path, steps
     def on_frame(latent, action, state, image):
         frames.append((image, pending.pop("future", [])))
 
-    cem = CEM_PRESETS["fast"]
     trial = run_trial(loaded, fused, cem, variant, 0, steps, method=PlannerConfig.method,
                       plan_budget=PlannerConfig.plan_budget, on_frame=on_frame,
                       on_plan=on_plan, task=plan.task)  # fmt: skip
     size = 128
-    shown = [h for h in HORIZONS_SHOWN if h <= cem.horizon]
     images = []
     for k, (camera, future) in enumerate(frames):
         canvas = Image.new("RGB", (size * (1 + len(shown)), size + 16), "white")
