@@ -88,6 +88,10 @@ class PlannerConfig:
             warm_start=self.warm_start,
         )
 
+    def cem_size(self) -> str:
+        """The CEM's size as help texts and the report quote it: "100 x <= 10, horizon 15"."""
+        return f"{self.candidates} x <= {self.iterations}, horizon {self.horizon}"
+
     def cem(self):
         from planner.cem import CEMConfig
 

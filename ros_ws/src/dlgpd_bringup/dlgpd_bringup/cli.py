@@ -710,8 +710,7 @@ def build_parser() -> argparse.ArgumentParser:
         default="paper",
         choices=["paper", "fast"],
         help="paper: 1000 x 30 iterations, horizon 20; fast: the live planner's CEM (planner "
-        f"defaults: {LIVE.candidates} x <= {LIVE.iterations}, horizon {LIVE.horizon}, warm start, "
-        "kept elites, smooth noise)",
+        f"defaults: {LIVE.cem_size()}, warm start, kept elites, smooth noise)",
     )
     ev.add_argument("--candidates", type=int, default=None, help="override CEM candidates")
     ev.add_argument("--iterations", type=int, default=None, help="override CEM iterations")
@@ -867,8 +866,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--cem",
         default="fast",
         choices=["paper", "fast"],
-        help=f"fast: the live planner's CEM ({LIVE.candidates} x {LIVE.iterations}, horizon "
-        f"{LIVE.horizon}; no time budget: the perfect model is cheap); paper: 1000 x 30, horizon 20",
+        help=f"fast: the live planner's CEM ({LIVE.cem_size()}; no time budget: the perfect "
+        "model is cheap); paper: 1000 x 30, horizon 20",
     )
     ys.add_argument("--horizon", type=int, default=None, help="override the planning horizon")
     ys.add_argument("--steps", type=int, default=150, help="planned steps per trial")

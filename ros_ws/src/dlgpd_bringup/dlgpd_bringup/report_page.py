@@ -14,7 +14,6 @@ from pathlib import Path
 
 from planner.policies import PlannerConfig
 
-_LIVE = PlannerConfig()
 METHODS = (
     ("gp", "matching", "GP, matching evidence"),
     ("gp", "standard", "GP, standard evidence"),
@@ -22,10 +21,7 @@ METHODS = (
     ("neural", "standard", "neural, fine-tuned on standard"),
 )
 YARDSTICKS = (
-    (
-        "perfect_fast",
-        f"perfect model, live CEM ({_LIVE.candidates} x <= {_LIVE.iterations}, h{_LIVE.horizon})",
-    ),
+    ("perfect_fast", f"perfect model, live CEM ({PlannerConfig().cem_size()})"),
     ("perfect_paper", "perfect model, paper CEM (1000 x 30, h20)"),
     ("still", "hanging still (zero torque)"),
 )
