@@ -27,8 +27,10 @@ for seed in $seeds; do  # every bag's seed 0 first: a stopped study still covers
     tail -1 "$out/eval/$run.log"
   done
 done
+. tools/env.sh  # the verdicts below are today's rule's (gp_dynamics.fitness), not the stored ones
 python3 - "$out" <<'PY'
 import glob, json, os, sys
+from gp_dynamics.fitness import recorded_verdict
 out = sys.argv[1]
 rows = []
 for model in sorted(glob.glob(f"{out}/models/*/model.json")):
@@ -38,7 +40,7 @@ for model in sorted(glob.glob(f"{out}/models/*/model.json")):
     eps = [e for f in files for e in json.load(open(f))["episodes"]]
     if not eps:
         continue
-    fit = record["fitness"]
+    fit = recorded_verdict(record).as_dict()  # the limits may have moved since training
     attempts = record.get("attempts") or [{"minutes": record["duration_s"] / 60}]
     rows.append({
         "run": run,
@@ -49,6 +51,7 @@ for model in sorted(glob.glob(f"{out}/models/*/model.json")):
         "fit": fit["fit"],
         "latent_rmse_h10": round(fit["latent_rmse"], 3),
         "image_mae_h10": round(fit["image_mae"], 4),
+        "reward_rmse_spreads": None if fit.get("reward_rmse") is None else round(fit["reward_rmse"], 3),
         "chosen_epoch": (record["validation"].get("selection") or {}).get("chosen_epoch"),
         "successes": sum(e["success"] for e in eps),
         "trials": len(eps),
@@ -61,11 +64,11 @@ summary = {
     "verdict_agrees": sum(r["fit"] == (r in good) for r in rows),
 }
 json.dump(summary, open(f"{out}/summary.json", "w"), indent=1)
-print("| run | minutes (attempts) | latent RMSE h10 | image MAE h10 | verdict | epoch kept | swing-ups | mean return |")
-print("|---|---|---|---|---|---|---|---|")
+print("| run | minutes (attempts) | latent RMSE h10 | image MAE h10 | reward RMSE (spreads) | verdict | epoch kept | swing-ups | mean return |")
+print("|---|---|---|---|---|---|---|---|---|")
 for r in rows:
     print(f"| {r['run']} | {r['train_minutes']} ({r['attempts']}) | {r['latent_rmse_h10']} | {r['image_mae_h10']} | "
-          f"{'fit' if r['fit'] else 'NOT FIT'} | {r['chosen_epoch']} | {r['successes']}/{r['trials']} | "
+          f"{r['reward_rmse_spreads']} | {'fit' if r['fit'] else 'NOT FIT'} | {r['chosen_epoch']} | {r['successes']}/{r['trials']} | "
           f"{r['mean_return']} |")
 print(f"{len(good)}/{len(rows)} runs swing up >= 8/9; the verdict agrees on {summary['verdict_agrees']}/{len(rows)}")
 PY

@@ -30,8 +30,14 @@ misleads it even when the latent does not: ``train_s81`` seed 1 (latent 0.245, i
 fit by the two other numbers) swung up 6/9 and its reward drifts 0.51 spreads on its verdict set
 and 0.68 on ``bags/pendulum_evidence``, which it never saw; the models that control drift
 0.09-0.11 there (the shipped model, ``train_s81`` seed 0, the ``train_s41`` R2 model) and
-the 0/9 ``train_s82`` seed 0 1.37. The limit sits in that gap; it was set after seeing these
-five models, so the next runs are its test.
+the 0/9 ``train_s82`` seed 0 1.37. The limit (0.25 at first) sat in that gap; it was set after
+seeing these five models, so the next runs were its test, and it failed it once: of the ten
+position-and-difference runs of issue 15's study (``--frame-code 2``; README "Training"), eight
+swing up >= 8/9 and drift 0.064-0.084 spreads on their verdict sets, the two that do not (2/9
+and 0/9, both hanging near the bottom) drift 0.251 and 0.245 - the second judged fit by 0.25.
+The limit is 0.15 since (2026-12-20), inside the gap between every model seen to control (at
+most 0.11) and every one seen to fail by its reward (at least 0.245); set after seeing them, so
+again the next runs are its test.
 """
 
 from __future__ import annotations
@@ -44,7 +50,7 @@ MAX_LATENT_RMSE = 0.3
 MAX_IMAGE_MAE = 0.02
 # the reward GP's open-loop RMSE at the horizon, in units of the judged rewards' standard
 # deviation (records that carry it: trained or judged from 2026-12-17 on)
-MAX_REWARD_RMSE = 0.25
+MAX_REWARD_RMSE = 0.15
 VERDICT_EPISODES = 150
 RULE = (
     f"open-loop prediction of up to {VERDICT_EPISODES} recorded episodes outside the GP "
@@ -70,12 +76,12 @@ def margin(latent_rmse: float, image_mae: float, reward_rmse: float | None = Non
     return worst if reward_rmse is None else max(worst, reward_rmse / MAX_REWARD_RMSE)
 
 
-# A fit verdict is necessary, not sufficient: three retrains it judges fit swung up <= 3/9.
+# A fit verdict is necessary, not sufficient: retrains it judged fit have failed to control.
 FIT_CAVEAT = (
-    "open-loop prediction is good, which control needs but which does not promise it (of the 8 "
-    "models of issue 15's study this rule judges fit, three swung up 3/9 or less without a "
-    "terminal value: a 30-step horizon can trap a good model; with the default terminal value "
-    "the one re-measured swung up 9/9): evaluate before relying on the model"
+    "open-loop prediction is good, which control needs but which does not promise it (issue "
+    "15's study: of the stacked-frame models this rule judged fit, three swung up 3/9 or less "
+    "with a 30-step horizon; the ten position-and-difference runs it judges fit by today's "
+    "limits all swung up >= 8/9 at the default horizon): evaluate before relying on the model"
 )
 
 

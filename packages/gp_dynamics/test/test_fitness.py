@@ -110,6 +110,10 @@ def test_the_verdict_set_is_the_held_out_episodes_then_training_ones_outside_the
         (0.103, 0.0098, 0.44, True),  # train_s81 seed 0: 8/9
         (0.245, 0.0147, 2.09, False),  # train_s81 seed 1: 6/9, its reward GP drifts
         (0.702, 0.0356, 4.90, False),  # train_s82 seed 0: 0/9
+        # the position-and-difference runs (--frame-code 2), given in the same spread of 4.1
+        (0.087, 0.0081, 0.071 * 4.1, True),  # train_s91 seed 4: 8/9
+        (0.128, 0.0112, 0.251 * 4.1, False),  # train_s91 seed 1: 2/9
+        (0.130, 0.0109, 0.245 * 4.1, False),  # train_s91 seed 3: 0/9 (fit by the old 0.25)
     ],
 )
 def test_a_drifting_reward_prediction_makes_a_model_unfit(latent, image, reward, fit):
@@ -122,7 +126,7 @@ def test_a_drifting_reward_prediction_makes_a_model_unfit(latent, image, reward,
     v = verdict(validation)
     assert v.reward_rmse == pytest.approx(reward / 4.1) and v.fit is fit
     assert fit is (latent <= 0.3 and image <= 0.02 and reward / 4.1 <= MAX_REWARD_RMSE)
-    assert ("the predicted reward drifts" in " ".join(v.reasons)) is (reward / 4.1 > 0.25)
+    assert ("the predicted reward drifts" in " ".join(v.reasons)) is (reward / 4.1 > MAX_REWARD_RMSE)
     assert "reward spreads" in v.summary()
     # a judgement with the spread judges the reward as well
     assert recorded_verdict({"judgements": [judged]}).fit is v.fit
@@ -133,5 +137,7 @@ def test_the_margin_ranks_by_the_reward_when_it_is_known():
     # drifting reward only counts when given
     assert margin(0.245, 0.0147) == pytest.approx(0.245 / MAX_LATENT_RMSE)
     assert margin(0.245, 0.0147, 0.51) == pytest.approx(0.51 / MAX_REWARD_RMSE)
-    assert margin(0.103, 0.0098, 0.107) == pytest.approx(0.0098 / MAX_IMAGE_MAE)  # fit: < 1
+    fit = margin(0.103, 0.0098, 0.107)  # train_s81 seed 0, 8/9: its reward is its worst number
+    assert fit == pytest.approx(0.107 / MAX_REWARD_RMSE) and fit > 0.0098 / MAX_IMAGE_MAE
+    assert fit < 1
     assert margin(0.245, 0.0147, 0.51) > margin(0.245, 0.0147) > margin(0.103, 0.0098, 0.107)
