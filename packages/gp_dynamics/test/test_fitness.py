@@ -126,7 +126,9 @@ def test_a_drifting_reward_prediction_makes_a_model_unfit(latent, image, reward,
     v = verdict(validation)
     assert v.reward_rmse == pytest.approx(reward / 4.1) and v.fit is fit
     assert fit is (latent <= 0.3 and image <= 0.02 and reward / 4.1 <= MAX_REWARD_RMSE)
-    assert ("the predicted reward drifts" in " ".join(v.reasons)) is (reward / 4.1 > MAX_REWARD_RMSE)
+    assert ("the predicted reward drifts" in " ".join(v.reasons)) is (
+        reward / 4.1 > MAX_REWARD_RMSE
+    )
     assert "reward spreads" in v.summary()
     # a judgement with the spread judges the reward as well
     assert recorded_verdict({"judgements": [judged]}).fit is v.fit
