@@ -211,8 +211,10 @@ def bench_recorder() -> dict:
 
 
 def bench_train() -> dict:
-    """Wall time of the default recipe from bags to a model, plus a short evaluation."""
+    """Wall time of the default recipe from bags to a model, plus a short evaluation: the
+    shipped model's command again (its seed and threads), so the checkpoint can be compared."""
     subprocess.run([str(REPO / "tools" / "make_bags.sh")], check=True)
+    shipped = json.loads((REPO / "models/pendulum/model.json").read_text())
     tmp = Path(tempfile.mkdtemp(prefix="dlgpd-train-"))
     started = time.monotonic()
     subprocess.run(
@@ -223,6 +225,8 @@ def bench_train() -> dict:
             str(REPO / "bags/pendulum_train"),
             "--out",
             str(tmp / "model"),
+            *("--seed", str(shipped["seed"])),
+            *("--threads", str(shipped["train_config"]["threads"])),
         ],
         check=True,
     )
@@ -252,6 +256,8 @@ def bench_train() -> dict:
     return {
         "train_wall_s": seconds,
         "target_s": 1200,
+        "checkpoint_id": record["checkpoint_id"],
+        "same_checkpoint_as_shipped": record["checkpoint_id"] == shipped["checkpoint_id"],
         "recipe": record["train_config"],
         "validation": record["validation"],
         "eval_mean_return": evaluation["mean_return"],
@@ -278,7 +284,7 @@ STUDY_EVAL = {
 
 def bench_recipe_study() -> dict:
     """Train, judge and evaluate every (bag, seed) of the study (tools/recipe_study.sh: 3
-    evidence draws x 3 start seeds each, full CEM iterations); finished runs in
+    evidence draws x 3 start seeds each, the live planner at its 35 ms budget); finished runs in
     bench/results/recipe_study are reused, so a repeated call only does what is missing."""
     subprocess.run([str(REPO / "tools" / "make_bags.sh")], check=True)
     out = RESULTS.parent / "recipe_study"

@@ -4,6 +4,7 @@ import json
 import subprocess
 
 import pytest
+from gp_dynamics.training import PRESETS
 
 from conftest import REPO
 from planner.policies import PlannerConfig
@@ -32,6 +33,16 @@ def test_train_refuses_a_missing_bag_and_evaluate_a_missing_model(tmp_path):
     assert result.returncode == 2 and "is missing; train a model" in result.stderr
 
 
+def test_stacked_encoder_options_name_the_stacked_recipe(tmp_path):
+    """--latent-dim and --motion-weight shape the stacked-frame encoder: with the default recipe
+    (the position-and-difference latent) they are refused before any data is read."""
+    for extra in (("--latent-dim", "5"), ("--motion-weight", "30")):
+        result = dlgpd("train", "--bags", tmp_path, "--out", tmp_path / "m", "--force", *extra)
+        assert result.returncode == 2, result.stderr[-2000:]
+        assert f"{extra[0]} set the stacked-frame encoder" in result.stderr
+        assert "add --config stacked" in result.stderr
+
+
 @pytest.mark.slow
 def test_tiny_train_and_evaluate_end_to_end(tmp_path, ros_domain):
     bag = tmp_path / "explore"
@@ -44,7 +55,9 @@ def test_tiny_train_and_evaluate_end_to_end(tmp_path, ros_domain):
     assert record["train_config"]["threads"] == 1 and record["machine"]["threads"] == 1
     assert record["source_bags"][0]["sha256"] and record["episodes"] == 12
     assert record["command"].startswith("./dlgpd train --bags")
-    assert len(record["normalisation"]["mean"]) == 3
+    latent = PRESETS["fast"].network_config().latent_dim  # the default recipe's: 4
+    assert record["train_config"]["frame_code"] == PRESETS["fast"].frame_code
+    assert len(record["normalisation"]["mean"]) == latent
     for name in ("losses.png", "latents.png", "model.safetensors"):
         assert (out / name).stat().st_size > 1000
     report = tmp_path / "eval.json"
@@ -79,7 +92,7 @@ def test_tiny_train_and_evaluate_end_to_end(tmp_path, ros_domain):
     result = dlgpd("train-policy", *common, "--updates", "20", "--out", policy)
     assert result.returncode == 0, result.stderr[-2000:]
     learned = json.loads(policy.with_suffix(".json").read_text())
-    assert learned["checkpoint_id"] == record["checkpoint_id"] and learned["latent_dim"] == 3
+    assert learned["checkpoint_id"] == record["checkpoint_id"] and learned["latent_dim"] == latent
     assert learned["evidence"]["rollouts"] == 5 and len(learned["history"]) == 1
     assert policy.with_suffix(".png").stat().st_size > 1000
     run = ("evaluate", *common, "--episodes", "1", "--steps", "10", "--method", "policy")

@@ -80,8 +80,9 @@ def margin(latent_rmse: float, image_mae: float, reward_rmse: float | None = Non
 FIT_CAVEAT = (
     "open-loop prediction is good, which control needs but which does not promise it (issue "
     "15's study: of the stacked-frame models this rule judged fit, three swung up 3/9 or less "
-    "with a 30-step horizon; the ten position-and-difference runs it judges fit by today's "
-    "limits all swung up >= 8/9 at the default horizon): evaluate before relying on the model"
+    "with a 30-step horizon; the 8 of 10 position-and-difference runs it judges fit by "
+    "today's limits all swung up >= 8/9 at the default horizon): evaluate before relying on "
+    "the model"
 )
 
 

@@ -20,11 +20,14 @@ class PlannerConfig:
     action_dim: int = 1
     action_low: float = -2.0
     action_high: float = 2.0
-    # cem: plans on the snapshot published by the gp_dynamics node. Horizon 15 with the terminal
+    # cem: plans on the snapshot published by the gp_dynamics node. Horizon 10 with the terminal
     # value (gp_dynamics value_gamma) carrying what lies beyond: a 30-step open-loop plan near the
-    # unstable top amplifies the model's small errors (the frame-code models swung up and fell);
-    # 10 steps let the stacked model fall into the hanging trap (README, "Planning horizon").
-    horizon: int = 15
+    # unstable top amplifies the model's small errors (the frame-code models swung up and fell),
+    # and 10 holds the default recipe's models best; the stacked-frame models (--config stacked)
+    # need 15 (at 10 they can fall into the hanging trap; README, "Planning horizon"). A task
+    # may set its own (sim_bridge Task.plan_horizon: the cart-pole's 15), which dlgpd control,
+    # evaluate and yardstick pass on.
+    horizon: int = 10
     # iCEM-style: few candidates, many iterations, kept elites, smooth noise. On this 2-core
     # machine one 300-candidate iteration costs ~18 ms, so 300 x 5 ran 1 iteration in the 35 ms
     # budget; 100 candidates cost ~8 ms per iteration (README, "Planning methods").
@@ -89,7 +92,7 @@ class PlannerConfig:
         )
 
     def cem_size(self) -> str:
-        """The CEM's size as help texts and the report quote it: "100 x <= 10, horizon 15"."""
+        """The CEM's size as help texts and the report quote it: "100 x <= 10, horizon 10"."""
         return f"{self.candidates} x <= {self.iterations}, horizon {self.horizon}"
 
     def cem(self):

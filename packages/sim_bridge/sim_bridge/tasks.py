@@ -68,6 +68,9 @@ class Task:
     max_speed: float | None = None  # velocity clip after each step (gym's pendulum)
     # (rewards, solved flags of the states the frames showed) of a trial -> success
     trial_success: Callable[[list[float], list[bool]], bool] = _solved_tail
+    # the planners' horizon (steps) for this task when no --horizon is given (dlgpd evaluate,
+    # control, yardstick); None: the planner's default (PlannerConfig.horizon)
+    plan_horizon: int | None = None
 
     @property
     def action_dim(self) -> int:
@@ -145,6 +148,9 @@ TASKS: dict[str, Task] = {
         reward=lambda qpos, qvel, ctrl, v: cartpole.reward(qpos, qvel, ctrl),
         rewards=lambda qpos, qvel, ctrl, v: cartpole.rewards(qpos, qvel, ctrl),
         solved=lambda qpos, qvel, v: cartpole.solved(qpos, qvel),
+        # the swing-up takes longer to pay off: the perfect-model CEM at the live budget fails
+        # at 10 steps and solves it at 15 (test_yardstick.py)
+        plan_horizon=15,
     ),
     reacher.TASK_NAME: Task(
         name=reacher.TASK_NAME,

@@ -503,9 +503,11 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument(
         "--config",
         default="fast",
-        choices=["fast", "paper", "d2e"],
-        help="recipe: fast (32x32, light CNN) or paper (64x64, 2000 epochs) DLGPD models, or "
-        "d2e (Dream to Explore's iGMM-VAE and recurrent GP; not yet usable for control)",
+        choices=["fast", "stacked", "paper", "d2e"],
+        help="recipe: fast (32x32, light CNN, the position-and-difference latent: each frame's "
+        "code and its change; 140 epochs), stacked (the same CNN on both frames at once, 250 "
+        "epochs: the models before it) or paper (64x64, 2000 epochs) DLGPD models, or d2e "
+        "(Dream to Explore's iGMM-VAE and recurrent GP; not yet usable for control)",
     )
     tr.add_argument(
         "--updates",

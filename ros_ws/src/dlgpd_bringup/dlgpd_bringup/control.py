@@ -560,7 +560,7 @@ def control(args) -> int:
     planner |= {
         k: v
         for k, v in (
-            ("horizon", args.horizon),
+            ("horizon", args.horizon if args.horizon is not None else task.plan_horizon),
             ("candidates", args.candidates),
             ("iterations", args.iterations),
             ("noise_beta", args.noise_beta),

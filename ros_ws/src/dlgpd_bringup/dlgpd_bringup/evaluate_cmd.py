@@ -116,6 +116,12 @@ def run_evaluation(args) -> int:
     config = dataclasses.replace(
         config, action_low=-task.action_bound, action_high=task.action_bound
     )
+    if (
+        args.cem == "fast"
+        and getattr(args, "horizon", None) is None
+        and task.plan_horizon is not None
+    ):
+        config = dataclasses.replace(config, horizon=task.plan_horizon)
     if args.method is None:  # iLQR needs the mean snapshot, not sampled rewards
         args.method = "cem" if args.reward_samples or args.neural else PlannerConfig.method
     policy = None

@@ -23,7 +23,7 @@ FIGURE_DPI = 100
 
 def horizons_shown(horizon: int) -> list[int]:
     """The planned-future steps drawn beside each camera frame: the first, a third, two thirds
-    and the last step of a plan of ``horizon`` steps (1, 5, 10, 15 for 15)."""
+    and the last step of a plan of ``horizon`` steps (1, 3, 7, 10 for 10)."""
     return sorted({1, *(max(1, round(horizon * k / 3)) for k in (1, 2, 3))})
 
 

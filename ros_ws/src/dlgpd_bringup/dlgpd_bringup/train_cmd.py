@@ -313,6 +313,18 @@ def _train_one(args) -> None:
             )
     elif args.latent_dim is not None:
         overrides["latent_dim"] = args.latent_dim
+    stacked_only = [
+        f
+        for f, v in (("--latent-dim", args.latent_dim), ("--motion-weight", args.motion_weight))
+        if v
+    ]
+    if preset.frame_code and args.frame_code is None and init is None and stacked_only:
+        raise ValueError(
+            f"{' and '.join(stacked_only)} set the stacked-frame encoder, and --config "
+            f"{args.config} trains the position-and-difference latent (--frame-code "
+            f"{preset.frame_code}, latent size {2 * preset.frame_code}): add --config stacked, "
+            "or --frame-code M for a latent of size 2M"
+        )
     for flag, field in RECIPE_FLAGS:
         if getattr(args, _attribute(flag)) is not None:
             overrides[field] = getattr(args, _attribute(flag))

@@ -21,7 +21,7 @@ from dlgpd_bringup.evaluate_cmd import CEM_PRESETS
 from dlgpd_bringup.evaluation import TRIAL_STEPS, Trial, summary
 from planner.cem import CEM, CEMConfig
 from planner.policies import PlannerConfig
-from sim_bridge.tasks import TaskEnv, sanitize_action
+from sim_bridge.tasks import TaskEnv, get_task, sanitize_action
 
 
 def _true_objective(env: TaskEnv, terminal_weight: float = 0.0, coast_steps: int = 0):
@@ -91,6 +91,8 @@ def run_yardstick(args) -> int:
     config = CEM_PRESETS[args.cem]
     if args.horizon is not None:
         config = dataclasses.replace(config, horizon=args.horizon)
+    elif args.cem == "fast" and get_task(args.task).plan_horizon is not None:
+        config = dataclasses.replace(config, horizon=get_task(args.task).plan_horizon)
     records = {}
     for variant in args.variant:
         trials = [

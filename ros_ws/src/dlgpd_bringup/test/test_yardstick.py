@@ -1,6 +1,7 @@
 """The perfect-model yardstick: CEM on the simulator's equations solves every variant, and the
 command writes what it prints."""
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -10,6 +11,7 @@ import pytest
 from dlgpd_bringup.evaluate_cmd import CEM_PRESETS
 from dlgpd_bringup.yardstick import perfect_trial
 from planner.policies import PlannerConfig
+from sim_bridge.tasks import get_task
 
 
 def test_fast_preset_is_the_live_planners_cem():
@@ -55,6 +57,8 @@ def test_yardstick_command_writes_its_record(tmp_path):
 def test_perfect_model_solves_the_other_tasks_at_the_live_budget(task):
     """The new tasks are solvable by the live planner's CEM on the true dynamics (MuJoCo
     rollouts), within the trial length, from their evaluation start."""
-    trial = perfect_trial(CEM_PRESETS["fast"], "standard", seed=0, task=task)
+    horizon = get_task(task).plan_horizon or CEM_PRESETS["fast"].horizon  # what dlgpd uses
+    config = dataclasses.replace(CEM_PRESETS["fast"], horizon=horizon)
+    trial = perfect_trial(config, "standard", seed=0, task=task)
     assert trial.task == task and len(trial.rewards) == 150
     assert trial.success, (task, trial.total, sum(trial.solved))
