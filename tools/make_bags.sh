@@ -25,6 +25,10 @@ explore train_s82 500 82 standard
 explore train_s91 500 91 standard
 explore train_s92 500 92 standard
 explore study_evidence 200 93 standard  # the frame-code study's evaluation pool (README "Planning horizon")
+# the confirmation study (README "Training"): the default recipe and verdict, frozen, on new draws
+explore train_s94 500 94 standard
+explore train_s95 500 95 standard
+explore confirm_evidence 200 96 standard  # its evaluation pool
 # SOLAR labels (README "Sparse labels"): exploration + goal images labelled by the scripted judge
 [ -f bags/labels_s51/metadata.yaml ] || ./dlgpd explore --bag bags/labels_s51 --episodes 200 --seed 51 --goal-images 200
 # more tasks (issue 10; README "Tasks"): training data and a separate evidence pool each
