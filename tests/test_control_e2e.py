@@ -203,7 +203,8 @@ def test_encoder_drops_malformed_images_and_keeps_running(run_graph, ros_probe):
     pub.publish(ok)
     ros_probe.wait_for(lambda: len(latents) == 1, 20, "a latent from the good frame")
     assert latents[0].header.stamp.sec == 100 and latents[0].step == 0
-    network = json.loads((REPO / "models" / "pendulum" / "model.json").read_text())["network"]
+    with open(os.path.join(MODEL, "model.json")) as f:
+        network = json.load(f)["network"]
     assert len(latents[0].mean) == len(latents[0].std) == network["latent_dim"]
     ros_probe.wait_for(lambda: diag.get("dropped_data_length") == "3", 5, "drop counters")
     assert diag["dropped_encoding"] == diag["dropped_size"] == diag["dropped_step"] == "3"
