@@ -107,6 +107,16 @@ def test_tiny_train_and_evaluate_end_to_end(tmp_path, ros_domain):
     judged = record["validation"]["verdict_set"]
     assert judged["held_out"] == 10 and judged["episodes"] == 10  # 2 training < 50 evidence
     assert record["fitness"]["latent_rmse"] == judged["latent_rmse"][-1]
+    assert 0 <= judged["decision_error"] == record["fitness"]["decision_error"] < 10
+    assert judged["decision_segments"] == 10 * (28 + 1 - 10) and judged["decision_pairs"] > 0
+    # `judge --verdict-set` rebuilds that set from the record and judges it again
+    result = dlgpd("judge", "--model", out, "--verdict-set", "--threads", "1")
+    assert result.returncode in (0, 1), result.stderr[-2000:]
+    assert "its own training's verdict set" in result.stdout
+    assert f"h10 {judged['latent_rmse'][-1]:.3f}; image MAE" in result.stdout
+    assert f"decision error h10 {judged['decision_error']:.3f}" in result.stdout
+    both = dlgpd("judge", "--model", out, "--verdict-set", "--bags", bag)
+    assert both.returncode == 2 and "not both or neither" in both.stderr
     # `judge` on the bag: GPs on 5 rollouts predict the other 7; --write appends it
     result = dlgpd("judge", "--model", out, "--bags", bag, "--evidence-rollouts", "5", "--write")
     assert result.returncode in (0, 1), result.stderr[-2000:]

@@ -37,7 +37,25 @@ swing up >= 8/9 and drift 0.064-0.084 spreads on their verdict sets, the two tha
 and 0/9, both hanging near the bottom) drift 0.251 and 0.245 - the second judged fit by 0.25.
 The limit is 0.15 since (2026-12-20), inside the gap between every model seen to control (at
 most 0.11) and every one seen to fail by its reward (at least 0.245); set after seeing them, so
-again the next runs are its test.
+again the next runs are its test - and it failed it: of the confirmation's first six runs
+(``train_s94``/``train_s95`` seeds 0-2, README "Training"), all swing up 9/9 and one,
+``train_s95`` seed 2, drifts 0.266 spreads (its position code is a figure eight).
+
+So from 2026-12-21 the verdict judges the planner's decisions instead of the reward's drift
+(``training.decision_error``): the planner compares the predicted returns of action sequences
+from one state, so what matters is whether the model gets the *differences* of returns right,
+not whether its absolute reward stays close along a drifting latent. Recorded data has no two
+sequences from one state, so each ``horizon``-step segment is paired with the segments of other
+episodes whose start observation is closest in pixels; the error is the RMS of predicted minus
+recorded return differences over the pairs, in units of the recorded differences' spread, and
+must be <= ``MAX_DECISION_ERROR`` = 0.5 (off by at most half of what is at stake). On the verdict
+sets (``dlgpd judge --verdict-set``) the six confirmation runs score 0.138-0.199 except the
+figure eight's 0.466 (all 9/9); the two ``train_s91`` runs re-trained for this (seed 1, the
+study's 2/9 model, the same checkpoint; seed 3, a different checkpoint than the study's,
+which swings up 6/9 with full planner iterations) score 0.534 and 0.672. The limit was set
+after seeing these eight, with a thin gap (0.466 against 0.534), so the confirmation's seeds
+3-4, trained after it was fixed, are its test. Records without the number are judged by the
+reward rule (``REWARD_RULE``) until re-judged.
 """
 
 from __future__ import annotations
@@ -51,12 +69,25 @@ MAX_IMAGE_MAE = 0.02
 # the reward GP's open-loop RMSE at the horizon, in units of the judged rewards' standard
 # deviation (records that carry it: trained or judged from 2026-12-17 on)
 MAX_REWARD_RMSE = 0.15
+# the planner-decision error (``training.decision_error``): RMS error of the predicted return
+# differences of recorded action sequences from similar observations, in units of their true
+# spread; records that carry it (from 2026-12-21) are judged by it instead of the reward RMSE
+MAX_DECISION_ERROR = 0.5
 VERDICT_EPISODES = 150
 RULE = (
     f"open-loop prediction of up to {VERDICT_EPISODES} recorded episodes outside the GP "
     f"evidence at the validation horizon: normalised latent RMSE <= {MAX_LATENT_RMSE}, "
+    f"decoded-image MAE <= {MAX_IMAGE_MAE} and the planner-decision error (predicted minus "
+    "recorded return differences of action sequences from similar observations) <= "
+    f"{MAX_DECISION_ERROR} x the recorded differences' spread"
+)
+# Records without the decision error (trained 2026-12-17..21): the reward's drift instead.
+REWARD_RULE = (
+    f"open-loop prediction of up to {VERDICT_EPISODES} recorded episodes outside the GP "
+    f"evidence at the validation horizon: normalised latent RMSE <= {MAX_LATENT_RMSE}, "
     f"decoded-image MAE <= {MAX_IMAGE_MAE} and the reward's RMSE <= {MAX_REWARD_RMSE} x the "
-    "rewards' standard deviation"
+    "rewards' standard deviation (a record without the decision error: `dlgpd judge "
+    "--verdict-set --write` judges it by today's rule)"
 )
 # Records written before the verdict set existed: the 10 held-out episodes, judged by the
 # thresholds of that time.
@@ -68,21 +99,28 @@ LEGACY_RULE = (
 )
 
 
-def margin(latent_rmse: float, image_mae: float, reward_rmse: float | None = None) -> float:
+def margin(
+    latent_rmse: float,
+    image_mae: float,
+    reward_rmse: float | None = None,
+    decision_error: float | None = None,
+) -> float:
     """The verdict's worst normalised number: the largest of each over its limit (<= 1: fit;
-    lower is better); the reward's (in reward spreads) when known. Checkpoint selection and
-    candidates rank by latent and image; ``--retries`` by all three."""
+    lower is better); the decision error's when known, else the reward's (in reward spreads)
+    when known. Checkpoint selection and candidates rank by latent and image; ``--retries``
+    by all three."""
     worst = max(latent_rmse / MAX_LATENT_RMSE, image_mae / MAX_IMAGE_MAE)
+    if decision_error is not None:
+        return max(worst, decision_error / MAX_DECISION_ERROR)
     return worst if reward_rmse is None else max(worst, reward_rmse / MAX_REWARD_RMSE)
 
 
 # A fit verdict is necessary, not sufficient: retrains it judged fit have failed to control.
 FIT_CAVEAT = (
-    "open-loop prediction is good, which control needs but which does not promise it (issue "
-    "15's study: of the stacked-frame models this rule judged fit, three swung up 3/9 or less "
-    "with a 30-step horizon; the 8 of 10 position-and-difference runs it judges fit by "
-    "today's limits all swung up >= 8/9 at the default horizon): evaluate before relying on "
-    "the model"
+    "open-loop prediction and the planner-decision check are good, which control needs but "
+    "which does not promise it (issue 15: the checks were set on a few dozen models, and "
+    'earlier limits misjudged later runs both ways; README "Training"): evaluate before '
+    "relying on the model"
 )
 
 
@@ -96,6 +134,7 @@ class Verdict:
     rule: str = RULE
     max_latent_rmse: float = MAX_LATENT_RMSE
     reward_rmse: float | None = None  # open-loop, in rewards' standard deviations (if known)
+    decision_error: float | None = None  # training.decision_error (if known; then it rules)
 
     def as_dict(self) -> dict:
         return asdict(self) | {"reasons": list(self.reasons)}
@@ -106,7 +145,14 @@ class Verdict:
             f"latent RMSE h{self.horizon} {self.latent_rmse:.3f} (max {self.max_latent_rmse}), "
             f"image MAE h{self.horizon} {self.image_mae:.4f} (max {MAX_IMAGE_MAE})"
         )
-        if self.reward_rmse is not None:
+        if self.decision_error is not None:
+            numbers += (
+                f", decision error h{self.horizon} {self.decision_error:.3f} (max "
+                f"{MAX_DECISION_ERROR})"
+            )
+            if self.reward_rmse is not None:
+                numbers += f", reward RMSE {self.reward_rmse:.3f} reward spreads (not judged)"
+        elif self.reward_rmse is not None:
             numbers += (
                 f", reward RMSE h{self.horizon} {self.reward_rmse:.3f} reward spreads (max "
                 f"{MAX_REWARD_RMSE})"
@@ -159,12 +205,15 @@ def plateau_summary(plateau: dict) -> str:
 def judge_record(judged: dict) -> Verdict:
     """The verdict on a verdict-set or ``dlgpd judge`` record (``training.validate``'s keys);
     the reward is judged when the record has the rewards' spread (``reward_std``)."""
+    decision = judged.get("decision_error")
     return judge(
         judged["latent_rmse"][-1],
         judged["image_mae"][-1],
         judged["horizon"],
+        rule=RULE if decision is not None else REWARD_RULE,
         reward_rmse=(judged.get("reward_rmse_open_loop") or [None])[-1],
         reward_std=judged.get("reward_std"),
+        decision_error=decision,
     )
 
 
@@ -176,14 +225,27 @@ def judge(
     rule: str = RULE,
     reward_rmse: float | None = None,
     reward_std: float | None = None,
+    decision_error: float | None = None,
 ) -> Verdict:
-    """The verdict on one set's open-loop numbers at ``horizon`` (the reward's too when both
-    ``reward_rmse`` and the judged rewards' ``reward_std`` are given)."""
+    """The verdict on one set's open-loop numbers at ``horizon``: with ``decision_error``, it
+    judges the planner's decisions; else the reward's drift when both ``reward_rmse`` and the
+    judged rewards' ``reward_std`` are given (the rule of 2026-12-17..21)."""
     latent, image = float(latent), float(image)
     reasons = []
     reward = None
     if reward_rmse is not None and reward_std is not None:
         reward = float(reward_rmse) / max(float(reward_std), 1e-9)
+    if decision_error is not None:
+        decision_error = float(decision_error)
+        if not decision_error <= MAX_DECISION_ERROR:
+            reasons.append(
+                f"the model misjudges the planner's choices (decision error "
+                f"{decision_error:.3f} > {MAX_DECISION_ERROR}: its predicted return differences "
+                f"between recorded {horizon}-step action sequences from similar observations "
+                "are off by more than half their true spread): the planner would pick by "
+                "rewards the model invents; retrain"
+            )
+    elif reward is not None:
         if not reward <= MAX_REWARD_RMSE:
             reasons.append(
                 f"the predicted reward drifts (open-loop RMSE {float(reward_rmse):.3f}, "
@@ -201,7 +263,15 @@ def judge(
             "the dynamics did not converge"
         )
     return Verdict(
-        not reasons, tuple(reasons), latent, image, int(horizon), rule, max_latent, reward
+        not reasons,
+        tuple(reasons),
+        latent,
+        image,
+        int(horizon),
+        rule,
+        max_latent,
+        reward,
+        decision_error,
     )
 
 

@@ -593,9 +593,7 @@ def train(
         )
     generator = torch.Generator().manual_seed(config.seed)
     order = torch.randperm(rollouts.episodes, generator=generator)
-    n_val = min(config.validation_episodes, max(0, rollouts.episodes - 2))
-    train_set, val_set = rollouts.subset(order[n_val:]), rollouts.subset(order[:n_val])
-    judged_set = rollouts.subset(verdict_order(order, n_val, config))
+    train_set, val_set, judged_set, n_val = split_rollouts(rollouts, order, config)
     per_episode = rollouts.actions.shape[1]
     action_dim = rollouts.actions.shape[-1]
     model = _fresh_model(network, action_dim, train_set, per_episode, config, init)
@@ -721,7 +719,7 @@ def train(
     validation = validate(model, train_set, val_set, config) if n_val else {}
     if n_val:
         validation["verdict_set"] = verdict_record(
-            validate(model, train_set, judged_set, config), n_val
+            validate(model, train_set, judged_set, config, decisions=True), n_val
         )
     if selection:
         validation["selection"] = {
@@ -735,6 +733,26 @@ def train(
     if plateau is not None and n_val:
         validation["plateau_check"] = plateau
     return model, logs, validation
+
+
+def split_rollouts(
+    rollouts: Rollouts, order: torch.Tensor, config: TrainConfig
+) -> tuple[Rollouts, Rollouts, Rollouts, int]:
+    """``train``'s sets from its episode ``order`` (the first ``randperm`` of its seeded
+    generator): training, held-out and verdict rollouts, and the number held out."""
+    n_val = min(config.validation_episodes, max(0, rollouts.episodes - 2))
+    train_set, val_set = rollouts.subset(order[n_val:]), rollouts.subset(order[:n_val])
+    return train_set, val_set, rollouts.subset(verdict_order(order, n_val, config)), n_val
+
+
+def training_verdict_set(
+    rollouts: Rollouts, config: TrainConfig
+) -> tuple[Rollouts, Rollouts, int]:
+    """The training set and verdict set a ``train`` run with ``config`` (its seed) had on
+    ``rollouts`` (``dlgpd judge --verdict-set`` re-judges a model on them)."""
+    order = torch.randperm(rollouts.episodes, generator=torch.Generator().manual_seed(config.seed))
+    train_set, _, judged_set, n_val = split_rollouts(rollouts, order, config)
+    return train_set, judged_set, n_val
 
 
 def verdict_order(order: torch.Tensor, n_val: int, config: TrainConfig) -> torch.Tensor:
@@ -752,11 +770,16 @@ def verdict_order(order: torch.Tensor, n_val: int, config: TrainConfig) -> torch
 def verdict_record(validation: dict, held_out: int) -> dict:
     """What ``validation["verdict_set"]`` keeps of a ``validate`` run on the verdict set."""
     keys = ("episodes", "evidence_rollouts", "horizon", "latent_rmse", "image_mae")
-    return {k: validation[k] for k in keys} | {
-        "held_out": held_out,
-        "reward_rmse_open_loop": validation["reward_rmse_open_loop"],
-        "reward_std": validation["reward_std"],
-    }
+    decided = {k: validation[k] for k in DECISION_KEYS if k in validation}
+    return (
+        {k: validation[k] for k in keys}
+        | decided
+        | {
+            "held_out": held_out,
+            "reward_rmse_open_loop": validation["reward_rmse_open_loop"],
+            "reward_std": validation["reward_std"],
+        }
+    )
 
 
 @torch.no_grad()
@@ -795,7 +818,11 @@ START_POINTS = 3  # open-loop predictions per validation episode
 
 @torch.no_grad()
 def validate(
-    model: DLGPDModel, train_set: Rollouts, val_set: Rollouts, config: TrainConfig
+    model: DLGPDModel,
+    train_set: Rollouts,
+    val_set: Rollouts,
+    config: TrainConfig,
+    decisions: bool = False,
 ) -> dict:
     """Open-loop multi-step prediction on held-out episodes, conditioned on training evidence.
 
@@ -804,7 +831,8 @@ def validate(
     transition GP mean is rolled forward with the recorded actions; errors are measured
     against the encoder means of the true observations (normalised latent RMSE) and in image
     space (per-pixel binary cross-entropy and mean absolute error of the decoded prediction),
-    over all episodes and start points.
+    over all episodes and start points. ``decisions``: also the planner-decision error
+    (``decision_error``; the fitness verdict's, not needed for checkpoint selection).
     """
     n_evidence = min(config.validation_evidence, train_set.episodes)
     evidence = build_evidence(model, train_set.subset(list(range(n_evidence))))
@@ -838,7 +866,8 @@ def validate(
         val_set.actions.reshape(-1, model.action_dim).double(),
     )
     reward_err = one_step_reward.double() - val_set.rewards.reshape(-1).double()
-    return {
+    decided = decision_error(model, dynamics, val_set, horizon) if decisions else {}
+    return decided | {
         "state_r2": state_decodability(truth, val_set),
         "episodes": e,
         "start_steps": starts,
@@ -850,6 +879,64 @@ def validate(
         "reward_rmse_open_loop": reward_rmse,
         "reward_rmse_one_step": float(reward_err.pow(2).mean().sqrt()),
         "reward_std": float(val_set.rewards.double().std()),
+    }
+
+
+DECISION_KEYS = ("decision_error", "decision_pairs", "decision_segments", "return_diff_std")
+DECISION_NEIGHBOURS = 5  # pairs per segment (``decision_error``)
+DECISION_POOL = 4  # the start observations are average-pooled by this for the neighbour search
+
+
+@torch.no_grad()
+def decision_error(model: DLGPDModel, dynamics: Dynamics, val_set: Rollouts, horizon: int) -> dict:
+    """How wrong the model is about the choice a planner makes, from recorded data alone.
+
+    A planner compares the predicted returns of action sequences from one state; a model
+    can be off in absolute terms (a reward that drifts along a latent that drifts) and still
+    rank them, or be close on average and rank them wrongly where it matters. Every window of
+    ``horizon`` recorded steps is a segment (all start steps of every episode); its predicted
+    return is the reward GP's sum along the transition GP's open-loop mean from the encoded
+    start with the recorded actions, its true return the recorded rewards' sum. Each segment
+    is paired with its ``DECISION_NEIGHBOURS`` nearest segments of other episodes by start
+    observation (pixel distance, model-independent), where different recorded actions led to
+    different returns. The error is the RMS, over the pairs, of the predicted return
+    difference minus the true one, in units of the true differences' standard deviation:
+    0 ranks them as the data does, 1 is as wrong as the differences are large.
+    """
+    obs = val_set.observations(slice(None))
+    e, t1 = obs.shape[:2]
+    horizon = min(horizon, t1 - 1)
+    starts = range(t1 - horizon)  # every window of `horizon` transitions
+    truth = model.encode_mean(obs.reshape(e * t1, *obs.shape[2:])).reshape(e, t1, -1)
+    state = torch.cat([truth[:, s] for s in starts]).double()
+    predicted = torch.zeros(len(state), dtype=torch.float64)
+    actual = torch.zeros(len(state), dtype=torch.float64)
+    for h in range(horizon):
+        action = torch.cat([val_set.actions[:, s + h] for s in starts]).double()
+        predicted += dynamics.reward_of(state, action).double().reshape(-1)
+        actual += torch.cat([val_set.rewards[:, s + h] for s in starts]).double()
+        state = dynamics.step(state, action).double()
+    episode = torch.arange(e).repeat(len(starts))
+    image = torch.cat([obs[:, s] for s in starts])
+    image = F.avg_pool2d(image, DECISION_POOL).reshape(len(image), -1)
+    k = min(DECISION_NEIGHBOURS, len(image) - int((episode == 0).sum()))
+    if k < 1:
+        return {}
+    neighbours = []
+    for rows in torch.arange(len(image)).split(1024):  # bounded memory for large sets
+        d = torch.cdist(image[rows], image)
+        d[episode[rows][:, None] == episode[None, :]] = float("inf")
+        neighbours.append(d.topk(k, largest=False).indices)
+    j = torch.cat(neighbours).reshape(-1)
+    i = torch.arange(len(image)).repeat_interleave(k)
+    true_diff = actual[i] - actual[j]
+    error = (predicted[i] - predicted[j]) - true_diff
+    spread = float(true_diff.std())
+    return {
+        "decision_error": float(error.pow(2).mean().sqrt()) / max(spread, 1e-9),
+        "decision_pairs": len(i),
+        "decision_segments": len(image),
+        "return_diff_std": spread,
     }
 
 

@@ -6,9 +6,12 @@ from pathlib import Path
 import pytest
 from gp_dynamics.fitness import (
     LEGACY_MAX_LATENT_RMSE,
+    MAX_DECISION_ERROR,
     MAX_IMAGE_MAE,
     MAX_LATENT_RMSE,
     MAX_REWARD_RMSE,
+    REWARD_RULE,
+    RULE,
     margin,
     recorded_verdict,
     verdict,
@@ -143,3 +146,42 @@ def test_the_margin_ranks_by_the_reward_when_it_is_known():
     assert fit == pytest.approx(0.107 / MAX_REWARD_RMSE) and fit > 0.0098 / MAX_IMAGE_MAE
     assert fit < 1
     assert margin(0.245, 0.0147, 0.51) > margin(0.245, 0.0147) > margin(0.103, 0.0098, 0.107)
+
+
+@pytest.mark.parametrize(
+    ("latent", "image", "reward", "decision", "fit"),
+    [  # verdict sets rebuilt by `dlgpd judge --verdict-set` (rewards' spread 4.1)
+        (0.062, 0.0070, 0.333, 0.138, True),  # train_s94 seed 2: 9/9
+        (0.173, 0.0121, 0.522, 0.199, True),  # train_s95 seed 1: 9/9, a figure-eight code
+        (0.235, 0.0128, 1.094, 0.466, True),  # train_s95 seed 2: 9/9, drifts 0.266 spreads
+        (0.128, 0.0112, 1.045, 0.534, False),  # train_s91 seed 1: 2/9
+        (0.155, 0.0106, 1.187, 0.672, False),  # train_s91 seed 3 (re-trained): 6/9
+        (0.350, 0.0100, 0.300, 0.200, False),  # the latent limit still applies
+    ],
+)
+def test_the_decision_error_replaces_the_reward_drift_when_known(
+    latent, image, reward, decision, fit
+):
+    validation = _validation(latent, image)
+    judged = validation["verdict_set"]
+    judged |= {"reward_rmse_open_loop": _curve(reward), "reward_std": 4.1}
+    old = verdict(validation)  # a record from before the decision error: the reward rules
+    assert old.rule == REWARD_RULE and old.decision_error is None
+    assert old.fit is (latent <= 0.3 and reward / 4.1 <= MAX_REWARD_RMSE)
+    judged["decision_error"] = decision
+    v = verdict(validation)
+    assert v.rule == RULE and v.decision_error == pytest.approx(decision) and v.fit is fit
+    assert fit is (latent <= MAX_LATENT_RMSE and decision <= MAX_DECISION_ERROR)
+    assert ("misjudges the planner's choices" in " ".join(v.reasons)) is (
+        decision > MAX_DECISION_ERROR
+    )
+    assert "the predicted reward drifts" not in " ".join(v.reasons)
+    assert "(not judged)" in v.summary() and "decision error h10" in v.summary()
+    assert recorded_verdict({"judgements": [judged]}).fit is fit
+
+
+def test_the_margin_ranks_by_the_decision_error_over_the_reward():
+    # train_s95 seed 2 (9/9) drifts more than train_s91 seed 1 (2/9) but decides better
+    good, bad = margin(0.235, 0.0128, 0.266, 0.466), margin(0.128, 0.0112, 0.251, 0.534)
+    assert good == pytest.approx(0.466 / MAX_DECISION_ERROR) and good < 1 < bad
+    assert margin(0.5, 0.01, 0.1, 0.1) == pytest.approx(0.5 / MAX_LATENT_RMSE)

@@ -821,7 +821,13 @@ def build_parser() -> argparse.ArgumentParser:
         "model's verdict (the weights are untouched).",
     )
     jd.add_argument("--model", required=True, help="model folder")
-    jd.add_argument("--bags", nargs="+", required=True, help="recorded bags (best: unseen)")
+    jd.add_argument("--bags", nargs="+", help="recorded bags (best: unseen)")
+    jd.add_argument(
+        "--verdict-set",
+        action="store_true",
+        help="judge on the verdict set of the model's own training instead of --bags (rebuilt "
+        "from its record: the same bags, seed and settings; the rule may have changed since)",
+    )
     jd.add_argument(
         "--episodes", type=int, default=150, help="episodes to predict (more: less noise)"
     )

@@ -6,66 +6,125 @@ rules on). Use it on a recording the model never saw (the most honest check a re
 allows), or to re-judge a model whose record predates the verdict set. ``--write`` appends
 the judgement to the model's ``model.json`` (``judgements``; the newest one is the model's
 verdict from then on, for ``control`` and ``evaluate`` too); the weights are untouched.
+
+``--verdict-set`` re-judges the model on the verdict set of its own training instead (rebuilt
+from the record: the training bags, checked by digest, the seed and the validation settings),
+so a model trained before a rule changed is judged on the very episodes ``train`` judged.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import time
 from pathlib import Path
 
 import torch
-from gp_dynamics.data import bag_digest, load_rollouts
-from gp_dynamics.fitness import RULE, judge_record
+from gp_dynamics.data import WINDOW, bag_digest, load_rollouts
+from gp_dynamics.fitness import judge_record
 from gp_dynamics.model import load_model
-from gp_dynamics.training import TrainConfig, validate
+from gp_dynamics.training import DECISION_KEYS, TrainConfig, training_verdict_set, validate
 from latent_encoder.checkpoint import RECORD
 
 from sim_bridge.tasks import task_of_record
 
 
+def _own_verdict_set(record: dict, resolution: int, task: str):
+    """The training set and verdict set of the model's own training, from its record."""
+    sources = record.get("source_bags") or []
+    if not sources or "train_config" not in record:
+        raise ValueError(
+            "the model's record names no training bags or settings: --verdict-set "
+            "needs a model trained by `dlgpd train`; judge it on --bags instead"
+        )
+    for source in sources:
+        if not Path(source["path"]).exists():
+            raise ValueError(f"{source['path']} (a training bag of the model) is missing")
+        if bag_digest(source["path"]) != source["sha256"]:
+            raise ValueError(
+                f"{source['path']} is not the bag the model trained on (its digest differs): "
+                "the verdict set cannot be rebuilt; judge it on --bags instead"
+            )
+    names = {f.name for f in dataclasses.fields(TrainConfig)}
+    config = TrainConfig(**{k: v for k, v in record["train_config"].items() if k in names})
+    config = dataclasses.replace(config, seed=record.get("seed", config.seed))
+    rollouts = load_rollouts(
+        [s["path"] for s in sources],
+        resolution,
+        record["episodes"],
+        task=task,
+        window=record.get("window") or WINDOW,
+    )
+    if rollouts.episodes != record["episodes"]:
+        raise ValueError(
+            f"the training bags give {rollouts.episodes} rollouts, the record says "
+            f"{record['episodes']}: the verdict set cannot be rebuilt"
+        )
+    train_set, judged, _ = training_verdict_set(rollouts, config)
+    return train_set, judged, config, [s["path"] for s in sources]
+
+
 def run_judge(args: argparse.Namespace) -> int:
     if args.episodes < 1 or args.evidence_rollouts < 1:
         raise ValueError("--episodes and --evidence-rollouts must be >= 1")
+    if bool(args.bags) == bool(args.verdict_set):
+        raise ValueError(
+            "give --bags (judge on a recording) or --verdict-set (on the model's "
+            "own training verdict set), not both or neither"
+        )
     loaded = load_model(args.model)
     model = loaded.model
     torch.set_num_threads(args.threads)
-    needed = args.evidence_rollouts + args.episodes
     task = task_of_record(loaded.record).name
-    rollouts = load_rollouts(args.bags, model.network.resolution, needed, task=task)
-    if rollouts.episodes < args.evidence_rollouts + 1:
-        raise ValueError(
-            f"the bags hold {rollouts.episodes} rollouts; judging needs "
-            f"{args.evidence_rollouts} for the GP evidence and at least one more to predict"
+    if args.verdict_set:
+        evidence, judged, config, bags = _own_verdict_set(
+            loaded.record, model.network.resolution, task
         )
-    evidence = rollouts.subset(list(range(args.evidence_rollouts)))
-    judged = rollouts.subset(list(range(args.evidence_rollouts, rollouts.episodes)))
-    config = TrainConfig(validation_evidence=args.evidence_rollouts)
+        where = "its own training's verdict set"
+    else:
+        bags = args.bags
+        needed = args.evidence_rollouts + args.episodes
+        rollouts = load_rollouts(args.bags, model.network.resolution, needed, task=task)
+        if rollouts.episodes < args.evidence_rollouts + 1:
+            raise ValueError(
+                f"the bags hold {rollouts.episodes} rollouts; judging needs "
+                f"{args.evidence_rollouts} for the GP evidence and at least one more to predict"
+            )
+        evidence = rollouts.subset(list(range(args.evidence_rollouts)))
+        judged = rollouts.subset(list(range(args.evidence_rollouts, rollouts.episodes)))
+        config = TrainConfig(validation_evidence=args.evidence_rollouts)
+        where = ", ".join(map(str, args.bags))
     started = time.monotonic()
     with torch.no_grad():
-        v = validate(model, evidence, judged, config)
+        v = validate(model, evidence, judged, config, decisions=True)
     verdict = judge_record(v)
+    decision = (
+        f"; decision error h{v['horizon']} {v['decision_error']:.3f}"
+        if "decision_error" in v
+        else ""
+    )
     print(
         f"judge: {args.model} ({loaded.checkpoint_id}) on {v['episodes']} episodes of "
-        f"{', '.join(map(str, args.bags))}, GP evidence {v['evidence_rollouts']} rollouts: "
+        f"{where}, GP evidence {v['evidence_rollouts']} rollouts: "
         f"latent RMSE h1 {v['latent_rmse'][0]:.3f} h{v['horizon']} {v['latent_rmse'][-1]:.3f}; "
         f"image MAE h{v['horizon']} {v['image_mae'][-1]:.4f}; open-loop reward RMSE "
-        f"h{v['horizon']} {v['reward_rmse_open_loop'][-1]:.3f} "
+        f"h{v['horizon']} {v['reward_rmse_open_loop'][-1]:.3f}{decision} "
         f"({time.monotonic() - started:.1f} s)"
     )
-    if v["episodes"] < args.episodes:
+    if not args.verdict_set and v["episodes"] < args.episodes:
         print(
             f"judge: note: only {v['episodes']} of the {args.episodes} episodes asked for were "
             "in the bags; fewer episodes make a noisier verdict"
         )
     print(f"judge: model judged {verdict.summary()}")
-    print(f"  (rule: {RULE})")
+    print(f"  (rule: {verdict.rule})")
     if args.write:
         record = dict(loaded.record)
         entry = {
-            "bags": [{"path": str(b), "sha256": bag_digest(b)} for b in args.bags],
+            "bags": [{"path": str(b), "sha256": bag_digest(b)} for b in bags],
+            "verdict_set": bool(args.verdict_set),
             "episodes": v["episodes"],
             "evidence_rollouts": v["evidence_rollouts"],
             "horizon": v["horizon"],
@@ -73,6 +132,7 @@ def run_judge(args: argparse.Namespace) -> int:
             "image_mae": v["image_mae"],
             "reward_rmse_open_loop": v["reward_rmse_open_loop"],
             "reward_std": v["reward_std"],
+            **{k: v[k] for k in DECISION_KEYS if k in v},
             "fitness": verdict.as_dict(),
             "judged_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         }

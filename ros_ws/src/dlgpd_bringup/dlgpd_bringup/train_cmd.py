@@ -266,6 +266,7 @@ def _train_with_retries(args) -> None:
                 a[2]["fitness"]["latent_rmse"],
                 a[2]["fitness"]["image_mae"],
                 a[2]["fitness"].get("reward_rmse"),
+                a[2]["fitness"].get("decision_error"),
             ),
         ),
     )
