@@ -158,8 +158,13 @@ def test_retries_train_the_next_seed_while_unfit_and_keep_the_best(tmp_path, ros
 
     from gp_dynamics.fitness import margin
 
-    assert all(a["reward_rmse"] is not None for a in attempts)  # ranked by the reward too
-    best = min(attempts, key=lambda a: margin(a["latent_rmse"], a["image_mae"], a["reward_rmse"]))
+    assert all(a["decision_error"] is not None for a in attempts)  # ranked by decisions too
+    best = min(
+        attempts,
+        key=lambda a: margin(
+            a["latent_rmse"], a["image_mae"], a["reward_rmse"], a["decision_error"]
+        ),
+    )
     assert record["checkpoint_id"] == best["checkpoint_id"] and record["seed"] == best["seed"]
     assert load_model(out).checkpoint_id == best["checkpoint_id"]  # weights and record agree
     for a in attempts:

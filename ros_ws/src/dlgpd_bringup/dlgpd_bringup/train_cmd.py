@@ -281,6 +281,7 @@ def _train_with_retries(args) -> None:
             "latent_rmse": r["fitness"]["latent_rmse"],
             "image_mae": r["fitness"]["image_mae"],
             "reward_rmse": r["fitness"].get("reward_rmse"),
+            "decision_error": r["fitness"].get("decision_error"),
             "minutes": round(r["duration_s"] / 60, 2),
             "stopped_on_plateau": bool(
                 ((r.get("validation") or {}).get("plateau_check") or {}).get("stuck")
