@@ -185,3 +185,30 @@ def test_the_margin_ranks_by_the_decision_error_over_the_reward():
     good, bad = margin(0.235, 0.0128, 0.266, 0.466), margin(0.128, 0.0112, 0.251, 0.534)
     assert good == pytest.approx(0.466 / MAX_DECISION_ERROR) and good < 1 < bad
     assert margin(0.5, 0.01, 0.1, 0.1) == pytest.approx(0.5 / MAX_LATENT_RMSE)
+
+
+def test_the_decision_error_sees_rewards_that_do_not_belong_to_the_actions(evidence_bags):
+    """The shipped model, GPs on 4 recorded episodes, judging the other 4: the recorded
+    rewards give a small error, the same rewards shifted to another episode a large one; the
+    episodes' order does not matter."""
+    import dataclasses
+
+    import torch
+    from gp_dynamics.data import load_rollouts
+    from gp_dynamics.evidence import build_evidence
+    from gp_dynamics.model import Dynamics, load_model
+    from gp_dynamics.training import decision_error
+
+    model = load_model(REPO / "models" / "pendulum").model
+    rollouts = load_rollouts([evidence_bags["standard"]], model.network.resolution)
+    evidence, judged = rollouts.subset([0, 1, 2, 3]), rollouts.subset([4, 5, 6, 7])
+    dynamics = Dynamics(model, build_evidence(model, evidence), dtype=torch.float64)
+    right = decision_error(model, dynamics, judged, 10)
+    assert right["decision_segments"] == 4 * (28 + 1 - 10)
+    assert right["decision_pairs"] == 5 * right["decision_segments"]
+    wrong = dataclasses.replace(judged, rewards=judged.rewards.roll(1, 0))
+    assert (
+        decision_error(model, dynamics, wrong, 10)["decision_error"] > 2 * right["decision_error"]
+    )
+    shuffled = decision_error(model, dynamics, judged.subset([2, 0, 3, 1]), 10)
+    assert shuffled["decision_error"] == pytest.approx(right["decision_error"], rel=1e-9)
