@@ -13,9 +13,10 @@
 
 - recipe_study (opt-in, hours): issue 15's training study, tools/recipe_study.sh over the fresh
   training bags x STUDY_SEEDS (default 0-4) with the candidate recipe.
+- recipe_confirm (opt-in, hours): its confirmation, the default recipe on train_s94/s95.
 
 Usage: python bench/run.py [explore] [render] [recorder] [train] [control] [methods]
-[recipe_study] (default: all but recipe_study)
+[recipe_study] [recipe_confirm] (default: all but the two studies)
 """
 
 from __future__ import annotations
@@ -280,33 +281,39 @@ STUDY_EVAL = {
     "BUDGET": "0.035",
     "EVAL_ARGS": "--posterior sparse",
 }
+# the confirmation (README "Training"): the default recipe, frozen, on bags recorded for it
+CONFIRM_BAGS = "bags/train_s94 bags/train_s95"
+CONFIRM_EVAL = STUDY_EVAL | {"EVIDENCE": "bags/confirm_evidence"}
 
 
-def bench_recipe_study() -> dict:
-    """Train, judge and evaluate every (bag, seed) of the study (tools/recipe_study.sh: 3
+def _study(name: str, bags: str, recipe: list[str], evaluation: dict) -> dict:
+    """Train, judge and evaluate every (bag, seed) of a study (tools/recipe_study.sh: 3
     evidence draws x 3 start seeds each, the live planner at its 35 ms budget); finished runs in
-    bench/results/recipe_study are reused, so a repeated call only does what is missing."""
-    subprocess.run([str(REPO / "tools" / "make_bags.sh")], check=True)
-    out = RESULTS.parent / "recipe_study"
+    bench/results/NAME are reused, so a repeated call only does what is missing."""
+    needed = [Path(b).name for b in bags.split()] + [Path(evaluation["EVIDENCE"]).name]
+    subprocess.run([str(REPO / "tools" / "make_bags.sh"), *needed], check=True)
+    out = RESULTS.parent / name
     subprocess.run(
-        [
-            str(REPO / "tools" / "recipe_study.sh"),
-            str(out),
-            STUDY_BAGS,
-            STUDY_SEEDS,
-            *STUDY_RECIPE,
-        ],
+        [str(REPO / "tools" / "recipe_study.sh"), str(out), bags, STUDY_SEEDS, *recipe],
         check=True,
         cwd=REPO,
-        env=os.environ | STUDY_EVAL,
+        env=os.environ | evaluation,
     )
     summary = json.loads((out / "summary.json").read_text())
     return summary | {
-        "recipe": STUDY_RECIPE,
-        "bags": STUDY_BAGS,
+        "recipe": recipe or "the default (--config fast)",
+        "bags": bags,
         "seeds": STUDY_SEEDS,
-        "evaluation": STUDY_EVAL,
+        "evaluation": evaluation,
     }
+
+
+def bench_recipe_study() -> dict:
+    return _study("recipe_study", STUDY_BAGS, STUDY_RECIPE, STUDY_EVAL)
+
+
+def bench_recipe_confirm() -> dict:
+    return _study("recipe_confirm", CONFIRM_BAGS, [], CONFIRM_EVAL)
 
 
 def _plan_times(sizes: list[int]) -> dict:
@@ -654,6 +661,7 @@ def main(argv: list[str]) -> int:
             "live_methods": bench_live_methods,
             "play": bench_play,
             "recipe_study": bench_recipe_study,
+            "recipe_confirm": bench_recipe_confirm,
         }[name]()
         print(json.dumps(results[name], indent=2), flush=True)
     RESULTS.parent.mkdir(parents=True, exist_ok=True)

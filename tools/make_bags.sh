@@ -2,8 +2,14 @@
 # The exploration bags behind the shipped model and its evaluation (seeds recorded here).
 set -euo pipefail
 cd "$(dirname "$0")/.."
+# usage: tools/make_bags.sh [BAG ...]   (no names: every bag below; names: only those)
+wanted=" $* "
+wants() { [ "$wanted" = "  " ] || [[ "$wanted" == *" $1 "* ]]; }
 # explore BAG EPISODES SEED VARIANT [TASK]
-explore() { [ -f "bags/$1/metadata.yaml" ] || ./dlgpd explore --bag "bags/$1" --episodes "$2" --seed "$3" --variant "$4" --task "${5:-pendulum}"; }
+explore() {
+  wants "$1" || return 0
+  [ -f "bags/$1/metadata.yaml" ] || ./dlgpd explore --bag "bags/$1" --episodes "$2" --seed "$3" --variant "$4" --task "${5:-pendulum}"
+}
 explore pendulum_train     500 1 standard         # training data (paper: 500 random rollouts)
 explore pendulum_evidence  200 2 standard         # separate evidence pool for evaluation
 explore pendulum_mass_1.5   50 3 mass_1.5         # transfer: heavier pole
@@ -30,7 +36,7 @@ explore train_s94 500 94 standard
 explore train_s95 500 95 standard
 explore confirm_evidence 200 96 standard  # its evaluation pool
 # SOLAR labels (README "Sparse labels"): exploration + goal images labelled by the scripted judge
-[ -f bags/labels_s51/metadata.yaml ] || ./dlgpd explore --bag bags/labels_s51 --episodes 200 --seed 51 --goal-images 200
+! wants labels_s51 || [ -f bags/labels_s51/metadata.yaml ] || ./dlgpd explore --bag bags/labels_s51 --episodes 200 --seed 51 --goal-images 200
 # more tasks (issue 10; README "Tasks"): training data and a separate evidence pool each
 explore cartpole_train    500 61 standard cartpole
 explore cartpole_evidence 200 62 standard cartpole
