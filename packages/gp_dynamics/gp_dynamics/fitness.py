@@ -55,7 +55,10 @@ study's 2/9 model, the same checkpoint; seed 3, a different checkpoint than the 
 which swings up 6/9 with full planner iterations) score 0.534 and 0.672. The limit was set
 after seeing these eight, with a thin gap (0.466 against 0.534), so the confirmation's seeds
 3-4, trained after it was fixed, are its test. Records without the number are judged by the
-reward rule (``REWARD_RULE``) until re-judged.
+reward rule (``REWARD_RULE``) until re-judged. The test: all four swing up 9/9, three judged fit
+(0.118-0.150) and one not (``train_s95`` seed 3: latent 0.411 and decision 0.542, another
+figure-eight code) - a wrong NOT FIT again, by both limits; no model this rule judged fit has
+failed so far.
 """
 
 from __future__ import annotations
