@@ -745,14 +745,12 @@ def split_rollouts(
     return train_set, val_set, rollouts.subset(verdict_order(order, n_val, config)), n_val
 
 
-def training_verdict_set(
-    rollouts: Rollouts, config: TrainConfig
-) -> tuple[Rollouts, Rollouts, int]:
+def training_verdict_set(rollouts: Rollouts, config: TrainConfig) -> tuple[Rollouts, Rollouts]:
     """The training set and verdict set a ``train`` run with ``config`` (its seed) had on
     ``rollouts`` (``dlgpd judge --verdict-set`` re-judges a model on them)."""
     order = torch.randperm(rollouts.episodes, generator=torch.Generator().manual_seed(config.seed))
-    train_set, _, judged_set, n_val = split_rollouts(rollouts, order, config)
-    return train_set, judged_set, n_val
+    train_set, _, judged_set, _ = split_rollouts(rollouts, order, config)
+    return train_set, judged_set
 
 
 def verdict_order(order: torch.Tensor, n_val: int, config: TrainConfig) -> torch.Tensor:
@@ -767,19 +765,27 @@ def verdict_order(order: torch.Tensor, n_val: int, config: TrainConfig) -> torch
     return torch.cat([order[:n_val], order[skip : skip + extra]])
 
 
+JUDGED_KEYS = (
+    "episodes",
+    "evidence_rollouts",
+    "horizon",
+    "latent_rmse",
+    "image_mae",
+    "reward_rmse_open_loop",
+    "reward_std",
+)
+
+
+def judged_numbers(validation: dict) -> dict:
+    """What a verdict is judged from, of a ``validate`` run (``fitness.judge_record``'s input):
+    the verdict set's record and every ``dlgpd judge`` judgement keep these."""
+    decided = {k: validation[k] for k in DECISION_KEYS if k in validation}  # decisions=True
+    return {k: validation[k] for k in JUDGED_KEYS} | decided
+
+
 def verdict_record(validation: dict, held_out: int) -> dict:
     """What ``validation["verdict_set"]`` keeps of a ``validate`` run on the verdict set."""
-    keys = ("episodes", "evidence_rollouts", "horizon", "latent_rmse", "image_mae")
-    decided = {k: validation[k] for k in DECISION_KEYS if k in validation}
-    return (
-        {k: validation[k] for k in keys}
-        | decided
-        | {
-            "held_out": held_out,
-            "reward_rmse_open_loop": validation["reward_rmse_open_loop"],
-            "reward_std": validation["reward_std"],
-        }
-    )
+    return judged_numbers(validation) | {"held_out": held_out}
 
 
 @torch.no_grad()
@@ -866,7 +872,7 @@ def validate(
         val_set.actions.reshape(-1, model.action_dim).double(),
     )
     reward_err = one_step_reward.double() - val_set.rewards.reshape(-1).double()
-    decided = decision_error(model, dynamics, val_set, horizon) if decisions else {}
+    decided = decision_error(dynamics, val_set, truth, horizon) if decisions else {}
     return decided | {
         "state_r2": state_decodability(truth, val_set),
         "episodes": e,
@@ -888,7 +894,9 @@ DECISION_POOL = 4  # the start observations are average-pooled by this for the n
 
 
 @torch.no_grad()
-def decision_error(model: DLGPDModel, dynamics: Dynamics, val_set: Rollouts, horizon: int) -> dict:
+def decision_error(
+    dynamics: Dynamics, val_set: Rollouts, truth: torch.Tensor, horizon: int
+) -> dict:
     """How wrong the model is about the choice a planner makes, from recorded data alone.
 
     A planner compares the predicted returns of action sequences from one state; a model
@@ -902,12 +910,12 @@ def decision_error(model: DLGPDModel, dynamics: Dynamics, val_set: Rollouts, hor
     different returns. The error is the RMS, over the pairs, of the predicted return
     difference minus the true one, in units of the true differences' standard deviation:
     0 ranks them as the data does, 1 is as wrong as the differences are large.
+    ``truth``: the encoder means of ``val_set``'s observations, ``E x (T+1) x latent``.
     """
     obs = val_set.observations(slice(None))
     e, t1 = obs.shape[:2]
     horizon = min(horizon, t1 - 1)
     starts = range(t1 - horizon)  # every window of `horizon` transitions
-    truth = model.encode_mean(obs.reshape(e * t1, *obs.shape[2:])).reshape(e, t1, -1)
     state = torch.cat([truth[:, s] for s in starts]).double()
     predicted = torch.zeros(len(state), dtype=torch.float64)
     actual = torch.zeros(len(state), dtype=torch.float64)

@@ -203,12 +203,19 @@ def test_the_decision_error_sees_rewards_that_do_not_belong_to_the_actions(evide
     rollouts = load_rollouts([evidence_bags["standard"]], model.network.resolution)
     evidence, judged = rollouts.subset([0, 1, 2, 3]), rollouts.subset([4, 5, 6, 7])
     dynamics = Dynamics(model, build_evidence(model, evidence), dtype=torch.float64)
-    right = decision_error(model, dynamics, judged, 10)
+
+    def encoded(rollouts):
+        obs = rollouts.observations(slice(None))
+        return model.encode_mean(obs.flatten(0, 1)).reshape(*obs.shape[:2], -1)
+
+    right = decision_error(dynamics, judged, encoded(judged), 10)
     assert right["decision_segments"] == 4 * (28 + 1 - 10)
     assert right["decision_pairs"] == 5 * right["decision_segments"]
     wrong = dataclasses.replace(judged, rewards=judged.rewards.roll(1, 0))
     assert (
-        decision_error(model, dynamics, wrong, 10)["decision_error"] > 2 * right["decision_error"]
+        decision_error(dynamics, wrong, encoded(wrong), 10)["decision_error"]
+        > 2 * right["decision_error"]
     )
-    shuffled = decision_error(model, dynamics, judged.subset([2, 0, 3, 1]), 10)
+    reordered = judged.subset([2, 0, 3, 1])
+    shuffled = decision_error(dynamics, reordered, encoded(reordered), 10)
     assert shuffled["decision_error"] == pytest.approx(right["decision_error"], rel=1e-9)

@@ -25,7 +25,7 @@ import torch
 from gp_dynamics.data import WINDOW, bag_digest, load_rollouts
 from gp_dynamics.fitness import judge_record
 from gp_dynamics.model import load_model
-from gp_dynamics.training import DECISION_KEYS, TrainConfig, training_verdict_set, validate
+from gp_dynamics.training import TrainConfig, judged_numbers, training_verdict_set, validate
 from latent_encoder.checkpoint import RECORD
 
 from sim_bridge.tasks import task_of_record
@@ -62,8 +62,8 @@ def _own_verdict_set(record: dict, resolution: int, task: str):
             f"the training bags give {rollouts.episodes} rollouts, the record says "
             f"{record['episodes']}: the verdict set cannot be rebuilt"
         )
-    train_set, judged, _ = training_verdict_set(rollouts, config)
-    return train_set, judged, config, [s["path"] for s in sources]
+    train_set, judged = training_verdict_set(rollouts, config)
+    return train_set, judged, config, sources
 
 
 def run_judge(args: argparse.Namespace) -> int:
@@ -79,12 +79,12 @@ def run_judge(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     task = task_of_record(loaded.record).name
     if args.verdict_set:
-        evidence, judged, config, bags = _own_verdict_set(
+        evidence, judged, config, sources = _own_verdict_set(
             loaded.record, model.network.resolution, task
-        )
+        )  # sources: the bags with the digests just checked
         where = "its own training's verdict set"
     else:
-        bags = args.bags
+        sources = None
         needed = args.evidence_rollouts + args.episodes
         rollouts = load_rollouts(args.bags, model.network.resolution, needed, task=task)
         if rollouts.episodes < args.evidence_rollouts + 1:
@@ -123,16 +123,9 @@ def run_judge(args: argparse.Namespace) -> int:
     if args.write:
         record = dict(loaded.record)
         entry = {
-            "bags": [{"path": str(b), "sha256": bag_digest(b)} for b in bags],
+            "bags": sources or [{"path": str(b), "sha256": bag_digest(b)} for b in args.bags],
             "verdict_set": bool(args.verdict_set),
-            "episodes": v["episodes"],
-            "evidence_rollouts": v["evidence_rollouts"],
-            "horizon": v["horizon"],
-            "latent_rmse": v["latent_rmse"],
-            "image_mae": v["image_mae"],
-            "reward_rmse_open_loop": v["reward_rmse_open_loop"],
-            "reward_std": v["reward_std"],
-            **{k: v[k] for k in DECISION_KEYS if k in v},
+            **judged_numbers(v),
             "fitness": verdict.as_dict(),
             "judged_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         }
