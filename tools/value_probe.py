@@ -6,7 +6,10 @@ well the support states cover it; below about 0.3 the value leans on its neighbo
 prior) at rendered pendulum states: angle (0 = upright) / velocity. The README's "Terminal
 value" numbers (upright at rest -107 with 1-step backups, -9 with 3) come from it.
 
-usage: python tools/value_probe.py MODEL [--bag B] [--variant V] [--draw D] [SETTING ...]
+usage: python tools/value_probe.py MODEL [--bag B] [--variant V] [--draw D]
+                                   [--success-model S] [SETTING ...]
+  --success-model: the value of planning on labels (reward log p(solved), gp_dynamics
+  ``reward: labels``) instead of the reward GP
   SETTING: ValueConfig fields, e.g. hold=1 or gamma=0.98,hold=3 (one fit per setting;
   none: the defaults)
 """
@@ -20,8 +23,10 @@ import numpy as np
 import torch
 from gp_dynamics.data import load_rollouts, select_rollouts
 from gp_dynamics.evidence import build_evidence
+from gp_dynamics.labelled import LabelledMean
 from gp_dynamics.model import load_model, mean_snapshots
 from gp_dynamics.posterior import FusedMean
+from gp_dynamics.success import load_success_record
 from gp_dynamics.value import ValueConfig, fit_value
 from latent_encoder.preprocess import FrameStacker
 
@@ -51,6 +56,7 @@ def main() -> None:
     parser.add_argument("--variant", default="standard")
     parser.add_argument("--draw", type=int, default=0, help="evidence draw (--evidence-seed)")
     parser.add_argument("--rollouts", type=int, default=50)
+    parser.add_argument("--success-model", help="success.json: plan on labels (log p)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     loaded = load_model(args.model)
@@ -59,7 +65,12 @@ def main() -> None:
     evidence = build_evidence(
         model, select_rollouts(pool, args.rollouts, args.draw), checkpoint_id=loaded.checkpoint_id
     )
-    fused = FusedMean(*mean_snapshots(model, evidence, "sparse", 384))
+    snapshots = mean_snapshots(model, evidence, "sparse", 384)
+    if args.success_model:
+        success, _ = load_success_record(args.success_model, loaded.checkpoint_id)
+        fused = LabelledMean(*snapshots, success)
+    else:
+        fused = FusedMean(*snapshots)
     env = TaskEnv("pendulum", args.variant, image_size=64, seed=0)
     latents = []
     for angle, velocity in STATES:

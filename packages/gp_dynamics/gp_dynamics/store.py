@@ -308,6 +308,7 @@ class EvidenceStore:
                 y,
                 l2=float(record.get("l2", 1e-2)),
                 curvature=float(record.get("curvature", CURVATURE)),
+                free=tuple(int(i) for i in record.get("free_dims", ())),
             )
         except Exception as exc:  # noqa: BLE001 (corrupt bags, no labels, one class only)
             raise SwapError(

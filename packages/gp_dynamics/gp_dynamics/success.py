@@ -84,6 +84,20 @@ class SuccessModel:
 CURVATURE = 1000.0  # default penalty factor of the quadratic terms (see fit_success)
 
 
+def free_dims(model) -> tuple[int, ...]:
+    """The entries of ``z = [latent, action]`` whose quadratic terms among themselves are fitted
+    freely (``fit_success``'s ``free``) for ``model`` (a DLGPDModel): with the position-and-
+    difference latent (``frame_code`` M) the difference code ``z[M:2M]`` and the action. Their
+    quadratic is what says "solved means at rest": a logit linear in the velocity code rewarded
+    flying through the top at speed (log p at upright -0.04 at rest, -0.30 at 4 rad/s), and the
+    planner overshot. The position code stays a ramp, since it is a curved ring on which a
+    quadratic bends back. Stacked-frame models (no frame code): none, as before."""
+    m = int(getattr(model.network, "frame_code", 0))
+    if not m:
+        return ()
+    return tuple(range(m, 2 * m + int(model.action_dim)))
+
+
 def fit_success(
     latents: np.ndarray,
     actions: np.ndarray,
@@ -91,6 +105,7 @@ def fit_success(
     l2: float = 1e-2,
     iterations: int = 50,
     curvature: float = CURVATURE,
+    free: tuple[int, ...] = (),
 ) -> SuccessModel:
     """Fit p(f = 1 | s, a) to binary ``labels`` (Newton / IRLS, L2 penalty ``l2`` on the
     standardised weights, classes weighted to equal total weight).
@@ -104,7 +119,9 @@ def fit_success(
     from upright to hanging there (``tools/success_probe.py``; the default 1000 is the
     smallest tried that does so on the shipped model: 10 and 30 still bend back). The price: a
     nearly linear logit cannot describe a bounded success region in the middle of the latent
-    space (a reacher's target): there use 1, SOLAR's plain fit."""
+    space (a reacher's target): there use 1, SOLAR's plain fit. ``free``: indices of ``z`` whose
+    quadratic terms among themselves keep the plain penalty (``free_dims``: a frame-code
+    model's velocity code and action)."""
     latents, actions = np.atleast_2d(latents), np.atleast_2d(actions)
     y = np.asarray(labels, dtype=np.float64).reshape(-1)
     if not (len(latents) == len(actions) == len(y)):
@@ -125,8 +142,13 @@ def fit_success(
     sample_weight = np.where(y == 1, len(y) / (2 * positives), len(y) / (2 * negatives))
     if not curvature > 0:
         raise ValueError(f"curvature must be > 0, got {curvature}")
+    n = z.shape[1]
+    if any(not 0 <= i < n for i in free):
+        raise ValueError(f"free entries must index z = [latent, action] of size {n}, got {free}")
     penalty = np.full(phi.shape[1], l2 * len(y))
-    penalty[z.shape[1] : -1] *= curvature  # the quadratic terms
+    rows, cols = np.triu_indices(n)
+    bent = ~(np.isin(rows, free) & np.isin(cols, free))  # quadratic terms touching a ramp entry
+    penalty[n:-1][bent] *= curvature
     penalty[-1] = 0.0  # the bias is not penalised
     theta = np.zeros(phi.shape[1])
     for _ in range(iterations):

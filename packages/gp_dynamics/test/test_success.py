@@ -4,7 +4,7 @@ import json
 
 import numpy as np
 import pytest
-from gp_dynamics.success import SuccessModel, fit_success, quadratic_features
+from gp_dynamics.success import SuccessModel, fit_success, free_dims, quadratic_features
 
 
 @pytest.mark.parametrize("latent_dim, action_dim", [(3, 1), (5, 2)])
@@ -76,3 +76,46 @@ def test_penalising_curvature_removes_the_hanging_local_optimum():
     assert (np.diff(ramp) < 0).all(), ramp  # falls all the way down
     with pytest.raises(ValueError, match="curvature"):
         fit_success(s, a, y, curvature=0.0)
+
+
+def test_free_entries_keep_their_quadratic_under_the_curvature_penalty():
+    """A position-and-difference latent: solved = upright (a point of the position ring) *and*
+    slow (a bounded band of the velocity code). With every quadratic term penalised the logit is
+    linear in the velocity code and cannot prefer rest to speed at upright; with the velocity
+    code and the action free (``free_dims``) it does, while along the ring it still falls all
+    the way from upright to hanging."""
+    rng = np.random.default_rng(1)
+    n = 6000
+    angle = np.concatenate([rng.uniform(-np.pi, np.pi, n), rng.normal(0, 0.15, 400)])
+    speed = np.concatenate([rng.normal(0, 3.0, n), rng.normal(0, 0.6, 400)])
+    wrapped = np.abs((angle + np.pi) % (2 * np.pi) - np.pi)
+    y = ((wrapped <= 0.3) & (np.abs(speed) <= 1.5)).astype(float)
+    s = np.stack([np.cos(angle), np.sin(angle), 0.3 * speed, 0.1 * speed], 1)
+    s += rng.normal(0, 0.02, s.shape)
+    a = rng.uniform(-2, 2, (len(y), 1))
+
+    class Network:
+        frame_code = 2
+
+    class Model:
+        network, action_dim = Network(), 1
+
+    assert free_dims(Model()) == (2, 3, 4)
+    Network.frame_code = 0
+    assert free_dims(Model()) == ()
+
+    def at(angles, speeds):
+        return np.stack([np.cos(angles), np.sin(angles), 0.3 * speeds, 0.1 * speeds], 1)
+
+    zero = np.zeros((2, 1))
+    upright = at(np.zeros(2), np.array([0.0, 4.0]))  # at rest, fast
+    ramp = fit_success(s, a, y, curvature=1000.0)
+    free = fit_success(s, a, y, curvature=1000.0, free=(2, 3, 4))
+    slow, fast = free.log_probability(upright, zero)
+    assert slow > fast + 2.0  # rest at upright is worth far more than flying through it
+    r_slow, r_fast = ramp.log_probability(upright, zero)
+    assert slow - fast > 3 * abs(r_slow - r_fast)  # a ramp can hardly tell them apart
+    ring = free.log_probability(at(np.linspace(0, np.pi, 10), np.zeros(10)), np.zeros((10, 1)))
+    assert (np.diff(ring) < 0).all(), ring
+    with pytest.raises(ValueError, match="free"):
+        fit_success(s, a, y, free=(5,))

@@ -6,6 +6,7 @@ The optimiser sees only ``objective(actions) -> returns`` with actions ``N x H x
 
 from __future__ import annotations
 
+import itertools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -18,7 +19,13 @@ from planner.budget import overruns
 @dataclass(frozen=True)
 class CEMConfig:
     """Paper settings: horizon 20, 1000 candidates, 100 elites, <= 30 iterations, stop when the
-    first action's elite std <= 0.01. ``warm_start`` shifts the previous mean by one step."""
+    first action's elite std <= 0.01. ``warm_start`` shifts the previous mean by one step.
+    ``corners``: every iteration, the last candidates are the action box's corners held for the
+    whole horizon (all 2^K of them, or a seeded quarter of the candidates' worth when there are
+    more). Sampled around the mean with a unit spread, candidates almost never push at full
+    torque for a whole horizon, and where the objective is shallow (a success model's log p
+    next to hanging) CEM settled on a small push-and-return while holding the full torque
+    scored higher (README, "Planning on labels")."""
 
     horizon: int = 20
     candidates: int = 1000
@@ -29,6 +36,7 @@ class CEMConfig:
     warm_start: bool = False
     keep_elites: int = 0
     noise_beta: float = 0.0
+    corners: bool = False
     action_low: float = -2.0
     action_high: float = 2.0
 
@@ -72,6 +80,16 @@ class CEM:
         self._previous = actions.detach().float().clone()
         self._kept = None
 
+    def _corners(self, k: int) -> torch.Tensor:
+        """The action box's corners ``C x K`` that ``corners`` adds to every iteration."""
+        c = self.config
+        room = max(1, c.candidates // 4)
+        if k <= 30 and 2**k <= room:
+            signs = torch.tensor(list(itertools.product((0.0, 1.0), repeat=k)))
+        else:
+            signs = torch.randint(0, 2, (room, k), generator=self.generator).float()
+        return c.action_low + signs * (c.action_high - c.action_low)
+
     def _noise(self, n: int, h: int, k: int) -> torch.Tensor:
         """Unit-variance sampling noise ``n x h x k``; temporally correlated ("colored", power
         ~ 1/f^beta, as in iCEM) when ``noise_beta`` > 0, white otherwise."""
@@ -101,6 +119,7 @@ class CEM:
             if self._kept is not None:  # last step's best sequences, shifted by one step
                 kept = torch.cat([self._kept[:, 1:], self._kept[:, -1:]], dim=1)
         std = torch.full((h, k), c.initial_std)
+        corners = self._corners(k) if c.corners else None
         best_return, iterations = float("-inf"), 0
         for iteration in range(1, c.iterations + 1):
             iterations = iteration
@@ -109,6 +128,8 @@ class CEM:
             candidates = (mean + std * noise).clamp(c.action_low, c.action_high)
             if kept is not None:
                 candidates[: kept.shape[0]] = kept
+            if corners is not None:
+                candidates[-corners.shape[0] :] = corners[:, None, :]
             # score
             returns = objective(candidates)
             returns = torch.where(

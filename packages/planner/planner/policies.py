@@ -38,6 +38,7 @@ class PlannerConfig:
     warm_start: bool = True
     keep_elites: int = 5
     noise_beta: float = 2.0
+    corners: bool = True  # CEMConfig.corners (README, "Planning on labels")
     dynamics: str = "gp_dynamics"
     method: str = "cem_ilqr"  # CEM proposes, iLQR refines (README, "Planning methods")
     ilqr_iterations: int = 2
@@ -107,6 +108,7 @@ class PlannerConfig:
             warm_start=self.warm_start,
             keep_elites=self.keep_elites,
             noise_beta=self.noise_beta,
+            corners=self.corners,
             action_low=self.action_low,
             action_high=self.action_high,
         )
@@ -129,6 +131,9 @@ DESCRIPTIONS = {
     "samples (and, shifted, the next control step's first iteration), as in iCEM",
     "noise_beta": "cem: exponent of the sampling noise's 1/f^beta power spectrum (0: white; 2: "
     "smooth, temporally correlated action sequences, as in iCEM)",
+    "corners": "cem: every iteration also scores the action box's corners held for the whole "
+    "horizon (full torque one way, the other way, ...), which random samples around the mean "
+    "almost never reach",
     "dynamics": "cem: name of the gp_dynamics node whose ~/snapshot and ~/evidence are used",
     "method": "cem: the planning method on the GP snapshot, cem | ilqr | cem_ilqr (CEM "
     "proposes, iLQR refines) | policy (the actor of policy_file, no planning); changeable while the node runs (ros2 param set /planner method "

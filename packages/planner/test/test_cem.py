@@ -1,5 +1,6 @@
 """planner core: CEM finds optima, ranks non-finite returns last, warm-starts; policies seeded."""
 
+import dataclasses
 import subprocess
 import sys
 
@@ -64,3 +65,28 @@ def test_random_policy_is_a_function_of_seed_and_frame_stamp():
 def test_core_imports_no_ros():
     code = "import sys, planner.cem, planner.policies; assert 'rclpy' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_corners_find_a_full_push_that_samples_around_the_mean_miss():
+    """A shallow two-peak objective (as a success model's log p next to hanging): a broad small
+    bump near zero and a higher, narrower peak at full torque held for the whole horizon. The
+    live planner's CEM sampling around zero settles on the bump for every seed; with
+    ``corners`` the held corner is scored every iteration, kept among the elites, and the plan
+    goes there. Corners stay in the box and are all 2^K for small K, sampled for large K."""
+
+    def objective(a):
+        bump = -0.5 * ((a - 0.3) ** 2).mean((1, 2))
+        peak = 1.0 - 2.0 * ((a + 2.0) ** 2).mean((1, 2))
+        return torch.maximum(bump, peak)
+
+    live = dataclasses.replace(PlannerConfig().cem(), warm_start=False)
+    assert live.corners and not CEMConfig().corners  # the live planner: on; paper settings: off
+    for seed in range(5):
+        plain = CEM(dataclasses.replace(live, corners=False), seed=seed).plan(objective)
+        assert float(plain.actions.mean()) > -0.5
+        cornered = CEM(live, seed=seed).plan(objective)
+        assert float(cornered.actions.mean()) < -1.5 and cornered.predicted_return > 0.5
+    corners = CEM(live, action_dim=2, seed=0)._corners(2)
+    assert corners.shape == (4, 2) and set(corners.flatten().tolist()) == {-2.0, 2.0}
+    many = CEM(live, action_dim=6, seed=0)._corners(6)  # 64 corners > a quarter of 100
+    assert many.shape == (25, 6) and torch.all(many.abs() == 2.0)

@@ -320,6 +320,13 @@ def _add_control_parsers(sub) -> None:
         help=NOISE_BETA_HELP,
     )
     co.add_argument(
+        "--corners",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="CEM: score the action box's corners held for the horizon too (planner default: "
+        f"{LIVE.corners}; --cem paper: off)",
+    )
+    co.add_argument(
         "--coast-steps",
         type=int,
         default=None,
@@ -721,6 +728,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=None,
         help=NOISE_BETA_HELP,
+    )
+    ev.add_argument(
+        "--corners",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="CEM: score the action box's corners held for the horizon too (planner default: "
+        f"{LIVE.corners}; --cem paper: off)",
     )
     ev.add_argument("--horizon", type=int, default=None, help="override the planning horizon")
     ev.add_argument(

@@ -564,6 +564,7 @@ def control(args) -> int:
             ("candidates", args.candidates),
             ("iterations", args.iterations),
             ("noise_beta", args.noise_beta),
+            ("corners", getattr(args, "corners", None)),
             ("method", args.method),
             ("coast_steps", args.coast_steps),
             ("budget_quantile", args.budget_quantile),

@@ -34,7 +34,7 @@ def cem_config(args) -> CEMConfig:
     config = CEM_PRESETS[args.cem]
     overrides = {
         k: getattr(args, k)
-        for k in ("candidates", "iterations", "horizon", "noise_beta")
+        for k in ("candidates", "iterations", "horizon", "noise_beta", "corners")
         if getattr(args, k, None) is not None
     }
     if "candidates" in overrides:

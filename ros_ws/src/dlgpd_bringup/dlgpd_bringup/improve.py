@@ -33,7 +33,13 @@ from gp_dynamics.labelled import LabelledMean
 from gp_dynamics.live import LiveEpisode
 from gp_dynamics.model import LoadedModel, load_model, mean_snapshots
 from gp_dynamics.store import GPDynamicsConfig
-from gp_dynamics.success import CURVATURE, SuccessModel, fit_success, labelled_latents
+from gp_dynamics.success import (
+    CURVATURE,
+    SuccessModel,
+    fit_success,
+    free_dims,
+    labelled_latents,
+)
 from gp_dynamics.value import attach_value
 from labeler.core import LabelConfig, Labeler
 from labeler.scripted import (
@@ -81,6 +87,7 @@ class LabelSet:
     latents: np.ndarray
     actions: np.ndarray
     labels: np.ndarray
+    free: tuple[int, ...] = ()  # gp_dynamics.success.free_dims of the encoder's model
 
     def add(self, latents, actions, labels) -> None:
         self.latents = np.concatenate([self.latents, latents])
@@ -89,7 +96,12 @@ class LabelSet:
 
     def fit(self, config: ImproveConfig) -> SuccessModel:
         return fit_success(
-            self.latents, self.actions, self.labels, l2=config.l2, curvature=config.curvature
+            self.latents,
+            self.actions,
+            self.labels,
+            l2=config.l2,
+            curvature=config.curvature,
+            free=self.free,
         )
 
     @property
@@ -302,7 +314,10 @@ def start_labels(loaded: LoadedModel, bags, unlabelled: str) -> LabelSet:
     """The labels the loop starts from (goal images, labelled exploration), on the frozen
     encoder's latents."""
     episodes = [e for bag in bags for e in load_episodes(bag).episodes]
-    return LabelSet(*labelled_latents(loaded.model, episodes, unlabelled == "failed"))
+    return LabelSet(
+        *labelled_latents(loaded.model, episodes, unlabelled == "failed"),
+        free=free_dims(loaded.model),
+    )
 
 
 def success_record(
@@ -325,6 +340,7 @@ def success_record(
         "labels": labels.counts,
         "l2": config.l2,
         "curvature": config.curvature,
+        "free_dims": list(labels.free),
         # how a reward swap refits it: the loop counts the unlabelled frames of its frame-mode
         # episodes as failed, and those of --labels as --unlabelled says
         "unlabelled": unlabelled,

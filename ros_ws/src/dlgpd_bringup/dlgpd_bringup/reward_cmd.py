@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 from gp_dynamics.data import bag_digest
 from gp_dynamics.model import load_model
-from gp_dynamics.success import CURVATURE, fit_success, labelled_latents
+from gp_dynamics.success import CURVATURE, fit_success, free_dims, labelled_latents
 
 from recording.dataset import load_episodes
 
@@ -33,12 +33,15 @@ def run_train_reward(args) -> int:
     for bag in args.bags:
         episodes += load_episodes(bag).episodes
     s, a, y = labelled_latents(loaded.model, episodes, args.unlabelled == "failed")
+    free = free_dims(loaded.model)
     # held-out check: a seeded fifth of the labelled frames
     rng = np.random.default_rng(args.seed)
     test = rng.random(len(y)) < 0.2
     held_out = {}
     if len(set(y[~test])) == 2 and len(set(y[test])) == 2:
-        trial = fit_success(s[~test], a[~test], y[~test], l2=args.l2, curvature=args.curvature)
+        trial = fit_success(
+            s[~test], a[~test], y[~test], l2=args.l2, curvature=args.curvature, free=free
+        )
         p = trial.probability(s[test], a[test])
         predicted = p > 0.5
         truth = y[test] == 1
@@ -49,7 +52,7 @@ def run_train_reward(args) -> int:
                 0.5 * (predicted[truth].mean() + (~predicted[~truth]).mean())
             ),
         }
-    model = fit_success(s, a, y, l2=args.l2, curvature=args.curvature)
+    model = fit_success(s, a, y, l2=args.l2, curvature=args.curvature, free=free)
     record = {
         "format": "dlgpd-success/1",
         "model_checkpoint_id": loaded.checkpoint_id,
@@ -65,6 +68,7 @@ def run_train_reward(args) -> int:
         "labels": {"solved": int(y.sum()), "failed": int(len(y) - y.sum())},
         "l2": args.l2,
         "curvature": args.curvature,
+        "free_dims": list(free),  # gp_dynamics.success.free_dims of the model
         "unlabelled": args.unlabelled,
         "held_out": held_out,
         "reward": "log p(f = 1 | s, a) (gp_dynamics.success)",
