@@ -12,7 +12,8 @@ setup:
 demo: setup
 	@$(ENV) bash $(ROOT)/tools/demo.sh
 
-test: setup
+test:
+	@DLGPD_TEST_PKGS=1 $(ROOT)/tools/setup.sh
 	@$(ENV) cd $(ROOT) && python -m pytest $(PYTEST_ARGS)
 
 test-fast: setup

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import os
+import shutil
 from pathlib import Path
 
 import pytest
@@ -296,3 +297,53 @@ def control_nodes(
             | planner,
         },
     ]
+
+
+# A page as a person sees it: opened in headless Chromium (Debian's chromium and chromium-driver,
+# which `make test` installs), driven over WebDriver (selenium).
+CHROMEDRIVER = "/usr/bin/chromedriver"
+
+# every <img> of the page once the load event has fired: its source, whether the browser has
+# finished with it, and the size it decoded (0 x 0: missing or not an image)
+IMAGES_JS = """
+return Array.from(document.images).map(img => ({
+  src: img.getAttribute('src'), complete: img.complete,
+  width: img.naturalWidth, height: img.naturalHeight}));
+"""
+
+
+def images_shown(page: Path, timeout: float = 60.0) -> dict:
+    """Open ``page`` (a file) in headless Chromium and return its title, its ``<h2>`` headings
+    and every image as the browser decoded it."""
+    if not (Path(CHROMEDRIVER).exists() and shutil.which("chromium")):
+        raise RuntimeError(
+            "Chromium is missing: `make test` installs Debian's chromium and chromium-driver "
+            "(as root: apt-get install chromium chromium-driver)"
+        )
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    options = webdriver.ChromeOptions()
+    options.binary_location = shutil.which("chromium")
+    # --no-sandbox: CI runs as root, where Chromium's sandbox refuses to start
+    for flag in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage"):
+        options.add_argument(flag)
+    options.add_argument("--window-size=1400,1000")
+    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=options)
+    try:
+        driver.set_page_load_timeout(timeout)
+        driver.get(Path(page).resolve().as_uri())
+        WebDriverWait(driver, timeout).until(
+            lambda d: d.execute_script(
+                "return document.readyState === 'complete' && "
+                "Array.from(document.images).every(i => i.complete)"
+            )
+        )
+        return {
+            "title": driver.title,
+            "headings": [e.text for e in driver.find_elements("tag name", "h2")],
+            "images": driver.execute_script(IMAGES_JS),
+        }
+    finally:
+        driver.quit()

@@ -8,7 +8,7 @@ import subprocess
 import pytest
 from PIL import Image
 
-from conftest import REPO
+from conftest import REPO, images_shown
 from dlgpd_bringup.report_figures import horizons_shown
 from planner.policies import PlannerConfig
 
@@ -63,6 +63,14 @@ def test_report_computes_every_cell_once_and_writes_pages(tmp_path):
     assert "<h2>mass_1.5</h2>" in page and "dlgpd evaluate" in page
     md = (out / "report.md").read_text()
     assert "| evidence rollouts |" in md and "perfect model, paper CEM" in md
+    # as a reader sees it: headless Chromium shows every figure and the animation
+    shown = images_shown(out / "index.html")
+    assert shown["title"] == "DLGPD report" and "mass_1.5" in shown["headings"]
+    expected = {data["figures"][n] for n in ("returns", "success", "latent", "timing")}
+    expected.add(anim["path"])
+    assert {i["src"] for i in shown["images"]} == expected
+    for image in shown["images"]:
+        assert image["complete"] and image["width"] >= 300 and image["height"] >= 100, image
 
     second = report(tmp_path)
     assert second.returncode == 0, second.stderr[-3000:]

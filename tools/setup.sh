@@ -8,8 +8,10 @@ PY="${PYTHON:-python3.11}"
 command -v "$PY" >/dev/null 2>&1 || PY=python3
 log() { echo "[setup] $*"; }
 
-# 1. Debian packages for headless MuJoCo rendering (EGL through Mesa).
+# 1. Debian packages for headless MuJoCo rendering (EGL through Mesa); with DLGPD_TEST_PKGS=1
+# (make test) also Chromium and its WebDriver, which the report's browser test opens pages in.
 DEB_PKGS=(libegl1 libegl-mesa0 libgl1-mesa-dri libgles2)
+[ "${DLGPD_TEST_PKGS:-0}" = 1 ] && DEB_PKGS+=(chromium chromium-driver)
 missing=()
 for p in "${DEB_PKGS[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
