@@ -25,7 +25,9 @@ class CEMConfig:
     more). Sampled around the mean with a unit spread, candidates almost never push at full
     torque for a whole horizon, and where the objective is shallow (a success model's log p
     next to hanging) CEM settled on a small push-and-return while holding the full torque
-    scored higher (README, "Planning on labels")."""
+    scored higher (README, "Planning on labels"). Not a default: on a dense reward the held
+    corners won nothing on the pendulum and cost the cart-pole's perfect model its swing-ups
+    (they join the elites and pull the mean towards a push into the rail's end)."""
 
     horizon: int = 20
     candidates: int = 1000

@@ -38,7 +38,7 @@ class PlannerConfig:
     warm_start: bool = True
     keep_elites: int = 5
     noise_beta: float = 2.0
-    corners: bool = True  # CEMConfig.corners (README, "Planning on labels")
+    corners: bool = False  # CEMConfig.corners; on when planning on labels (labels_corners)
     dynamics: str = "gp_dynamics"
     method: str = "cem_ilqr"  # CEM proposes, iLQR refines (README, "Planning methods")
     ilqr_iterations: int = 2
@@ -133,7 +133,7 @@ DESCRIPTIONS = {
     "smooth, temporally correlated action sequences, as in iCEM)",
     "corners": "cem: every iteration also scores the action box's corners held for the whole "
     "horizon (full torque one way, the other way, ...), which random samples around the mean "
-    "almost never reach",
+    "almost never reach; dlgpd turns it on when planning on labels (--success-model)",
     "dynamics": "cem: name of the gp_dynamics node whose ~/snapshot and ~/evidence are used",
     "method": "cem: the planning method on the GP snapshot, cem | ilqr | cem_ilqr (CEM "
     "proposes, iLQR refines) | policy (the actor of policy_file, no planning); changeable while the node runs (ros2 param set /planner method "
@@ -156,6 +156,18 @@ DESCRIPTIONS = {
     "policy_file": "cem: a latent policy learned in imagination (dlgpd train-policy; "
     "NAME.safetensors + NAME.json) for method policy; '' = none",
 }
+
+
+def labels_corners(corners: bool | None, labels: bool) -> bool | None:
+    """The CEM's ``corners`` for a run: the user's choice when given (True / False), else on
+    when planning on a success model's log p and the planner default otherwise. Next to hanging
+    log p is shallow and CEM settled on a small push-and-return where holding full torque
+    scored higher (the pendulum never left the bottom: labels 6/9 -> 9/9 with corners); on a
+    dense reward the corners gained nothing on the pendulum and lost swing-ups on the
+    cart-pole's perfect model (README, "Planning on labels")."""
+    if corners is not None:
+        return corners
+    return True if labels else None
 
 
 class RandomPolicy:

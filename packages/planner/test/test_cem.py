@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from planner.cem import CEM, CEMConfig
-from planner.policies import PlannerConfig, make_policy
+from planner.policies import PlannerConfig, labels_corners, make_policy
 
 
 def test_cem_finds_the_optimum_of_a_quadratic():
@@ -79,8 +79,10 @@ def test_corners_find_a_full_push_that_samples_around_the_mean_miss():
         peak = 1.0 - 2.0 * ((a + 2.0) ** 2).mean((1, 2))
         return torch.maximum(bump, peak)
 
-    live = dataclasses.replace(PlannerConfig().cem(), warm_start=False)
-    assert live.corners and not CEMConfig().corners  # the live planner: on; paper settings: off
+    live = dataclasses.replace(PlannerConfig(corners=True).cem(), warm_start=False)
+    assert not PlannerConfig().corners and not CEMConfig().corners  # off unless on labels
+    assert labels_corners(None, labels=True) and labels_corners(None, labels=False) is None
+    assert labels_corners(False, labels=True) is False  # the user's choice wins
     for seed in range(5):
         plain = CEM(dataclasses.replace(live, corners=False), seed=seed).plan(objective)
         assert float(plain.actions.mean()) > -0.5

@@ -323,8 +323,8 @@ def _add_control_parsers(sub) -> None:
         "--corners",
         action=argparse.BooleanOptionalAction,
         default=None,
-        help="CEM: score the action box's corners held for the horizon too (planner default: "
-        f"{LIVE.corners}; --cem paper: off)",
+        help="CEM: score the action box's corners held for the horizon too (default: on when "
+        "planning on labels, --success-model; otherwise off)",
     )
     co.add_argument(
         "--coast-steps",
@@ -733,8 +733,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--corners",
         action=argparse.BooleanOptionalAction,
         default=None,
-        help="CEM: score the action box's corners held for the horizon too (planner default: "
-        f"{LIVE.corners}; --cem paper: off)",
+        help="CEM: score the action box's corners held for the horizon too (default: on when "
+        "planning on labels, --success-model; otherwise off)",
     )
     ev.add_argument("--horizon", type=int, default=None, help="override the planning horizon")
     ev.add_argument(

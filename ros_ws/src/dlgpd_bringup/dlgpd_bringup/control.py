@@ -26,7 +26,7 @@ from dlgpd_bringup.explore import _check_alive, scripted_labeller_node, with_par
 from dlgpd_bringup.graphs import graph_path
 from dlgpd_bringup.launcher import Launcher, load_graph
 from dlgpd_common.stamps import stamp_ns
-from planner.policies import PlannerConfig
+from planner.policies import PlannerConfig, labels_corners
 from sim_bridge.tasks import Task, get_task, task_of_record
 
 DEFAULT_DOMAIN = "42"
@@ -564,7 +564,10 @@ def control(args) -> int:
             ("candidates", args.candidates),
             ("iterations", args.iterations),
             ("noise_beta", args.noise_beta),
-            ("corners", getattr(args, "corners", None)),
+            (
+                "corners",
+                labels_corners(getattr(args, "corners", None), bool(args.success_model)),
+            ),
             ("method", args.method),
             ("coast_steps", args.coast_steps),
             ("budget_quantile", args.budget_quantile),

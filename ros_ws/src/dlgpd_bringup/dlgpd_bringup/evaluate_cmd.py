@@ -19,7 +19,7 @@ from gp_dynamics.value import attach_value
 
 from dlgpd_bringup.evaluation import report, run_trial, summary, trial_series
 from planner.cem import CEMConfig
-from planner.policies import PlannerConfig
+from planner.policies import PlannerConfig, labels_corners
 from sim_bridge.tasks import task_of_record
 
 CEM_PRESETS = {
@@ -113,8 +113,12 @@ def run_evaluation(args) -> int:
     # counterpart of a swap), or fine-tuning the neural baseline on it
     adaptation_s = time.monotonic() - adapt_started
     config = cem_config(args)
+    corners = labels_corners(getattr(args, "corners", None), bool(args.success_model))
     config = dataclasses.replace(
-        config, action_low=-task.action_bound, action_high=task.action_bound
+        config,
+        action_low=-task.action_bound,
+        action_high=task.action_bound,
+        corners=config.corners if corners is None else corners,
     )
     if (
         args.cem == "fast"

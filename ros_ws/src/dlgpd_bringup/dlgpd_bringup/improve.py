@@ -355,7 +355,7 @@ def run_improve(args) -> int:
     import argparse
 
     from dlgpd_bringup.evaluate_cmd import cem_config
-    from planner.policies import PlannerConfig
+    from planner.policies import PlannerConfig, labels_corners
 
     if args.live:
         from dlgpd_bringup.improve_live import run_improve_live
@@ -395,6 +395,7 @@ def run_improve(args) -> int:
             candidates=args.candidates,
             iterations=args.iterations_cem,
             horizon=args.horizon,
+            corners=labels_corners(None, labels=True),  # the loop always plans on labels
         )
     )
     if args.ilqr_iterations is None:
