@@ -280,6 +280,10 @@ NOISE_BETA_HELP = (
     "override the CEM noise exponent beta (1/f^beta sampling noise; the planner's default 2 is "
     "smooth, 0 white: white held the frame-code models' top better at horizon 30, README)"
 )
+CORNERS_HELP = (
+    "CEM: score the action box's corners held for the horizon too (default: on when planning on "
+    "labels, --success-model; otherwise off)"
+)
 LIVE = PlannerConfig()  # the live planner's defaults, quoted in help texts
 
 
@@ -323,8 +327,7 @@ def _add_control_parsers(sub) -> None:
         "--corners",
         action=argparse.BooleanOptionalAction,
         default=None,
-        help="CEM: score the action box's corners held for the horizon too (default: on when "
-        "planning on labels, --success-model; otherwise off)",
+        help=CORNERS_HELP,
     )
     co.add_argument(
         "--coast-steps",
@@ -733,8 +736,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--corners",
         action=argparse.BooleanOptionalAction,
         default=None,
-        help="CEM: score the action box's corners held for the horizon too (default: on when "
-        "planning on labels, --success-model; otherwise off)",
+        help=CORNERS_HELP,
     )
     ev.add_argument("--horizon", type=int, default=None, help="override the planning horizon")
     ev.add_argument(

@@ -112,13 +112,11 @@ def run_evaluation(args) -> int:
     # what adapting to this evidence cost: encoding it and conditioning the GPs (the offline
     # counterpart of a swap), or fine-tuning the neural baseline on it
     adaptation_s = time.monotonic() - adapt_started
+    # corners: the user's choice, else on when planning on labels (one override, in cem_config)
+    args.corners = labels_corners(getattr(args, "corners", None), bool(args.success_model))
     config = cem_config(args)
-    corners = labels_corners(getattr(args, "corners", None), bool(args.success_model))
     config = dataclasses.replace(
-        config,
-        action_low=-task.action_bound,
-        action_high=task.action_bound,
-        corners=config.corners if corners is None else corners,
+        config, action_low=-task.action_bound, action_high=task.action_bound
     )
     if (
         args.cem == "fast"
