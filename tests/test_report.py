@@ -31,11 +31,12 @@ def test_report_computes_every_cell_once_and_writes_pages(tmp_path):
     out = tmp_path / "out"
     data = json.loads((out / "report.json").read_text())
     kinds = sorted({c["kind"] for c in data["cells"]})
-    assert kinds == ["gp", "neural", "perfect", "still"]
+    assert kinds == ["gp", "labels", "method", "neural", "perfect", "policy", "still"]
     # test scale: mass_1.5, 5 rollouts, 1 draw x 1 seed: GP and neural on matching and
-    # standard evidence, the two perfect-model settings and hanging still
-    assert len(data["cells"]) == 7
-    assert data["meta"]["cells_computed"] == 7
+    # standard evidence, the two perfect-model settings and hanging still; the method rows:
+    # iLQR, planning on labels and a learned policy on the matching evidence
+    assert len(data["cells"]) == 10
+    assert data["meta"]["cells_computed"] == 10
     for cell in data["cells"]:
         assert cell["trials"] == 1 and len(cell["returns"]) == 1
         assert -2000 < cell["mean_return"] <= 0
@@ -48,6 +49,15 @@ def test_report_computes_every_cell_once_and_writes_pages(tmp_path):
     assert v["neural"]["matching"]["5"]["adaptation_s"] > 0
     assert {"perfect_fast", "perfect_paper", "still"} <= set(v)
     assert data["winners"]["mass_1.5"]["5"] in ("gp", "neural")
+    assert set(v["methods"]) == {"ilqr", "labels", "policy"}
+    assert all(m["trials"] == 1 and m["rollouts"] == 5 for m in v["methods"].values())
+    labels = next(c for c in data["cells"] if c["kind"] == "labels")
+    assert "--success-model" in data["meta"]["commands"]["labels mass_1.5 N=5 draw 0"]
+    assert labels["plan_ms_p95"] > 0
+    success = data["meta"]["success_model"]
+    assert success["labels"]["solved"] > 0 and success["labels"]["failed"] > 0
+    assert data["meta"]["policies"][0]["train_seconds"] > 0
+    assert "learn policy mass_1.5 N=5 draw 0" in data["meta"]["commands"]
     # figures: real PNGs of the expected kind, the GIF has one frame per planned step
     for name in ("returns", "success", "latent", "timing"):
         with Image.open(out / data["figures"][name]) as img:
@@ -63,6 +73,8 @@ def test_report_computes_every_cell_once_and_writes_pages(tmp_path):
     assert "<h2>mass_1.5</h2>" in page and "dlgpd evaluate" in page
     md = (out / "report.md").read_text()
     assert "| evidence rollouts |" in md and "perfect model, paper CEM" in md
+    assert "| method, 5 matching rollouts |" in md and "| iLQR |" in md
+    assert "| CEM+iLQR (the grid's default) |" in md and "learned policy" in page
     # as a reader sees it: headless Chromium shows every figure and the animation
     shown = images_shown(out / "index.html")
     assert shown["title"] == "DLGPD report" and "mass_1.5" in shown["headings"]

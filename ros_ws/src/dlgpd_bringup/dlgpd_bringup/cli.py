@@ -1022,6 +1022,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="frames without a label: ignore them (episode-mode labels), or count them as "
         "failed (frame-mode labels, e.g. explore --goal-images: solved frames are labelled)",
     )
+    rw.add_argument(
+        "--out", default=None, help="success file to write (default: MODEL/success.json)"
+    )
     rw.set_defaults(func=_cmd_train_reward)
 
     im = sub.add_parser(

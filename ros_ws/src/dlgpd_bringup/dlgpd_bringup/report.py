@@ -34,6 +34,8 @@ REPORT_SEEDS = {  # exploration seeds of the report's evidence pools (used nowhe
     "mass_1.5": 83,
     "inverted_action": 84,
 }
+LABELS_SEED = 85  # the labels row's bag: exploration + goal images (README "Sparse labels")
+LABELS_EPISODES = 200  # as make_bags.sh's labels_s51
 POOL_EPISODES = 300  # each pool: enough for 3 distinct-ish draws of 200 rollouts
 TRAIN_EPISODES = 500  # the neural baseline's standard data: make_bags.sh's pendulum_train
 TRAIN_SEED = 1
@@ -55,6 +57,16 @@ class Scale:
     pool_episodes: int = POOL_EPISODES
     train_episodes: int = TRAIN_EPISODES
     yardstick_seeds: int | None = None  # perfect-model trials per variant (None: draws x seeds)
+    # the method rows: other planning methods than the default at ``method_rollouts`` matching
+    # rollouts of every variant; planning on labels (a success model fitted to a labels bag the
+    # report records) and a learned policy (dlgpd train-policy per draw) on ``label_variants``
+    methods: tuple[str, ...] = ()
+    labels: bool = False
+    policy: bool = False
+    label_variants: tuple[str, ...] = ("standard",)
+    method_rollouts: int = 50
+    labels_episodes: int = LABELS_EPISODES
+    policy_updates: int | None = None  # None: train-policy's default
 
 
 SCALES = {
@@ -64,6 +76,9 @@ SCALES = {
         (5, 10, 20, 50, 100, 200),
         draws=3,
         seeds=3,
+        methods=("cem", "ilqr"),
+        labels=True,
+        policy=True,
     ),
     "quick": Scale(
         "quick", ("standard", "mass_1.5", "inverted_action"), (10, 50), draws=1, seeds=2
@@ -79,6 +94,13 @@ SCALES = {
         steps=12,
         pool_episodes=12,
         train_episodes=20,
+        methods=("ilqr",),
+        labels=True,
+        policy=True,
+        label_variants=("mass_1.5",),
+        method_rollouts=5,
+        labels_episodes=12,
+        policy_updates=20,
     ),
 }
 
@@ -86,7 +108,9 @@ SCALES = {
 @dataclass(frozen=True)
 class Cell:
     """One cached computation. ``kind``: ``gp`` / ``neural`` (a model on ``rollouts`` evidence
-    rollouts of ``evidence``, draw ``draw``), ``perfect`` (the yardstick, ``cem`` fast or
+    rollouts of ``evidence``, draw ``draw``), ``method`` (the GP model planned by ``method``
+    instead of the default), ``labels`` (the GP model planning on the success model),
+    ``policy`` (the actor learned on that draw), ``perfect`` (the yardstick, ``cem`` fast or
     paper) or ``still`` (zero torque)."""
 
     kind: str
@@ -95,11 +119,15 @@ class Cell:
     rollouts: int = 0
     draw: int = 0
     cem: str = "fast"
+    method: str = ""  # kind method: cem | ilqr | cem_ilqr
 
     @property
     def label(self) -> str:
         if self.kind in ("gp", "neural"):
             return f"{self.kind} {self.variant} {self.evidence} N={self.rollouts} draw {self.draw}"
+        if self.kind in ("method", "labels", "policy"):
+            name = self.method if self.kind == "method" else self.kind
+            return f"{name} {self.variant} N={self.rollouts} draw {self.draw}"
         return f"{self.kind} {self.variant}" + (f" {self.cem}" if self.kind == "perfect" else "")
 
 
@@ -132,6 +160,15 @@ def build_cells(scale: Scale) -> list[Cell]:
                     cells.append(Cell("gp", variant, evidence, n, draw))
                     if scale.neural:
                         cells.append(Cell("neural", variant, evidence, n, draw))
+        n = scale.method_rollouts
+        for draw in range(scale.draws):
+            cells += [
+                Cell("method", variant, "matching", n, draw, method=m) for m in scale.methods
+            ]
+            if variant in scale.label_variants:
+                cells += [Cell(kind, variant, "matching", n, draw)
+                          for kind, on in (("labels", scale.labels), ("policy", scale.policy))
+                          if on]  # fmt: skip
         cells += [Cell("perfect", variant, cem="fast"), Cell("perfect", variant, cem="paper")]
         cells.append(Cell("still", variant))
     return cells
@@ -142,13 +179,17 @@ def _defaults_digest() -> str:
     part of every cache key, so changed defaults compute the cells again."""
     from gp_dynamics.neural import NeuralConfig
     from gp_dynamics.store import GPDynamicsConfig
+    from gp_dynamics.success import CURVATURE
     from gp_dynamics.value import ValueConfig
 
+    from planner.actor import ActorConfig
     from planner.policies import PlannerConfig
 
     blob = json.dumps(
         {
             "planner": asdict(PlannerConfig()),
+            "actor": asdict(ActorConfig()),
+            "success_curvature": CURVATURE,
             "inducing_points": GPDynamicsConfig().inducing_points,
             "value_gamma": GPDynamicsConfig().value_gamma,
             "value": asdict(ValueConfig()),
@@ -165,6 +206,36 @@ def neural_path(cache: Path, plan: Plan) -> Path:
     return (
         cache / f"neural_{plan.checkpoint_id}_{plan.digests['train'][:16]}_{_defaults_digest()}.pt"
     )
+
+
+def success_path(cache: Path, plan: Plan) -> Path:
+    """The labels row's success model: fitted once per (checkpoint, labels bag, defaults)."""
+    return cache / (
+        f"success_{plan.checkpoint_id}_{plan.digests['labels'][:16]}_{_defaults_digest()}.json"
+    )
+
+
+def policy_path(cache: Path, plan: Plan, cell: Cell) -> Path:
+    """The policy row's actor for ``cell``'s evidence draw (train-policy writes .safetensors
+    and .json beside this stem)."""
+    pool = plan.digests[cell.variant][:16]
+    updates = plan.scale.policy_updates or "default"
+    return cache / (
+        f"policy_{plan.checkpoint_id}_{pool}_n{cell.rollouts}_d{cell.draw}_u{updates}_"
+        f"{_defaults_digest()}"
+    )
+
+
+def policy_command(cell: Cell, plan: Plan, cache: Path) -> list[str]:
+    """The ``dlgpd train-policy`` arguments that learn ``cell``'s actor."""
+    argv = [
+        "train-policy", "--model", plan.model, "--evidence", plan.bags[cell.variant],
+        "--max-rollouts", str(cell.rollouts), "--evidence-seed", str(cell.draw),
+        "--posterior", "sparse", "--out", str(policy_path(cache, plan, cell)),
+    ]  # fmt: skip
+    if plan.scale.policy_updates:
+        argv += ["--updates", str(plan.scale.policy_updates)]
+    return argv
 
 
 def cell_command(cell: Cell, plan: Plan, cache: Path, out_json: Path) -> list[str]:
@@ -193,6 +264,12 @@ def cell_command(cell: Cell, plan: Plan, cache: Path, out_json: Path) -> list[st
     ]  # fmt: skip
     if cell.kind == "neural":
         argv += ["--neural", str(neural_path(cache, plan))]
+    elif cell.kind == "method":
+        argv += ["--method", cell.method]
+    elif cell.kind == "labels":  # corners on: planner.policies.labels_corners
+        argv += ["--success-model", str(success_path(cache, plan))]
+    elif cell.kind == "policy":
+        argv += ["--method", "policy", "--policy", str(policy_path(cache, plan, cell))]
     return argv
 
 
@@ -201,10 +278,12 @@ def cell_key(cell: Cell, plan: Plan, cache: Path) -> str:
     sha256 of every bag the cell reads."""
     argv = cell_command(cell, plan, cache, Path("OUT"))
     bags = []
-    if cell.kind in ("gp", "neural"):
+    if cell.kind not in ("perfect", "still"):
         bags.append(plan.digests[cell.variant if cell.evidence == "matching" else "standard"])
     if cell.kind == "neural":
         bags.append(plan.digests["train"])
+    if cell.kind == "labels":
+        bags.append(plan.digests["labels"])
     blob = json.dumps(
         {
             "argv": argv,
@@ -220,9 +299,9 @@ def cell_key(cell: Cell, plan: Plan, cache: Path) -> str:
 
 def trials_of(cell: Cell, scale: Scale) -> int:
     return (
-        scale.seeds
-        if cell.kind in ("gp", "neural")
-        else (scale.yardstick_seeds or scale.draws * scale.seeds)
+        (scale.yardstick_seeds or scale.draws * scale.seeds)
+        if cell.kind in ("perfect", "still")
+        else scale.seeds
     )
 
 
@@ -257,15 +336,20 @@ def ensure_bags(plan: Plan, bag_root: Path, logs: Path, say=print) -> None:
         episodes = plan.scale.train_episodes
         name = "pendulum_train" if episodes == TRAIN_EPISODES else f"report_train_{episodes}"
         wanted["train"] = (name, episodes, TRAIN_SEED, "standard")
+    if plan.scale.labels:
+        episodes = plan.scale.labels_episodes
+        suffix = "" if episodes == LABELS_EPISODES else f"_{episodes}"
+        wanted["labels"] = (f"report_labels{suffix}", episodes, LABELS_SEED, "standard")
     for key, (name, episodes, seed, variant) in sorted(wanted.items()):
         path = bag_root / name
         plan.bags[key] = str(path)
         if not (path / "metadata.yaml").is_file():
             say(f"report: recording {path} ({episodes} episodes, seed {seed}, {variant})")
             started = time.monotonic()
+            goal = ["--goal-images", str(episodes)] if key == "labels" else []
             _dlgpd(
                 ["explore", "--bag", str(path), "--episodes", str(episodes), "--seed",
-                 str(seed), "--variant", variant, "--task", plan.task],
+                 str(seed), "--variant", variant, "--task", plan.task, *goal],
                 logs / f"explore_{name}.log",
                 threads=2,
             )  # fmt: skip
@@ -287,6 +371,56 @@ def ensure_neural(plan: Plan, cache: Path, logs: Path, say=print) -> dict | None
             threads=2,
         )  # fmt: skip
     return json.loads(path.with_suffix(".json").read_text())
+
+
+def ensure_success(plan: Plan, cache: Path, logs: Path, say=print) -> dict | None:
+    """Fit the labels row's success model to the labels bag once (frame-mode labels: the goal
+    images are the solved frames, every other frame counts as failed)."""
+    if not plan.scale.labels:
+        return None
+    path = success_path(cache, plan)
+    if not path.is_file():
+        say(f"report: fitting the success model to {plan.bags['labels']}")
+        _dlgpd(
+            [
+                "train-reward",
+                "--model",
+                plan.model,
+                "--bags",
+                plan.bags["labels"],
+                "--unlabelled",
+                "failed",
+                "--out",
+                str(path),
+            ],
+            logs / "train_reward.log",
+            threads=2,
+        )  # fmt: skip (train-reward writes its file atomically)
+    record = json.loads(path.read_text())
+    return {k: record[k] for k in ("command", "labels", "held_out", "free_dims") if k in record}
+
+
+def ensure_policies(plan: Plan, cache: Path, logs: Path, jobs: int, say=print) -> list[dict]:
+    """Learn the policy rows' actors that are missing (one per evidence draw, ``jobs`` at a
+    time, one torch thread each); returns each actor's provenance summary."""
+    cells = [c for c in plan.cells if c.kind == "policy"]
+    todo = [c for c in cells if not policy_path(cache, plan, c).with_suffix(".json").is_file()]
+    if todo:
+        say(f"report: learning {len(todo)} policies (dlgpd train-policy, one per draw)")
+
+    def learn(cell: Cell) -> None:
+        _dlgpd(
+            policy_command(cell, plan, cache), logs / f"{policy_path(cache, plan, cell).name}.log"
+        )
+
+    with concurrent.futures.ThreadPoolExecutor(max_workers=jobs) as pool:
+        for future in [pool.submit(learn, c) for c in todo]:
+            future.result()
+    summaries = []
+    for cell in cells:
+        record = json.loads(policy_path(cache, plan, cell).with_suffix(".json").read_text())
+        summaries.append({"cell": cell.label, "train_seconds": record.get("train_seconds")})
+    return summaries
 
 
 def run_cells(plan: Plan, cache: Path, logs: Path, jobs: int, say=print) -> dict:
@@ -381,7 +515,9 @@ def run_report(args: argparse.Namespace) -> int:
     plan = Plan(scale, str(args.model), loaded.checkpoint_id, task, {}, cache=str(cache))
     ensure_bags(plan, Path(args.bag_root), logs)
     neural = ensure_neural(plan, cache, logs)
+    success = ensure_success(plan, cache, logs)
     plan.cells = build_cells(scale)
+    policies = ensure_policies(plan, cache, logs, args.jobs)
     result = run_cells(plan, cache, logs, args.jobs)
     numbers = report_figures.tabulate(plan, result["records"])
     figures = report_figures.draw_all(plan, numbers, loaded, out, gif=scale.gif)
@@ -391,6 +527,8 @@ def run_report(args: argparse.Namespace) -> int:
         "checkpoint_id": loaded.checkpoint_id,
         "bags": {k: {"path": v, "sha256": plan.digests[k]} for k, v in plan.bags.items()},
         "neural": neural,
+        "success_model": success,
+        "policies": policies,
         "versions": versions(),
         "command": " ".join(["dlgpd", *sys.argv[1:]]) if sys.argv else "",
         "cells_computed": result["computed"],
@@ -398,6 +536,11 @@ def run_report(args: argparse.Namespace) -> int:
         "commands": {
             c.label: "dlgpd " + " ".join(cell_command(c, plan, cache, Path("OUT.json")))
             for c in plan.cells
+        }
+        | {
+            f"learn {c.label}": "dlgpd " + " ".join(policy_command(c, plan, cache))
+            for c in plan.cells
+            if c.kind == "policy"
         },
     }
     paths = report_page.write(out, numbers, figures, meta)

@@ -50,6 +50,7 @@ def tabulate(plan, records: dict) -> dict:
             "rollouts": cell.rollouts,
             "draw": cell.draw,
             "cem": cell.cem,
+            "method": cell.method,
             "returns": returns,
             "successes": int(sum(bool(e["success"]) for e in episodes)),
             "trials": len(episodes),
@@ -60,10 +61,10 @@ def tabulate(plan, records: dict) -> dict:
             "seconds": record.get("report_cell", {}).get("seconds"),
         }
         rows.append(row)
-        key = (cell.kind, cell.variant, cell.evidence, cell.rollouts, cell.cem)
+        key = (cell.kind, cell.variant, cell.evidence, cell.rollouts, cell.cem, cell.method)
         groups[key].append(row)
     summary: dict = {}
-    for (kind, variant, evidence, rollouts, cem), members in groups.items():
+    for (kind, variant, evidence, rollouts, cem, method), members in groups.items():
         returns = [r for m in members for r in m["returns"]]
         entry = {
             "mean": float(np.mean(returns)),
@@ -78,6 +79,9 @@ def tabulate(plan, records: dict) -> dict:
         v = summary.setdefault(variant, {})
         if kind in ("gp", "neural"):
             v.setdefault(kind, {}).setdefault(evidence, {})[str(rollouts)] = entry
+        elif kind in ("method", "labels", "policy"):  # the method rows, at one evidence size
+            entry["rollouts"] = rollouts
+            v.setdefault("methods", {})[method if kind == "method" else kind] = entry
         elif kind == "perfect":
             v[f"perfect_{cem}"] = entry
         else:

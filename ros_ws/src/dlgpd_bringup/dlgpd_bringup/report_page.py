@@ -58,6 +58,61 @@ def variant_table(
     return header, rows
 
 
+METHOD_ROWS = (  # the method rows (Scale.methods / labels / policy), in this order
+    ("cem", "CEM"),
+    ("ilqr", "iLQR"),
+    ("cem_ilqr", "CEM+iLQR"),
+    ("labels", "CEM+iLQR on labels (success model, box corners)"),
+    ("policy", "learned policy (train-policy per draw)"),
+)
+
+
+def method_table(v: dict) -> tuple[list[str], list[list[str]]] | None:
+    """Header and rows of one variant's method comparison at the method rows' evidence size,
+    with the grid's default-method cell (CEM+iLQR) as the first row; None without rows."""
+    methods = v.get("methods")
+    if not methods:
+        return None
+    n = str(next(iter(methods.values()))["rollouts"])
+    default = PlannerConfig().method
+    rows = []
+    grid = v.get("gp", {}).get("matching", {}).get(n)
+    if grid and default not in methods:
+        label = dict(METHOD_ROWS).get(default, default)
+        rows.append(
+            [f"{label} (the grid's default)", _cell_text(grid), f"{grid['plan_ms_p95']:.1f}"]
+        )
+    for key, label in METHOD_ROWS:
+        if key in methods:
+            m = methods[key]
+            rows.append([label, _cell_text(m), f"{m['plan_ms_p95']:.1f}"])
+    header = [f"method, {n} matching rollouts", "return (successes)", "plan ms p95"]
+    return header, rows
+
+
+def _method_notes(meta: dict) -> list[str]:
+    """Where the method rows' success model and policies came from."""
+    notes = []
+    success = meta.get("success_model")
+    if success:
+        held = success.get("held_out") or {}
+        auc = f", held-out AUC {held['auc']:.3f}" if "auc" in held else ""
+        notes.append(
+            f"labels row: success model fitted by `{success['command']}` to "
+            f"{success['labels']['solved']} solved / {success['labels']['failed']} failed "
+            f"labelled frames{auc}"
+        )
+    policies = meta.get("policies") or []
+    seconds = [p["train_seconds"] for p in policies if p.get("train_seconds")]
+    if seconds:
+        notes.append(
+            f"policy row: {len(policies)} policies learned in imagination, "
+            f"{sum(seconds) / len(seconds):.0f} s each (one thread); a policy does not adapt "
+            "to an evidence swap until learned again"
+        )
+    return notes
+
+
 def _yardstick_lines(v: dict) -> list[str]:
     return [f"{label}: {_cell_text(v[key])}" for key, label in YARDSTICKS if key in v]
 
@@ -93,7 +148,13 @@ def markdown(numbers: dict, figures: dict, meta: dict) -> str:
         lines += [f"## {variant}", "", "| " + " | ".join(header) + " |",
                   "|" + "---|" * len(header)]  # fmt: skip
         lines += ["| " + " | ".join(r) + " |" for r in rows]
+        methods = method_table(v)
+        if methods:
+            lines += ["", "| " + " | ".join(methods[0]) + " |", "|" + "---|" * len(methods[0])]
+            lines += ["| " + " | ".join(r) + " |" for r in methods[1]]
         lines += [""] + [f"- {t}" for t in _yardstick_lines(v)]
+        if methods:
+            lines += [f"- {t}" for t in _method_notes(meta)]
         winner = _winner_line(variant, numbers)
         if winner:
             lines += [f"- {winner}"]
@@ -156,7 +217,10 @@ def page(numbers: dict, figures: dict, meta: dict) -> str:
         header, rows = variant_table(variant, v, tuple(scale["sizes"]))
         parts.append(f"<h2>{e(variant)}</h2>")
         parts.append(_html_table(header, rows))
-        items = _yardstick_lines(v)
+        methods = method_table(v)
+        if methods:
+            parts.append(_html_table(*methods))
+        items = _yardstick_lines(v) + (_method_notes(meta) if methods else [])
         winner = _winner_line(variant, numbers)
         if winner:
             items.append(winner)

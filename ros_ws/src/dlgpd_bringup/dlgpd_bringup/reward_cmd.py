@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 
@@ -62,6 +63,7 @@ def run_train_reward(args) -> int:
             + (["--l2", str(args.l2)] if args.l2 != 1e-2 else [])
             + (["--curvature", str(args.curvature)] if args.curvature != CURVATURE else [])
             + (["--unlabelled", args.unlabelled] if args.unlabelled != "ignore" else [])
+            + (["--out", str(args.out)] if args.out else [])
         ),
         "source_bags": [{"path": str(b), "sha256": bag_digest(b)} for b in args.bags],
         "episodes": len(episodes),
@@ -74,8 +76,11 @@ def run_train_reward(args) -> int:
         "reward": "log p(f = 1 | s, a) (gp_dynamics.success)",
         "success_model": model.to_dict(),
     }
-    out = Path(args.model) / SUCCESS_FILE
-    out.write_text(json.dumps(record, indent=1))
+    out = Path(args.out) if args.out else Path(args.model) / SUCCESS_FILE
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(json.dumps(record, indent=1))
+    os.replace(tmp, out)  # a reader never sees half a file
     check = (
         f"held-out AUC {held_out['auc']:.3f}, balanced accuracy "
         f"{held_out['balanced_accuracy']:.3f} on {held_out['frames']} frames"
