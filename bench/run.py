@@ -268,7 +268,7 @@ def bench_train() -> dict:
 
 
 # issue 15's study: fresh training bags x seeds with the candidate recipe (opt-in: hours)
-# (the position-and-difference latent, README "Planning horizon"; evaluated at the live budget on
+# (the position-and-difference latent, docs/NOTEBOOK.md "Planning horizon"; evaluated at the live budget on
 # a pool recorded for it)
 STUDY_BAGS = "bags/train_s91 bags/train_s92"
 STUDY_SEEDS = os.environ.get("STUDY_SEEDS", "0 1 2 3 4")

@@ -30,7 +30,7 @@ explore train_s82 500 82 standard
 # the position-and-difference latent (--frame-code; README "Training"): fresh bags for its study
 explore train_s91 500 91 standard
 explore train_s92 500 92 standard
-explore study_evidence 200 93 standard  # the frame-code study's evaluation pool (README "Planning horizon")
+explore study_evidence 200 93 standard  # the frame-code study's evaluation pool (docs/NOTEBOOK.md "Planning horizon")
 # the confirmation study (README "Training"): the default recipe and verdict, frozen, on new draws
 explore train_s94 500 94 standard
 explore train_s95 500 95 standard

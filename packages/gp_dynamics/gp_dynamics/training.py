@@ -263,7 +263,7 @@ class TrainConfig:
 # `dlgpd train --config NAME`. ``fast``, the default, is the position-and-difference latent of
 # issue 15's study (README "Training": ten runs on two fresh bags; its models are planned with
 # PlannerConfig's horizon); ``stacked`` is the stacked-frame encoder of the models before it (250
-# epochs at a constant rate; the models of the study before, README "Why retraining fails").
+# epochs at a constant rate; the models of the study before, docs/NOTEBOOK.md "Why retraining fails").
 PRESETS = {
     "fast": TrainConfig(
         epochs=140, final_learning_rate=3e-4, select_every=10, frame_code=2, initial_std=0.0101

@@ -24,7 +24,7 @@ class PlannerConfig:
     # value (gp_dynamics value_gamma) carrying what lies beyond: a 30-step open-loop plan near the
     # unstable top amplifies the model's small errors (the frame-code models swung up and fell),
     # and 10 holds the default recipe's models best; the stacked-frame models (--config stacked)
-    # need 15 (at 10 they can fall into the hanging trap; README, "Planning horizon"). A task
+    # need 15 (at 10 they can fall into the hanging trap; docs/NOTEBOOK.md, "Planning horizon"). A task
     # may set its own (sim_bridge Task.plan_horizon: the cart-pole's 15), which dlgpd control,
     # evaluate and yardstick pass on.
     horizon: int = 10
