@@ -75,6 +75,7 @@ def test_report_computes_every_cell_once_and_writes_pages(tmp_path):
     assert "| evidence rollouts |" in md and "perfect model, paper CEM" in md
     assert "| method, 5 matching rollouts |" in md and "| iLQR |" in md
     assert "| CEM+iLQR (the grid's default) |" in md and "learned policy" in page
+    assert "GP with 5 matching rollouts against the perfect model: " in md
     # as a reader sees it: headless Chromium shows every figure and the animation
     shown = images_shown(out / "index.html")
     assert shown["title"] == "DLGPD report" and "mass_1.5" in shown["headings"]

@@ -90,11 +90,12 @@ def method_table(v: dict) -> tuple[list[str], list[list[str]]] | None:
     return header, rows
 
 
-def _method_notes(meta: dict) -> list[str]:
-    """Where the method rows' success model and policies came from."""
+def _method_notes(v: dict, meta: dict) -> list[str]:
+    """Where the variant's labels and policy rows came from (nothing for other variants)."""
     notes = []
+    methods = v.get("methods") or {}
     success = meta.get("success_model")
-    if success:
+    if success and "labels" in methods:
         held = success.get("held_out") or {}
         auc = f", held-out AUC {held['auc']:.3f}" if "auc" in held else ""
         notes.append(
@@ -104,7 +105,7 @@ def _method_notes(meta: dict) -> list[str]:
         )
     policies = meta.get("policies") or []
     seconds = [p["train_seconds"] for p in policies if p.get("train_seconds")]
-    if seconds:
+    if seconds and "policy" in methods:
         notes.append(
             f"policy row: {len(policies)} policies learned in imagination, "
             f"{sum(seconds) / len(seconds):.0f} s each (one thread); a policy does not adapt "
@@ -113,8 +114,28 @@ def _method_notes(meta: dict) -> list[str]:
     return notes
 
 
+def _gap_line(v: dict) -> str:
+    """How far the GP with matching evidence at the largest evidence size is from each
+    perfect-model yardstick, in percent of the yardstick's return."""
+    series = v.get("gp", {}).get("matching") or {}
+    if not series:
+        return ""
+    n = max(series, key=int)
+    gp = series[n]["mean"]
+    gaps = []
+    for key, name in (("perfect_paper", "the paper CEM"), ("perfect_fast", "the live CEM")):
+        if key in v and v[key]["mean"]:
+            gap = 100 * (v[key]["mean"] - gp) / abs(v[key]["mean"])
+            gaps.append(f"{abs(gap):.1f} % {'worse' if gap > 0 else 'better'} than {name}")
+    if not gaps:
+        return ""
+    return f"GP with {n} matching rollouts against the perfect model: " + ", ".join(gaps)
+
+
 def _yardstick_lines(v: dict) -> list[str]:
-    return [f"{label}: {_cell_text(v[key])}" for key, label in YARDSTICKS if key in v]
+    lines = [f"{label}: {_cell_text(v[key])}" for key, label in YARDSTICKS if key in v]
+    gap = _gap_line(v)
+    return lines + ([gap] if gap else [])
 
 
 def _winner_line(variant: str, numbers: dict) -> str:
@@ -153,8 +174,7 @@ def markdown(numbers: dict, figures: dict, meta: dict) -> str:
             lines += ["", "| " + " | ".join(methods[0]) + " |", "|" + "---|" * len(methods[0])]
             lines += ["| " + " | ".join(r) + " |" for r in methods[1]]
         lines += [""] + [f"- {t}" for t in _yardstick_lines(v)]
-        if methods:
-            lines += [f"- {t}" for t in _method_notes(meta)]
+        lines += [f"- {t}" for t in _method_notes(v, meta)]
         winner = _winner_line(variant, numbers)
         if winner:
             lines += [f"- {winner}"]
@@ -220,7 +240,7 @@ def page(numbers: dict, figures: dict, meta: dict) -> str:
         methods = method_table(v)
         if methods:
             parts.append(_html_table(*methods))
-        items = _yardstick_lines(v) + (_method_notes(meta) if methods else [])
+        items = _yardstick_lines(v) + _method_notes(v, meta)
         winner = _winner_line(variant, numbers)
         if winner:
             items.append(winner)
