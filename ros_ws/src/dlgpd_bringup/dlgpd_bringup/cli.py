@@ -336,6 +336,13 @@ def _add_control_parsers(sub) -> None:
         help="override the planner's coast steps (zero-action look-ahead after the horizon)",
     )
     co.add_argument(
+        "--plan-budget",
+        type=float,
+        default=None,
+        help="override the planner's plan_budget (seconds of planning per control step; "
+        "0: no budget)",
+    )
+    co.add_argument(
         "--budget-quantile",
         type=float,
         default=None,

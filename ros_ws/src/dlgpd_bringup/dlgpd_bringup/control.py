@@ -570,6 +570,7 @@ def control(args) -> int:
             ),
             ("method", args.method),
             ("coast_steps", args.coast_steps),
+            ("plan_budget", getattr(args, "plan_budget", None)),
             ("budget_quantile", args.budget_quantile),
             ("policy_file", str(Path(args.policy).resolve()) if args.policy else None),
         )
