@@ -381,21 +381,13 @@ def ensure_success(plan: Plan, cache: Path, logs: Path, say=print) -> dict | Non
     path = success_path(cache, plan)
     if not path.is_file():
         say(f"report: fitting the success model to {plan.bags['labels']}")
+        # train-reward writes its file atomically: no partial success model in the cache
         _dlgpd(
-            [
-                "train-reward",
-                "--model",
-                plan.model,
-                "--bags",
-                plan.bags["labels"],
-                "--unlabelled",
-                "failed",
-                "--out",
-                str(path),
-            ],
+            ["train-reward", "--model", plan.model, "--bags", plan.bags["labels"],
+             "--unlabelled", "failed", "--out", str(path)],
             logs / "train_reward.log",
             threads=2,
-        )  # fmt: skip (train-reward writes its file atomically)
+        )  # fmt: skip
     record = json.loads(path.read_text())
     return {k: record[k] for k in ("command", "labels", "held_out", "free_dims") if k in record}
 

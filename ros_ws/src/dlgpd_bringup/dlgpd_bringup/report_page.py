@@ -166,13 +166,10 @@ def markdown(numbers: dict, figures: dict, meta: dict) -> str:
     ]
     for variant, v in numbers["summary"].items():
         header, rows = variant_table(variant, v, tuple(scale["sizes"]))
-        lines += [f"## {variant}", "", "| " + " | ".join(header) + " |",
-                  "|" + "---|" * len(header)]  # fmt: skip
-        lines += ["| " + " | ".join(r) + " |" for r in rows]
+        lines += [f"## {variant}", "", *_md_table(header, rows)]
         methods = method_table(v)
         if methods:
-            lines += ["", "| " + " | ".join(methods[0]) + " |", "|" + "---|" * len(methods[0])]
-            lines += ["| " + " | ".join(r) + " |" for r in methods[1]]
+            lines += ["", *_md_table(*methods)]
         lines += [""] + [f"- {t}" for t in _yardstick_lines(v)]
         lines += [f"- {t}" for t in _method_notes(v, meta)]
         winner = _winner_line(variant, numbers)
@@ -194,6 +191,15 @@ def markdown(numbers: dict, figures: dict, meta: dict) -> str:
     lines += [f"{cmd}" for cmd in meta["commands"].values()]
     lines += ["```", ""]
     return "\n".join(lines)
+
+
+def _md_table(header: list[str], rows: list[list[str]]) -> list[str]:
+    """A Markdown table's lines (the twin of ``_html_table``)."""
+    return [
+        "| " + " | ".join(header) + " |",
+        "|" + "---|" * len(header),
+        *("| " + " | ".join(r) + " |" for r in rows),
+    ]
 
 
 def _html_table(header: list[str], rows: list[list[str]]) -> str:
