@@ -81,8 +81,11 @@ class LabelledMean(FusedMean):
         return nxt, reward.to(self.dtype)
 
 
-def success_reward_np(success_np, z: np.ndarray) -> float:
-    """log p(solved) at one query ``z`` (numpy; the iLQR forward pass)."""
+def success_reward_np(success_np, z: np.ndarray):
+    """log p(solved) at one query ``z`` ``Din`` (a float) or at ``M x Din`` queries (``M``
+    values), in numpy (the iLQR forward pass)."""
     Q, q, c = success_np
-    g = float(z @ Q @ z + q @ z + c)
-    return -float(np.logaddexp(0.0, -g))
+    if z.ndim == 1:
+        return -float(np.logaddexp(0.0, -float(z @ Q @ z + q @ z + c)))
+    g = np.einsum("md,de,me->m", z, Q, z) + z @ q + c
+    return -np.logaddexp(0.0, -g)

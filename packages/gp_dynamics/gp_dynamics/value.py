@@ -111,6 +111,13 @@ class ValueFunction:
         k = (-0.5 * torch.cdist(z.double() * self._inv_t, self._points_t).pow_(2)).exp_()
         return (k @ self._values_t + self.eps * self.constant) / (k.sum(1) + self.eps)
 
+    def values_np(self, z: np.ndarray) -> np.ndarray:
+        """``__call__`` in numpy for a few states ``M x D`` (iLQR's line search: at these sizes
+        numpy's per-call cost is a fraction of torch's)."""
+        diff = np.asarray(z, dtype=np.float64)[:, None, :] / self.lengthscale - self.points
+        k = np.exp(-0.5 * np.einsum("mnd,mnd->mn", diff, diff))
+        return (k @ self.values + self.eps * self.constant) / (k.sum(1) + self.eps)
+
     def expansion(self, z: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         """Value, gradient ``D`` and Hessian ``D x D`` at one state ``z`` ``D`` (quotient rule
         on the two kernel sums)."""

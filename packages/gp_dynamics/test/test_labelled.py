@@ -108,6 +108,12 @@ def test_ilqr_model_uses_the_success_reward():
     assert np.isclose(cost, -success.log_probability(x[None], u[None])[0], atol=1e-12)
     expected, _ = mean(torch.from_numpy(np.concatenate([x, u])[None]))
     np.testing.assert_allclose(nxt, expected[0].numpy(), atol=1e-9)
+    xs, us = np.stack([x, -x, 0.5 * x]), np.array([[0.5], [-1.0], [0.0]])
+    nexts, costs = model.step_batch(xs, us)  # the line search's batch: the same, row by row
+    for i in range(3):
+        one_next, one_cost = model.step(xs[i], us[i])
+        np.testing.assert_allclose(nexts[i], one_next, atol=1e-12)
+        assert np.isclose(costs[i], one_cost, atol=1e-12)
 
 
 def test_the_planner_reads_the_success_model_from_the_snapshot_and_refuses_bad_ones():

@@ -80,6 +80,10 @@ def test_gradient_and_hessian_match_finite_differences():
     z = np.array([0.2, -0.3, 0.4]) * value.lengthscale  # inside the support's cloud
     v, grad, hessian = value.expansion(z)
     assert v == pytest.approx(float(value(torch.from_numpy(z)[None])[0]))
+    several = np.stack([z, -z, 3 * z])  # the numpy twin of __call__ (iLQR's line search)
+    np.testing.assert_allclose(
+        value.values_np(several), value(torch.from_numpy(several)).numpy(), rtol=1e-12
+    )
 
     def f(x):
         return float(value(torch.from_numpy(x)[None])[0])

@@ -43,6 +43,18 @@ class MeanModel:
             return x + out[:d], -success_reward_np(self._success, q[:din])
         return x + out[:d], -(float(out[d]) + self._constant)
 
+    def step_batch(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``step`` of ``M`` states ``M x D`` and actions ``M x K`` in one product (iLQR's
+        line search tries all its step sizes at once): next states ``M x D``, costs ``M``."""
+        d, din = self.latent_dim, self.fused.input_dim
+        q = np.empty((2 * din + 1, x.shape[0]))
+        q[:d], q[d:din], q[2 * din] = x.T, u.T, 1.0
+        np.multiply(q[:din], q[:din], out=q[din : 2 * din])
+        out = self._weights @ np.exp(self._proj @ q)  # G x M
+        if self._success is not None:
+            return x + out[:d].T, -success_reward_np(self._success, q[:din].T)
+        return x + out[:d].T, -(out[d] + self._constant)
+
     def _coast(self, x: np.ndarray) -> tuple[np.ndarray, float]:
         """States ``(C+1) x D`` of ``coast_steps`` steps at zero action from ``x``, and their cost."""
         rest = np.zeros(self.fused.input_dim - self.latent_dim)
@@ -61,14 +73,21 @@ class MeanModel:
         """Terminal cost of the final state: the cost of ``coast_steps`` steps at zero action,
         then ``terminal_weight`` x the cost (minus reward) of the state they end in, minus the
         snapshot's terminal value (``fused.value``) of that state."""
+        return float(self.terminal_batch(np.asarray(x, dtype=np.float64)[None])[0])
+
+    def terminal_batch(self, x: np.ndarray) -> np.ndarray:
+        """``terminal`` of ``M`` final states ``M x D``: costs ``M``."""
+        total = np.zeros(x.shape[0])
         if not self._has_terminal():
-            return 0.0
-        states, total = self._coast(x)
+            return total
+        rest = np.zeros((x.shape[0], self.fused.input_dim - self.latent_dim))
+        for _ in range(self.coast_steps):
+            x, cost = self.step_batch(x, rest)
+            total += cost
         if self.terminal_weight:
-            _, cost = self.step(states[-1], np.zeros(self.fused.input_dim - self.latent_dim))
-            total += self.terminal_weight * cost
+            total += self.terminal_weight * self.step_batch(x, rest)[1]
         if self.fused.value is not None:
-            total -= self.fused.value.expansion(states[-1])[0]
+            total -= self.fused.value.values_np(x)
         return total
 
     def _positive(self, hessian: np.ndarray) -> np.ndarray:

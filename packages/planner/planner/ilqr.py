@@ -9,6 +9,9 @@ Knows nothing of GPs or ROS: the optimiser sees a ``model`` with two methods,
   ``Expansion`` (``planner.gp_model.MeanModel`` gives them for the GP means),
 
 and minimises the summed cost over ``H`` steps under the box ``action_low <= u <= action_high``.
+A model may also have ``step_batch(X, U) -> (X_next, costs)`` (``M`` states and actions at
+once) and ``terminal_batch(X)``: when the full step fails, the line search then tries all the
+smaller step sizes in one pass.
 All arrays are numpy float64 (at these sizes - a few states, one to a few actions, 30 steps -
 per-operation overhead dominates, and numpy's is a tenth of torch's). Each iteration: backward pass (Levenberg-Marquardt regularisation ``mu`` on the value Hessian,
 the box-constrained QP per step solved by projected Newton, zero feedback on clamped
@@ -234,6 +237,27 @@ class ILQR:
             states[t + 1], total = nxt, total + float(cost)
         return states, total + _terminal(model, states[-1])
 
+    def _forward_all(self, model, x0, states, actions, k_ff, k_fb, alphas):
+        """``_forward`` of several step sizes ``alphas`` at once, for a model with
+        ``step_batch``: states ``S x (H+1) x D``, actions ``S x H x K`` and total costs ``S``."""
+        c = self.config
+        alphas = np.asarray(alphas, dtype=np.float64)[:, None]
+        new_states = np.empty((len(alphas),) + states.shape)
+        new_actions = np.empty((len(alphas),) + actions.shape)
+        new_states[:, 0] = x0
+        total = np.zeros(len(alphas))
+        for t in range(actions.shape[0]):
+            u = actions[t] + alphas * k_ff[t] + (new_states[:, t] - states[t]) @ k_fb[t].T
+            new_actions[:, t] = np.minimum(np.maximum(u, c.action_low), c.action_high)
+            new_states[:, t + 1], cost = model.step_batch(new_states[:, t], new_actions[:, t])
+            total += cost
+        terminal = getattr(model, "terminal_batch", None)
+        if terminal is not None:
+            total += terminal(new_states[:, -1])
+        else:
+            total += [_terminal(model, x) for x in new_states[:, -1]]
+        return new_states, new_actions, total
+
     def _forward(self, model, x0, states, actions, k_ff, k_fb, alpha):
         c = self.config
         new_states = np.empty_like(states)
@@ -274,15 +298,27 @@ class ILQR:
             k_ff, k_fb, dv1, dv2 = backward
             step, cut = None, False
             searching = time.perf_counter()
+            # the full step first; when it fails, a model with step_batch tries all the
+            # smaller ones in one pass (one product per time step for all of them)
+            batch = hasattr(model, "step_batch") and len(c.line_search) > 1
+            tried = None
             for n, alpha in enumerate(c.line_search):
-                if n and budget is not None:  # a deep line search must not overrun either
-                    now = time.perf_counter()
+                if n and budget is not None and tried is None:
+                    now = time.perf_counter()  # a deep line search must not overrun either
                     if now - started + (now - searching) / n > budget:
                         cut = True
                         break
-                new_states, new_actions, new_cost = self._forward(
-                    model, x0, states, actions, k_ff, k_fb, alpha
-                )
+                if n and batch:
+                    if tried is None:
+                        tried = self._forward_all(
+                            model, x0, states, actions, k_ff, k_fb, c.line_search[1:]
+                        )
+                    new_states, new_actions, new_cost = (t[n - 1] for t in tried)
+                    new_cost = float(new_cost)
+                else:
+                    new_states, new_actions, new_cost = self._forward(
+                        model, x0, states, actions, k_ff, k_fb, alpha
+                    )
                 expected = -(alpha * dv1 + alpha * alpha * dv2)
                 if new_cost < cost and (expected <= 0 or (cost - new_cost) / expected > 1e-4):
                     step = (new_states, new_actions, new_cost)

@@ -69,3 +69,54 @@ def test_terminal_value_leads_out_of_a_local_optimum(method):
     states = torch.linspace(-1.0, 3.5, 300, dtype=torch.float64).reshape(-1, 1)
     fused.value = fit_value(fused, states, 1, -1.0, 1.0, ValueConfig(gamma=0.95))
     assert closed_loop(fused, method) > 2.2  # with the value it crosses the dip
+
+
+class OneAtATime:
+    """The same GP model without ``step_batch``/``terminal_batch``: iLQR's line search then
+    runs one pass per step size (the protocol's general path)."""
+
+    def __init__(self, model) -> None:
+        self.model = model
+
+    def step(self, x, u):
+        return self.model.step(x, u)
+
+    def terminal(self, x):
+        return self.model.terminal(x)
+
+    def linearize(self, states, actions):
+        return self.model.linearize(states, actions)
+
+
+@pytest.mark.parametrize("coast_steps", [0, 2])
+def test_the_batched_line_search_makes_the_plans_of_the_sequential_one(coast_steps):
+    """All step sizes in one pass (``MeanModel.step_batch``) pick the same step as trying them
+    one by one, with the terminal value, over a closed loop that crosses the dip."""
+    from planner.gp_model import MeanModel
+    from planner.ilqr import ILQR
+
+    fused = trap()
+    states = torch.linspace(-1.0, 3.5, 300, dtype=torch.float64).reshape(-1, 1)
+    fused.value = fit_value(fused, states, 1, -1.0, 1.0, ValueConfig(gamma=0.95))
+    model = MeanModel(fused, terminal_weight=0.5, coast_steps=coast_steps)
+    rows = np.array([[0.3], [1.7], [-0.8]])
+    nxt, cost = model.step_batch(rows, np.array([[0.5], [-1.0], [0.0]]))
+    for i, (x, u) in enumerate(zip(rows, ([0.5], [-1.0], [0.0]), strict=True)):
+        one_next, one_cost = model.step(x, np.array(u))
+        assert np.allclose(nxt[i], one_next, atol=1e-12) and abs(cost[i] - one_cost) < 1e-9
+    assert np.allclose(model.terminal_batch(rows), [model.terminal(x) for x in rows], atol=1e-9)
+    config = ILQRConfig(horizon=5, iterations=3, action_low=-1.0, action_high=1.0)
+    batched = ILQR(config, 1)
+    z, accepted = np.zeros(1), 0
+    for _ in range(40):
+        # the one-at-a-time planner starts each plan from the batched one's state (warm start,
+        # regularisation): where a step changes the cost only by rounding the two may accept
+        # differently, and their later plans would part for that reason alone
+        sequential = ILQR(config, 1)
+        sequential._previous, sequential.mu = batched._previous, batched.mu
+        b = sequential.plan(OneAtATime(model), z)
+        a = batched.plan(model, z)
+        assert np.allclose(a.actions, b.actions, atol=1e-9) and abs(a.cost - b.cost) < 1e-7
+        accepted += a.accepted
+        z = z + 0.1 * a.actions[0]
+    assert accepted > 0 and z[0] > 2.2
