@@ -296,6 +296,11 @@ class ILQR:
             if backward is None:
                 break  # not even a heavily regularised step exists
             k_ff, k_fb, dv1, dv2 = backward
+            if -(dv1 + dv2) <= c.tolerance * max(abs(cost), 1.0):
+                # no step is predicted to lower the cost (e.g. every control clamped at the
+                # box): converged. Trying anyway would fail (or win by rounding) and raise mu
+                # for every later plan: growing after each such plan, it froze the plans.
+                break
             step, cut = None, False
             searching = time.perf_counter()
             # the full step first; when it fails, a model with step_batch tries all the
@@ -320,7 +325,10 @@ class ILQR:
                         model, x0, states, actions, k_ff, k_fb, alpha
                     )
                 expected = -(alpha * dv1 + alpha * alpha * dv2)
-                if new_cost < cost and (expected <= 0 or (cost - new_cost) / expected > 1e-4):
+                decrease = cost - new_cost  # a real one: more than rounding of the cost
+                if decrease > c.tolerance * max(abs(cost), 1.0) and (
+                    expected <= 0 or decrease / expected > 1e-4
+                ):
                     step = (new_states, new_actions, new_cost)
                     break
             if cut and step is None:  # out of time, not a failed step: keep mu

@@ -213,3 +213,24 @@ def test_a_deep_line_search_stops_at_the_budget(monkeypatch):
     bounded = ILQR(config, 1)
     bounded.plan(Uphill(), x0, budget=0.1)
     assert clock["now"] <= 0.1 + 1e-9 and bounded.budget_stops == 1
+
+
+def test_a_plan_at_the_box_optimum_converges_without_raising_mu():
+    """Every control clamped at the box: no step can lower the cost. The plan must end as
+    converged; counting it as a failed step raised mu after every such plan, until the
+    regularisation froze all later plans (iLQR alone then never swung the pendulum up)."""
+    one = torch.ones(1, 1, dtype=torch.float64)
+    model = LinearQuadratic(one, 0.1 * one, one, 1e-3 * one, one)  # x' = x + 0.1 u, cost x^2
+    config = ILQRConfig(horizon=10, iterations=3, action_low=-0.1, action_high=0.1)
+    planner = ILQR(config, 1)
+    x = np.array([5.0])  # far from the origin: the best plan pushes at the bound throughout
+    for _ in range(6):
+        plan = planner.plan(model, x)
+        assert np.allclose(plan.actions, -0.1)
+        x = model.step(x, plan.actions[0])[0]
+    assert planner.mu <= config.mu_init
+    # and where an unclamped plan is best, the next plan still moves (and is the LQR's)
+    near = np.array([0.05])
+    before = ILQR.rollout(model, near, planner.initial_actions())[1]
+    after = planner.plan(model, near)
+    assert after.accepted >= 1 and after.cost < before
