@@ -214,7 +214,9 @@ def bench_recorder() -> dict:
 def bench_train() -> dict:
     """Wall time of the default recipe from bags to a model, plus a short evaluation: the
     shipped model's command again (its seed and threads), so the checkpoint can be compared."""
-    subprocess.run([str(REPO / "tools" / "make_bags.sh")], check=True)
+    subprocess.run(
+        [str(REPO / "tools" / "make_bags.sh"), "pendulum_train", "pendulum_evidence"], check=True
+    )
     shipped = json.loads((REPO / "models/pendulum/model.json").read_text())
     tmp = Path(tempfile.mkdtemp(prefix="dlgpd-train-"))
     started = time.monotonic()
@@ -427,7 +429,7 @@ def bench_live_methods(episodes: int = 3) -> dict:
     rollouts of standard evidence, the live graph at 20 Hz)."""
     from planner.policies import METHODS
 
-    subprocess.run([str(REPO / "tools" / "make_bags.sh")], check=True)
+    subprocess.run([str(REPO / "tools" / "make_bags.sh"), "pendulum_evidence"], check=True)
     tmp = Path(tempfile.mkdtemp(prefix="dlgpd-methods-"))
     env = os.environ | {"ROS_DOMAIN_ID": "232"}
     out = {}
@@ -463,7 +465,7 @@ def bench_live_methods(episodes: int = 3) -> dict:
 
 def bench_control(sizes=(25, 50, 100, 200), episodes: int = 3) -> dict:
     """Real-time control latency and deadline misses against evidence size; swap times."""
-    subprocess.run([str(REPO / "tools" / "make_bags.sh")], check=True)
+    subprocess.run([str(REPO / "tools" / "make_bags.sh"), "pendulum_evidence"], check=True)
     tmp = Path(tempfile.mkdtemp(prefix="dlgpd-control-"))
     env = os.environ | {"ROS_DOMAIN_ID": "231"}
     curve = {}
