@@ -45,7 +45,9 @@ class ILQRConfig:
     mu_max: float = 1e8
     mu_factor: float = 4.0
     line_search: tuple[float, ...] = (1.0, 0.5, 0.25, 0.1, 0.03)
-    tolerance: float = 1e-7  # stop when the relative cost change is below this
+    # converged when the predicted or the achieved decrease is below this x |cost| (a smaller
+    # achieved one is rounding, not a step)
+    tolerance: float = 1e-7
 
     def __post_init__(self) -> None:
         if self.horizon < 1 or self.iterations < 1:
