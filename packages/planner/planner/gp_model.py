@@ -55,13 +55,13 @@ class MeanModel:
             return x + out[:d].T, -success_reward_np(self._success, q[:din].T)
         return x + out[:d].T, -(out[d] + self._constant)
 
-    def _coast(self, x: np.ndarray) -> tuple[np.ndarray, float]:
-        """States ``(C+1) x D`` of ``coast_steps`` steps at zero action from ``x``, and their cost."""
-        rest = np.zeros(self.fused.input_dim - self.latent_dim)
-        states = [np.asarray(x, dtype=np.float64)]
-        total = 0.0
+    def _coast(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """States ``(C+1) x M x D`` of ``coast_steps`` steps at zero action from ``M`` states
+        ``M x D``, and their costs ``M``."""
+        rest = np.zeros((x.shape[0], self.fused.input_dim - self.latent_dim))
+        states, total = [np.asarray(x, dtype=np.float64)], np.zeros(x.shape[0])
         for _ in range(self.coast_steps):
-            nxt, cost = self.step(states[-1], rest)
+            nxt, cost = self.step_batch(states[-1], rest)
             states.append(nxt)
             total += cost
         return np.stack(states), total
@@ -77,14 +77,12 @@ class MeanModel:
 
     def terminal_batch(self, x: np.ndarray) -> np.ndarray:
         """``terminal`` of ``M`` final states ``M x D``: costs ``M``."""
-        total = np.zeros(x.shape[0])
         if not self._has_terminal():
-            return total
-        rest = np.zeros((x.shape[0], self.fused.input_dim - self.latent_dim))
-        for _ in range(self.coast_steps):
-            x, cost = self.step_batch(x, rest)
-            total += cost
+            return np.zeros(x.shape[0])
+        states, total = self._coast(x)
+        x = states[-1]
         if self.terminal_weight:
+            rest = np.zeros((x.shape[0], self.fused.input_dim - self.latent_dim))
             total += self.terminal_weight * self.step_batch(x, rest)[1]
         if self.fused.value is not None:
             total -= self.fused.value.values_np(x)
@@ -104,7 +102,7 @@ class MeanModel:
         d = self.latent_dim
         if not self._has_terminal():
             return np.zeros(d), np.zeros((d, d))
-        states, _ = self._coast(x)
+        states = self._coast(np.asarray(x, dtype=np.float64)[None])[0][:, 0]
         w = self.terminal_weight
         vx, vxx = np.zeros(d), np.zeros((d, d))
         if w or self.coast_steps:  # a value alone needs no GP expansion
