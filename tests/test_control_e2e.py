@@ -217,11 +217,18 @@ def test_killed_gp_dynamics_is_respawned_while_the_planner_holds_zero(
     evidence_bags, run_graph, client
 ):
     root = evidence_bags["root"]
-    launcher = run_graph(control_nodes(root, mode="realtime", frames=800, dynamics_timeout=1.0))
+    launcher = run_graph(
+        control_nodes(root, mode="realtime", frames=800, dynamics_timeout=1.0, deadline=0.045)
+    )
     client.wait_ready(90.0)
     evidence = client.evidence.evidence_id
     with episode_in_background(client, 5):
         _respawn_checks(client, launcher, evidence)
+    # the realtime sim's /clock ticks reach the planner: every plan knows its frame's age
+    diag = client.fresh_diag("planner", after=time.monotonic(), timeout=5.0)
+    assert int(diag["frame_age_us_p50"]) > 0, diag
+    assert int(diag["latents_without_tick"]) <= 2, diag  # at most the first frames
+    assert "plans_cut_by_deadline" in diag
 
 
 class _Stopped(Exception):

@@ -54,10 +54,12 @@ class TotalNode(Node):
     def create_subscription(self, msg_type, topic, callback, qos_profile, **kwargs):
         where = f"subscription {topic}"
 
+        # functools.wraps keeps the callback's signature, by which rclpy decides whether to
+        # pass the MessageInfo too: pass on whatever it passes
         @functools.wraps(callback)
-        def total(msg) -> None:
+        def total(*args) -> None:
             try:
-                callback(msg)
+                callback(*args)
             except Exception as exc:  # noqa: BLE001 (the final guard: log, count, drop)
                 self._guard(where, exc)
 

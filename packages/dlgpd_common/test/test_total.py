@@ -55,6 +55,31 @@ def test_raising_callbacks_are_counted_and_services_still_answer(ros_domain):
         context.try_shutdown()
 
 
+def test_a_callback_that_takes_the_message_info_gets_it(ros_domain):
+    """rclpy passes MessageInfo to callbacks with two parameters; the guard passes it on."""
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=ros_domain)
+    try:
+        node = TotalNode("total_info_under_test", context=context)
+        got = []
+        node.create_subscription(String, "timed", lambda msg, info: got.append(info), 10)
+        pub = node.create_publisher(String, "timed", 10)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        before = time.time_ns()
+        deadline = time.monotonic() + 10
+        while not got and time.monotonic() < deadline:
+            pub.publish(String(data="x"))
+            executor.spin_once(timeout_sec=0.05)
+        assert got, "no message"
+        assert before <= got[0]["source_timestamp"] <= got[0]["received_timestamp"]
+        assert got[0]["received_timestamp"] <= time.time_ns()
+        assert node.callback_error_count() == 0
+        node.destroy_node()
+    finally:
+        context.try_shutdown()
+
+
 def test_every_node_of_the_project_is_a_total_node():
     """No class derives from rclpy's Node directly and nothing calls rclpy.create_node."""
     offenders = []

@@ -54,3 +54,45 @@ class BudgetTracker:
             ordered = sorted(self._excess)
             index = min(len(ordered) - 1, int(self.quantile * len(ordered)))
             self.margin = max(0.0, ordered[index])
+
+
+class Deadline:
+    """What is left of a realtime frame's deadline when its latent reaches the planner.
+
+    A realtime sim_bridge publishes each frame's /clock tick, renders and publishes the frame,
+    and applies the newest command at the next tick; the encoder's time and the transport are
+    spent before a plan starts. ``tick`` records when a frame's tick was published (its DDS
+    source timestamp, system clock, ns); ``budget`` gives a plan at most ``deadline`` seconds
+    from that tick minus the frame's age, never less than ``floor`` (the optimisers then run
+    their one iteration: a late frame is answered as fast as the planner can). A frame whose
+    tick was not heard keeps the plan budget. Ticks of the newest ``keep`` frames are kept."""
+
+    def __init__(self, deadline: float, floor: float = 1e-3, keep: int = 64) -> None:
+        if not deadline > 0 or not floor > 0 or keep < 1:
+            raise ValueError("deadline > 0, floor > 0 and keep >= 1 required")
+        self.deadline, self.floor, self.keep = deadline, floor, keep
+        self._ticks: dict[int, int] = {}
+        self.cuts = 0  # plans given less than their plan budget
+        self.unknown = 0  # latents whose tick was not heard
+
+    def tick(self, stamp_ns: int, published_ns: int) -> None:
+        self._ticks[stamp_ns] = published_ns
+        if len(self._ticks) > self.keep:
+            for key in sorted(self._ticks)[: len(self._ticks) - self.keep]:
+                del self._ticks[key]
+
+    def budget(
+        self, stamp_ns: int, now_ns: int, budget: float | None
+    ) -> tuple[float | None, float | None]:
+        """(this plan's budget, the frame's age in seconds, None when its tick is unknown);
+        ``budget`` is the plan budget (None: unlimited)."""
+        published = self._ticks.get(stamp_ns)
+        if published is None:
+            self.unknown += 1
+            return budget, None
+        age = (now_ns - published) / 1e9
+        left = self.deadline - age
+        if budget is not None and left >= budget:
+            return budget, age
+        self.cuts += 1
+        return max(self.floor, left), age

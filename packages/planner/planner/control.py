@@ -115,9 +115,16 @@ class Controller:
         return Decision(np.zeros(self.action_dim), "zero", reason=reason)
 
     def act(
-        self, latent: np.ndarray, episode: int, step: int, now: float, model_id: str = ""
+        self,
+        latent: np.ndarray,
+        episode: int,
+        step: int,
+        now: float,
+        model_id: str = "",
+        budget: float | None = None,
     ) -> Decision:
-        """One decision; ``model_id`` is the encoder's checkpoint (checked when both are known)."""
+        """One decision; ``model_id`` is the encoder's checkpoint (checked when both are known);
+        ``budget`` (seconds) replaces ``plan_budget`` for this plan (a deadline's remainder)."""
         if not np.all(np.isfinite(latent)):
             self.counters["latents_nonfinite"] += 1
             if self.history is not None:
@@ -152,7 +159,9 @@ class Controller:
             self.planner.reset()
         self._episode = episode
         with torch.no_grad():
-            plan = self.planner.plan(method, snapshot.fused, latent, self.plan_budget)
+            plan = self.planner.plan(
+                method, snapshot.fused, latent, self.plan_budget if budget is None else budget
+            )
         self.counters["plans_cut_by_budget"] = (
             self.planner.cem.budget_stops + self.planner.ilqr.budget_stops
         )

@@ -15,6 +15,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from dlgpd_interfaces.msg import DynamicsSnapshot, EvidenceInfo, Latent, PlanInfo
 from rclpy.clock import Clock, ClockType
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import Image
 from std_msgs.msg import Float64MultiArray
 
@@ -23,6 +24,7 @@ from dlgpd_common.ros_params import declare_config
 from dlgpd_common.spin import spin_node
 from dlgpd_common.stamps import stamp_ns
 from dlgpd_common.total import TotalNode
+from planner.budget import Deadline
 from planner.policies import DESCRIPTIONS, PlannerConfig, make_policy
 
 MAX_LATENT_DIM = 64
@@ -124,10 +126,18 @@ class Planner(TotalNode):
         self._last_header = None
         self._timed_out = False
         self._last_reason = ""
-        # this episode's decision and publication times (s), for the diagnostics: the newest
-        # TIMES_KEPT, so a graph that never resets stays bounded in memory and in its 1 Hz
-        # percentiles
-        self._times: tuple[int, deque, deque] = (-1, deque(), deque())
+        # this episode's decision and publication times and frame ages at the plan's start
+        # (s), for the diagnostics: the newest TIMES_KEPT, so a graph that never resets stays
+        # bounded in memory and in its 1 Hz percentiles
+        self._times: tuple[int, deque, deque, deque] = (-1, deque(), deque(), deque())
+        self._deadline = Deadline(c.deadline) if c.deadline > 0 else None
+        if self._deadline is not None:  # when each frame's tick was published
+            self.create_subscription(
+                ClockMsg,
+                "/clock",
+                self._on_clock,
+                QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE),
+            )
         self.create_subscription(
             Latent,
             "latent",
@@ -146,7 +156,9 @@ class Planner(TotalNode):
         self.get_logger().info(
             f"planner: method {c.method}; CEM {c.candidates} x {c.iterations}, iLQR "
             f"{c.ilqr_iterations} iterations, horizon {c.horizon}, warm start "
-            f"{c.warm_start}, dynamics from {c.dynamics}, {c.threads} thread(s)"
+            f"{c.warm_start}, dynamics from {c.dynamics}, {c.threads} thread(s), budget "
+            f"{c.plan_budget * 1e3:.0f} ms"
+            + (f", deadline {c.deadline * 1e3:.0f} ms after each tick" if c.deadline else "")
         )
 
     def _snapshot_problem(self, msg: DynamicsSnapshot) -> str:
@@ -230,12 +242,20 @@ class Planner(TotalNode):
     def _on_evidence(self, msg: EvidenceInfo) -> None:
         self.controller.on_heartbeat(msg.evidence_id, time.monotonic())
 
+    def _on_clock(self, msg: ClockMsg, info) -> None:
+        self._deadline.tick(stamp_ns(msg.clock), int(info["source_timestamp"]))
+
     def _on_latent(self, msg: Latent) -> None:
         start = time.perf_counter()
         self._last_latent, self._last_header, self._timed_out = time.monotonic(), msg.header, False
         latent = np.asarray(msg.mean, dtype=np.float64)
+        budget, age = None, None
+        if self._deadline is not None:
+            budget, age = self._deadline.budget(
+                stamp_ns(msg.header.stamp), time.time_ns(), self.controller.plan_budget
+            )
         decision = self.controller.act(
-            latent, int(msg.episode), int(msg.step), time.monotonic(), msg.model_id
+            latent, int(msg.episode), int(msg.step), time.monotonic(), msg.model_id, budget
         )
         decided = time.perf_counter()
         self._report(decision.reason)
@@ -249,9 +269,11 @@ class Planner(TotalNode):
             decision.planned if decision.planned is not None else decision.action,
         )
         if self._times[0] != msg.episode:
-            self._times = (int(msg.episode), deque(maxlen=TIMES_KEPT), deque(maxlen=TIMES_KEPT))
+            self._times = (int(msg.episode), *(deque(maxlen=TIMES_KEPT) for _ in range(3)))
         self._times[1].append(decided - start)
         self._times[2].append(time.perf_counter() - decided)
+        if age is not None:
+            self._times[3].append(age)
 
     def _report(self, reason: str, quiet: bool = False) -> None:
         """Log each change of state once (not every control step)."""
@@ -280,12 +302,18 @@ class Planner(TotalNode):
         snapshot = self.controller.snapshot
         values = dict(sorted(self.controller.counters.items()))
         values["evidence_id"] = snapshot.evidence_id if snapshot else ""
-        episode, decide, publish = self._times
+        if self._deadline is not None:
+            values["plans_cut_by_deadline"] = self._deadline.cuts
+            values["latents_without_tick"] = self._deadline.unknown
+        episode, decide, publish, ages = self._times
         if decide:  # this episode's: the decision alone, and publishing command and PlanInfo
             values["times_episode"] = episode
             values["decide_us_p50"] = round(float(np.percentile(decide, 50)) * 1e6)
             values["decide_us_p95"] = round(float(np.percentile(decide, 95)) * 1e6)
             values["publish_us_p95"] = round(float(np.percentile(publish, 95)) * 1e6)
+        if ages:  # how old frames were when their plans started (tick to latent)
+            values["frame_age_us_p50"] = round(float(np.percentile(ages, 50)) * 1e6)
+            values["frame_age_us_p95"] = round(float(np.percentile(ages, 95)) * 1e6)
         publish_counters(
             self,
             self.diag_pub,

@@ -45,6 +45,9 @@ class PlannerConfig:
     terminal_weight: float = 0.0
     coast_steps: int = 0
     plan_budget: float = 0.035  # 20 Hz: 50 ms per step, ~5 ms transport and encoding
+    # realtime sims: a frame's command is due this long after its /clock tick; each plan gets at
+    # most what is left of it (README, "Deadlines"); 0 = off (lockstep has no deadline)
+    deadline: float = 0.0
     budget_quantile: float = 0.0  # planner.budget.BudgetTracker; 0 = off (README)
     latent_timeout: float = 0.25
     dynamics_timeout: float = 1.5
@@ -64,6 +67,8 @@ class PlannerConfig:
             raise ValueError("latent_timeout and dynamics_timeout must be > 0 s")
         if self.plan_budget < 0:
             raise ValueError(f"plan_budget must be >= 0 s, got {self.plan_budget}")
+        if self.deadline < 0:
+            raise ValueError(f"deadline must be >= 0 s, got {self.deadline}")
         if not 0 <= self.budget_quantile <= 1:
             raise ValueError(f"budget_quantile must be in [0, 1], got {self.budget_quantile}")
         if self.threads < 1:
@@ -146,6 +151,10 @@ DESCRIPTIONS = {
     "terminal value is gp_dynamics' value_gamma)",
     "plan_budget": "cem: seconds of planning per control step; CEM stops early rather than "
     "overrun it (0 = always run every iteration)",
+    "deadline": "cem: seconds after a frame's /clock tick by which its command must be out (a "
+    "realtime sim_bridge applies the newest command at the next tick: dlgpd control --realtime "
+    "sets 1 / rate minus 5 ms); a plan gets at most what is left of it when its latent arrives, "
+    "so a frame delayed on its way here is planned shorter instead of answered late (0 = off)",
     "budget_quantile": "cem: > 0 makes plan_budget bound whole plans, not only the optimisers' "
     "iterations: this quantile of the recent plans' excess over their optimisers' share is kept "
     "back from the next plan (0 = off)",

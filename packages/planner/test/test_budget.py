@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from planner import methods
-from planner.budget import BudgetTracker
+from planner.budget import BudgetTracker, Deadline
 from planner.cem import CEMConfig
 from planner.ilqr import ILQRConfig
 
@@ -89,3 +89,30 @@ def test_the_method_planner_hands_its_optimisers_the_budget_less_the_measured_ex
     for _ in range(10):
         planner.plan("cem", None, np.zeros(3), 0.035)
     assert planner.budget is None and given[-1] == pytest.approx(0.035)
+
+
+def test_a_late_frame_gets_what_is_left_of_its_deadline():
+    deadline = Deadline(0.045, floor=0.001)
+    tick = 1_000_000_000_000  # system ns when the frame's /clock tick was published
+    deadline.tick(5_000_000_000, tick)
+    # 8 ms old: 37 ms are left, more than the plan budget
+    assert deadline.budget(5_000_000_000, tick + 8_000_000, 0.035) == (0.035, 0.008)
+    assert deadline.cuts == 0
+    budget, age = deadline.budget(5_000_000_000, tick + 20_000_000, 0.035)  # 25 ms left
+    assert budget == pytest.approx(0.025) and age == pytest.approx(0.020)
+    # past the deadline: the floor (the optimisers then run their one iteration)
+    assert deadline.budget(5_000_000_000, tick + 60_000_000, 0.035)[0] == 0.001
+    # an unlimited plan budget is bounded by the deadline too
+    assert deadline.budget(5_000_000_000, tick + 5_000_000, None)[0] == pytest.approx(0.040)
+    assert deadline.cuts == 3 and deadline.unknown == 0
+
+
+def test_a_frame_whose_tick_was_not_heard_keeps_the_plan_budget_and_is_counted():
+    deadline = Deadline(0.045, keep=4)
+    for k in range(10):
+        deadline.tick(k, 1_000 + k)
+    assert deadline.budget(3, 10**12, 0.035) == (0.035, None)  # pruned: only the newest 4
+    assert deadline.budget(6, 1_006, 0.035) == (0.035, 0.0)
+    assert deadline.unknown == 1
+    with pytest.raises(ValueError):
+        Deadline(0.0)

@@ -22,6 +22,13 @@ import numpy as np
 from sim_bridge import cartpole, pendulum, reacher
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+# Mesa's software rasteriser (llvmpipe, what EGL renders with on a machine without a GPU) splits
+# each frame over one worker thread per core by default; a 64 px frame is too small for that to
+# pay, and on a busy machine the frame waits for its slowest worker. 0 renders in the calling
+# thread: live, the sim's render took 3.4-5.0 ms (p50) and 6.7-9.5 ms (p95) with the default and
+# 1.4 / 5.6 ms with 0 (README, "Deadlines"). Read when the first GL context is made; a value the
+# user set wins. GPU drivers ignore it.
+os.environ.setdefault("LP_NUM_THREADS", "0")
 import mujoco  # noqa: E402  (MUJOCO_GL must be set before the import)
 from mujoco import rollout  # noqa: E402
 

@@ -349,6 +349,13 @@ def _add_control_parsers(sub) -> None:
         help="override the planner's budget_quantile (> 0: plan_budget bounds whole plans)",
     )
     co.add_argument(
+        "--deadline",
+        type=float,
+        default=None,
+        help="override the planner's deadline (seconds from a frame's tick to its command; "
+        "with --realtime the default is the sim's period minus DEADLINE_MARGIN, 5 ms; 0: off)",
+    )
+    co.add_argument(
         "--value-gamma",
         type=float,
         default=None,

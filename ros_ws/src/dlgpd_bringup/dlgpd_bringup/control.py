@@ -4,7 +4,8 @@
 and stops (or, with --serve, keeps the graph up). `trials` runs trials against a graph that is
 already up, `swap-evidence` calls gp_dynamics' ~/swap_evidence. The trial client measures
 frame-in -> command-out latency as the time from a camera frame's arrival to the arrival of
-the PlanInfo with the same stamp (the planner publishes it right after the command).
+the PlanInfo with the same stamp (the planner publishes it right after the command), both as
+DDS reception times, so the client's own callback delays are not counted.
 """
 
 from __future__ import annotations
@@ -30,6 +31,17 @@ from planner.policies import PlannerConfig, labels_corners
 from sim_bridge.tasks import Task, get_task, task_of_record
 
 DEFAULT_DOMAIN = "42"
+# a realtime sim applies the newest command at the next tick; the planner's deadline leaves this
+# much of the period for publishing the command, its transport and the sim's wake-up
+DEADLINE_MARGIN = 0.005
+# the planner's per-episode times in /diagnostics that an episode record keeps (microseconds)
+PLANNER_TIMES = (
+    "decide_us_p50",
+    "decide_us_p95",
+    "publish_us_p95",
+    "frame_age_us_p50",
+    "frame_age_us_p95",
+)
 
 
 def prepare_environment(domain_id: int | None = None) -> None:
@@ -95,12 +107,14 @@ class GraphClient:
         self._lock = threading.Lock()
         self.steps: dict[int, list] = defaultdict(list)  # episode -> StepInfo
         self.ended: set[int] = set()
+        # stamp -> when the frame reached this process (its DDS reception time, system clock
+        # seconds: the latency does not include this client's own callback delays)
         self.image_arrival: dict[int, float] = {}
         # stamp -> (positions, velocities) of the ground truth: the task's success rule on
         # every frame, and the true reward of a sim that does not publish its reward
         # (publish_reward false, runs that learn from labels)
         self.truth: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        # stamp -> (arrival, method, evidence id, planner compute s)
+        # stamp -> (DDS reception time as image_arrival, method, evidence id, planner compute s)
         self.plans: dict[int, tuple[float, str, str, float]] = {}
         self.evidence = None
         # (arrival, stamp, method, evidence id, first action) of recent PlanInfo, for checks
@@ -134,9 +148,9 @@ class GraphClient:
         while self._running:
             self.executor.spin_once(timeout_sec=0.05)
 
-    def _on_image(self, msg) -> None:
+    def _on_image(self, msg, info) -> None:
         with self._lock:
-            self.image_arrival[stamp_ns(msg.header.stamp)] = time.monotonic()
+            self.image_arrival[stamp_ns(msg.header.stamp)] = info["received_timestamp"] / 1e9
 
     def _on_joints(self, msg) -> None:
         if len(msg.position) and len(msg.position) == len(msg.velocity):
@@ -161,12 +175,13 @@ class GraphClient:
         ctrl = task.actuation(variant, np.asarray(step.effort, dtype=float))
         return float(task.reward(*state, ctrl, variant)), solved
 
-    def _on_plan(self, msg) -> None:
+    def _on_plan(self, msg, info) -> None:
         now, stamp = time.monotonic(), stamp_ns(msg.header.stamp)
         first = msg.planned_actions[0] if len(msg.planned_actions) else float("nan")
+        received = info["received_timestamp"] / 1e9
         with self._lock:
             # the first answer per frame (a later latent-timeout zero reuses the last stamp)
-            self.plans.setdefault(stamp, (now, msg.method, msg.evidence_id, msg.compute_time))
+            self.plans.setdefault(stamp, (received, msg.method, msg.evidence_id, msg.compute_time))
             self.plan_log.append((now, stamp, msg.method, msg.evidence_id, float(first)))
 
     def _on_step(self, msg) -> None:
@@ -293,7 +308,7 @@ class GraphClient:
         after = self.fresh_diag("sim_bridge", after=ended_at)
         planner = self.fresh_diag("planner", after=ended_at, timeout=1.5)  # 1 Hz diagnostics
         planner_times = (
-            {k: int(planner[k]) for k in ("decide_us_p50", "decide_us_p95", "publish_us_p95")}
+            {k: int(planner[k]) for k in PLANNER_TIMES if k in planner}
             if planner.get("times_episode") == str(episode)
             else {}
         )
@@ -382,7 +397,13 @@ def print_episode(k: int, r: EpisodeRecord) -> None:
         f"  episode {k} (seed {r.seed}, {r.variant}): return {r.total:9.1f}  success "
         f"{str(r.success):5}  latency p50 {lat['p50']:.1f} ms p95 {lat['p95']:.1f} ms  "
         f"planner compute p95 {_percentiles(r.compute_ms)['p95']:.2f} ms (deciding "
-        f"{r.planner_times.get('decide_us_p95', float('nan')) / 1e3:.2f})  "
+        + f"{r.planner_times.get('decide_us_p95', float('nan')) / 1e3:.2f}"
+        + (
+            f", frame age p95 {r.planner_times['frame_age_us_p95'] / 1e3:.2f}"
+            if "frame_age_us_p95" in r.planner_times
+            else ""
+        )
+        + ")  "
         f"deadline misses {r.deadline_misses}  zero plans {r.zero_plans}  evidence "
         f"{','.join(r.evidence_ids) or '-'}" + (f"  LOST: {r.lost}" if r.lost else ""),
         flush=True,
@@ -528,6 +549,19 @@ def task_parameters(task: Task) -> dict[str, dict]:
     }
 
 
+def realtime_deadline(args, task: Task) -> float | None:
+    """The planner's deadline parameter: ``--deadline`` when given, else with ``--realtime``
+    the sim's period (the task's dt at the sim's realtime factor) minus DEADLINE_MARGIN; None
+    (the planner's default, off) in lockstep, which has no deadline."""
+    if getattr(args, "deadline", None) is not None:
+        return args.deadline
+    if not args.realtime:
+        return None
+    from sim_bridge.config import SimConfig
+
+    return max(0.0, task.dt / SimConfig.realtime_factor - DEADLINE_MARGIN)
+
+
 def control(args) -> int:
     """`dlgpd control`: the whole graph, K trials, recorded."""
     prepare_environment(args.domain_id)
@@ -572,6 +606,7 @@ def control(args) -> int:
             ("coast_steps", args.coast_steps),
             ("plan_budget", getattr(args, "plan_budget", None)),
             ("budget_quantile", args.budget_quantile),
+            ("deadline", realtime_deadline(args, task)),
             ("policy_file", str(Path(args.policy).resolve()) if args.policy else None),
         )
         if v is not None
