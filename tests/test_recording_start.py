@@ -83,6 +83,8 @@ def test_a_late_recorder_still_gets_the_first_frame(run_graph, ros_probe, tmp_pa
     stamps: dict[str, list[int]] = {}
     for m in read_messages(bag, set(SIM_TOPICS)):
         stamps.setdefault(m.topic, []).append(stamp_ns(m.data, m.msgtype))
+        # the publish time is the sender's (DDS source timestamp): sent before it was received
+        assert 0 < m.publish_time <= m.log_time, (m.topic, m.publish_time, m.log_time)
     dt_ns = 50_000_000
     for topic in SIM_TOPICS:
         got = sorted(stamps.get(topic, []))

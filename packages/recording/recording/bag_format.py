@@ -43,8 +43,11 @@ class TopicSpec:
 class BagMessage:
     topic: str
     msgtype: str
-    log_time: int
+    log_time: int  # when the recorder received it (ns, system clock)
     data: bytes
+    # when its publisher sent it (the DDS source timestamp, rosbag2's send time); bags
+    # recorded before the recorder kept it hold the log time here
+    publish_time: int = 0
 
 
 def qos_dict(

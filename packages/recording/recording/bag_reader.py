@@ -114,7 +114,15 @@ def read_messages(
         for schema, channel, message in source:
             if topics is None or channel.topic in topics:
                 msgtype = schema.name if schema is not None else ""
-                buffered.append(BagMessage(channel.topic, msgtype, message.log_time, message.data))
+                buffered.append(
+                    BagMessage(
+                        channel.topic,
+                        msgtype,
+                        message.log_time,
+                        message.data,
+                        message.publish_time,
+                    )
+                )
         buffered.sort(key=lambda m: m.log_time)
         yield from buffered
 

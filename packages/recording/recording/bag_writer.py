@@ -155,8 +155,15 @@ class BagWriter:
         )
         return opened.channels[topic]
 
-    def write(self, topic: str, data: bytes, log_time: int | None = None) -> None:
-        """Append one serialized message; ``log_time`` in ns (default: wall clock now)."""
+    def write(
+        self,
+        topic: str,
+        data: bytes,
+        log_time: int | None = None,
+        publish_time: int | None = None,
+    ) -> None:
+        """Append one serialized message; ``log_time`` (received) and ``publish_time`` (sent,
+        the DDS source timestamp) in ns, system clock (defaults: now, and the log time)."""
         if self._closed:
             raise BagError(f"bag {self.path} is closed")
         if topic not in self.topics:
@@ -167,7 +174,8 @@ class BagWriter:
         if self._open is None:
             self._open = self._new_file()
         channel = self._channel(self._open, topic)
-        self._open.writer.add_message(channel, t, bytes(data), t)
+        sent = t if publish_time is None else int(publish_time)
+        self._open.writer.add_message(channel, t, bytes(data), sent)
         self._open.stats.add(t)
         self.counts[topic] += 1
 

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import struct
 from collections import Counter
 from pathlib import Path
 
+import numpy as np
 import yaml
 
 from recording.bag import METADATA, FileReport, read_messages, topic_specs
@@ -13,6 +15,68 @@ from recording.types import typestore
 
 STEP_TYPE = "dlgpd_interfaces/msg/StepInfo"
 LABEL_TYPE = "dlgpd_interfaces/msg/SparseLabel"
+# the control chain of one frame, by the message types that carry its stamp: the sim's tick
+# (/clock), the frame, its latent and the plan answering it (PlanInfo follows the command)
+CHAIN = (
+    ("tick", "rosgraph_msgs/msg/Clock"),
+    ("image", "sensor_msgs/msg/Image"),
+    ("latent", "dlgpd_interfaces/msg/Latent"),
+    ("plan", "dlgpd_interfaces/msg/PlanInfo"),
+)
+
+
+def _cdr_stamp(data: bytes) -> int | None:
+    """The first builtin_interfaces/Time of a serialized message (a Header's stamp, or Clock's
+    clock) in ns; None when too short."""
+    if len(data) < 12:
+        return None
+    sec, nanosec = struct.unpack_from("<iI" if data[1] & 1 else ">iI", data, 4)
+    return sec * 1_000_000_000 + nanosec
+
+
+class _Chain:
+    """Per frame stamp, when each link of CHAIN was sent (MCAP publish times: the senders'
+    DDS source timestamps), for the latency table of `dlgpd bag info`."""
+
+    def __init__(self) -> None:
+        self.kinds = {msgtype: name for name, msgtype in CHAIN}
+        self.sent: dict[str, dict[int, int]] = {name: {} for name, _ in CHAIN}
+        self.senders_times = False  # a bag written before the recorder kept publish times
+
+    def add(self, m) -> None:
+        name = self.kinds.get(m.msgtype)
+        if name is None:
+            return
+        stamp = _cdr_stamp(m.data)
+        if stamp is not None:
+            self.sent[name].setdefault(stamp, m.publish_time)  # the first answer per frame
+            self.senders_times |= bool(m.publish_time) and m.publish_time != m.log_time
+
+    def summary(self) -> dict:
+        """p50 / p95 / max in ms of each link and of tick -> plan over the frames that have
+        the whole chain, and how many plans were sent more than one sim period after their
+        tick (a realtime sim's deadline misses; lockstep waits for them)."""
+        if not self.senders_times:
+            return {}
+        frames = sorted(set.intersection(*(set(v) for v in self.sent.values())))
+        if len(frames) < 2:
+            return {}
+        times = np.array([[self.sent[name][f] for name, _ in CHAIN] for f in frames], float)
+        links = {
+            f"{a}->{b}": times[:, i + 1] - times[:, i]
+            for i, ((a, _), (b, _)) in enumerate(zip(CHAIN[:-1], CHAIN[1:], strict=True))
+        } | {"tick->plan": times[:, -1] - times[:, 0]}
+        period = float(np.median(np.diff(np.array(frames, float))))
+        return {
+            "frames": len(frames),
+            "period_ms": period / 1e6,
+            "links_ms": {
+                k: {q: float(np.percentile(v, p)) / 1e6 for q, p in (("p50", 50), ("p95", 95))}
+                | {"max": float(v.max()) / 1e6}
+                for k, v in links.items()
+            },
+            "plans_after_one_period": int((links["tick->plan"] > period).sum()),
+        }
 
 
 def bag_info(path: str | Path) -> dict:
@@ -28,8 +92,10 @@ def bag_info(path: str | Path) -> dict:
     labels: dict[str, Counter] = {}  # label topic -> {"solved", "failed"} counts
     span: dict[int, list[int]] = {}  # file index -> [first, last] log time
     tasks: dict[str, set] = {}  # step topic -> "task/variant" of its episodes
+    chain = _Chain()
     for m in read_messages(bag, reports=reports):
         counts[m.topic] += 1
+        chain.add(m)
         file_span = span.setdefault(len(reports) - 1, [m.log_time, m.log_time])
         file_span[0], file_span[1] = min(file_span[0], m.log_time), max(file_span[1], m.log_time)
         first = m.log_time if first is None else min(first, m.log_time)
@@ -94,6 +160,7 @@ def bag_info(path: str | Path) -> dict:
             for topic, ids in episodes.items()
         },
         "labels": {topic: dict(c) for topic, c in labels.items()},
+        "latency": chain.summary(),
     }
 
 
@@ -134,6 +201,18 @@ def format_info(info: dict) -> str:
         lines.append(
             f"Labels ({topic}): {count.get('solved', 0)} solved, {count.get('failed', 0)} failed"
             + (f", {count['malformed']} malformed" if count.get("malformed") else "")
+        )
+    timing = info.get("latency")
+    if timing:
+        lines.append(
+            f"Latency ({timing['frames']} frames, from the senders' times; p50 / p95 / max):"
+        )
+        for link, q in timing["links_ms"].items():
+            lines.append(f"  {link:<14} {q['p50']:7.1f} {q['p95']:7.1f} {q['max']:7.1f} ms")
+        lines.append(
+            f"  plans sent more than one period ({timing['period_ms']:.0f} ms of sim time) "
+            f"after their tick: {timing['plans_after_one_period']} (realtime: too late for the "
+            "next tick)"
         )
     return "\n".join(lines)
 

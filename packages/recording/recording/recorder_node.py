@@ -164,13 +164,15 @@ class Recorder(TotalNode):
         self.get_logger().info(f"recording {len(specs)} topics to {self.bag}")
 
     def _callback(self, topic: str):
-        def on_message(data: bytes) -> None:
+        def on_message(data: bytes, info) -> None:
             try:
                 if topic not in self._qos_known:
                     self._qos_known.add(topic)
                     infos = self.get_publishers_info_by_topic(topic)
                     self.writer.set_offered_qos(topic, [qos_to_dict(i.qos_profile) for i in infos])
-                self.writer.write(topic, data, time.time_ns())
+                # log time: now (as rosbag2 records); publish time: when the publisher sent it
+                sent = info.get("source_timestamp") or None
+                self.writer.write(topic, data, time.time_ns(), sent)
                 self.counts[topic] += 1
                 if topic == self.progress_topic:
                     self._publish_progress(topic, data)

@@ -13,7 +13,7 @@ from rosbags.rosbag2 import Reader
 
 from recording.bag import BagError, BagWriter, TopicSpec, qos_dict, read_messages, recover
 from recording.dataset import load_episodes
-from recording.info import bag_info
+from recording.info import bag_info, format_info
 from recording.types import typestore
 
 IMAGE = "sensor_msgs/msg/Image"
@@ -190,3 +190,70 @@ def test_a_killed_bag_is_continued_in_a_new_split_file(tmp_path):
     assert info["files"][1]["continued_after_crash"] and info["files"][1]["gap_s"] > 0
     assert recover(bag).rewritten == []  # nothing left to repair; the record survives recover
     assert bag_info(bag)["recorder_restarts"] == 1
+
+
+def test_publish_times_are_kept_and_default_to_the_log_time(tmp_path):
+    """The recorder passes each message's DDS source timestamp as its MCAP publish time (what
+    rosbag2 records as the send time); readers get it back, recover keeps it."""
+    bag = tmp_path / "sent"
+    with BagWriter(bag, [TopicSpec("/camera/image_raw", IMAGE)]) as writer:
+        writer.write("/camera/image_raw", image_cdr(0), log_time=5_000, publish_time=4_200)
+        writer.write("/camera/image_raw", image_cdr(1), log_time=6_000)
+    messages = list(read_messages(bag))
+    assert [(m.log_time, m.publish_time) for m in messages] == [(5_000, 4_200), (6_000, 6_000)]
+    with Reader(bag) as reader:
+        assert reader.message_count == 2
+
+
+def test_bag_info_tables_the_control_chain_from_the_senders_times(tmp_path):
+    """Per frame: /clock tick -> image -> latent -> PlanInfo, by publish time; frames without
+    the whole chain are left out; a plan later than one period after its tick is counted."""
+    store = typestore()
+    Time = store.types["builtin_interfaces/msg/Time"]
+    Header = store.types["std_msgs/msg/Header"]
+    Clock = store.types["rosgraph_msgs/msg/Clock"]
+    Latent = store.types["dlgpd_interfaces/msg/Latent"]
+    PlanInfo = store.types["dlgpd_interfaces/msg/PlanInfo"]
+    kinds = {
+        "/clock": "rosgraph_msgs/msg/Clock",
+        "/camera/image_raw": IMAGE,
+        "/latent": "dlgpd_interfaces/msg/Latent",
+        "/planner/info": "dlgpd_interfaces/msg/PlanInfo",
+    }
+    ms, period = 1_000_000, 50_000_000
+    bag = tmp_path / "chain"
+    with BagWriter(bag, [TopicSpec(t, k) for t, k in kinds.items()]) as writer:
+        for k in range(20):
+            stamp = Time(sec=k // 20, nanosec=(k % 20) * period)
+            header = Header(stamp=stamp, frame_id="")
+            tick = 10**12 + k * period
+            plan_at = 60 * ms if k == 7 else 40 * ms  # frame 7 is answered late
+            msgs = [
+                ("/clock", Clock(clock=stamp), 0),
+                ("/camera/image_raw", None, 2 * ms),
+                (
+                    "/latent",
+                    Latent(header, np.zeros(1, np.float32), np.ones(1, np.float32), "m", 0, k),
+                    10 * ms,
+                ),
+                (
+                    "/planner/info",
+                    PlanInfo(header, "cem", 0.0, 0.03, "e", np.zeros(1), 1),
+                    plan_at,
+                ),
+            ]
+            for topic, msg, after in msgs[: 3 if k == 19 else 4]:  # frame 19: no plan
+                data = image_cdr(k) if msg is None else store.serialize_cdr(msg, kinds[topic])
+                writer.write(topic, data, log_time=tick + after + ms, publish_time=tick + after)
+    latency = bag_info(bag)["latency"]
+    assert latency["frames"] == 19 and latency["period_ms"] == 50.0
+    links = latency["links_ms"]
+    assert links["tick->image"]["p50"] == 2.0 and links["image->latent"]["max"] == 8.0
+    assert links["latent->plan"]["p50"] == 30.0 and links["tick->plan"]["max"] == 60.0
+    assert latency["plans_after_one_period"] == 1
+    assert "tick->plan" in format_info(bag_info(bag))
+    with BagWriter(tmp_path / "old", [TopicSpec("/clock", kinds["/clock"])]) as writer:
+        writer.write(
+            "/clock", store.serialize_cdr(Clock(clock=Time(sec=0, nanosec=0)), kinds["/clock"]), 5
+        )
+    assert bag_info(tmp_path / "old")["latency"] == {}  # no senders' times: no table
