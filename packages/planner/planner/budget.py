@@ -65,7 +65,9 @@ class Deadline:
     source timestamp, system clock, ns); ``budget`` gives a plan at most ``deadline`` seconds
     from that tick minus the frame's age, never less than ``floor`` (the optimisers then run
     their one iteration: a late frame is answered as fast as the planner can). A frame whose
-    tick was not heard keeps the plan budget. Ticks of the newest ``keep`` frames are kept."""
+    tick was not heard (or came without a source timestamp) keeps the plan budget; a tick
+    stamped later than now (the sender's clock ahead of the planner's) counts as age 0. Ticks of
+    the newest ``keep`` frames are kept."""
 
     def __init__(self, deadline: float, floor: float = 1e-3, keep: int = 64) -> None:
         if not deadline > 0 or not floor > 0 or keep < 1:
@@ -76,6 +78,8 @@ class Deadline:
         self.unknown = 0  # latents whose tick was not heard
 
     def tick(self, stamp_ns: int, published_ns: int) -> None:
+        if published_ns <= 0:  # a middleware that gives no source timestamp: nothing known
+            return
         self._ticks[stamp_ns] = published_ns
         if len(self._ticks) > self.keep:
             for key in sorted(self._ticks)[: len(self._ticks) - self.keep]:
@@ -90,7 +94,7 @@ class Deadline:
         if published is None:
             self.unknown += 1
             return budget, None
-        age = (now_ns - published) / 1e9
+        age = max(0.0, (now_ns - published) / 1e9)  # a sender's clock ahead of ours: 0
         left = self.deadline - age
         if budget is not None and left >= budget:
             return budget, age

@@ -113,6 +113,9 @@ def test_a_frame_whose_tick_was_not_heard_keeps_the_plan_budget_and_is_counted()
         deadline.tick(k, 1_000 + k)
     assert deadline.budget(3, 10**12, 0.035) == (0.035, None)  # pruned: only the newest 4
     assert deadline.budget(6, 1_006, 0.035) == (0.035, 0.0)
-    assert deadline.unknown == 1
+    assert deadline.budget(9, 1_000, 0.035) == (0.035, 0.0)  # tick "in the future": age 0
+    deadline.tick(42, 0)  # no source timestamp: not a tick
+    assert deadline.budget(42, 10**12, 0.035) == (0.035, None)
+    assert deadline.unknown == 2
     with pytest.raises(ValueError):
         Deadline(0.0)
