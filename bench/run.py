@@ -424,6 +424,18 @@ def _control_run(tmp: Path, name: str, extra: list[str], episodes: int, env: dic
     return json.loads(out.read_text())
 
 
+def _chain(record: dict, bag: Path) -> dict:
+    """Where a control run's time went: the planner's frame ages (tick to plan start) and the
+    bag's per-frame chain from the senders' times (`dlgpd bag info`)."""
+    from recording.info import bag_info
+
+    ages = [e.get("planner_times_us", {}) for e in record["episodes"]]
+    return {
+        "frame_age_us_p95": max((a.get("frame_age_us_p95", -1) for a in ages), default=-1),
+        "chain_ms": bag_info(bag).get("latency", {}),
+    }
+
+
 def bench_live_methods(episodes: int = 3) -> dict:
     """Real-time control latency, deadline misses and returns of each planning method (50
     rollouts of standard evidence, the live graph at 20 Hz)."""
@@ -454,7 +466,7 @@ def bench_live_methods(episodes: int = 3) -> dict:
             "decide_us_p95": max(
                 e.get("planner_times_us", {}).get("decide_us_p95", -1) for e in r["episodes"]
             ),
-        }
+        } | _chain(r, tmp / f"bag_{method}")
         print(f"  {method}: {out[method]}", flush=True)
     shutil.rmtree(tmp, ignore_errors=True)
     return out | {
