@@ -189,8 +189,9 @@ def _process_with(argument: str) -> int:
 
 
 def test_a_stalled_recorder_paces_the_lockstep_sim_and_loses_nothing(tmp_path):
-    """The recorder frozen for 8 s (~2400 frames of an unpaced lockstep run, beyond every queue
-    depth): the sim holds its frames until the recorder catches up; the bag is complete."""
+    """The recorder frozen for at least 8 s (~2400 frames of an unpaced lockstep run on a fast
+    machine, beyond every queue depth) and until the sim holds its frames: the sim waits until
+    the recorder catches up; the bag is complete."""
     import os
     import signal
 
@@ -209,16 +210,23 @@ def test_a_stalled_recorder_paces_the_lockstep_sim_and_loses_nothing(tmp_path):
             assert time.monotonic() < deadline, "the bag did not grow"
             time.sleep(0.05)
         recorder = _process_with(params)
+        sim_log = tmp_path / "logs" / "stalled" / "sim_bridge.log"
         os.kill(recorder, signal.SIGSTOP)
-        time.sleep(8.0)
+        # frozen until the sim says it holds its frames (it warns after 5 s of holding; a slow
+        # machine takes longer to get recorder_lag_max frames ahead), at least 8 s
+        stopped = time.monotonic()
+        while time.monotonic() - stopped < 8.0 or "waiting for the recorder" not in (
+            sim_log.read_text() if sim_log.exists() else ""
+        ):
+            assert time.monotonic() - stopped < 60, "the sim never held its frames"
+            time.sleep(0.1)
         os.kill(recorder, signal.SIGCONT)
         out, _ = run.communicate(timeout=180)
     finally:
         run.kill()
     assert run.returncode == 0, out
     assert "150 episodes, 4200 transitions" in out and "warning" not in out, out
-    sim_log = (tmp_path / "logs" / "stalled" / "sim_bridge.log").read_text()
-    assert "waiting for the recorder" in sim_log
+    assert "waiting for the recorder" in sim_log.read_text()
     dataset = load_episodes(bag)
     # A frame unanswered for command_timeout (CPU starved while the recorder drains its
     # backlog) is published again and skipped by the loader as a repeat; nothing else may be.
