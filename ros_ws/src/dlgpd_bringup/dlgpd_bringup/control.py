@@ -237,11 +237,18 @@ class GraphClient:
         )
 
     def wait_ready(
-        self, timeout: float, alive=lambda: None, evidence: bool = True, labeller: bool = False
+        self,
+        timeout: float,
+        alive=lambda: None,
+        evidence: bool = True,
+        labeller: bool = False,
+        recorder: bool = False,
     ) -> None:
         """Until the sim, encoder, planner and gp_dynamics are connected and planning is possible
         (``evidence`` False: a graph without gp_dynamics, a D2E policy's; ``labeller``: and a
-        labeller node is on the graph, ``labeller_ready``)."""
+        labeller node is on the graph, ``labeller_ready``; ``recorder``: and the recorder hears
+        the latents and plans - the lockstep sim waits for it on its own topics only, so on a
+        slow machine a short episode could end before the recorder matched the planner)."""
         deadline = time.monotonic() + timeout
         while True:
             alive()
@@ -257,6 +264,11 @@ class GraphClient:
                     and planner.get("evidence_id", "") == self.evidence.evidence_id
                 )
                 and (not labeller or self.labeller_ready())
+                and (
+                    not recorder
+                    or "recorder" in self._subscribers("planner/info")
+                    and "recorder" in self._subscribers("latent")
+                )
             )
             if ready:
                 time.sleep(0.5)  # seen from here; give the nodes' own endpoints time to match
@@ -680,7 +692,7 @@ def control(args) -> int:
     code = 0
     try:
         client = GraphClient(args.namespace or spec.namespace)
-        client.wait_ready(args.start_timeout, alive, evidence=not d2e)
+        client.wait_ready(args.start_timeout, alive, evidence=not d2e, recorder=True)
         if labeller == "keyboard":  # a person labels from another terminal
             print(
                 f"control: waiting for a labeller: run `ROS_DOMAIN_ID="
