@@ -13,6 +13,7 @@ Writing: ``recording.bag_writer``; reading (also of files a killed writer left w
 from __future__ import annotations
 
 import os
+import struct
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,6 +38,15 @@ class TopicSpec:
     name: str
     msgtype: str
     offered_qos_profiles: tuple[dict, ...] = ()
+
+
+def header_stamp(data: bytes) -> tuple[int, int]:
+    """(sec, nanosec) of a serialized stamped message: its CDR starts with the encapsulation
+    (byte 1: 1 = little endian) and then the std_msgs/Header's stamp (or, for
+    rosgraph_msgs/Clock, its clock)."""
+    if len(data) < 12:
+        raise ValueError(f"{len(data)} bytes are too short for a stamped message")
+    return struct.unpack_from("<iI" if data[1] & 1 else ">iI", data, 4)
 
 
 @dataclass(frozen=True)

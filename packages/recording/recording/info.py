@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import struct
 from collections import Counter
 from pathlib import Path
 
@@ -10,7 +9,7 @@ import numpy as np
 import yaml
 
 from recording.bag import METADATA, FileReport, read_messages, topic_specs
-from recording.bag_format import read_custom_data
+from recording.bag_format import header_stamp, read_custom_data
 from recording.types import typestore
 
 STEP_TYPE = "dlgpd_interfaces/msg/StepInfo"
@@ -23,15 +22,6 @@ CHAIN = (
     ("latent", "dlgpd_interfaces/msg/Latent"),
     ("plan", "dlgpd_interfaces/msg/PlanInfo"),
 )
-
-
-def _cdr_stamp(data: bytes) -> int | None:
-    """The first builtin_interfaces/Time of a serialized message (a Header's stamp, or Clock's
-    clock) in ns; None when too short."""
-    if len(data) < 12:
-        return None
-    sec, nanosec = struct.unpack_from("<iI" if data[1] & 1 else ">iI", data, 4)
-    return sec * 1_000_000_000 + nanosec
 
 
 class _Chain:
@@ -47,10 +37,13 @@ class _Chain:
         name = self.kinds.get(m.msgtype)
         if name is None:
             return
-        stamp = _cdr_stamp(m.data)
-        if stamp is not None:
-            self.sent[name].setdefault(stamp, m.publish_time)  # the first answer per frame
-            self.senders_times |= bool(m.publish_time) and m.publish_time != m.log_time
+        try:
+            sec, nanosec = header_stamp(m.data)
+        except ValueError:  # too short to carry a stamp: not part of any frame's chain
+            return
+        # the first answer per frame
+        self.sent[name].setdefault(sec * 1_000_000_000 + nanosec, m.publish_time)
+        self.senders_times |= bool(m.publish_time) and m.publish_time != m.log_time
 
     def summary(self) -> dict:
         """p50 / p95 / max in ms of each link and of tick -> plan over the frames that have

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import importlib
 import os
-import struct
 import time
 from collections import Counter
 from dataclasses import dataclass
@@ -18,6 +17,7 @@ from dlgpd_common.ros_params import declare_config
 from dlgpd_common.spin import spin_node
 from dlgpd_common.total import TotalNode
 from recording.bag import BagWriter, TopicSpec
+from recording.bag_format import header_stamp
 
 DEFAULT_TOPICS = (
     "camera/image_raw:sensor_msgs/msg/Image",
@@ -75,14 +75,6 @@ DESCRIPTIONS = {
     "progress_of": "after each message of this topic is written, its header stamp is published "
     "on ~/progress (std_msgs/Header; a lockstep sim_bridge waits on it) ('' = no progress)",
 }
-
-
-def header_stamp(data: bytes) -> tuple[int, int]:
-    """(sec, nanosec) of a serialized stamped message: its CDR starts with the encapsulation
-    (byte 1: 1 = little endian) and then the std_msgs/Header's stamp."""
-    if len(data) < 12:
-        raise ValueError(f"{len(data)} bytes are too short for a stamped message")
-    return struct.unpack_from("<iI" if data[1] & 1 else ">iI", data, 4)
 
 
 def message_class(msgtype: str):
