@@ -9,6 +9,7 @@
   service for 50 and 200 rollouts; ROS-free plan time of the sparse and exact posteriors.
 
 - methods: ROS-free ms per plan of cem, ilqr and cem_ilqr (live settings, 50 rollouts).
+- live_methods: each planning method in the live graph at 20 Hz (latency, misses, frame ages).
 - play: `dlgpd bag play` arrival-time error p95 at rate 1 and the highest sustained image rate.
 
 - recipe_study (opt-in, hours): issue 15's training study, tools/recipe_study.sh over the fresh
@@ -16,7 +17,7 @@
 - recipe_confirm (opt-in, hours): its confirmation, the default recipe on train_s94/s95.
 
 Usage: python bench/run.py [explore] [render] [recorder] [train] [control] [methods]
-[recipe_study] [recipe_confirm] (default: all but the two studies)
+[live_methods] [play] [recipe_study] [recipe_confirm] (default: all but the two studies)
 """
 
 from __future__ import annotations
@@ -647,6 +648,25 @@ def bench_play(seconds: float = 20.0, rates=(1, 5, 10, 25, 50, 100, 200)) -> dic
 
 
 def main(argv: list[str]) -> int:
+    benches = {
+        "render": bench_render,
+        "explore": bench_explore,
+        "recorder": bench_recorder,
+        "train": bench_train,
+        "control": bench_control,
+        "methods": bench_methods,
+        "live_methods": bench_live_methods,
+        "play": bench_play,
+        "recipe_study": bench_recipe_study,
+        "recipe_confirm": bench_recipe_confirm,
+    }
+    if any(a in ("-h", "--help") for a in argv):
+        print(__doc__)
+        return 0
+    unknown = [a for a in argv if a not in benches]
+    if unknown:
+        print(f"bench: unknown benchmark(s) {', '.join(unknown)}; known: {', '.join(benches)}")
+        return 2
     wanted = argv or [
         "explore",
         "render",
@@ -665,18 +685,7 @@ def main(argv: list[str]) -> int:
     }
     for name in wanted:
         print(f"bench {name} ...", flush=True)
-        results[name] = {
-            "render": bench_render,
-            "explore": bench_explore,
-            "recorder": bench_recorder,
-            "train": bench_train,
-            "control": bench_control,
-            "methods": bench_methods,
-            "live_methods": bench_live_methods,
-            "play": bench_play,
-            "recipe_study": bench_recipe_study,
-            "recipe_confirm": bench_recipe_confirm,
-        }[name]()
+        results[name] = benches[name]()
         print(json.dumps(results[name], indent=2), flush=True)
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(results, indent=2))

@@ -74,7 +74,6 @@ class Deadline:
             raise ValueError("deadline > 0, floor > 0 and keep >= 1 required")
         self.deadline, self.floor, self.keep = deadline, floor, keep
         self._ticks: dict[int, int] = {}
-        self.cuts = 0  # plans given less than their plan budget
         self.unknown = 0  # latents whose tick was not heard
 
     def tick(self, stamp_ns: int, published_ns: int) -> None:
@@ -89,7 +88,8 @@ class Deadline:
         self, stamp_ns: int, now_ns: int, budget: float | None
     ) -> tuple[float | None, float | None]:
         """(this plan's budget, the frame's age in seconds, None when its tick is unknown);
-        ``budget`` is the plan budget (None: unlimited)."""
+        ``budget`` is the plan budget (None: unlimited). Whether the plan was cut is the
+        controller's to count: a latent answered with zero was not planned."""
         published = self._ticks.get(stamp_ns)
         if published is None:
             self.unknown += 1
@@ -98,5 +98,4 @@ class Deadline:
         left = self.deadline - age
         if budget is not None and left >= budget:
             return budget, age
-        self.cuts += 1
         return max(self.floor, left), age

@@ -169,6 +169,8 @@ class Controller:
             self.counters["plan_budget_margin_us"] = round(self.planner.budget.margin * 1e6)
         self.counters["plans"] += 1
         self.counters[f"plans_{method}"] += 1
+        if budget is not None and (self.plan_budget is None or budget < self.plan_budget):
+            self.counters["plans_cut_by_deadline"] += 1  # given less than the plan budget
         return Decision(
             plan.actions[0].copy(),
             method,

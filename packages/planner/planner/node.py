@@ -303,7 +303,7 @@ class Planner(TotalNode):
         values = dict(sorted(self.controller.counters.items()))
         values["evidence_id"] = snapshot.evidence_id if snapshot else ""
         if self._deadline is not None:
-            values["plans_cut_by_deadline"] = self._deadline.cuts
+            values.setdefault("plans_cut_by_deadline", 0)
             values["latents_without_tick"] = self._deadline.unknown
         episode, decide, publish, ages = self._times
         if decide:  # this episode's: the decision alone, and publishing command and PlanInfo

@@ -97,14 +97,13 @@ def test_a_late_frame_gets_what_is_left_of_its_deadline():
     deadline.tick(5_000_000_000, tick)
     # 8 ms old: 37 ms are left, more than the plan budget
     assert deadline.budget(5_000_000_000, tick + 8_000_000, 0.035) == (0.035, 0.008)
-    assert deadline.cuts == 0
     budget, age = deadline.budget(5_000_000_000, tick + 20_000_000, 0.035)  # 25 ms left
     assert budget == pytest.approx(0.025) and age == pytest.approx(0.020)
     # past the deadline: the floor (the optimisers then run their one iteration)
     assert deadline.budget(5_000_000_000, tick + 60_000_000, 0.035)[0] == 0.001
     # an unlimited plan budget is bounded by the deadline too
     assert deadline.budget(5_000_000_000, tick + 5_000_000, None)[0] == pytest.approx(0.040)
-    assert deadline.cuts == 3 and deadline.unknown == 0
+    assert deadline.unknown == 0
 
 
 def test_a_frame_whose_tick_was_not_heard_keeps_the_plan_budget_and_is_counted():

@@ -145,3 +145,16 @@ def test_ilqr_on_gp_means_uses_exact_jacobians():
     q = model.linearize(np.stack([x[0, :3].numpy()] * 2), x[:1, 3:].numpy())
     h = np.block([[q.lxx[0], q.lux[0].T], [q.lux[0], q.luu[0]]])
     assert np.all(np.linalg.eigvalsh(h) >= 1e-4 - 1e-9)  # positive definite cost model
+
+
+def test_only_plans_given_less_than_the_plan_budget_count_as_cut_by_the_deadline():
+    c = Controller(CEM_SMALL, 1, dynamics_timeout=1.0, plan_budget=0.035)
+    c.act(np.zeros(3), 0, 0, 0.0, budget=0.001)  # no snapshot yet: answered with zero
+    assert c.counters["plans_cut_by_deadline"] == 0
+    c.on_snapshot(Snapshot("ev1", fused(0.0)), 0.0)
+    c.on_heartbeat("ev1", 0.0)
+    assert c.act(np.zeros(3), 0, 1, 0.1, budget=0.035).method == "cem"  # the whole budget
+    assert c.counters["plans_cut_by_deadline"] == 0
+    assert c.act(np.zeros(3), 0, 2, 0.1, budget=0.010).method == "cem"
+    assert c.act(np.array([np.nan, 0, 0]), 0, 3, 0.1, budget=0.010).method == "zero"
+    assert c.counters["plans_cut_by_deadline"] == 1 and c.counters["plans"] == 2
