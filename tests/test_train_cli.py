@@ -162,7 +162,11 @@ def test_retries_train_the_next_seed_while_unfit_and_keep_the_best(tmp_path, ros
     best = min(
         attempts,
         key=lambda a: margin(
-            a["latent_rmse"], a["image_mae"], a["reward_rmse"], a["decision_error"]
+            a["latent_rmse"],
+            a["image_mae"],
+            a["reward_rmse"],
+            a["decision_error"],
+            a["reward_aliasing"],
         ),
     )
     assert record["checkpoint_id"] == best["checkpoint_id"] and record["seed"] == best["seed"]

@@ -20,7 +20,7 @@ for seed in $seeds; do  # every bag's seed 0 first: a stopped study still covers
     if [ ! -f "$model/model.json" ]; then
       ./dlgpd train --bags "$bag" --out "$model" --seed "$seed" --force "$@" > "$out/$run.train.log" 2>&1
     fi
-    if ! grep -q '"decision_error"' "$model/model.json"; then  # trained before the rule had it
+    if ! grep -q '"reward_aliasing"' "$model/model.json"; then  # trained before the rule had it
       ./dlgpd judge --model "$model" --verdict-set --write > "$out/$run.judge.log" 2>&1 \
         || [ $? -eq 1 ]  # 1: judged unfit; anything else is an error
     fi
@@ -57,6 +57,7 @@ for model in sorted(glob.glob(f"{out}/models/*/model.json")):
         "image_mae_h10": round(fit["image_mae"], 4),
         "reward_rmse_spreads": None if fit.get("reward_rmse") is None else round(fit["reward_rmse"], 3),
         "decision_error": None if fit.get("decision_error") is None else round(fit["decision_error"], 3),
+        "reward_aliasing": None if fit.get("reward_aliasing") is None else round(fit["reward_aliasing"], 5),
         "chosen_epoch": (record["validation"].get("selection") or {}).get("chosen_epoch"),
         "successes": sum(e["success"] for e in eps),
         "trials": len(eps),
@@ -69,11 +70,11 @@ summary = {
     "verdict_agrees": sum(r["fit"] == (r in good) for r in rows),
 }
 json.dump(summary, open(f"{out}/summary.json", "w"), indent=1)
-print("| run | minutes (attempts) | latent RMSE h10 | image MAE h10 | reward RMSE (spreads) | decision error | verdict | epoch kept | swing-ups | mean return |")
-print("|---|---|---|---|---|---|---|---|---|---|")
+print("| run | minutes (attempts) | latent RMSE h10 | image MAE h10 | reward RMSE (spreads) | decision error | reward aliasing | verdict | epoch kept | swing-ups | mean return |")
+print("|---|---|---|---|---|---|---|---|---|---|---|")
 for r in rows:
     print(f"| {r['run']} | {r['train_minutes']} ({r['attempts']}) | {r['latent_rmse_h10']} | {r['image_mae_h10']} | "
-          f"{r['reward_rmse_spreads']} | {r['decision_error']} | {'fit' if r['fit'] else 'NOT FIT'} | {r['chosen_epoch']} | {r['successes']}/{r['trials']} | "
+          f"{r['reward_rmse_spreads']} | {r['decision_error']} | {r['reward_aliasing']} | {'fit' if r['fit'] else 'NOT FIT'} | {r['chosen_epoch']} | {r['successes']}/{r['trials']} | "
           f"{r['mean_return']} |")
 print(f"{len(good)}/{len(rows)} runs swing up >= 8/9; the verdict agrees on {summary['verdict_agrees']}/{len(rows)}")
 PY

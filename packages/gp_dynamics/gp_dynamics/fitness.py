@@ -76,13 +76,31 @@ MAX_REWARD_RMSE = 0.15
 # differences of recorded action sequences from similar observations, in units of their true
 # spread; records that carry it (from 2026-12-21) are judged by it instead of the reward RMSE
 MAX_DECISION_ERROR = 0.5
+# the reward aliasing (``training.reward_aliasing``): the fraction of latent-neighbour pairs of
+# observations whose recorded rewards are more than ``training.ALIAS_GAP`` reward spreads apart;
+# records that carry it (from 2026-12-22) are judged by it, with the looser drift limits below
+# (a code that crosses itself raises the drift everywhere; where it crosses is what matters)
+MAX_REWARD_ALIASING = 0.0005
+ALIAS_MAX_LATENT_RMSE = 0.45
+ALIAS_MAX_DECISION_ERROR = 0.6
 VERDICT_EPISODES = 150
 RULE = (
+    f"open-loop prediction of up to {VERDICT_EPISODES} recorded episodes outside the GP "
+    f"evidence at the validation horizon: normalised latent RMSE <= {ALIAS_MAX_LATENT_RMSE}, "
+    f"decoded-image MAE <= {MAX_IMAGE_MAE} and the planner-decision error (predicted minus "
+    "recorded return differences of action sequences from similar observations) <= "
+    f"{ALIAS_MAX_DECISION_ERROR} x the recorded differences' spread; and at most "
+    f"{MAX_REWARD_ALIASING:.2%} of the observations' latent-neighbour pairs (other episodes) "
+    "with recorded rewards more than 1.5 reward spreads apart (reward aliasing)"
+)
+# Records with the decision error but without the aliasing (trained 2026-12-21..22).
+DECISION_RULE = (
     f"open-loop prediction of up to {VERDICT_EPISODES} recorded episodes outside the GP "
     f"evidence at the validation horizon: normalised latent RMSE <= {MAX_LATENT_RMSE}, "
     f"decoded-image MAE <= {MAX_IMAGE_MAE} and the planner-decision error (predicted minus "
     "recorded return differences of action sequences from similar observations) <= "
-    f"{MAX_DECISION_ERROR} x the recorded differences' spread"
+    f"{MAX_DECISION_ERROR} x the recorded differences' spread (a record without the reward "
+    "aliasing: `dlgpd judge --verdict-set --write` judges it by today's rule)"
 )
 # Records without the decision error (trained 2026-12-17..21): the reward's drift instead.
 REWARD_RULE = (
@@ -107,11 +125,19 @@ def margin(
     image_mae: float,
     reward_rmse: float | None = None,
     decision_error: float | None = None,
+    reward_aliasing: float | None = None,
 ) -> float:
     """The verdict's worst normalised number: the largest of each over its limit (<= 1: fit;
-    lower is better); the decision error's when known, else the reward's (in reward spreads)
-    when known. Checkpoint selection and candidates rank by latent and image; ``--retries``
-    by all three."""
+    lower is better); with the reward aliasing and the decision error known, today's rule's
+    four; the decision error's when known, else the reward's (in reward spreads) when known.
+    Checkpoint selection and candidates rank by latent and image; ``--retries`` by all."""
+    if reward_aliasing is not None and decision_error is not None:
+        return max(
+            latent_rmse / ALIAS_MAX_LATENT_RMSE,
+            image_mae / MAX_IMAGE_MAE,
+            decision_error / ALIAS_MAX_DECISION_ERROR,
+            reward_aliasing / MAX_REWARD_ALIASING,
+        )
     worst = max(latent_rmse / MAX_LATENT_RMSE, image_mae / MAX_IMAGE_MAE)
     if decision_error is not None:
         return max(worst, decision_error / MAX_DECISION_ERROR)
@@ -138,6 +164,8 @@ class Verdict:
     max_latent_rmse: float = MAX_LATENT_RMSE
     reward_rmse: float | None = None  # open-loop, in rewards' standard deviations (if known)
     decision_error: float | None = None  # training.decision_error (if known; then it rules)
+    reward_aliasing: float | None = None  # training.reward_aliasing (if known; then it rules)
+    max_decision_error: float = MAX_DECISION_ERROR
 
     def as_dict(self) -> dict:
         return asdict(self) | {"reasons": list(self.reasons)}
@@ -151,8 +179,13 @@ class Verdict:
         if self.decision_error is not None:
             numbers += (
                 f", decision error h{self.horizon} {self.decision_error:.3f} (max "
-                f"{MAX_DECISION_ERROR})"
+                f"{self.max_decision_error})"
             )
+            if self.reward_aliasing is not None:
+                numbers += (
+                    f", reward aliasing {self.reward_aliasing:.3%} of latent-neighbour pairs "
+                    f"(max {MAX_REWARD_ALIASING:.2%})"
+                )
             if self.reward_rmse is not None:
                 numbers += f", reward RMSE {self.reward_rmse:.3f} reward spreads (not judged)"
         elif self.reward_rmse is not None:
@@ -208,15 +241,23 @@ def plateau_summary(plateau: dict) -> str:
 def judge_record(judged: dict) -> Verdict:
     """The verdict on a verdict-set or ``dlgpd judge`` record (``training.validate``'s keys);
     the reward is judged when the record has the rewards' spread (``reward_std``)."""
-    decision = judged.get("decision_error")
+    decision, aliasing = judged.get("decision_error"), judged.get("reward_aliasing")
+    if decision is not None and aliasing is not None:
+        rule, limits = RULE, (ALIAS_MAX_LATENT_RMSE, ALIAS_MAX_DECISION_ERROR)
+    else:
+        rule = DECISION_RULE if decision is not None else REWARD_RULE
+        limits, aliasing = (MAX_LATENT_RMSE, MAX_DECISION_ERROR), None
     return judge(
         judged["latent_rmse"][-1],
         judged["image_mae"][-1],
         judged["horizon"],
-        rule=RULE if decision is not None else REWARD_RULE,
+        limits[0],
+        rule,
         reward_rmse=(judged.get("reward_rmse_open_loop") or [None])[-1],
         reward_std=judged.get("reward_std"),
         decision_error=decision,
+        max_decision=limits[1],
+        reward_aliasing=aliasing,
     )
 
 
@@ -229,24 +270,37 @@ def judge(
     reward_rmse: float | None = None,
     reward_std: float | None = None,
     decision_error: float | None = None,
+    max_decision: float = MAX_DECISION_ERROR,
+    reward_aliasing: float | None = None,
 ) -> Verdict:
     """The verdict on one set's open-loop numbers at ``horizon``: with ``decision_error``, it
-    judges the planner's decisions; else the reward's drift when both ``reward_rmse`` and the
-    judged rewards' ``reward_std`` are given (the rule of 2026-12-17..21)."""
+    judges the planner's decisions (and with ``reward_aliasing`` the code's aliases); else the
+    reward's drift when both ``reward_rmse`` and the judged rewards' ``reward_std`` are given
+    (the rule of 2026-12-17..21)."""
     latent, image = float(latent), float(image)
     reasons = []
+    if reward_aliasing is not None:
+        reward_aliasing = float(reward_aliasing)
+        if not reward_aliasing <= MAX_REWARD_ALIASING:
+            reasons.append(
+                f"the latent code aliases states of very different reward "
+                f"({reward_aliasing:.3%} > {MAX_REWARD_ALIASING:.2%} of latent-neighbour pairs "
+                "have recorded rewards more than 1.5 reward spreads apart: one code for, e.g., "
+                "a hanging and a nearly upright pole): the planner cannot tell them apart; "
+                "retrain (another --seed)"
+            )
     reward = None
     if reward_rmse is not None and reward_std is not None:
         reward = float(reward_rmse) / max(float(reward_std), 1e-9)
     if decision_error is not None:
         decision_error = float(decision_error)
-        if not decision_error <= MAX_DECISION_ERROR:
+        if not decision_error <= max_decision:
             reasons.append(
                 f"the model misjudges the planner's choices (decision error "
-                f"{decision_error:.3f} > {MAX_DECISION_ERROR}: its predicted return differences "
+                f"{decision_error:.3f} > {max_decision}: its predicted return differences "
                 f"between recorded {horizon}-step action sequences from similar observations "
-                "are off by more than half their true spread): the planner would pick by "
-                "rewards the model invents; retrain"
+                f"are off by more than {max_decision} x their true spread): the planner would "
+                "pick by rewards the model invents; retrain"
             )
     elif reward is not None:
         if not reward <= MAX_REWARD_RMSE:
@@ -275,6 +329,8 @@ def judge(
         max_latent,
         reward,
         decision_error,
+        reward_aliasing,
+        max_decision,
     )
 
 

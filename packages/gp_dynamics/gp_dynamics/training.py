@@ -872,7 +872,11 @@ def validate(
         val_set.actions.reshape(-1, model.action_dim).double(),
     )
     reward_err = one_step_reward.double() - val_set.rewards.reshape(-1).double()
-    decided = decision_error(dynamics, val_set, truth, horizon) if decisions else {}
+    decided = (
+        decision_error(dynamics, val_set, truth, horizon) | reward_aliasing(val_set, truth)
+        if decisions
+        else {}
+    )
     return decided | {
         "state_r2": state_decodability(truth, val_set),
         "episodes": e,
@@ -888,7 +892,15 @@ def validate(
     }
 
 
-DECISION_KEYS = ("decision_error", "decision_pairs", "decision_segments", "return_diff_std")
+DECISION_KEYS = (
+    "decision_error",
+    "decision_pairs",
+    "decision_segments",
+    "return_diff_std",
+    "reward_aliasing",
+    "alias_pairs",
+    "alias_gap_max",
+)
 DECISION_NEIGHBOURS = 5  # pairs per segment (``decision_error``)
 DECISION_POOL = 4  # the start observations are average-pooled by this for the neighbour search
 
@@ -930,12 +942,7 @@ def decision_error(
     k = min(DECISION_NEIGHBOURS, len(image) - int((episode == 0).sum()))
     if k < 1:
         return {}
-    neighbours = []
-    for rows in torch.arange(len(image)).split(1024):  # bounded memory for large sets
-        d = torch.cdist(image[rows], image)
-        d[episode[rows][:, None] == episode[None, :]] = float("inf")
-        neighbours.append(d.topk(k, largest=False).indices)
-    j = torch.cat(neighbours).reshape(-1)
+    j = other_episode_neighbours(image, episode, k).reshape(-1)
     i = torch.arange(len(image)).repeat_interleave(k)
     true_diff = actual[i] - actual[j]
     error = (predicted[i] - predicted[j]) - true_diff
@@ -945,6 +952,50 @@ def decision_error(
         "decision_pairs": len(i),
         "decision_segments": len(image),
         "return_diff_std": spread,
+    }
+
+
+def other_episode_neighbours(x: torch.Tensor, episode: torch.Tensor, k: int) -> torch.Tensor:
+    """Indices ``N x k`` of each row's ``k`` nearest rows of ``x`` ``N x F`` (Euclidean) among
+    those of other episodes (``episode``: ``N`` labels)."""
+    neighbours = []
+    for rows in torch.arange(len(x)).split(1024):  # bounded memory for large sets
+        d = torch.cdist(x[rows], x)
+        d[episode[rows][:, None] == episode[None, :]] = float("inf")
+        neighbours.append(d.topk(k, largest=False).indices)
+    return torch.cat(neighbours)
+
+
+ALIAS_NEIGHBOURS = 5  # latent neighbours per observation (``reward_aliasing``)
+ALIAS_GAP = 1.5  # a pair's recorded rewards this many reward spreads apart is an alias
+
+
+@torch.no_grad()
+def reward_aliasing(val_set: Rollouts, truth: torch.Tensor) -> dict:
+    """Does the latent code give one code to observations the task rewards very differently?
+
+    A planner cannot tell apart two states that share a code; where one of them is a start
+    (hanging) and the other nearly solved (a position code that crosses itself there), it
+    believes it is done and holds still. Each observation with a recorded reward is paired with
+    its ``ALIAS_NEIGHBOURS`` nearest encoder means among *other* episodes' observations; a pair
+    whose recorded rewards differ by more than ``ALIAS_GAP`` reward spreads is an alias (no
+    model of the reward can fit both). ``reward_aliasing``: the fraction of pairs that are;
+    ``alias_gap_max``: the largest gap, in reward spreads. Images, rewards and the encoder
+    only: no dynamics, no simulator. ``truth``: encoder means ``E x (T+1) x latent``.
+    """
+    e, t = val_set.rewards.shape
+    if e < 2:
+        return {}
+    z = truth[:, :t].reshape(e * t, -1).double()
+    reward = val_set.rewards.reshape(-1).double()
+    episode = torch.arange(e).repeat_interleave(t)
+    k = min(ALIAS_NEIGHBOURS, len(z) - t)
+    j = other_episode_neighbours(z, episode, k)
+    gap = (reward[:, None] - reward[j]).abs() / max(float(reward.std()), 1e-9)
+    return {
+        "reward_aliasing": float((gap > ALIAS_GAP).double().mean()),
+        "alias_pairs": int(gap.numel()),
+        "alias_gap_max": float(gap.max()),
     }
 
 

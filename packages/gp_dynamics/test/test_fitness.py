@@ -5,10 +5,14 @@ from pathlib import Path
 
 import pytest
 from gp_dynamics.fitness import (
+    ALIAS_MAX_DECISION_ERROR,
+    ALIAS_MAX_LATENT_RMSE,
+    DECISION_RULE,
     LEGACY_MAX_LATENT_RMSE,
     MAX_DECISION_ERROR,
     MAX_IMAGE_MAE,
     MAX_LATENT_RMSE,
+    MAX_REWARD_ALIASING,
     MAX_REWARD_RMSE,
     REWARD_RULE,
     RULE,
@@ -169,8 +173,13 @@ def test_the_decision_error_replaces_the_reward_drift_when_known(
     assert old.rule == REWARD_RULE and old.decision_error is None
     assert old.fit is (latent <= 0.3 and reward / 4.1 <= MAX_REWARD_RMSE)
     judged["decision_error"] = decision
-    v = verdict(validation)
-    assert v.rule == RULE and v.decision_error == pytest.approx(decision) and v.fit is fit
+    v = verdict(validation)  # a record from before the reward aliasing: the decision rule
+    assert (
+        v.rule == DECISION_RULE
+        and v.reward_aliasing is None
+        and v.decision_error == pytest.approx(decision)
+        and v.fit is fit
+    )
     assert fit is (latent <= MAX_LATENT_RMSE and decision <= MAX_DECISION_ERROR)
     assert ("misjudges the planner's choices" in " ".join(v.reasons)) is (
         decision > MAX_DECISION_ERROR
@@ -219,3 +228,90 @@ def test_the_decision_error_sees_rewards_that_do_not_belong_to_the_actions(evide
     reordered = judged.subset([2, 0, 3, 1])
     shuffled = decision_error(dynamics, reordered, encoded(reordered), 10)
     assert shuffled["decision_error"] == pytest.approx(right["decision_error"], rel=1e-9)
+
+
+@pytest.mark.parametrize(
+    ("latent", "image", "decision", "aliasing", "fit"),
+    [  # verdict sets rebuilt by `dlgpd judge --verdict-set` (2026-12-22; shipped: --bags)
+        (0.080, 0.0078, 0.134, 0.0, True),  # the shipped model on bags/pendulum_evidence
+        (0.411, 0.0172, 0.542, 0.0, True),  # train_s95 seed 3: 9/9 (NOT FIT by the decision rule)
+        (0.128, 0.0112, 0.534, 0.00143, False),  # train_s91 seed 1: 2/9, hanging = upright
+        (0.155, 0.0106, 0.672, 0.0, False),  # train_s91 seed 3 (its aliasing not measured): 6/9
+        (0.500, 0.0100, 0.200, 0.0, False),  # a drift past the looser limit still fails
+        (0.100, 0.0300, 0.200, 0.0, False),  # images off alone is enough
+    ],
+)
+def test_the_reward_aliasing_rules_with_looser_drift_limits_when_known(
+    latent, image, decision, aliasing, fit
+):
+    validation = _validation(latent, image)
+    judged = validation["verdict_set"]
+    judged |= {"decision_error": decision, "reward_aliasing": aliasing}
+    v = verdict(validation)
+    assert v.rule == RULE and v.reward_aliasing == pytest.approx(aliasing) and v.fit is fit
+    assert v.max_latent_rmse == ALIAS_MAX_LATENT_RMSE
+    assert v.max_decision_error == ALIAS_MAX_DECISION_ERROR
+    assert fit is (
+        latent <= ALIAS_MAX_LATENT_RMSE
+        and image <= MAX_IMAGE_MAE
+        and decision <= ALIAS_MAX_DECISION_ERROR
+        and aliasing <= MAX_REWARD_ALIASING
+    )
+    assert ("aliases states of very different reward" in " ".join(v.reasons)) is (
+        aliasing > MAX_REWARD_ALIASING
+    )
+    assert "reward aliasing" in v.summary()
+    assert recorded_verdict({"judgements": [judged]}).fit is fit
+    ranked = margin(latent, image, None, decision, aliasing)
+    assert (ranked <= 1) is fit
+
+
+def test_reward_aliasing_counts_pairs_of_one_code_with_far_apart_rewards():
+    """Synthetic: 20 episodes of 10 steps; a code that keeps the two reward levels apart has no
+    aliases, one that maps half of the low-reward states onto the high ones has many."""
+    import torch
+    from gp_dynamics.data import Rollouts
+    from gp_dynamics.training import ALIAS_NEIGHBOURS, reward_aliasing
+
+    e, t = 20, 10
+    g = torch.Generator().manual_seed(0)
+    low = torch.arange(e) % 2 == 0  # even episodes hang (reward -9), odd ones are up (-0.1)
+    rewards = torch.where(low[:, None], -9.0, -0.1).expand(e, t).clone()
+    code = torch.where(low[:, None], 3.0, 0.0).expand(e, t + 1).clone()
+    truth = torch.stack([code, torch.rand(e, t + 1, generator=g)], -1)
+    rollouts = Rollouts(
+        torch.zeros(e, t + 2, 3, 2, 2),
+        torch.zeros(e, t, 1),
+        rewards,
+        torch.zeros(e, t + 2, 2),
+        ["standard"] * e,
+        [],
+    )
+    apart = reward_aliasing(rollouts, truth)
+    assert apart["reward_aliasing"] == 0.0 and apart["alias_pairs"] == e * t * ALIAS_NEIGHBOURS
+    crossed = truth.clone()
+    crossed[::4, :, 0] = 0.0  # every other hanging episode gets the upright code
+    aliased = reward_aliasing(rollouts, crossed)
+    assert aliased["reward_aliasing"] > 0.1 and aliased["alias_gap_max"] > 1.5
+
+
+def test_recorded_rewards_have_few_aliases_under_the_shipped_model_and_shifted_ones_many(
+    evidence_bags,
+):
+    """The shipped model's codes of 8 recorded episodes: few pairs alias their own rewards
+    (8 episodes are sparse: some nearest codes of other episodes are other states; the verdict
+    judges 150), many alias the same rewards moved to other episodes."""
+    import dataclasses
+
+    from gp_dynamics.data import load_rollouts
+    from gp_dynamics.model import load_model
+    from gp_dynamics.training import reward_aliasing
+
+    model = load_model(REPO / "models" / "pendulum").model
+    rollouts = load_rollouts([evidence_bags["standard"]], model.network.resolution)
+    obs = rollouts.observations(slice(None))
+    truth = model.encode_mean(obs.flatten(0, 1)).reshape(*obs.shape[:2], -1).detach()
+    own = reward_aliasing(rollouts, truth)
+    moved = dataclasses.replace(rollouts, rewards=rollouts.rewards.roll(1, 0))
+    assert own["reward_aliasing"] < 0.05
+    assert reward_aliasing(moved, truth)["reward_aliasing"] > 5 * own["reward_aliasing"]

@@ -105,6 +105,11 @@ def run_judge(args: argparse.Namespace) -> int:
         if "decision_error" in v
         else ""
     )
+    if "reward_aliasing" in v:
+        decision += (
+            f"; reward aliasing {v['reward_aliasing']:.5f} of {v['alias_pairs']} latent-neighbour "
+            f"pairs (largest gap {v['alias_gap_max']:.2f} reward spreads)"
+        )
     print(
         f"judge: {args.model} ({loaded.checkpoint_id}) on {v['episodes']} episodes of "
         f"{where}, GP evidence {v['evidence_rollouts']} rollouts: "

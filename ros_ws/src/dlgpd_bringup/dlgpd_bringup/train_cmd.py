@@ -267,6 +267,7 @@ def _train_with_retries(args) -> None:
                 a[2]["fitness"]["image_mae"],
                 a[2]["fitness"].get("reward_rmse"),
                 a[2]["fitness"].get("decision_error"),
+                a[2]["fitness"].get("reward_aliasing"),
             ),
         ),
     )
@@ -282,6 +283,7 @@ def _train_with_retries(args) -> None:
             "image_mae": r["fitness"]["image_mae"],
             "reward_rmse": r["fitness"].get("reward_rmse"),
             "decision_error": r["fitness"].get("decision_error"),
+            "reward_aliasing": r["fitness"].get("reward_aliasing"),
             "minutes": round(r["duration_s"] / 60, 2),
             "stopped_on_plateau": bool(
                 ((r.get("validation") or {}).get("plateau_check") or {}).get("stuck")
