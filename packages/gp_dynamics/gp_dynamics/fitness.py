@@ -59,6 +59,23 @@ reward rule (``REWARD_RULE``) until re-judged. The test: all four swing up 9/9, 
 (0.118-0.150) and one not (``train_s95`` seed 3: latent 0.411 and decision 0.542, another
 figure-eight code) - a wrong NOT FIT again, by both limits; no model this rule judged fit has
 failed so far.
+
+From 2026-12-22 the verdict also asks where such a code crosses itself
+(``training.reward_aliasing``): each observation's nearest encoder means among other episodes'
+observations should have similar recorded rewards; a pair more than 1.5 reward spreads apart is
+one code for two states the task tells apart, and at most ``MAX_REWARD_ALIASING`` of the pairs
+may be such aliases. Ground truth shows what it catches: ``train_s91`` seed 1 (2/9, re-trained
+to the same checkpoint) codes the hanging pole at rest (-150 deg) like the pole at rest 34 deg
+from upright (its planner thinks it is nearly done and holds still), 0.143 % of its pairs;
+``train_s95`` seed 3 (9/9) has none - its open-loop drift, which failed both limits above, is
+largest from the top at 6.5 rad/s, a state a swing-up never plans through - and neither has
+the shipped model. Records that carry the aliasing are judged by it, with the drift limits
+loosened to ``ALIAS_MAX_LATENT_RMSE`` and ``ALIAS_MAX_DECISION_ERROR`` (a self-crossing code
+raises the drift everywhere; the aliasing says whether the crossing matters); older records keep
+the decision rule (``DECISION_RULE``). Set after seeing these models, like every limit before
+it: the next runs are its test. It is density-dependent: on 8 episodes the shipped model's own
+rewards alias 1.3 % of the pairs (nearest codes of other episodes are then other states), so it
+needs the verdict set's 150 episodes (``dlgpd judge --bags`` says when it got fewer).
 """
 
 from __future__ import annotations
