@@ -126,6 +126,29 @@ def test_dataset_shapes_and_rewards_match_ground_truth(explore_bag):
     assert all(frames_differ)
 
 
+def test_a_bag_still_being_recorded_trains_on_its_complete_episodes_and_says_so(
+    explore_bag, tmp_path
+):
+    """A bag read while its recorder is still writing (no footer, no metadata.yaml yet) gives
+    the complete episodes so far; the rollouts name the unfinished file and count the cut
+    episode, so ``dlgpd train`` can warn instead of silently training on a fraction."""
+    from gp_dynamics.data import load_rollouts
+
+    (source,) = Path(explore_bag).glob("*.mcap")
+    partial = tmp_path / "recording"
+    partial.mkdir()
+    data = source.read_bytes()
+    (partial / source.name).write_bytes(data[: int(len(data) * 0.7)])
+    rollouts = load_rollouts([partial], 32)
+    assert 1 <= rollouts.episodes < 3
+    assert rollouts.unfinished == [str(partial / source.name)]
+    assert rollouts.dropped["files_without_footer"] == 1
+    assert rollouts.dropped["episode_without_end"] == 1  # the episode the cut fell in
+    whole = load_rollouts([explore_bag], 32)
+    assert whole.episodes == 3 and whole.unfinished == []
+    assert "files_without_footer" not in whole.dropped
+
+
 def test_bag_info_reports_episodes(explore_bag):
     result = subprocess.run(
         [str(REPO / "dlgpd"), "bag", "info", str(explore_bag)],

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -29,8 +30,9 @@ class Rollouts:
     states: torch.Tensor
     variants: list[str]
     sources: list[str]
-    dropped: dict = field(default_factory=dict)  # what windowing left out (from_episodes)
+    dropped: dict = field(default_factory=dict)  # what windowing and the bags left out
     source_episodes: int = 0  # recorded episodes the rollouts were cut from
+    unfinished: list[str] = field(default_factory=list)  # .mcap files read without footer
 
     @property
     def episodes(self) -> int:
@@ -58,6 +60,7 @@ class Rollouts:
             self.sources,
             self.dropped,
             self.source_episodes,
+            self.unfinished,
         )
 
 
@@ -148,19 +151,33 @@ def load_rollouts(
     window: int = WINDOW,
 ) -> Rollouts:
     """Rollouts of ``window`` transitions from the complete episodes of ``bags`` (in order), at
-    most ``max_rollouts`` of them (0 = all). Exploration, control and labelled bags all work."""
+    most ``max_rollouts`` of them (0 = all). Exploration, control and labelled bags all work.
+
+    ``dropped`` adds what the bags left out (incomplete episodes and damaged messages, by reason;
+    not the repeated frames, copies of kept ones)
+    to the windowing's counts, and ``unfinished`` names the files read without their footer (a
+    bag still being recorded holds only its complete episodes so far)."""
     episodes: list[Episode] = []
     pieces = 0
+    skipped: Counter[str] = Counter()
+    unfinished: list[str] = []
     for bag in bags:
         data = load_episodes(bag)
         for e in data.episodes:
             if e.task != task:
                 raise BagError(f"bag {bag} holds task {e.task!r}, expected {task!r}")
         episodes.extend(data.episodes)
+        skipped.update(data.skipped)
+        unfinished.extend(data.unfinished)
         pieces += sum(e.transitions // window for e in data.episodes)
         if max_rollouts and pieces >= max_rollouts:
             break
     rollouts = from_episodes(episodes, resolution, [str(b) for b in bags], window)
+    del skipped["repeated_frames"]  # a lockstep sim's re-sent frame: a copy of one kept
+    rollouts.dropped.update(sorted((k, v) for k, v in skipped.items() if v))
+    if unfinished:
+        rollouts.dropped["files_without_footer"] = len(unfinished)
+    rollouts.unfinished = unfinished
     if max_rollouts and rollouts.episodes > max_rollouts:
         return rollouts.subset(list(range(max_rollouts)))
     return rollouts

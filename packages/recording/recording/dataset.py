@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from recording.bag import BagError, read_messages, topic_specs
+from recording.bag import BagError, FileReport, read_messages, topic_specs
 from recording.types import typestore
 
 IMAGE_TOPIC = "camera/image_raw"
@@ -64,6 +64,9 @@ class Episode:
 class Dataset:
     episodes: list[Episode] = field(default_factory=list)
     skipped: Counter[str] = field(default_factory=Counter)
+    # .mcap files read without their footer: a bag still being recorded, or a killed recorder's
+    # (their complete chunks are read; ``dlgpd bag recover`` repairs them)
+    unfinished: list[str] = field(default_factory=list)
 
     @property
     def transitions(self) -> int:
@@ -120,7 +123,8 @@ def load_episodes(path: str | Path, namespace: str | None = None) -> Dataset:
     dataset = Dataset()
     ambiguous: set[int] = set()
     wanted = set(topics.values()) | {t for t in (joints, label_topic) if t}
-    for m in read_messages(path, topics=wanted):
+    reports: list[FileReport] = []
+    for m in read_messages(path, topics=wanted, reports=reports):
         try:
             msg = store.deserialize_cdr(m.data, m.msgtype)
         except Exception:  # noqa: BLE001 (a damaged message is skipped and counted)
@@ -166,6 +170,7 @@ def load_episodes(path: str | Path, namespace: str | None = None) -> Dataset:
             dataset.episodes.append(episode)
     if labels:  # labels of frames outside every complete episode
         dataset.skipped["labels_without_frame"] += len(labels)
+    dataset.unfinished = [r.path for r in reports if not r.complete]
     return dataset
 
 

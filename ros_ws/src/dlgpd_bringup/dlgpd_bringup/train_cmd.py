@@ -362,6 +362,15 @@ def _train_one(args) -> None:
         file=sys.stderr,
         flush=True,
     )
+    if rollouts.unfinished:
+        print(
+            f"train: WARNING: {len(rollouts.unfinished)} file(s) have no MCAP footer "
+            f"({', '.join(rollouts.unfinished)}): a bag still being recorded, or one whose "
+            "recorder was killed; training on the complete episodes they hold so far (`dlgpd "
+            "bag recover BAG` repairs a killed recorder's bag; wait for a recording to finish)",
+            file=sys.stderr,
+            flush=True,
+        )
     update, bar = _progress(config.epochs)
     model, logs, validation = train(
         rollouts,
