@@ -94,10 +94,13 @@ MAX_REWARD_RMSE = 0.15
 # spread; records that carry it (from 2026-12-21) are judged by it instead of the reward RMSE
 MAX_DECISION_ERROR = 0.5
 # the reward aliasing (``training.reward_aliasing``): the fraction of latent-neighbour pairs of
-# observations whose recorded rewards are more than ``training.ALIAS_GAP`` reward spreads apart;
-# records that carry it (from 2026-12-22) are judged by it, with the looser drift limits below
-# (a code that crosses itself raises the drift everywhere; where it crosses is what matters)
+# observations (each one's ALIAS_NEIGHBOURS nearest among other episodes') whose recorded rewards
+# are more than ALIAS_GAP reward spreads apart; records that carry it (from 2026-12-22) are
+# judged by it, with the looser drift limits below (a code that crosses itself raises the drift
+# everywhere; where it crosses is what matters)
 MAX_REWARD_ALIASING = 0.0005
+ALIAS_NEIGHBOURS = 5
+ALIAS_GAP = 1.5
 ALIAS_MAX_LATENT_RMSE = 0.45
 ALIAS_MAX_DECISION_ERROR = 0.6
 VERDICT_EPISODES = 150
@@ -108,7 +111,7 @@ RULE = (
     "recorded return differences of action sequences from similar observations) <= "
     f"{ALIAS_MAX_DECISION_ERROR} x the recorded differences' spread; and at most "
     f"{MAX_REWARD_ALIASING:.2%} of the observations' latent-neighbour pairs (other episodes) "
-    "with recorded rewards more than 1.5 reward spreads apart (reward aliasing)"
+    f"with recorded rewards more than {ALIAS_GAP} reward spreads apart (reward aliasing)"
 )
 # Records with the decision error but without the aliasing (trained 2026-12-21..22).
 DECISION_RULE = (
@@ -302,9 +305,9 @@ def judge(
             reasons.append(
                 f"the latent code aliases states of very different reward "
                 f"({reward_aliasing:.3%} > {MAX_REWARD_ALIASING:.2%} of latent-neighbour pairs "
-                "have recorded rewards more than 1.5 reward spreads apart: one code for, e.g., "
-                "a hanging and a nearly upright pole): the planner cannot tell them apart; "
-                "retrain (another --seed)"
+                f"have recorded rewards more than {ALIAS_GAP} reward spreads apart: one code "
+                "for, e.g., a hanging and a nearly upright pole): the planner cannot tell them "
+                "apart; retrain (another --seed)"
             )
     reward = None
     if reward_rmse is not None and reward_std is not None:

@@ -29,7 +29,13 @@ from torch.nn import functional as F
 
 from gp_dynamics.data import Rollouts
 from gp_dynamics.evidence import build_evidence, encode_rollouts
-from gp_dynamics.fitness import VERDICT_EPISODES, margin, plateau_summary
+from gp_dynamics.fitness import (
+    ALIAS_GAP,
+    ALIAS_NEIGHBOURS,
+    VERDICT_EPISODES,
+    margin,
+    plateau_summary,
+)
 from gp_dynamics.gps import enforce_noise_floor, hyperparameters, snr_penalty
 from gp_dynamics.model import DLGPDModel, Dynamics
 from gp_dynamics.posterior import MEAN_IDENTITY, GPHyper, GPPosterior
@@ -964,10 +970,6 @@ def other_episode_neighbours(x: torch.Tensor, episode: torch.Tensor, k: int) -> 
         d[episode[rows][:, None] == episode[None, :]] = float("inf")
         neighbours.append(d.topk(k, largest=False).indices)
     return torch.cat(neighbours)
-
-
-ALIAS_NEIGHBOURS = 5  # latent neighbours per observation (``reward_aliasing``)
-ALIAS_GAP = 1.5  # a pair's recorded rewards this many reward spreads apart is an alias
 
 
 @torch.no_grad()

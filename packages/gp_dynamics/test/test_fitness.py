@@ -271,7 +271,8 @@ def test_reward_aliasing_counts_pairs_of_one_code_with_far_apart_rewards():
     aliases, one that maps half of the low-reward states onto the high ones has many."""
     import torch
     from gp_dynamics.data import Rollouts
-    from gp_dynamics.training import ALIAS_NEIGHBOURS, reward_aliasing
+    from gp_dynamics.fitness import ALIAS_NEIGHBOURS
+    from gp_dynamics.training import reward_aliasing
 
     e, t = 20, 10
     g = torch.Generator().manual_seed(0)
