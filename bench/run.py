@@ -15,9 +15,12 @@
 - recipe_study (opt-in, hours): issue 15's training study, tools/recipe_study.sh over the fresh
   training bags x STUDY_SEEDS (default 0-4) with the candidate recipe.
 - recipe_confirm (opt-in, hours): its confirmation, the default recipe on train_s94/s95.
+- recipe_aliasing (opt-in, hours): the reward-aliasing verdict's test, the default recipe on
+  train_s97/s98 (recorded after the rule was set).
 
 Usage: python bench/run.py [explore] [render] [recorder] [train] [control] [methods]
-[live_methods] [play] [recipe_study] [recipe_confirm] (default: all but the two studies)
+[live_methods] [play] [recipe_study] [recipe_confirm] [recipe_aliasing] (default: all but the
+studies)
 """
 
 from __future__ import annotations
@@ -287,6 +290,8 @@ STUDY_EVAL = {
 # the confirmation (README "Training"): the default recipe, frozen, on bags recorded for it
 CONFIRM_BAGS = "bags/train_s94 bags/train_s95"
 CONFIRM_EVAL = STUDY_EVAL | {"EVIDENCE": "bags/confirm_evidence"}
+# the reward-aliasing verdict's test (README "Fitness verdict"): bags recorded after it was set
+ALIASING_BAGS = "bags/train_s97 bags/train_s98"
 
 
 def _study(name: str, bags: str, recipe: list[str], evaluation: dict) -> dict:
@@ -317,6 +322,10 @@ def bench_recipe_study() -> dict:
 
 def bench_recipe_confirm() -> dict:
     return _study("recipe_confirm", CONFIRM_BAGS, [], CONFIRM_EVAL)
+
+
+def bench_recipe_aliasing() -> dict:
+    return _study("recipe_aliasing", ALIASING_BAGS, [], CONFIRM_EVAL)
 
 
 def _plan_times(sizes: list[int]) -> dict:
@@ -659,6 +668,7 @@ def main(argv: list[str]) -> int:
         "play": bench_play,
         "recipe_study": bench_recipe_study,
         "recipe_confirm": bench_recipe_confirm,
+        "recipe_aliasing": bench_recipe_aliasing,
     }
     if any(a in ("-h", "--help") for a in argv):
         print(__doc__)

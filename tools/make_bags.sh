@@ -36,6 +36,7 @@ explore train_s94 500 94 standard
 explore train_s95 500 95 standard
 explore confirm_evidence 200 96 standard  # its evaluation pool
 explore train_s97 500 97 standard  # the reward-aliasing rule's test runs (2026-12-22)
+explore train_s98 500 98 standard
 # SOLAR labels (README "Sparse labels"): exploration + goal images labelled by the scripted judge
 ! wants labels_s51 || [ -f bags/labels_s51/metadata.yaml ] || ./dlgpd explore --bag bags/labels_s51 --episodes 200 --seed 51 --goal-images 200
 # more tasks (issue 10; README "Tasks"): training data and a separate evidence pool each
