@@ -153,10 +153,10 @@ def load_rollouts(
     """Rollouts of ``window`` transitions from the complete episodes of ``bags`` (in order), at
     most ``max_rollouts`` of them (0 = all). Exploration, control and labelled bags all work.
 
-    ``dropped`` adds what the bags left out (incomplete episodes and damaged messages, by reason;
-    not the repeated frames, copies of kept ones)
-    to the windowing's counts, and ``unfinished`` names the files read without their footer (a
-    bag still being recorded holds only its complete episodes so far)."""
+    ``dropped`` adds to the windowing's counts what the bags left out (incomplete episodes and
+    damaged messages, by reason; not repeated frames, which are copies of kept ones), and
+    ``unfinished`` names the files read without their footer (a bag still being recorded holds
+    only its complete episodes so far)."""
     episodes: list[Episode] = []
     pieces = 0
     skipped: Counter[str] = Counter()

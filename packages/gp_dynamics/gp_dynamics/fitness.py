@@ -140,6 +140,16 @@ LEGACY_RULE = (
 )
 
 
+def drift_limits(
+    decision_error: float | None, reward_aliasing: float | None
+) -> tuple[float, float]:
+    """(latent RMSE limit, decision-error limit) of the rule a record is judged by: the looser
+    ones where both the decision error and the reward aliasing are known (today's rule)."""
+    if decision_error is not None and reward_aliasing is not None:
+        return ALIAS_MAX_LATENT_RMSE, ALIAS_MAX_DECISION_ERROR
+    return MAX_LATENT_RMSE, MAX_DECISION_ERROR
+
+
 def margin(
     latent_rmse: float,
     image_mae: float,
@@ -151,16 +161,13 @@ def margin(
     lower is better); with the reward aliasing and the decision error known, today's rule's
     four; the decision error's when known, else the reward's (in reward spreads) when known.
     Checkpoint selection and candidates rank by latent and image; ``--retries`` by all."""
-    if reward_aliasing is not None and decision_error is not None:
-        return max(
-            latent_rmse / ALIAS_MAX_LATENT_RMSE,
-            image_mae / MAX_IMAGE_MAE,
-            decision_error / ALIAS_MAX_DECISION_ERROR,
-            reward_aliasing / MAX_REWARD_ALIASING,
-        )
-    worst = max(latent_rmse / MAX_LATENT_RMSE, image_mae / MAX_IMAGE_MAE)
+    max_latent, max_decision = drift_limits(decision_error, reward_aliasing)
+    worst = max(latent_rmse / max_latent, image_mae / MAX_IMAGE_MAE)
     if decision_error is not None:
-        return max(worst, decision_error / MAX_DECISION_ERROR)
+        worst = max(worst, decision_error / max_decision)
+        if reward_aliasing is not None:
+            worst = max(worst, reward_aliasing / MAX_REWARD_ALIASING)
+        return worst
     return worst if reward_rmse is None else max(worst, reward_rmse / MAX_REWARD_RMSE)
 
 
@@ -262,21 +269,20 @@ def judge_record(judged: dict) -> Verdict:
     """The verdict on a verdict-set or ``dlgpd judge`` record (``training.validate``'s keys);
     the reward is judged when the record has the rewards' spread (``reward_std``)."""
     decision, aliasing = judged.get("decision_error"), judged.get("reward_aliasing")
-    if decision is not None and aliasing is not None:
-        rule, limits = RULE, (ALIAS_MAX_LATENT_RMSE, ALIAS_MAX_DECISION_ERROR)
-    else:
-        rule = DECISION_RULE if decision is not None else REWARD_RULE
-        limits, aliasing = (MAX_LATENT_RMSE, MAX_DECISION_ERROR), None
+    if decision is None:
+        aliasing = None  # judged with the decision error only
+    rule = RULE if aliasing is not None else DECISION_RULE if decision is not None else REWARD_RULE
+    max_latent, max_decision = drift_limits(decision, aliasing)
     return judge(
         judged["latent_rmse"][-1],
         judged["image_mae"][-1],
         judged["horizon"],
-        limits[0],
+        max_latent,
         rule,
         reward_rmse=(judged.get("reward_rmse_open_loop") or [None])[-1],
         reward_std=judged.get("reward_std"),
         decision_error=decision,
-        max_decision=limits[1],
+        max_decision=max_decision,
         reward_aliasing=aliasing,
     )
 
