@@ -157,6 +157,14 @@ def test_swap_during_an_episode_and_failed_swaps(evidence_bags, run_graph, clien
     assert all(p[3] == new for p in log if p[0] > swapped_at + 0.2)
     assert episode.evidence_ids == [old, new]
     assert client.evidence.evidence_id == new
+    # a bag still being recorded (no MCAP footer yet): its complete episodes, with a warning
+    (source,) = (root / "explore_standard").glob("*.mcap")
+    (root / "still_recording").mkdir(exist_ok=True)
+    data = source.read_bytes()
+    (root / "still_recording" / source.name).write_bytes(data[: int(len(data) * 0.6)])
+    partial = client.swap(["still_recording"], 8, "both")
+    assert partial.success and "WARNING" in partial.message, partial.message
+    assert f"{source.name}): a bag still being recorded" in partial.message, partial.message
 
 
 def test_encoder_drops_malformed_images_and_keeps_running(run_graph, ros_probe):

@@ -85,6 +85,7 @@ def test_tiny_train_and_evaluate_end_to_end(tmp_path, ros_domain):
     assert len(data["episodes"]) == 1 and len(data["episodes"][0]["rewards"]) == 10
     assert data["cem"]["noise_beta"] == 0.0 and data["cem"]["candidates"] == 100
     assert data["cem"]["horizon"] == PlannerConfig().horizon  # --cem fast: the live planner's
+    assert data["evidence"]["files_without_footer"] == [] and "MCAP footer" not in result.stderr
     assert data["successes"] in (0, 1) and data["mean_return"] == data["episodes"][0]["return"]
     # method policy: an actor-critic learned in imagination on these GPs, then run by evaluate
     policy = tmp_path / "policy"

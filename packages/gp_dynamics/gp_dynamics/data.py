@@ -64,6 +64,19 @@ class Rollouts:
         )
 
 
+def unfinished_note(rollouts: Rollouts) -> str:
+    """What to tell a user whose rollouts came partly from files without an MCAP footer ("" if
+    none did): one note for every command and node that reads bags."""
+    if not rollouts.unfinished:
+        return ""
+    return (
+        f"{len(rollouts.unfinished)} file(s) have no MCAP footer "
+        f"({', '.join(rollouts.unfinished)}): a bag still being recorded, or one whose recorder "
+        "was killed; only the complete episodes they hold so far are used (`dlgpd bag recover "
+        "BAG` repairs a killed recorder's bag; wait for a recording to finish)"
+    )
+
+
 def bag_digest(path: str | Path) -> str:
     """sha256 over the bag's .mcap files (name + content), for training records."""
     h = hashlib.sha256()

@@ -52,7 +52,9 @@ class GPDynamicsNode(TotalNode):
         torch.set_num_threads(self.config.threads)
         self.loaded = load_model(self.config.model)
         self.store = EvidenceStore(self.loaded, self.config)
-        self.counters = Counter(swaps_succeeded=0, swaps_failed=0, growths=0)
+        self.counters = Counter(
+            swaps_succeeded=0, swaps_failed=0, growths=0, versions_from_unfinished_bags=0
+        )
         self.snapshot_pub = self.create_publisher(DynamicsSnapshot, "~/snapshot", LATCHED)
         self.evidence_pub = self.create_publisher(EvidenceInfo, "~/evidence", LATCHED)
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
@@ -71,6 +73,7 @@ class GPDynamicsNode(TotalNode):
                 f"{version.evidence.transitions} transitions, evidence {version.evidence_id} "
                 f"({self.config.posterior} posterior, built in {version.seconds:.2f} s)"
             )
+            self._warn(version)
             self._publish(version)
         except SwapError as exc:
             log.error(
@@ -176,9 +179,18 @@ class GPDynamicsNode(TotalNode):
                 else ""
             )
             + f" (was {old.evidence_id if old else 'none'})"
+            + self._warn(version)
         )
         self.get_logger().info(f"swap: {response.message} in {response.seconds:.2f} s")
         return response
+
+    def _warn(self, version) -> str:
+        """``version``'s note as a message suffix, logged and counted ("" without a note)."""
+        if not version.note:
+            return ""
+        self.counters["versions_from_unfinished_bags"] += 1
+        self.get_logger().warning(f"evidence {version.evidence_id}: {version.note}")
+        return f"; WARNING: {version.note}"
 
     def _grow(self, bag_paths: list[str], max_rollouts: int, response=None):
         """Append bags' rollouts, or (no bags) the live episodes collected since last time."""
@@ -205,6 +217,7 @@ class GPDynamicsNode(TotalNode):
             f"({'live episodes ' + ','.join(str(x.episode) for x in live) if live else bag_paths}), "
             f"evicted {evicted} oldest transitions; now {e.rollouts} rollouts, {e.transitions} "
             f"transitions of {list(e.variants)} (was {old.evidence_id if old else 'none'})"
+            + self._warn(version)
         )
         self.get_logger().info(f"growth: {message} in {time.monotonic() - started:.2f} s")
         if response is None:

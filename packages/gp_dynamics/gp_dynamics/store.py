@@ -17,7 +17,7 @@ from pathlib import Path
 
 import torch
 
-from gp_dynamics.data import Rollouts, load_rollouts, select_rollouts
+from gp_dynamics.data import Rollouts, load_rollouts, select_rollouts, unfinished_note
 from gp_dynamics.evidence import (
     Evidence,
     _digest,
@@ -177,6 +177,7 @@ class EvidenceVersion:
     success: SuccessModel | None = None  # reward labels: what planners score states with
     success_bags: tuple[str, ...] = ()  # the labelled bags it was fitted to (() = the file's)
     value: ValueFunction | None = None  # terminal value for the planners (value_gamma > 0)
+    note: str = ""  # what the user should know about the bags it came from (unfinished files)
 
     @property
     def evidence_id(self) -> str:
@@ -242,7 +243,7 @@ class EvidenceStore:
             raise SwapError(f"cannot use {[p.name for p in paths]}: {exc}") from None
         if pool.episodes == 0:
             raise SwapError(f"no complete episodes in {[p.name for p in paths]}")
-        return select_rollouts(pool, max_rollouts, seed)
+        return select_rollouts(pool, max_rollouts, seed)  # subsets keep the pool's unfinished
 
     # -- building and switching -------------------------------------------------------------
     def prepare(
@@ -279,6 +280,7 @@ class EvidenceStore:
                     success_bags=bags,
                     seconds=time.monotonic() - started,
                     installed=time.time(),
+                    note="",  # the transitions' bags were read (and noted) before
                 )
         rollouts = self._load(paths, max_rollouts, seed)
         model, checkpoint = self.loaded.model, self.loaded.checkpoint_id
@@ -289,7 +291,7 @@ class EvidenceStore:
         version = self._conditioned(new, rel, max_rollouts, started)
         if labels:
             version = replace(version, success=success, success_bags=bags)
-        return version
+        return replace(version, note=unfinished_note(rollouts))
 
     def _fit_success(self, paths: list[Path]) -> SuccessModel:
         """The success model refitted to the labels in ``paths`` (the start file's settings)."""
@@ -382,10 +384,11 @@ class EvidenceStore:
             raise SwapError("growing needs evidence in force; swap some in first")
         started = time.monotonic()
         model, checkpoint = self.loaded.model, self.loaded.checkpoint_id
-        parts, rel = [], ()
+        parts, rel, note = [], (), ""
         if bag_paths:
             paths = self.resolve(bag_paths)
             rollouts = self._load(paths, max_rollouts, -1)
+            note = unfinished_note(rollouts)
             with torch.no_grad():
                 parts.append(build_evidence(model, rollouts, checkpoint_id=checkpoint))
             rel = tuple(str(p.relative_to(self.bag_root)) for p in paths)
@@ -403,7 +406,7 @@ class EvidenceStore:
         )
         sources = tuple(dict.fromkeys(current.bag_paths + rel + (("live",) if live else ())))
         version = self._conditioned(evidence, sources, 0, started, grown=True)
-        return version, sum(p.rollouts for p in parts), evicted
+        return replace(version, note=note), sum(p.rollouts for p in parts), evicted
 
     def grow(
         self, bag_paths=(), max_rollouts: int = 0, live=()

@@ -186,3 +186,28 @@ def test_terminal_value_is_fitted_per_version_and_travels_in_the_snapshot(loaded
     assert msg_to_value(snapshot_msg(plain, "", "sparse", model.latent_dim, 1)) is None
     with pytest.raises(ValueError, match="value_gamma"):
         GPDynamicsConfig(value_gamma=1.0)
+
+
+def test_a_swap_from_a_bag_still_being_recorded_uses_its_complete_episodes_and_says_so(
+    loaded, evidence_bags
+):
+    """Evidence from a file without its MCAP footer (its recorder still writing, or killed) is
+    built from the complete episodes so far, and the version's note names the file; a finished
+    bag's version has no note, and neither does one grown from it."""
+    root = evidence_bags["root"]
+    store = make_store(loaded, root, max_rollouts=4)
+    version, _ = store.start()
+    assert version.note == ""
+    (source,) = (root / "explore_standard").glob("*.mcap")
+    partial = root / "still_recording"
+    partial.mkdir(exist_ok=True)
+    data = source.read_bytes()
+    (partial / source.name).write_bytes(data[: int(len(data) * 0.6)])
+    version = store.swap(["still_recording"])
+    assert 1 <= version.evidence.rollouts < store.swap(["explore_standard"]).evidence.rollouts
+    version = store.swap(["still_recording"])
+    assert "no MCAP footer" in version.note and source.name in version.note
+    grown, appended, _ = store.grow(["explore_standard"], 2)
+    assert appended == 2 and grown.note == ""
+    grown, _, _ = store.grow(["still_recording"], 1)
+    assert "no MCAP footer" in grown.note

@@ -8,7 +8,7 @@ import sys
 import time
 
 import torch
-from gp_dynamics.data import load_rollouts, select_rollouts
+from gp_dynamics.data import load_rollouts, select_rollouts, unfinished_note
 from gp_dynamics.evidence import build_evidence
 from gp_dynamics.fitness import unfit_warning
 from gp_dynamics.model import Dynamics, load_model, mean_snapshots
@@ -74,6 +74,9 @@ def run_evaluation(args) -> int:
     task = task_of_record(loaded.record)
     task.variant(args.variant)
     pool = load_rollouts(args.evidence, model.network.resolution, task=task.name)
+    note = unfinished_note(pool)
+    if note:
+        print(f"evaluate: WARNING: evidence: {note}", file=sys.stderr, flush=True)
     chosen = select_rollouts(pool, args.max_rollouts, args.evidence_seed)
     adapt_started = time.monotonic()
     evidence = build_evidence(model, chosen, checkpoint_id=loaded.checkpoint_id)
@@ -196,6 +199,7 @@ def run_evaluation(args) -> int:
             "evidence_seed": args.evidence_seed,
             "evidence_id": evidence.evidence_id,
             "variants": list(evidence.variants),
+            "files_without_footer": pool.unfinished,
         },
         "task": task.name,
         "variant": args.variant,

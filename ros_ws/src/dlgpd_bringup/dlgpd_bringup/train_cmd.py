@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 
 import torch
-from gp_dynamics.data import bag_digest, load_rollouts
+from gp_dynamics.data import bag_digest, load_rollouts, unfinished_note
 from gp_dynamics.evidence import encode_rollouts
 from gp_dynamics.fitness import margin, plateau_summary, verdict
 from gp_dynamics.model import load_model
@@ -362,15 +362,9 @@ def _train_one(args) -> None:
         file=sys.stderr,
         flush=True,
     )
-    if rollouts.unfinished:
-        print(
-            f"train: WARNING: {len(rollouts.unfinished)} file(s) have no MCAP footer "
-            f"({', '.join(rollouts.unfinished)}): a bag still being recorded, or one whose "
-            "recorder was killed; training on the complete episodes they hold so far (`dlgpd "
-            "bag recover BAG` repairs a killed recorder's bag; wait for a recording to finish)",
-            file=sys.stderr,
-            flush=True,
-        )
+    note = unfinished_note(rollouts)
+    if note:
+        print(f"train: WARNING: {note}", file=sys.stderr, flush=True)
     update, bar = _progress(config.epochs)
     model, logs, validation = train(
         rollouts,
@@ -505,6 +499,9 @@ def _train_d2e(args) -> None:
         file=sys.stderr,
         flush=True,
     )
+    note = unfinished_note(rollouts)
+    if note:
+        print(f"train: WARNING: {note}", file=sys.stderr, flush=True)
     from tqdm import tqdm
 
     bar = tqdm(total=updates, unit="update", file=sys.stderr, dynamic_ncols=True)
