@@ -5,16 +5,19 @@
 # perfect-model yardsticks (`dlgpd yardstick`, live and paper CEM) on the same start seeds.
 # Pools: bags/transfer_* (tools/make_bags.sh; seeds used nowhere else).
 # usage: tools/eval_transfer_live.sh OUTDIR [MODEL] [extra control args, e.g. --method cem_ilqr]
-# env: VARIANTS (default "mass_0.2 mass_1.5 inverted_action"), ROLLOUTS (default 50)
+# env: VARIANTS (default "mass_0.2 mass_1.5 inverted_action"), ROLLOUTS (default 50),
+#   POOL (default transfer: the pools bags/POOL_<variant>; "fresh": pools recorded after the
+#   planner's settings were chosen)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out="$1"; model="${2:-models/pendulum}"
 shift $(( $# < 2 ? $# : 2 ))
 variants="${VARIANTS:-mass_0.2 mass_1.5 inverted_action}"
 rollouts="${ROLLOUTS:-50}"
+prefix="${POOL:-transfer}"
 mkdir -p "$out"
 for pool in standard $variants; do
-  [ -f "bags/transfer_$pool/metadata.yaml" ] || { echo "missing bags/transfer_$pool: run tools/make_bags.sh" >&2; exit 2; }
+  [ -f "bags/${prefix}_$pool/metadata.yaml" ] || { echo "missing bags/${prefix}_$pool: run tools/make_bags.sh" >&2; exit 2; }
 done
 for cem in fast paper; do  # perfect-model yardsticks on the same start seeds (kept if present)
   # shellcheck disable=SC2086
@@ -27,7 +30,7 @@ for variant in $variants; do
     for draw in 0 1 2; do
       run="$out/${variant}_${evidence}_draw$draw"
       rm -rf "$run.bag"
-      ./dlgpd control --model "$model" --evidence "bags/transfer_$pool" --max-rollouts "$rollouts" \
+      ./dlgpd control --model "$model" --evidence "bags/${prefix}_$pool" --max-rollouts "$rollouts" \
         --evidence-seed "$draw" --variant "$variant" --episodes 3 --seed 0 --realtime \
         --bag "$run.bag" --json "$run.json" "$@" > "$run.log" 2>&1 \
         || { echo "control failed, see $run.log" >&2; exit 1; }

@@ -19,6 +19,11 @@ explore transfer_standard         100 11 standard
 explore transfer_mass_0.2         100 12 mass_0.2
 explore transfer_mass_1.5         100 13 mass_1.5
 explore transfer_inverted_action  100 14 inverted_action
+# the same matrix on pools recorded after its settings were chosen (POOL=fresh, 2026-12-22)
+explore fresh_standard         100 101 standard
+explore fresh_mass_0.2         100 102 mass_0.2
+explore fresh_mass_1.5         100 103 mass_1.5
+explore fresh_inverted_action  100 104 inverted_action
 # training-recipe study (tools/recipe_study.sh): fresh training draws, seeds used nowhere else
 explore train_s21 500 21 standard
 explore train_s31 500 31 standard
