@@ -259,6 +259,7 @@ class NeuralMean:
         actions: torch.Tensor,
         terminal_weight: float = 0.0,
         coast_steps: int = 0,
+        value_along: float = 0.0,  # FusedMean.rollout_returns
     ) -> torch.Tensor:
         m, horizon, _ = actions.shape
         state = start.to(self.dtype).reshape(1, -1).expand(m, -1)
@@ -268,6 +269,8 @@ class NeuralMean:
             out = self.net(torch.cat([state, actions[:, t]], 1))
             total += out[:, -1]
             state = state + out[:, :-1]
+            if value_along and self.value is not None and t < horizon - 1:
+                total += (value_along / horizon) * self.value(state.double()).to(self.dtype)
         rest = torch.zeros(m, actions.shape[2], dtype=self.dtype)
         for _ in range(coast_steps):
             out = self.net(torch.cat([state, rest], 1))

@@ -51,7 +51,11 @@ def make_objective(
 
 
 def make_mean_objective(
-    fused: FusedMean, start: torch.Tensor, terminal_weight: float = 0.0, coast_steps: int = 0
+    fused: FusedMean,
+    start: torch.Tensor,
+    terminal_weight: float = 0.0,
+    coast_steps: int = 0,
+    value_along: float = 0.0,
 ) -> Callable[[torch.Tensor], torch.Tensor]:
     """Objective over actions ``N x H x K`` from one fused snapshot: mean propagation, reward at
     the mean state, plus the terminal value of ``rollout_returns`` (``coast_steps`` steps at
@@ -60,6 +64,6 @@ def make_mean_objective(
     start = start.reshape(1, -1).to(fused.dtype)
 
     def objective(actions: torch.Tensor) -> torch.Tensor:
-        return fused.rollout_returns(start[0], actions, terminal_weight, coast_steps)
+        return fused.rollout_returns(start[0], actions, terminal_weight, coast_steps, value_along)
 
     return objective

@@ -242,12 +242,16 @@ class FusedMean:
         actions: torch.Tensor,
         terminal_weight: float = 0.0,
         coast_steps: int = 0,
+        value_along: float = 0.0,
     ) -> torch.Tensor:
         """Sum of mean rewards along mean trajectories: ``start`` ``D``, actions ``M x H x K``;
         then a terminal value: ``coast_steps`` more steps at zero action (their rewards added:
         a look-ahead that knows the final velocity, at no extra planning dimensions),
         ``terminal_weight`` x the mean reward of the state after them, at zero action, and the
-        snapshot's terminal value ``self.value`` of that state when one is set.
+        snapshot's terminal value ``self.value`` of that state when one is set. With a value,
+        ``value_along`` w > 0 adds w / H x V of each of the H - 1 intermediate plan states, so
+        a plan that reaches better states sooner scores higher (a tie-breaker against
+        postponing the effort to the horizon's end; README, "Terminal value").
 
         The planning hot path: preallocated buffers in a points-major layout (the kernel is
         ``sum N_i x M``, so the weighted sum is a short-and-wide matrix product) and five tensor
@@ -270,6 +274,8 @@ class FusedMean:
             torch.mm(self._weights_t, kernel.exp_(), out=out)  # G x M
             total += self._step_reward(buf[:din], out)
             buf[:d] += out[:d]
+            if value_along and self.value is not None and t < horizon - 1:
+                total += (value_along / horizon) * self.value(buf[:d].T).to(self.dtype)
         buf[d:din] = 0.0
         for _ in range(coast_steps):
             torch.mul(buf[:din], buf[:din], out=buf[din : 2 * din])

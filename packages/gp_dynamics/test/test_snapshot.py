@@ -81,6 +81,43 @@ def test_coast_steps_add_the_rewards_of_zero_actions_after_the_horizon():
     )
 
 
+def test_value_along_adds_the_mean_value_of_the_intermediate_states():
+    """value_along w: w / H x V at each of the H - 1 intermediate states, besides V at the end;
+    without a value it changes nothing, and a negative weight is refused."""
+    from gp_dynamics.value import ValueFunction
+
+    from planner.methods import MethodPlanner
+    from planner.policies import PlannerConfig
+
+    x, nxt, reward, th, rh = _problem()
+    fused = FusedMean(
+        snapshot(GPPosterior(th, x, nxt.T)), snapshot(GPPosterior(rh, x, reward[None])),
+        dtype=torch.float64,
+    )  # fmt: skip
+    start = torch.tensor([0.3, -0.2, 0.1], dtype=torch.float64)
+    actions = torch.rand(7, 6, 1, dtype=torch.float64) * 4 - 2
+    plain = fused.rollout_returns(start, actions)
+    torch.testing.assert_close(fused.rollout_returns(start, actions, value_along=3.0), plain)
+    g = torch.Generator().manual_seed(1)
+    fused.value = ValueFunction(
+        torch.randn(40, 3, generator=g).numpy(), [0.7, 0.8, 0.9],
+        (-10 * torch.rand(40, generator=g)).numpy(), -10.0,
+    )  # fmt: skip
+    state, along = start.expand(7, -1), torch.zeros(7, dtype=torch.float64)
+    for t in range(6):
+        state, _ = fused(torch.cat([state, actions[:, t]], 1))
+        if t < 5:
+            along += fused.value(state)
+    valued = fused.rollout_returns(start, actions)
+    torch.testing.assert_close(valued, plain + fused.value(state), atol=1e-8, rtol=0)
+    got = make_mean_objective(fused, start, value_along=3.0)(actions)
+    torch.testing.assert_close(got, valued + 3.0 / 6 * along, atol=1e-8, rtol=0)
+    with pytest.raises(ValueError, match="value_along must be >= 0"):
+        PlannerConfig(value_along=-1.0)
+    with pytest.raises(ValueError, match="value_along must be >= 0"):
+        MethodPlanner(PlannerConfig().cem(), PlannerConfig().ilqr(), 1, value_along=-0.5)
+
+
 @pytest.mark.parametrize("coast", [0, 6])
 def test_terminal_cost_expansion_matches_finite_differences(coast):
     from planner.gp_model import MeanModel

@@ -52,6 +52,7 @@ class Controller:
         coast_steps: int = 0,
         budget_quantile: float = 0.0,
         policy: PolicyRuntime | None = None,
+        value_along: float = 0.0,
     ) -> None:
         ilqr = ilqr or ILQRConfig(
             horizon=cem.horizon, action_low=cem.action_low, action_high=cem.action_high
@@ -64,6 +65,7 @@ class Controller:
             terminal_weight=terminal_weight,
             coast_steps=coast_steps,
             budget_quantile=budget_quantile,
+            value_along=value_along,
         )
         self.cem = self.planner.cem
         self.planner.policy = policy

@@ -49,6 +49,7 @@ class MethodPlanner:
         terminal_weight: float = 0.0,
         coast_steps: int = 0,
         budget_quantile: float = 0.0,
+        value_along: float = 0.0,
     ) -> None:
         if not 0 < cem_share < 1:
             raise ValueError(f"cem_share must be in (0, 1), got {cem_share}")
@@ -56,7 +57,10 @@ class MethodPlanner:
             raise ValueError(f"terminal_weight must be >= 0, got {terminal_weight}")
         if coast_steps < 0:
             raise ValueError(f"coast_steps must be >= 0, got {coast_steps}")
+        if value_along < 0:
+            raise ValueError(f"value_along must be >= 0, got {value_along}")
         self.terminal_weight, self.coast_steps = terminal_weight, coast_steps
+        self.value_along = value_along  # CEM's objective and cem_ilqr's choice (not iLQR's cost)
         self.cem = CEM(cem, action_dim, seed)
         self.ilqr = ILQR(ilqr, action_dim)
         self.cem_share = cem_share
@@ -110,7 +114,9 @@ class MethodPlanner:
             result = self.ilqr.plan(self._model(fused), start.numpy(), budget)
             self.cem.remember(torch.from_numpy(result.actions))  # keep CEM warm too
             return Plan(result.actions, -result.cost, method)
-        objective = make_mean_objective(fused, start, self.terminal_weight, self.coast_steps)
+        objective = make_mean_objective(
+            fused, start, self.terminal_weight, self.coast_steps, self.value_along
+        )
         cem_budget = (
             None if budget is None else budget * (self.cem_share if method != "cem" else 1)
         )

@@ -120,6 +120,7 @@ class Planner(TotalNode):
             c.coast_steps,
             c.budget_quantile,
             policy,
+            c.value_along,
         )
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._last_latent: float | None = None

@@ -44,6 +44,7 @@ class PlannerConfig:
     ilqr_iterations: int = 2
     terminal_weight: float = 0.0
     coast_steps: int = 0
+    value_along: float = 0.0  # off until measured beyond its first case (README, "Terminal value")
     plan_budget: float = 0.035  # 20 Hz: 50 ms per step, ~5 ms transport and encoding
     # realtime sims: a frame's command is due this long after its /clock tick; each plan gets at
     # most what is left of it (README, "Deadlines"); 0 = off (lockstep has no deadline)
@@ -79,6 +80,8 @@ class PlannerConfig:
             raise ValueError(f"coast_steps must be >= 0, got {self.coast_steps}")
         if self.terminal_weight < 0:
             raise ValueError(f"terminal_weight must be >= 0, got {self.terminal_weight}")
+        if self.value_along < 0:
+            raise ValueError(f"value_along must be >= 0, got {self.value_along}")
         if self.method == "policy" and not self.policy_file:
             raise ValueError("method policy needs policy_file (learn one: dlgpd train-policy)")
         if self.ilqr_iterations < 1:
@@ -149,6 +152,11 @@ DESCRIPTIONS = {
     "coast_steps": "cem, ilqr: after the planned horizon, this many steps at zero action are "
     "predicted and their rewards added (a look-ahead that knows the final velocity; the learned "
     "terminal value is gp_dynamics' value_gamma)",
+    "value_along": "cem, cem_ilqr: with a terminal value (gp_dynamics value_gamma), a plan's "
+    "predicted return also adds this times the mean terminal value of its intermediate states, "
+    "so reaching better states sooner counts (against plans that postpone their effort to the "
+    "horizon's end on thin evidence); iLQR's own cost ignores it, cem_ilqr's choice between the "
+    "two plans uses it (0 = off)",
     "plan_budget": "cem: seconds of planning per control step; CEM stops early rather than "
     "overrun it (0 = always run every iteration)",
     "deadline": "cem: seconds after a frame's /clock tick by which its command must be out (a "

@@ -335,6 +335,7 @@ def _add_control_parsers(sub) -> None:
         default=None,
         help="override the planner's coast steps (zero-action look-ahead after the horizon)",
     )
+    co.add_argument("--value-along", type=float, default=None, help=VALUE_ALONG_HELP)
     co.add_argument(
         "--plan-budget",
         type=float,
@@ -445,6 +446,12 @@ def _add_control_parsers(sub) -> None:
     sw.add_argument("--timeout", type=float, default=300.0, help="seconds to wait for the answer")
     _graph_client_args(sw)
     sw.set_defaults(func=_cmd_swap)
+
+
+VALUE_ALONG_HELP = (
+    "weight of the terminal value at a plan's intermediate states (mean over them) in its "
+    "return: reaching better states sooner counts (default: the planner's; 0 = off)"
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -801,6 +808,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="steps at zero action predicted after each plan's horizon, rewards added "
         "(default: the planner's)",
     )
+    ev.add_argument("--value-along", type=float, default=None, help=VALUE_ALONG_HELP)
     ev.add_argument(
         "--budget-quantile",
         type=float,

@@ -147,6 +147,10 @@ def run_evaluation(args) -> int:
         args.terminal_weight = PlannerConfig.terminal_weight
     if args.coast_steps is None:
         args.coast_steps = PlannerConfig.coast_steps
+    if args.value_along is None:
+        args.value_along = PlannerConfig.value_along
+    if args.value_along < 0:
+        raise SystemExit(f"--value-along must be >= 0, got {args.value_along}")
     if args.budget_quantile is None:
         args.budget_quantile = PlannerConfig.budget_quantile
     if args.ilqr_iterations is None:
@@ -166,6 +170,7 @@ def run_evaluation(args) -> int:
         + (f" ({args.inducing_points} inducing points)" if args.posterior == "sparse" else "")
         + (f"; neural baseline {args.neural}" if args.neural else "")
         + (f", terminal value gamma {args.value_gamma}" if args.value_gamma else "")
+        + (f", value along the plan x {args.value_along}" if args.value_along else "")
         + f"; adapted to the evidence in {adaptation_s:.2f} s",
         flush=True,
     )
@@ -188,6 +193,7 @@ def run_evaluation(args) -> int:
             coast_steps=args.coast_steps,
             budget_quantile=args.budget_quantile,
             policy=policy,
+            value_along=args.value_along,
         ),
     )
     record = summary(trials) | {
@@ -211,6 +217,7 @@ def run_evaluation(args) -> int:
         "ilqr_iterations": args.ilqr_iterations,
         "terminal_weight": args.terminal_weight,
         "coast_steps": args.coast_steps,
+        "value_along": args.value_along,
         "budget_quantile": args.budget_quantile,
         "value_gamma": args.value_gamma,
         "value": value_info,

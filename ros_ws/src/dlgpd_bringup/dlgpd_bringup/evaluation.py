@@ -70,12 +70,15 @@ def objective_factory(
     seed: int = 0,
     terminal_weight: float = 0.0,
     coast_steps: int = 0,
+    value_along: float = 0.0,
 ) -> Callable[[torch.Tensor], Callable]:
     """start latent -> CEM objective; a FusedMean snapshot (what the live planner runs), the
     neural baseline's mean rollouts, or the cached exact posteriors with optional reward
     sampling."""
     if isinstance(dynamics, FusedMean | NeuralMean):
-        return lambda latent: make_mean_objective(dynamics, latent, terminal_weight, coast_steps)
+        return lambda latent: make_mean_objective(
+            dynamics, latent, terminal_weight, coast_steps, value_along
+        )
     if terminal_weight or coast_steps:
         raise ValueError("a terminal value needs a mean snapshot (no --reward-samples)")
     generator = torch.Generator().manual_seed(seed)
@@ -115,6 +118,7 @@ def run_trial(
     coast_steps: int = PlannerConfig.coast_steps,
     budget_quantile: float = PlannerConfig.budget_quantile,
     policy: PolicyRuntime | None = None,
+    value_along: float = PlannerConfig.value_along,
 ) -> Trial:
     """One trial of ``task`` from its evaluation start (``swingup``; the pendulum's: theta = pi
     +- 0.05, theta_dot = +-0.05, seeded), ``steps`` planned steps.
@@ -130,7 +134,9 @@ def run_trial(
     model = loaded.model
     env, stacker = trial_env(task, variant, seed, model.action_dim, model.network.resolution)
     cem = CEM(cem_config, model.action_dim, seed=seed)
-    make = objective_factory(dynamics, reward_samples, seed, terminal_weight, coast_steps)
+    make = objective_factory(
+        dynamics, reward_samples, seed, terminal_weight, coast_steps, value_along
+    )
     planner = None
     if method != "cem":
         if not isinstance(dynamics, FusedMean):
@@ -149,6 +155,7 @@ def run_trial(
             terminal_weight=terminal_weight,
             coast_steps=coast_steps,
             budget_quantile=budget_quantile,
+            value_along=value_along,
         )
         planner.policy = policy
     trial = Trial(seed, task=task)
