@@ -29,6 +29,16 @@ def _problem(n=300, seed=0):
     return x, nxt, reward, th, rh
 
 
+def _exact_fused() -> FusedMean:
+    """The fused exact posterior means of ``_problem``, in float64."""
+    x, nxt, reward, th, rh = _problem()
+    return FusedMean(
+        snapshot(GPPosterior(th, x, nxt.T)),
+        snapshot(GPPosterior(rh, x, reward[None])),
+        dtype=torch.float64,
+    )
+
+
 def test_fused_mean_matches_exact_posteriors():
     x, nxt, reward, th, rh = _problem()
     tp, rp = GPPosterior(th, x, nxt.T), GPPosterior(rh, x, reward[None])
@@ -62,11 +72,7 @@ def test_rollout_returns_equal_the_step_by_step_loop():
 
 
 def test_coast_steps_add_the_rewards_of_zero_actions_after_the_horizon():
-    x, nxt, reward, th, rh = _problem()
-    fused = FusedMean(
-        snapshot(GPPosterior(th, x, nxt.T)), snapshot(GPPosterior(rh, x, reward[None])),
-        dtype=torch.float64,
-    )  # fmt: skip
+    fused = _exact_fused()
     start = torch.tensor([0.3, -0.2, 0.1], dtype=torch.float64)
     actions = torch.rand(6, 8, 1, dtype=torch.float64) * 4 - 2
     extended = torch.cat([actions, torch.zeros(6, 5, 1, dtype=torch.float64)], 1)
@@ -89,11 +95,7 @@ def test_value_along_adds_the_mean_value_of_the_intermediate_states():
     from planner.methods import MethodPlanner
     from planner.policies import PlannerConfig
 
-    x, nxt, reward, th, rh = _problem()
-    fused = FusedMean(
-        snapshot(GPPosterior(th, x, nxt.T)), snapshot(GPPosterior(rh, x, reward[None])),
-        dtype=torch.float64,
-    )  # fmt: skip
+    fused = _exact_fused()
     start = torch.tensor([0.3, -0.2, 0.1], dtype=torch.float64)
     actions = torch.rand(7, 6, 1, dtype=torch.float64) * 4 - 2
     plain = fused.rollout_returns(start, actions)
@@ -122,11 +124,7 @@ def test_value_along_adds_the_mean_value_of_the_intermediate_states():
 def test_terminal_cost_expansion_matches_finite_differences(coast):
     from planner.gp_model import MeanModel
 
-    x, nxt, reward, th, rh = _problem()
-    fused = FusedMean(
-        snapshot(GPPosterior(th, x, nxt.T)), snapshot(GPPosterior(rh, x, reward[None])),
-        dtype=torch.float64,
-    )  # fmt: skip
+    fused = _exact_fused()
     model = MeanModel(fused, terminal_weight=4.0, coast_steps=coast)
     z = torch.tensor([0.4, -0.3, 0.2], dtype=torch.float64).numpy()
     grad, hessian = model.terminal_expansion(z)
