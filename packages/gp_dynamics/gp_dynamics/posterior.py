@@ -251,7 +251,7 @@ class FusedMean:
         snapshot's terminal value ``self.value`` of that state when one is set. With a value,
         ``value_along`` w > 0 adds w / H x V of each of the H - 1 intermediate plan states, so
         a plan that reaches better states sooner scores higher (a tie-breaker against
-        postponing the effort to the horizon's end; README, "Terminal value").
+        postponing the effort to the horizon's end; README, "The value along the plan").
 
         The planning hot path: preallocated buffers in a points-major layout (the kernel is
         ``sum N_i x M``, so the weighted sum is a short-and-wide matrix product) and five tensor

@@ -203,9 +203,10 @@ def test_a_swap_from_a_bag_still_being_recorded_uses_its_complete_episodes_and_s
     partial.mkdir(exist_ok=True)
     data = source.read_bytes()
     (partial / source.name).write_bytes(data[: int(len(data) * 0.6)])
+    whole = store.swap(["explore_standard"])
+    assert whole.note == ""
     version = store.swap(["still_recording"])
-    assert 1 <= version.evidence.rollouts < store.swap(["explore_standard"]).evidence.rollouts
-    version = store.swap(["still_recording"])
+    assert 1 <= version.evidence.rollouts < whole.evidence.rollouts
     assert "no MCAP footer" in version.note and source.name in version.note
     grown, appended, _ = store.grow(["explore_standard"], 2)
     assert appended == 2 and grown.note == ""

@@ -44,7 +44,7 @@ class PlannerConfig:
     ilqr_iterations: int = 2
     terminal_weight: float = 0.0
     coast_steps: int = 0
-    value_along: float = 0.0  # off until measured beyond its first case (README, "Terminal value")
+    value_along: float = 0.0  # off: it traps the heavier pole (README, "The value along the plan")
     plan_budget: float = 0.035  # 20 Hz: 50 ms per step, ~5 ms transport and encoding
     # realtime sims: a frame's command is due this long after its /clock tick; each plan gets at
     # most what is left of it (README, "Deadlines"); 0 = off (lockstep has no deadline)
