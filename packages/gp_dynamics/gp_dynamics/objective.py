@@ -13,6 +13,7 @@ import torch
 
 from gp_dynamics.model import Dynamics
 from gp_dynamics.posterior import FusedMean
+from gp_dynamics.value import planning_snapshot
 
 
 def make_objective(
@@ -56,12 +57,15 @@ def make_mean_objective(
     terminal_weight: float = 0.0,
     coast_steps: int = 0,
     value_along: float = 0.0,
+    value_support: float = 0.0,
 ) -> Callable[[torch.Tensor], torch.Tensor]:
     """Objective over actions ``N x H x K`` from one fused snapshot: mean propagation, reward at
     the mean state, plus the terminal value of ``rollout_returns`` (``coast_steps`` steps at
-    zero action, then ``terminal_weight`` x the final state's reward).
+    zero action, then ``terminal_weight`` x the final state's reward), without the snapshot's
+    value where its support at ``start`` is below ``value_support`` (``planning_snapshot``).
     All of a plan's evaluations use this one ``fused`` (one evidence version)."""
     start = start.reshape(1, -1).to(fused.dtype)
+    fused = planning_snapshot(fused, start[0], value_support)
 
     def objective(actions: torch.Tensor) -> torch.Tensor:
         return fused.rollout_returns(start[0], actions, terminal_weight, coast_steps, value_along)

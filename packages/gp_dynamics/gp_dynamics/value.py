@@ -30,6 +30,7 @@ of numbers (``to_dict``).
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -110,6 +111,12 @@ class ValueFunction:
         """Values ``M`` of states ``M x D`` (any float dtype; computed in float64)."""
         k = (-0.5 * torch.cdist(z.double() * self._inv_t, self._points_t).pow_(2)).exp_()
         return (k @ self._values_t + self.eps * self.constant) / (k.sum(1) + self.eps)
+
+    def support(self, z: torch.Tensor) -> torch.Tensor:
+        """Kernel mass ``M`` of the support states at states ``M x D``: against the prior's
+        weight ``eps``, how much of ``__call__`` the data decide (below ``eps``, the prior
+        outweighs them and V is close to the flat ``constant``)."""
+        return (-0.5 * torch.cdist(z.double() * self._inv_t, self._points_t).pow_(2)).exp_().sum(1)
 
     def values_np(self, z: np.ndarray) -> np.ndarray:
         """``__call__`` in numpy for a few states ``M x D`` (iLQR's line search: at these sizes
@@ -312,3 +319,27 @@ def attach_value(fused, evidence, gamma: float):
     publishes it; for offline tools that build their own snapshot."""
     fused.value = evidence_value(fused, evidence, gamma) if gamma else None
     return fused
+
+
+def planning_snapshot(fused, start: torch.Tensor, min_support: float):
+    """The snapshot a plan from latent ``start`` ``D`` runs on: ``fused`` itself, or, when its
+    terminal value's support there (``ValueFunction.support``) is below ``min_support``, a
+    shallow twin without the value (made once per snapshot and kept on it).
+
+    Where the evidence holds no state near the start, the value there is its flat prior, and a
+    plan's terminal value only says which end states happen to reach the data: on an evidence
+    draw with no slow state near hanging, plans from hanging that postpone their push ranked as
+    high as pushing, and the pendulum was held off hanging for a whole trial (README, "Where the
+    value knows nothing"). Such a plan is ranked by its rewards alone, as with ``value_gamma``
+    0. ``min_support`` 0: always ``fused``."""
+    value = fused.value
+    if value is None or min_support <= 0:
+        return fused
+    if float(value.support(start.reshape(1, -1))[0]) >= min_support:
+        return fused
+    twin = fused.__dict__.get("_without_value")
+    if twin is None:
+        twin = copy.copy(fused)
+        twin.value = None
+        fused._without_value = twin
+    return twin

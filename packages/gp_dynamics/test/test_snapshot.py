@@ -120,6 +120,60 @@ def test_value_along_adds_the_mean_value_of_the_intermediate_states():
         MethodPlanner(PlannerConfig().cem(), PlannerConfig().ilqr(), 1, value_along=-0.5)
 
 
+def test_a_plan_drops_the_terminal_value_where_the_evidence_does_not_support_it():
+    """Below value_support (kernel mass of the value's support states at the start) a plan is
+    ranked by its rewards alone, by every planning method, and says so; above it, with V."""
+    from gp_dynamics.value import ValueFunction, planning_snapshot
+
+    from planner.methods import MethodPlanner
+    from planner.policies import PlannerConfig
+
+    fused = _exact_fused()
+    g = torch.Generator().manual_seed(2)
+    points = 0.3 * torch.randn(30, 3, generator=g, dtype=torch.float64)
+    fused.value = ValueFunction(
+        points.numpy() / 0.5, [0.5, 0.5, 0.5], (-10 * torch.rand(30, generator=g)).numpy(), -10.0
+    )
+    near = torch.tensor([0.1, -0.1, 0.0], dtype=torch.float64)
+    far = torch.tensor([2.5, -2.5, 2.5], dtype=torch.float64)  # > 8 lengthscales from support
+    assert (
+        float(fused.value.support(far[None])[0]) < 1e-3 < float(fused.value.support(near[None])[0])
+    )
+    actions = torch.rand(9, 6, 1, dtype=torch.float64) * 4 - 2
+    twin = planning_snapshot(fused, far, 1e-3)
+    assert twin is not fused and twin.value is None and fused.value is not None
+    assert planning_snapshot(fused, far, 1e-3) is twin  # made once per snapshot
+    assert (
+        planning_snapshot(fused, far, 0.0) is fused
+        and planning_snapshot(fused, near, 1e-3) is fused
+    )
+    without = fused.rollout_returns(far, actions) - fused.value(_final_state(twin, far, actions))
+    torch.testing.assert_close(
+        make_mean_objective(fused, far, value_support=1e-3)(actions), without, atol=1e-8, rtol=0
+    )
+    torch.testing.assert_close(
+        make_mean_objective(fused, near, value_support=1e-3)(actions),
+        fused.rollout_returns(near, actions), atol=1e-8, rtol=0,
+    )  # fmt: skip
+    c = PlannerConfig(iterations=2, candidates=20, elites=4, keep_elites=2)
+    planner = MethodPlanner(c.cem(), c.ilqr(), 1, seed=0, value_support=1e-3)
+    for method in ("cem", "ilqr", "cem_ilqr"):
+        planner.reset()
+        assert planner.plan(method, fused, far.numpy()).value_dropped, method
+        planner.reset()
+        assert not planner.plan(method, fused, near.numpy()).value_dropped, method
+    with pytest.raises(ValueError, match="value_support must be >= 0"):
+        PlannerConfig(value_support=-1e-3)
+
+
+def _final_state(fused, start, actions):
+    """The mean state after ``actions`` ``M x H x K`` from ``start`` on ``fused``."""
+    state = start.expand(actions.shape[0], -1)
+    for t in range(actions.shape[1]):
+        state, _ = fused(torch.cat([state, actions[:, t]], 1))
+    return state
+
+
 @pytest.mark.parametrize("coast", [0, 6])
 def test_terminal_cost_expansion_matches_finite_differences(coast):
     from planner.gp_model import MeanModel

@@ -53,6 +53,7 @@ class Controller:
         budget_quantile: float = 0.0,
         policy: PolicyRuntime | None = None,
         value_along: float = 0.0,
+        value_support: float = 0.0,
     ) -> None:
         ilqr = ilqr or ILQRConfig(
             horizon=cem.horizon, action_low=cem.action_low, action_high=cem.action_high
@@ -66,6 +67,7 @@ class Controller:
             coast_steps=coast_steps,
             budget_quantile=budget_quantile,
             value_along=value_along,
+            value_support=value_support,
         )
         self.cem = self.planner.cem
         self.planner.policy = policy
@@ -171,6 +173,8 @@ class Controller:
             self.counters["plan_budget_margin_us"] = round(self.planner.budget.margin * 1e6)
         self.counters["plans"] += 1
         self.counters[f"plans_{method}"] += 1
+        if plan.value_dropped:  # no evidence near the start: planned on rewards alone
+            self.counters["plans_without_value"] += 1
         if budget is not None and (self.plan_budget is None or budget < self.plan_budget):
             self.counters["plans_cut_by_deadline"] += 1  # given less than the plan budget
         return Decision(

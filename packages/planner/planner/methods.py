@@ -20,6 +20,7 @@ import numpy as np
 import torch
 from gp_dynamics.objective import make_mean_objective
 from gp_dynamics.posterior import FusedMean
+from gp_dynamics.value import planning_snapshot
 
 from planner.actor import PolicyRuntime
 from planner.budget import BudgetTracker
@@ -34,6 +35,7 @@ class Plan:
     actions: np.ndarray  # H x K
     predicted_return: float
     method: str
+    value_dropped: bool = False  # the snapshot's terminal value was left out (value_support)
 
 
 class MethodPlanner:
@@ -50,6 +52,7 @@ class MethodPlanner:
         coast_steps: int = 0,
         budget_quantile: float = 0.0,
         value_along: float = 0.0,
+        value_support: float = 0.0,
     ) -> None:
         if not 0 < cem_share < 1:
             raise ValueError(f"cem_share must be in (0, 1), got {cem_share}")
@@ -59,15 +62,21 @@ class MethodPlanner:
             raise ValueError(f"coast_steps must be >= 0, got {coast_steps}")
         if value_along < 0:
             raise ValueError(f"value_along must be >= 0, got {value_along}")
+        if value_support < 0:
+            raise ValueError(f"value_support must be >= 0, got {value_support}")
         self.terminal_weight, self.coast_steps = terminal_weight, coast_steps
         self.value_along = value_along  # CEM's objective and cem_ilqr's choice (not iLQR's cost)
+        # below this support at the start, a plan runs without the terminal value (every method
+        # but policy; gp_dynamics.value.planning_snapshot)
+        self.value_support = value_support
         self.cem = CEM(cem, action_dim, seed)
         self.ilqr = ILQR(ilqr, action_dim)
         self.cem_share = cem_share
         # budget_quantile > 0: whole plans within their budget (planner.budget), else the
         # optimisers' iterations alone
         self.budget = BudgetTracker(quantile=budget_quantile) if budget_quantile else None
-        self._mean_model: MeanModel | None = None  # of the snapshot planned on last
+        # of the snapshots planned on last: one with its terminal value, one without
+        self._mean_models: dict[int, MeanModel] = {}
         self.policy: PolicyRuntime | None = None  # method policy's actor
 
     def reset(self) -> None:
@@ -75,11 +84,15 @@ class MethodPlanner:
         self.ilqr.reset()
 
     def _model(self, fused: FusedMean) -> MeanModel:
-        if self._mean_model is None or self._mean_model.fused is not fused:
-            self._mean_model = MeanModel(
+        model = self._mean_models.get(id(fused))
+        if model is None or model.fused is not fused:
+            if len(self._mean_models) >= 2:
+                self._mean_models.clear()
+            model = MeanModel(
                 fused, terminal_weight=self.terminal_weight, coast_steps=self.coast_steps
             )
-        return self._mean_model
+            self._mean_models[id(fused)] = model
+        return model
 
     def plan(
         self, method: str, fused: FusedMean, latent: np.ndarray, budget: float | None = None
@@ -110,10 +123,12 @@ class MethodPlanner:
             z = np.asarray(latent, dtype=np.float64)
             return Plan(self.policy.act(z)[None], self.policy.value(z), method)
         start = torch.as_tensor(latent, dtype=torch.float64)
+        planned = planning_snapshot(fused, start, self.value_support)
+        dropped, fused = planned is not fused, planned
         if method == "ilqr":
             result = self.ilqr.plan(self._model(fused), start.numpy(), budget)
             self.cem.remember(torch.from_numpy(result.actions))  # keep CEM warm too
-            return Plan(result.actions, -result.cost, method)
+            return Plan(result.actions, -result.cost, method, dropped)
         objective = make_mean_objective(
             fused, start, self.terminal_weight, self.coast_steps, self.value_along
         )
@@ -122,7 +137,9 @@ class MethodPlanner:
         )
         proposal = self.cem.plan(objective, cem_budget)
         if method == "cem":
-            return Plan(proposal.actions.double().numpy(), proposal.predicted_return, method)
+            return Plan(
+                proposal.actions.double().numpy(), proposal.predicted_return, method, dropped
+            )
         remaining = None if budget is None else max(1e-3, budget - (time.perf_counter() - started))
         refined = self.ilqr.plan(
             self._model(fused), start.numpy(), remaining, proposal.actions.double().numpy()
@@ -135,4 +152,4 @@ class MethodPlanner:
         actions = candidates[best].double().numpy()
         self.cem.remember(candidates[best])  # both warm-start from the executed plan
         self.ilqr.remember(actions)
-        return Plan(actions, float(returns[best]), method)
+        return Plan(actions, float(returns[best]), method, dropped)

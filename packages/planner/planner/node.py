@@ -121,6 +121,7 @@ class Planner(TotalNode):
             c.budget_quantile,
             policy,
             c.value_along,
+            c.value_support,
         )
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._last_latent: float | None = None

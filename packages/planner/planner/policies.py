@@ -45,6 +45,9 @@ class PlannerConfig:
     terminal_weight: float = 0.0
     coast_steps: int = 0
     value_along: float = 0.0  # off: it traps the heavier pole (README, "The value along the plan")
+    # the terminal value's prior weight (ValueConfig.eps): below it the prior outweighs the data
+    # at the start, and the plan runs without the value (README, "Where the value knows nothing")
+    value_support: float = 1e-3
     plan_budget: float = 0.035  # 20 Hz: 50 ms per step, ~5 ms transport and encoding
     # realtime sims: a frame's command is due this long after its /clock tick; each plan gets at
     # most what is left of it (README, "Deadlines"); 0 = off (lockstep has no deadline)
@@ -82,6 +85,8 @@ class PlannerConfig:
             raise ValueError(f"terminal_weight must be >= 0, got {self.terminal_weight}")
         if self.value_along < 0:
             raise ValueError(f"value_along must be >= 0, got {self.value_along}")
+        if self.value_support < 0:
+            raise ValueError(f"value_support must be >= 0, got {self.value_support}")
         if self.method == "policy" and not self.policy_file:
             raise ValueError("method policy needs policy_file (learn one: dlgpd train-policy)")
         if self.ilqr_iterations < 1:
@@ -157,6 +162,10 @@ DESCRIPTIONS = {
     "so reaching better states sooner counts (against plans that postpone their effort to the "
     "horizon's end on thin evidence); iLQR's own cost ignores it, cem_ilqr's choice between the "
     "two plans uses it (0 = off)",
+    "value_support": "cem: a plan runs without the terminal value when the value's support at its "
+    "start (kernel mass of the evidence states near it) is below this: there the value is its "
+    "flat prior, and ranking plans by it made them postpone their effort on thin evidence; the "
+    "counter plans_without_value says how often (0 = always use the value)",
     "plan_budget": "cem: seconds of planning per control step; CEM stops early rather than "
     "overrun it (0 = always run every iteration)",
     "deadline": "cem: seconds after a frame's /clock tick by which its command must be out (a "

@@ -336,6 +336,7 @@ def _add_control_parsers(sub) -> None:
         help="override the planner's coast steps (zero-action look-ahead after the horizon)",
     )
     co.add_argument("--value-along", type=float, default=None, help=VALUE_ALONG_HELP)
+    co.add_argument("--value-support", type=float, default=None, help=VALUE_SUPPORT_HELP)
     co.add_argument(
         "--plan-budget",
         type=float,
@@ -448,6 +449,10 @@ def _add_control_parsers(sub) -> None:
     sw.set_defaults(func=_cmd_swap)
 
 
+VALUE_SUPPORT_HELP = (
+    "plan without the terminal value where its support at the start (kernel mass of the "
+    "evidence states near it) is below this (default: the planner's; 0 = always use it)"
+)
 VALUE_ALONG_HELP = (
     "weight of the terminal value at a plan's intermediate states (mean over them) in its "
     "return: reaching better states sooner counts (default: the planner's; 0 = off)"
@@ -809,6 +814,7 @@ def build_parser() -> argparse.ArgumentParser:
         "(default: the planner's)",
     )
     ev.add_argument("--value-along", type=float, default=None, help=VALUE_ALONG_HELP)
+    ev.add_argument("--value-support", type=float, default=None, help=VALUE_SUPPORT_HELP)
     ev.add_argument(
         "--budget-quantile",
         type=float,

@@ -617,6 +617,7 @@ def control(args) -> int:
             ("method", args.method),
             ("coast_steps", args.coast_steps),
             ("value_along", getattr(args, "value_along", None)),
+            ("value_support", getattr(args, "value_support", None)),
             ("plan_budget", getattr(args, "plan_budget", None)),
             ("budget_quantile", args.budget_quantile),
             ("deadline", realtime_deadline(args, task)),

@@ -151,6 +151,10 @@ def run_evaluation(args) -> int:
         args.value_along = PlannerConfig.value_along
     if args.value_along < 0:
         raise SystemExit(f"--value-along must be >= 0, got {args.value_along}")
+    if args.value_support is None:
+        args.value_support = PlannerConfig.value_support
+    if args.value_support < 0:
+        raise SystemExit(f"--value-support must be >= 0, got {args.value_support}")
     if args.budget_quantile is None:
         args.budget_quantile = PlannerConfig.budget_quantile
     if args.ilqr_iterations is None:
@@ -171,6 +175,11 @@ def run_evaluation(args) -> int:
         + (f"; neural baseline {args.neural}" if args.neural else "")
         + (f", terminal value gamma {args.value_gamma}" if args.value_gamma else "")
         + (f", value along the plan x {args.value_along}" if args.value_along else "")
+        + (
+            f" (dropped below support {args.value_support:g})"
+            if args.value_gamma and args.value_support
+            else ""
+        )
         + f"; adapted to the evidence in {adaptation_s:.2f} s",
         flush=True,
     )
@@ -194,6 +203,7 @@ def run_evaluation(args) -> int:
             budget_quantile=args.budget_quantile,
             policy=policy,
             value_along=args.value_along,
+            value_support=args.value_support,
         ),
     )
     record = summary(trials) | {
@@ -218,6 +228,7 @@ def run_evaluation(args) -> int:
         "terminal_weight": args.terminal_weight,
         "coast_steps": args.coast_steps,
         "value_along": args.value_along,
+        "value_support": args.value_support,
         "budget_quantile": args.budget_quantile,
         "value_gamma": args.value_gamma,
         "value": value_info,

@@ -71,13 +71,14 @@ def objective_factory(
     terminal_weight: float = 0.0,
     coast_steps: int = 0,
     value_along: float = 0.0,
+    value_support: float = 0.0,
 ) -> Callable[[torch.Tensor], Callable]:
     """start latent -> CEM objective; a FusedMean snapshot (what the live planner runs), the
     neural baseline's mean rollouts, or the cached exact posteriors with optional reward
     sampling."""
     if isinstance(dynamics, FusedMean | NeuralMean):
         return lambda latent: make_mean_objective(
-            dynamics, latent, terminal_weight, coast_steps, value_along
+            dynamics, latent, terminal_weight, coast_steps, value_along, value_support
         )
     if terminal_weight or coast_steps:
         raise ValueError("a terminal value needs a mean snapshot (no --reward-samples)")
@@ -119,6 +120,7 @@ def run_trial(
     budget_quantile: float = PlannerConfig.budget_quantile,
     policy: PolicyRuntime | None = None,
     value_along: float = PlannerConfig.value_along,
+    value_support: float = PlannerConfig.value_support,
 ) -> Trial:
     """One trial of ``task`` from its evaluation start (``swingup``; the pendulum's: theta = pi
     +- 0.05, theta_dot = +-0.05, seeded), ``steps`` planned steps.
@@ -135,7 +137,7 @@ def run_trial(
     env, stacker = trial_env(task, variant, seed, model.action_dim, model.network.resolution)
     cem = CEM(cem_config, model.action_dim, seed=seed)
     make = objective_factory(
-        dynamics, reward_samples, seed, terminal_weight, coast_steps, value_along
+        dynamics, reward_samples, seed, terminal_weight, coast_steps, value_along, value_support
     )
     planner = None
     if method != "cem":
@@ -156,6 +158,7 @@ def run_trial(
             coast_steps=coast_steps,
             budget_quantile=budget_quantile,
             value_along=value_along,
+            value_support=value_support,
         )
         planner.policy = policy
     trial = Trial(seed, task=task)
