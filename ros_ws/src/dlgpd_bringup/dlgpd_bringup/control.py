@@ -74,6 +74,9 @@ class EpisodeRecord(TaskScore):
     # the planner's diagnostics at the episode's end: its decision time alone (controller, no
     # publishing) p50 / p95 and the time to publish command and PlanInfo, p95 (microseconds)
     planner_times: dict = dataclasses.field(default_factory=dict)
+    # plans made without the terminal value (planner value_support); None: the planner's
+    # diagnostics after the episode did not arrive
+    plans_without_value: int | None = None
 
     @property
     def success(self) -> bool:
@@ -295,6 +298,8 @@ class GraphClient:
         alive=lambda: None,
     ) -> EpisodeRecord:
         before = self.fresh_diag("sim_bridge", after=-1.0)
+        with self._lock:  # between episodes the planner is idle: its last counters hold
+            planned_before = dict(self.diag.get("planner", {}))
         request = self.ResetEpisode.Request(use_seed=True, seed=seed, variant=variant)
         if initial_state is not None:
             request.initial_state = [float(x) for x in initial_state]
@@ -319,11 +324,15 @@ class GraphClient:
             infos = list(self.steps.pop(episode, []))
         after = self.fresh_diag("sim_bridge", after=ended_at)
         planner = self.fresh_diag("planner", after=ended_at, timeout=1.5)  # 1 Hz diagnostics
+        fresh = planner.get("times_episode") == str(episode)
         planner_times = (
-            {k: int(planner[k]) for k in PLANNER_TIMES if k in planner}
-            if planner.get("times_episode") == str(episode)
-            else {}
+            {k: int(planner[k]) for k in PLANNER_TIMES if k in planner} if fresh else {}
         )
+        without_value = int(planner.get("plans_without_value", 0)) - int(
+            planned_before.get("plans_without_value", 0)
+        )
+        if not fresh or without_value < 0:  # no counters of this episode, or a new planner
+            without_value = None
         stamps = [stamp_ns(s.header.stamp) for s in infos if len(s.effort)]
         latency, compute, zeros, ids = [], [], 0, []
         time.sleep(0.05)  # the PlanInfo of the last frame
@@ -361,6 +370,7 @@ class GraphClient:
             solved=solved,
             compute_ms=compute,
             planner_times=planner_times,
+            plans_without_value=without_value,
         )
 
     def wait_for_recorder(self, timeout: float = 10.0) -> bool:
@@ -416,7 +426,9 @@ def print_episode(k: int, r: EpisodeRecord) -> None:
             else ""
         )
         + ")  "
-        f"deadline misses {r.deadline_misses}  zero plans {r.zero_plans}  evidence "
+        f"deadline misses {r.deadline_misses}  zero plans {r.zero_plans}  "
+        + (f"without value {r.plans_without_value}  " if r.plans_without_value else "")
+        + "evidence "
         f"{','.join(r.evidence_ids) or '-'}" + (f"  LOST: {r.lost}" if r.lost else ""),
         flush=True,
     )
@@ -440,6 +452,7 @@ def summary(records: list[EpisodeRecord], extra: dict) -> dict:
                 "deadline_misses": r.deadline_misses,
                 "command_timeouts": r.command_timeouts,
                 "zero_plans": r.zero_plans,
+                "plans_without_value": r.plans_without_value,
                 "evidence_ids": r.evidence_ids,
                 **({"growth": r.growth} if r.growth else {}),
                 **({"lost": r.lost} if r.lost else {}),

@@ -18,6 +18,7 @@ from gp_dynamics.model import Dynamics, LoadedModel
 from gp_dynamics.neural import NeuralMean
 from gp_dynamics.objective import make_mean_objective, make_objective
 from gp_dynamics.posterior import FusedMean
+from gp_dynamics.value import planning_snapshot
 from latent_encoder.preprocess import FrameStacker
 
 from planner.actor import PolicyRuntime
@@ -62,6 +63,7 @@ class Trial(TaskScore):
     plan_ms: list[float] = field(default_factory=list)
     solved: list[bool] = field(default_factory=list)
     task: str = "pendulum"
+    plans_without_value: int = 0  # planned without the terminal value (value_support)
 
 
 def objective_factory(
@@ -173,10 +175,13 @@ def run_trial(
                 latent = model.encode_mean(obs[None])[0]
                 if planner is None:
                     actions = cem.plan(make(latent), plan_budget).actions
+                    dropped = isinstance(dynamics, FusedMean | NeuralMean) and (
+                        planning_snapshot(dynamics, latent.double(), value_support) is not dynamics
+                    )
                 else:
-                    actions = planner.plan(
-                        method, dynamics, latent.double().numpy(), plan_budget
-                    ).actions
+                    plan = planner.plan(method, dynamics, latent.double().numpy(), plan_budget)
+                    actions, dropped = plan.actions, plan.value_dropped
+                trial.plans_without_value += int(dropped)
             trial.plan_ms.append((time.perf_counter() - started) * 1e3)
             if on_plan is not None:
                 on_plan(latent.double().numpy(), np.asarray(actions, dtype=float))
@@ -199,7 +204,13 @@ def trial_series(episodes: int, seed: int, run: Callable[[int], Trial]) -> list[
         print(
             f"  episode {k} (seed {seed + k}): return {trial.total:9.1f}  "
             f"success {str(trial.success):5}  ({time.monotonic() - started:.0f} s, "
-            f"plan {sum(trial.plan_ms) / max(1, len(trial.plan_ms)):.1f} ms/step)",
+            f"plan {sum(trial.plan_ms) / max(1, len(trial.plan_ms)):.1f} ms/step"
+            + (
+                f", {trial.plans_without_value} without the value"
+                if getattr(trial, "plans_without_value", 0)
+                else ""
+            )
+            + ")",
             flush=True,
         )
     return trials
@@ -226,6 +237,7 @@ def summary(trials: list[Trial]) -> dict:
                 "seed": t.seed,
                 "plan_ms_p50": float(np.median(t.plan_ms)) if t.plan_ms else 0.0,
                 "plan_ms_p95": float(np.percentile(t.plan_ms, 95)) if t.plan_ms else 0.0,
+                "plans_without_value": t.plans_without_value,
             }
             for t in trials
         ],
