@@ -36,10 +36,12 @@ def client(ros_domain):
 
 
 def test_control_cli_runs_a_recorded_lockstep_episode(evidence_bags, tmp_path, ros_domain):
+    """Also: --value-support reaches the planner node (so large that every plan runs without
+    the terminal value), and the episode counts those plans from its diagnostics."""
     root = evidence_bags["root"]
     out, bag = tmp_path / "run.json", tmp_path / "bag"
     proc = subprocess.run(
-        control_command(root, bag, out, 30),
+        control_command(root, bag, out, 30) + ["--value-support", "1e9"],
         cwd=REPO,
         capture_output=True,
         text=True,
@@ -71,6 +73,8 @@ def test_control_cli_runs_a_recorded_lockstep_episode(evidence_bags, tmp_path, r
     planned = [p for p in plans if p.method == "cem_ilqr"]  # the planner's default method
     assert len(planned) >= 30
     assert {p.evidence_id for p in planned} == set(episode["evidence_ids"])
+    assert episode["plans_without_value"] >= 30, episode["plans_without_value"]
+    assert "without value" in proc.stdout
 
 
 def test_control_with_a_learned_policy(evidence_bags, tmp_path, ros_domain):
