@@ -114,6 +114,18 @@ def test_control_with_a_learned_policy(evidence_bags, tmp_path, ros_domain):
         timeout=60,  # refused before any node starts
     )
     assert proc.returncode != 0 and "--method policy needs --policy" in proc.stderr
+    for flag, value in (("--value-support", "-1"), ("--value-along", "-0.5")):
+        bad = tmp_path / f"bag_{flag[2:]}"
+        proc = subprocess.run(
+            control_command(root, bad, tmp_path / "r3.json", 5) + [flag, value],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=60,  # refused before any node starts, not after the graph's 120 s wait
+        )
+        name = flag[2:].replace("-", "_")
+        assert proc.returncode != 0 and f"planner: {name} must be >= 0" in proc.stderr, proc
+        assert not bad.exists()
 
 
 def test_swap_during_an_episode_and_failed_swaps(evidence_bags, run_graph, client, tmp_path):

@@ -674,6 +674,10 @@ def control(args) -> int:
             spec, nodes=tuple(n for n in spec.nodes if n.name != "gp_dynamics")
         )
     planner_config = dict(next(n.parameters for n in spec.nodes if n.name == "planner"))
+    try:  # the planner node would refuse them at start and the graph never become ready
+        PlannerConfig(**planner_config)
+    except ValueError as exc:
+        raise SystemExit(f"dlgpd control: planner: {exc}") from None
     if args.inducing_points is not None:
         spec = with_parameters(spec, {"gp_dynamics": {"inducing_points": args.inducing_points}})
     if args.value_gamma is not None:
