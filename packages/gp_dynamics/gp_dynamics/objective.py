@@ -62,12 +62,16 @@ def make_mean_objective(
     """Objective over actions ``N x H x K`` from one fused snapshot: mean propagation, reward at
     the mean state, plus the terminal value of ``rollout_returns`` (``coast_steps`` steps at
     zero action, then ``terminal_weight`` x the final state's reward), without the snapshot's
-    value where its support at ``start`` is below ``value_support`` (``planning_snapshot``).
+    value where its support at ``start`` is below ``value_support`` (``planning_snapshot``;
+    the objective's ``value_dropped`` says whether it was).
     All of a plan's evaluations use this one ``fused`` (one evidence version)."""
     start = start.reshape(1, -1).to(fused.dtype)
-    fused = planning_snapshot(fused, start[0], value_support)
+    planned = planning_snapshot(fused, start[0], value_support)
 
     def objective(actions: torch.Tensor) -> torch.Tensor:
-        return fused.rollout_returns(start[0], actions, terminal_weight, coast_steps, value_along)
+        return planned.rollout_returns(
+            start[0], actions, terminal_weight, coast_steps, value_along
+        )
 
+    objective.value_dropped = planned is not fused
     return objective

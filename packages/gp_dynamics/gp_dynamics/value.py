@@ -107,16 +107,20 @@ class ValueFunction:
     def latent_dim(self) -> int:
         return self.points.shape[1]
 
+    def _kernel(self, z: torch.Tensor) -> torch.Tensor:
+        """Kernel weights ``M x N`` of the support states at states ``M x D``, in float64."""
+        return (-0.5 * torch.cdist(z.double() * self._inv_t, self._points_t).pow_(2)).exp_()
+
     def __call__(self, z: torch.Tensor) -> torch.Tensor:
         """Values ``M`` of states ``M x D`` (any float dtype; computed in float64)."""
-        k = (-0.5 * torch.cdist(z.double() * self._inv_t, self._points_t).pow_(2)).exp_()
+        k = self._kernel(z)
         return (k @ self._values_t + self.eps * self.constant) / (k.sum(1) + self.eps)
 
     def support(self, z: torch.Tensor) -> torch.Tensor:
         """Kernel mass ``M`` of the support states at states ``M x D``: against the prior's
         weight ``eps``, how much of ``__call__`` the data decide (below ``eps``, the prior
         outweighs them and V is close to the flat ``constant``)."""
-        return (-0.5 * torch.cdist(z.double() * self._inv_t, self._points_t).pow_(2)).exp_().sum(1)
+        return self._kernel(z).sum(1)
 
     def values_np(self, z: np.ndarray) -> np.ndarray:
         """``__call__`` in numpy for a few states ``M x D`` (iLQR's line search: at these sizes

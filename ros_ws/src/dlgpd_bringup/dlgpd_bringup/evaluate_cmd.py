@@ -149,12 +149,12 @@ def run_evaluation(args) -> int:
         args.coast_steps = PlannerConfig.coast_steps
     if args.value_along is None:
         args.value_along = PlannerConfig.value_along
-    if args.value_along < 0:
-        raise SystemExit(f"--value-along must be >= 0, got {args.value_along}")
     if args.value_support is None:
         args.value_support = PlannerConfig.value_support
-    if args.value_support < 0:
-        raise SystemExit(f"--value-support must be >= 0, got {args.value_support}")
+    try:  # the planner's own checks
+        PlannerConfig(value_along=args.value_along, value_support=args.value_support)
+    except ValueError as exc:
+        raise SystemExit(f"evaluate: {exc}") from None
     if args.budget_quantile is None:
         args.budget_quantile = PlannerConfig.budget_quantile
     if args.ilqr_iterations is None:

@@ -18,7 +18,6 @@ from gp_dynamics.model import Dynamics, LoadedModel
 from gp_dynamics.neural import NeuralMean
 from gp_dynamics.objective import make_mean_objective, make_objective
 from gp_dynamics.posterior import FusedMean
-from gp_dynamics.value import planning_snapshot
 from latent_encoder.preprocess import FrameStacker
 
 from planner.actor import PolicyRuntime
@@ -174,10 +173,10 @@ def run_trial(
             with torch.no_grad():
                 latent = model.encode_mean(obs[None])[0]
                 if planner is None:
-                    actions = cem.plan(make(latent), plan_budget).actions
-                    dropped = isinstance(dynamics, FusedMean | NeuralMean) and (
-                        planning_snapshot(dynamics, latent.double(), value_support) is not dynamics
-                    )
+                    objective = make(latent)
+                    actions = cem.plan(objective, plan_budget).actions
+                    # the exact posteriors' objective (make_objective) has no terminal value
+                    dropped = getattr(objective, "value_dropped", False)
                 else:
                     plan = planner.plan(method, dynamics, latent.double().numpy(), plan_budget)
                     actions, dropped = plan.actions, plan.value_dropped
@@ -207,7 +206,7 @@ def trial_series(episodes: int, seed: int, run: Callable[[int], Trial]) -> list[
             f"plan {sum(trial.plan_ms) / max(1, len(trial.plan_ms)):.1f} ms/step"
             + (
                 f", {trial.plans_without_value} without the value"
-                if getattr(trial, "plans_without_value", 0)
+                if trial.plans_without_value
                 else ""
             )
             + ")",
