@@ -84,6 +84,11 @@ def test_bad_commands_are_sanitised_and_counted(sim):
     assert sim.diag["commands_clipped"] == 2
     assert sim.diag["commands_length"] == 2
     assert sim.diag["loop_errors"] == 0
+    # the readers each publisher has matched, seen from the publisher (the probe is the one
+    # reader of the frames and steps; no one reads /clock); the graph's plumbing is left out
+    readers = {k: v for k, v in sim.diag.items() if k.startswith("readers:")}
+    assert readers["readers:/camera/image_raw"] == readers["readers:/sim/step"] == 1
+    assert readers["readers:/clock"] == 0 and "readers:/diagnostics" not in readers
     assert sim.launcher.running() == ["sim_bridge"]
     assert "bad effort command" in node_log(sim.launcher, "sim_bridge")
 

@@ -235,9 +235,20 @@ class GraphClient:
     def labeller_ready(self) -> bool:
         """A labeller follows the sim's steps and the recorder records its labels (a labeller or
         recorder that joins late misses labels)."""
-        return "labeler" in self._subscribers("sim/step") and "recorder" in self._subscribers(
-            "labeler/sparse_reward"
+        return "labeler" in self._subscribers("sim/step") and self.recorder_matched(
+            "labeler", "labeler/sparse_reward"
         )
+
+    def recorder_matched(self, publisher: str, relative: str) -> bool:
+        """The recorder reads ``relative`` and the node ``publisher`` has matched every reader
+        the graph shows on it (its diagnostics' ``readers:<topic>``): only then does a message
+        published now reach the bag (reliable, volatile: what goes out before is lost)."""
+        infos = self.node.get_subscriptions_info_by_topic(self.topic(relative))
+        if "recorder" not in {i.node_name for i in infos}:
+            return False
+        with self._lock:
+            matched = self.diag.get(publisher, {}).get(f"readers:{self.topic(relative)}", "-1")
+        return int(matched) >= len(infos)
 
     def wait_ready(
         self,
@@ -249,13 +260,18 @@ class GraphClient:
     ) -> None:
         """Until the sim, encoder, planner and gp_dynamics are connected and planning is possible
         (``evidence`` False: a graph without gp_dynamics, a D2E policy's; ``labeller``: and a
-        labeller node is on the graph, ``labeller_ready``; ``recorder``: and the recorder hears
-        the latents and plans - the lockstep sim waits for it on its own topics only, so on a
-        slow machine a short episode could end before the recorder matched the planner)."""
+        labeller node is on the graph, ``labeller_ready``; ``recorder``: and the encoder's and the
+        planner's publishers have matched the recorder (``recorder_matched``) - the lockstep sim
+        waits for it on its own topics only, so on a slow machine the first plans of an episode
+        could go out before the planner matched the recorder, and miss the bag)."""
         deadline = time.monotonic() + timeout
         while True:
             alive()
             planner = self.diag.get("planner", {})
+            recorded = not recorder or (
+                self.recorder_matched("planner", "planner/info")
+                and self.recorder_matched("latent_encoder", "latent")
+            )
             ready = (
                 self.reset_client.service_is_ready()
                 and "latent_encoder" in self._subscribers("camera/image_raw")
@@ -267,11 +283,7 @@ class GraphClient:
                     and planner.get("evidence_id", "") == self.evidence.evidence_id
                 )
                 and (not labeller or self.labeller_ready())
-                and (
-                    not recorder
-                    or "recorder" in self._subscribers("planner/info")
-                    and "recorder" in self._subscribers("latent")
-                )
+                and recorded
             )
             if ready:
                 time.sleep(0.5)  # seen from here; give the nodes' own endpoints time to match
@@ -285,6 +297,7 @@ class GraphClient:
                         if labeller
                         else ""
                     )
+                    + ("" if recorded else ", recorder not yet matched by planner and encoder")
                     + ")"
                 )
             time.sleep(0.05)
