@@ -243,11 +243,12 @@ class GraphClient:
         """The recorder reads ``relative`` and the node ``publisher`` has matched every reader
         the graph shows on it (its diagnostics' ``readers:<topic>``): only then does a message
         published now reach the bag (reliable, volatile: what goes out before is lost)."""
-        infos = self.node.get_subscriptions_info_by_topic(self.topic(relative))
+        topic = self.topic(relative)
+        infos = self.node.get_subscriptions_info_by_topic(topic)
         if "recorder" not in {i.node_name for i in infos}:
             return False
         with self._lock:
-            matched = self.diag.get(publisher, {}).get(f"readers:{self.topic(relative)}", "-1")
+            matched = self.diag.get(publisher, {}).get(f"readers:{topic}", "-1")
         return int(matched) >= len(infos)
 
     def wait_ready(
