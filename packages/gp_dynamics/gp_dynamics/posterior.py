@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 MEAN_IDENTITY = "identity"
@@ -313,38 +314,55 @@ class FusedMean:
 
         Each exponent is e_n(x) = a_n . x + b_n . (x * x) + c_n (the rows of the projection), so
         d exp(e_n) / dx = exp(e_n) (a_n + 2 b_n * x) and the second derivative adds
-        exp(e_n) 2 diag(b_n).
+        exp(e_n) 2 diag(b_n). Computed in numpy, each GP on its own block of points (the
+        weights are block-diagonal): iLQR calls this once per iteration, where torch's
+        per-operation cost and the zero blocks were most of the time.
         """
-        if not hasattr(self, "_proj64"):
+        if not hasattr(self, "_blocks"):
             self._prepare_expansion()
-        x = x.double()
-        din, d = self.input_dim, self.latent_dim
-        x_aug = torch.cat([x, x * x, torch.ones_like(x[:, :1])], dim=1).T
-        kernel = (self._proj64 @ x_aug).exp_()  # N x M
-        weighted = self._weights64.unsqueeze(1) * kernel.T.unsqueeze(0)  # G x M x N
-        out = weighted.sum(-1)  # G x M
-        # sum_n w_n k_n (a_n + 2 b_n * x) with a, b the linear and quadratic rows
-        jac = (weighted @ self._lin) + 2.0 * (weighted @ self._quad) * x.unsqueeze(0)
-        jac = jac.permute(1, 0, 2)  # M x G x Din
-        transition = jac[:, :d].clone()
-        transition[:, :, :d] += torch.eye(d, dtype=torch.float64)
-        r = weighted[d]  # M x N
+        xn = x.detach().double().numpy()
+        m, din, d = xn.shape[0], self.input_dim, self.latent_dim
+        aug = np.empty((2 * din + 1, m))
+        aug[:din], aug[2 * din] = xn.T, 1.0
+        np.multiply(aug[:din], aug[:din], out=aug[din : 2 * din])
+        kernel = np.exp(self._proj_np @ aug)  # N x M
+        out = np.empty((len(self._blocks), m))
+        jac = np.empty((m, len(self._blocks), din))
+        weighted = None
+        for g, (lo, hi, w) in enumerate(self._blocks):
+            weighted = w[:, None] * kernel[lo:hi]  # N_g x M
+            out[g] = weighted.sum(0)
+            # sum_n w_n k_n (a_n + 2 b_n * x) with a, b the linear and quadratic rows
+            jac[:, g] = weighted.T @ self._lin[lo:hi] + 2.0 * (weighted.T @ self._quad[lo:hi]) * xn
+        transition = jac[:, :d].copy()
+        transition[:, :, :d] += np.eye(d)
+        r = weighted.T  # M x N_r: the reward GP's block, the last one
+        lo, hi = self._blocks[-1][:2]
         # sum_n r_n (a + 2 b x)(a + 2 b x)^T + 2 diag(sum_n r_n b_n), expanded in products
-        aa, ab, bb = (r @ t for t in self._pairs)  # M x Din*Din each
-        aa, ab, bb = (t.reshape(-1, din, din) for t in (aa, ab, bb))
-        xi, xj = x.unsqueeze(2), x.unsqueeze(1)
-        hessian = aa + 2.0 * ab * xj + 2.0 * ab.mT * xi + 4.0 * bb * xi * xj
-        hessian += torch.diag_embed(2.0 * (r @ self._quad))
-        return out[:d].T + x[:, :d], out[d] + self._reward_constant, transition, jac[:, d], hessian
+        aa, ab, bb = ((r @ t).reshape(m, din, din) for t in self._pairs)
+        xi, xj = xn[:, :, None], xn[:, None, :]
+        hessian = aa + 2.0 * ab * xj + 2.0 * np.swapaxes(ab, 1, 2) * xi + 4.0 * bb * xi * xj
+        diag = 2.0 * (r @ self._quad[lo:hi])  # M x Din
+        hessian[:, np.arange(din), np.arange(din)] += diag
+        return tuple(
+            torch.from_numpy(t)
+            for t in (out[:d].T + xn[:, :d], out[d] + self._reward_constant, transition)
+        ) + (torch.from_numpy(jac[:, d].copy()), torch.from_numpy(hessian))
 
     def _prepare_expansion(self) -> None:
         din = self.input_dim
-        self._proj64, self._weights64 = self._proj_t.double(), self._weights_t.double()
-        self._lin = self._proj64[:, :din].contiguous()  # N x Din
-        self._quad = self._proj64[:, din : 2 * din].contiguous()
-        a, b = self._lin, self._quad
+        self._proj_np = self._proj_t.double().numpy().copy()
+        weights = self._weights_t.double().numpy()
+        self._blocks, lo = [], 0
+        for g, n in enumerate(self.points_per_gp):  # each GP's points: one contiguous block
+            self._blocks.append((lo, lo + n, weights[g, lo : lo + n].copy()))
+            lo += n
+        self._lin = self._proj_np[:, :din].copy()  # N x Din
+        self._quad = self._proj_np[:, din : 2 * din].copy()
+        reward = slice(self._blocks[-1][0], self._blocks[-1][1])
+        a, b = self._lin[reward], self._quad[reward]
         self._pairs = tuple(
-            (u.unsqueeze(2) * v.unsqueeze(1)).reshape(-1, din * din)
+            (u[:, :, None] * v[:, None, :]).reshape(-1, din * din)
             for u, v in ((a, a), (a, b), (b, b))
         )
 
