@@ -344,15 +344,12 @@ class FusedMean:
         hessian = aa + 2.0 * ab * xj + 2.0 * np.swapaxes(ab, 1, 2) * xi + 4.0 * bb * xi * xj
         diag = 2.0 * (r @ self._quad[lo:hi])  # M x Din
         hessian[:, np.arange(din), np.arange(din)] += diag
-        return tuple(
-            torch.from_numpy(t)
-            for t in (out[:d].T + xn[:, :d], out[d] + self._reward_constant, transition)
-        ) + (torch.from_numpy(jac[:, d].copy()), torch.from_numpy(hessian))
+        nxt, reward = out[:d].T + xn[:, :d], out[d] + self._reward_constant
+        return tuple(torch.from_numpy(t) for t in (nxt, reward, transition, jac[:, d], hessian))
 
     def _prepare_expansion(self) -> None:
         din = self.input_dim
-        self._proj_np = self._proj_t.double().numpy().copy()
-        weights = self._weights_t.double().numpy()
+        self._proj_np, weights = self.projection()
         self._blocks, lo = [], 0
         for g, n in enumerate(self.points_per_gp):  # each GP's points: one contiguous block
             self._blocks.append((lo, lo + n, weights[g, lo : lo + n].copy()))
