@@ -11,6 +11,13 @@ POLICIES = ("random", "zero", "cem")
 METHODS = ("cem", "ilqr", "cem_ilqr", "policy")
 
 
+# The part of a realtime sim's period that dlgpd control --realtime keeps back from the planner's
+# deadline: the frame's render before its tick is heard, the command's publishing and transport,
+# the sim's wake-up, and the latency target (a command within 40 ms of its frame at 20 Hz;
+# README, "Deadlines").
+DEADLINE_MARGIN = 0.010
+
+
 @dataclass(frozen=True)
 class PlannerConfig:
     """planner node parameters; offline tools read the same YAML into this dataclass."""
@@ -50,7 +57,8 @@ class PlannerConfig:
     value_support: float = 1e-3
     plan_budget: float = 0.035  # 20 Hz: 50 ms per step, ~5 ms transport and encoding
     # realtime sims: a frame's command is due this long after its /clock tick; each plan gets at
-    # most what is left of it (README, "Deadlines"); 0 = off (lockstep has no deadline)
+    # most what is left of it (README, "Deadlines"); 0 = off (lockstep has no deadline);
+    # dlgpd control --realtime sets the sim's period minus DEADLINE_MARGIN
     deadline: float = 0.0
     budget_quantile: float = 0.0  # planner.budget.BudgetTracker; 0 = off (README)
     latent_timeout: float = 0.25
@@ -170,7 +178,8 @@ DESCRIPTIONS = {
     "overrun it (0 = always run every iteration)",
     "deadline": "cem: seconds after a frame's /clock tick by which its command must be out (a "
     "realtime sim_bridge applies the newest command at the next tick: dlgpd control --realtime "
-    "sets 1 / rate minus 5 ms); a plan gets at most what is left of it when its latent arrives, "
+    f"sets 1 / rate minus {DEADLINE_MARGIN * 1e3:.0f} ms); a plan gets at most what is left of it "
+    "when its latent arrives, "
     "so a frame delayed on its way here is planned shorter instead of answered late (0 = off)",
     "budget_quantile": "cem: > 0 makes plan_budget bound whole plans, not only the optimisers' "
     "iterations: this quantile of the recent plans' excess over their optimisers' share is kept "

@@ -11,7 +11,7 @@ import threading
 import time
 from pathlib import Path
 
-from planner.policies import PlannerConfig
+from planner.policies import DEADLINE_MARGIN, PlannerConfig
 
 
 def _cmd_up(args: argparse.Namespace) -> int:
@@ -355,7 +355,8 @@ def _add_control_parsers(sub) -> None:
         type=float,
         default=None,
         help="override the planner's deadline (seconds from a frame's tick to its command; "
-        "with --realtime the default is the sim's period minus DEADLINE_MARGIN, 5 ms; 0: off)",
+        f"with --realtime the default is the sim's period minus {DEADLINE_MARGIN * 1e3:.0f} ms; "
+        "0: off)",
     )
     co.add_argument(
         "--value-gamma",

@@ -27,13 +27,10 @@ from dlgpd_bringup.explore import _check_alive, scripted_labeller_node, with_par
 from dlgpd_bringup.graphs import graph_path
 from dlgpd_bringup.launcher import Launcher, load_graph
 from dlgpd_common.stamps import stamp_ns
-from planner.policies import PlannerConfig, labels_corners
+from planner.policies import DEADLINE_MARGIN, PlannerConfig, labels_corners
 from sim_bridge.tasks import Task, get_task, task_of_record
 
 DEFAULT_DOMAIN = "42"
-# a realtime sim applies the newest command at the next tick; the planner's deadline leaves this
-# much of the period for publishing the command, its transport and the sim's wake-up
-DEADLINE_MARGIN = 0.005
 # the planner's per-episode times in /diagnostics that an episode record keeps (microseconds)
 PLANNER_TIMES = (
     "decide_us_p50",
