@@ -179,8 +179,8 @@ DESCRIPTIONS = {
     "deadline": "cem: seconds after a frame's /clock tick by which its command must be out (a "
     "realtime sim_bridge applies the newest command at the next tick: dlgpd control --realtime "
     f"sets 1 / rate minus {DEADLINE_MARGIN * 1e3:.0f} ms); a plan gets at most what is left of it "
-    "when its latent arrives, "
-    "so a frame delayed on its way here is planned shorter instead of answered late (0 = off)",
+    "when its latent arrives, so a frame delayed on its way here is planned shorter instead of "
+    "answered late (0 = off)",
     "budget_quantile": "cem: > 0 makes plan_budget bound whole plans, not only the optimisers' "
     "iterations: this quantile of the recent plans' excess over their optimisers' share is kept "
     "back from the next plan (0 = off)",
