@@ -9,7 +9,8 @@
   service for 50 and 200 rollouts; ROS-free plan time of the sparse and exact posteriors.
 
 - methods: ROS-free ms per plan of cem, ilqr and cem_ilqr (live settings, 50 rollouts).
-- live_methods: each planning method in the live graph at 20 Hz (latency, misses, frame ages).
+- live_methods: each planning method in the live graph at 20 Hz (latency, misses, frame ages),
+  planning ahead (the default), and cem_ilqr and ilqr without (--no-plan-ahead) as the yardstick.
 - play: `dlgpd bag play` arrival-time error p95 at rate 1 and the highest sustained image rate.
 
 - recipe_study (opt-in, hours): issue 15's training study, tools/recipe_study.sh over the fresh
@@ -463,11 +464,16 @@ def bench_live_methods(episodes: int = 3) -> dict:
         capture_output=True,
         cwd=REPO,
     )
-    for method in METHODS:
-        extra = ["--max-rollouts", "50", "--method", method]
+    # each method as configured (planning ahead), then the previous way as the yardstick: plans
+    # between frame and command (--no-plan-ahead)
+    runs = [(m, [m]) for m in METHODS] + [
+        (f"{m}_no_plan_ahead", [m, "--no-plan-ahead"]) for m in ("cem_ilqr", "ilqr")
+    ]
+    for name, (method, *options) in runs:
+        extra = ["--max-rollouts", "50", "--method", method, *options]
         extra += ["--policy", str(policy)] if method == "policy" else []
-        r = _control_run(tmp, method, extra, episodes, env)
-        out[method] = {
+        r = _control_run(tmp, name, extra, episodes, env)
+        out[name] = {
             "latency_ms": r["latency_ms"],
             "deadline_misses": r["deadline_misses"],
             "mean_return": r["mean_return"],
@@ -476,8 +482,12 @@ def bench_live_methods(episodes: int = 3) -> dict:
             "decide_us_p95": max(
                 e.get("planner_times_us", {}).get("decide_us_p95", -1) for e in r["episodes"]
             ),
-        } | _chain(r, tmp / f"bag_{method}")
-        print(f"  {method}: {out[method]}", flush=True)
+            "plans_ahead": sum(e.get("plans_ahead") or 0 for e in r["episodes"]),
+            "ahead_us_p95": max(
+                e.get("planner_times_us", {}).get("ahead_us_p95", -1) for e in r["episodes"]
+            ),
+        } | _chain(r, tmp / f"bag_{name}")
+        print(f"  {name}: {out[name]}", flush=True)
     shutil.rmtree(tmp, ignore_errors=True)
     return out | {
         "target": "p95 <= 40 ms for every method, ilqr <= 15 ms, no missed deadlines; policy: "

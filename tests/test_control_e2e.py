@@ -37,7 +37,8 @@ def client(ros_domain):
 
 def test_control_cli_runs_a_recorded_lockstep_episode(evidence_bags, tmp_path, ros_domain):
     """Also: --value-support reaches the planner node (so large that every plan runs without
-    the terminal value), and the episode counts those plans from its diagnostics."""
+    the terminal value), and the episode counts those plans and the plans made ahead from its
+    diagnostics."""
     root = evidence_bags["root"]
     out, bag = tmp_path / "run.json", tmp_path / "bag"
     proc = subprocess.run(
@@ -75,6 +76,10 @@ def test_control_cli_runs_a_recorded_lockstep_episode(evidence_bags, tmp_path, r
     assert {p.evidence_id for p in planned} == set(episode["evidence_ids"])
     assert episode["plans_without_value"] >= 30, episode["plans_without_value"]
     assert "without value" in proc.stdout
+    # the planner plans ahead by default: every step after the first answered from a plan made
+    # after the step before's command, corrected for the latent's deviation from its prediction
+    assert episode["plans_ahead"] >= 25, episode["plans_ahead"]
+    assert "planned ahead" in proc.stdout
 
 
 def test_control_with_a_learned_policy(evidence_bags, tmp_path, ros_domain):

@@ -340,6 +340,8 @@ def test_tiny_d2e_model_trains_learns_a_policy_and_runs_trials(
     assert refused.returncode != 0 and "no iLQR on the recurrent GP yet" in refused.stderr
     refused = dlgpd("evaluate", "--model", out, "--evidence", bag, "--reward-samples", "3")
     assert refused.returncode != 0 and "--reward-samples apply to DLGPD models" in refused.stderr
+    refused = dlgpd("evaluate", "--model", out, "--evidence", bag, "--plan-ahead")
+    assert refused.returncode != 0 and "--plan-ahead apply to DLGPD models" in refused.stderr
     refused = dlgpd("judge", "--model", out, "--bags", bag)
     assert refused.returncode == 2 and "is a d2e model" in refused.stderr
     # Dream to Explore's loop: world model, actor-critic, one real episode, per iteration

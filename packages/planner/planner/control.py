@@ -54,6 +54,8 @@ class Controller:
         policy: PolicyRuntime | None = None,
         value_along: float = 0.0,
         value_support: float = 0.0,
+        plan_ahead: bool = False,
+        ahead_radius: float = 1.0,
     ) -> None:
         ilqr = ilqr or ILQRConfig(
             horizon=cem.horizon, action_low=cem.action_low, action_high=cem.action_high
@@ -82,6 +84,11 @@ class Controller:
         self._heartbeat: tuple[str, float] | None = None
         self._episode: int | None = None
         self.counters: Counter[str] = Counter()
+        # plan_ahead: after each decision, ``prepare`` plans the next step from the predicted
+        # next latent; the next latent's decision then corrects that plan's first action
+        self.plan_ahead, self.ahead_radius = plan_ahead, ahead_radius
+        self._decided: tuple | None = None  # (snapshot, method, latent, action, episode, step)
+        self._ahead_for: tuple[int, int] | None = None  # (episode, step) of the prepared plan
 
     def set_method(self, method: str) -> None:
         """Switch the planning method; takes effect on the next plan (ValueError if unknown, or
@@ -129,6 +136,7 @@ class Controller:
     ) -> Decision:
         """One decision; ``model_id`` is the encoder's checkpoint (checked when both are known);
         ``budget`` (seconds) replaces ``plan_budget`` for this plan (a deadline's remainder)."""
+        self._decided = None  # only a planned decision is prepared for (``prepare``)
         if not np.all(np.isfinite(latent)):
             self.counters["latents_nonfinite"] += 1
             if self.history is not None:
@@ -162,10 +170,18 @@ class Controller:
         if step == 0 or episode != self._episode:
             self.planner.reset()
         self._episode = episode
-        with torch.no_grad():
-            plan = self.planner.plan(
-                method, snapshot.fused, latent, self.plan_budget if budget is None else budget
-            )
+        plan = None
+        if self._ahead_for == (episode, step):  # prepared for this very step
+            plan = self.planner.from_prepared(method, snapshot.fused, latent, self.ahead_radius)
+            self.counters["plans_ahead" if plan is not None else "plans_ahead_refused"] += 1
+        self._ahead_for, self.planner.prepared = None, None  # a stale one is never used
+        ahead = plan is not None
+        if plan is None:
+            with torch.no_grad():
+                plan = self.planner.plan(
+                    method, snapshot.fused, latent, self.plan_budget if budget is None else budget
+                )
+        self._decided = (snapshot, method, latent, plan.actions[0], episode, step)
         self.counters["plans_cut_by_budget"] = (
             self.planner.cem.budget_stops + self.planner.ilqr.budget_stops
         )
@@ -175,7 +191,8 @@ class Controller:
         self.counters[f"plans_{method}"] += 1
         if plan.value_dropped:  # no evidence near the start: planned on rewards alone
             self.counters["plans_without_value"] += 1
-        if budget is not None and (self.plan_budget is None or budget < self.plan_budget):
+        cut = budget is not None and (self.plan_budget is None or budget < self.plan_budget)
+        if cut and not ahead:
             self.counters["plans_cut_by_deadline"] += 1  # given less than the plan budget
         return Decision(
             plan.actions[0].copy(),
@@ -184,6 +201,25 @@ class Controller:
             plan.predicted_return,
             plan.actions,
         )
+
+    def prepare(self) -> bool:
+        """With ``plan_ahead``: plan the step after the last decision from its predicted latent
+        (``plan_budget``), for the next ``act``. Call it after the decision's command is out;
+        True if a plan was prepared."""
+        decided, self._decided = self._decided, None
+        if not self.plan_ahead or decided is None:
+            return False
+        snapshot, method, latent, action, episode, step = decided
+        if method == "policy" or snapshot is not self.snapshot:
+            return False  # nothing to plan, or a swap arrived since: plan on the new one
+        with torch.no_grad():
+            prepared = self.planner.prepare(
+                method, snapshot.fused, latent, action, self.plan_budget
+            )
+        if prepared is None:
+            return False
+        self._ahead_for = (episode, step + 1)
+        return True
 
     def _act_lagged(self, latent: np.ndarray, episode: int, step: int, model_id: str) -> Decision:
         """A lag-stacked policy's decision: the latent joins the history (reset at an episode's

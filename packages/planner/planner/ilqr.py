@@ -228,6 +228,22 @@ class ILQR:
             vxx = 0.5 * (vxx + vxx.T)
         return k_ff, k_fb, dv1, dv2
 
+    def feedback(self, model, x0: np.ndarray, actions: np.ndarray) -> np.ndarray | None:
+        """The first action's feedback gain ``K x D`` of the plan ``actions`` ``H x K`` from
+        ``x0``: one backward pass along its rollout (no regularisation, or the current ``mu``
+        if that has none; zero rows for controls clamped at the box). The time-varying LQR
+        policy of the plan's linearisation: for a state x0 + dx, u0 + gain @ dx. None when not
+        even the regularised pass exists."""
+        x0 = np.asarray(x0, dtype=np.float64).reshape(-1)
+        actions = np.asarray(actions, dtype=np.float64)
+        states, _ = self.rollout(model, x0, actions)
+        expansion = model.linearize(states, actions)
+        for mu in (0.0, self.mu):
+            backward = self._backward(expansion, actions, mu)
+            if backward is not None:
+                return backward[1][0]
+        return None
+
     @staticmethod
     def rollout(model, x0: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, float]:
         """States ``(H+1) x D`` and total cost of open-loop ``actions`` ``H x K`` (with the

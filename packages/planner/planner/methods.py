@@ -9,11 +9,21 @@
   ``policy``) maps the latent to the action, its critic gives the predicted return.
 
 Every method returns the plan ``H x K`` and its predicted return (sum of mean rewards).
+
+Planning ahead (``prepare`` / ``from_prepared``; the planner's ``plan_ahead``): right after an
+action is sent, the next plan is made from the predicted next latent (the GP mean of this latent
+and action) with the plan budget, while the next frame is on its way, and the first action's
+feedback gain of that plan is computed (one iLQR backward pass along it). When the next latent
+arrives the action is the prepared first action plus the gain times the latent's deviation
+from the prediction (a real-time iteration, as in Diehl, Bock and Schloeder 2005): a fraction
+of a millisecond instead of a plan between frame and command. A deviation larger than
+``ahead_radius`` (or another snapshot or method) plans from the latent as before.
 """
 
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,6 +38,18 @@ from planner.cem import CEM, CEMConfig
 from planner.gp_model import MeanModel
 from planner.ilqr import ILQR, ILQRConfig
 from planner.policies import METHODS  # noqa: F401 (re-exported: one list of methods)
+
+
+@dataclass
+class Prepared:
+    """A plan made ahead from the predicted next latent ``state`` ``D``, with its first
+    action's feedback gain ``gain`` ``K x D``, for the snapshot ``fused`` and ``method``."""
+
+    fused: FusedMean
+    method: str
+    state: np.ndarray
+    plan: Plan
+    gain: np.ndarray
 
 
 @dataclass
@@ -78,10 +100,57 @@ class MethodPlanner:
         # of the snapshots planned on last: one with its terminal value, one without
         self._mean_models: dict[int, MeanModel] = {}
         self.policy: PolicyRuntime | None = None  # method policy's actor
+        self.prepared: Prepared | None = None
+        # |latent - prediction| of the newest prepared plans offered (latent units)
+        self.deviations: deque[float] = deque(maxlen=10_000)
 
     def reset(self) -> None:
         self.cem.reset()
         self.ilqr.reset()
+        self.prepared = None
+
+    def prepare(
+        self,
+        method: str,
+        fused: FusedMean,
+        latent: np.ndarray,
+        action: np.ndarray,
+        budget: float | None = None,
+    ) -> Prepared | None:
+        """Plan ahead for the next step: from the predicted next latent (the GP mean from
+        ``latent`` and the ``action`` sent), then the first action's feedback gain. Kept for
+        ``from_prepared``; None (nothing kept) for method policy or without a gain."""
+        self.prepared = None
+        if method == "policy":
+            return None
+        x = np.asarray(latent, dtype=np.float64)
+        predicted = self._model(fused).step(x, np.asarray(action, dtype=np.float64))[0]
+        plan = self.plan(method, fused, predicted, budget)
+        planned = planning_snapshot(fused, torch.from_numpy(predicted), self.value_support)
+        gain = self.ilqr.feedback(self._model(planned), predicted, plan.actions)
+        if gain is None:  # the plan's Q_uu is not positive definite: no linear policy
+            return None
+        self.prepared = Prepared(fused, method, predicted, plan, gain)
+        return self.prepared
+
+    def from_prepared(
+        self, method: str, fused: FusedMean, latent: np.ndarray, radius: float
+    ) -> Plan | None:
+        """The prepared plan's first action corrected by its gain for ``latent``, or None when
+        none was prepared for this snapshot and method, or the latent lies more than
+        ``radius`` (Euclidean, in latent units) from the prediction. Used at most once."""
+        ready, self.prepared = self.prepared, None
+        if ready is None or ready.fused is not fused or ready.method != method:
+            return None
+        deviation = np.asarray(latent, dtype=np.float64) - ready.state
+        distance = float(np.linalg.norm(deviation))
+        self.deviations.append(distance)
+        if not np.isfinite(distance) or distance > radius:
+            return None
+        c = self.ilqr.config
+        actions = ready.plan.actions.copy()
+        actions[0] = np.clip(actions[0] + ready.gain @ deviation, c.action_low, c.action_high)
+        return Plan(actions, ready.plan.predicted_return, method, ready.plan.value_dropped)
 
     def _model(self, fused: FusedMean) -> MeanModel:
         model = self._mean_models.get(id(fused))

@@ -122,16 +122,18 @@ class Planner(TotalNode):
             policy,
             c.value_along,
             c.value_support,
+            c.plan_ahead,
+            c.ahead_radius,
         )
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._last_latent: float | None = None
         self._last_header = None
         self._timed_out = False
         self._last_reason = ""
-        # this episode's decision and publication times and frame ages at the plan's start
-        # (s), for the diagnostics: the newest TIMES_KEPT, so a graph that never resets stays
-        # bounded in memory and in its 1 Hz percentiles
-        self._times: tuple[int, deque, deque, deque] = (-1, deque(), deque(), deque())
+        # this episode's decision and publication times, frame ages at the plan's start and
+        # times of the plans made ahead (s), for the diagnostics: the newest TIMES_KEPT, so a
+        # graph that never resets stays bounded in memory and in its 1 Hz percentiles
+        self._times: tuple[int, deque, deque, deque, deque] = (-1, *(deque() for _ in range(4)))
         self._deadline = Deadline(c.deadline) if c.deadline > 0 else None
         if self._deadline is not None:  # when each frame's tick was published
             self.create_subscription(
@@ -271,11 +273,14 @@ class Planner(TotalNode):
             decision.planned if decision.planned is not None else decision.action,
         )
         if self._times[0] != msg.episode:
-            self._times = (int(msg.episode), *(deque(maxlen=TIMES_KEPT) for _ in range(3)))
+            self._times = (int(msg.episode), *(deque(maxlen=TIMES_KEPT) for _ in range(4)))
         self._times[1].append(decided - start)
         self._times[2].append(time.perf_counter() - decided)
         if age is not None:
             self._times[3].append(age)
+        preparing = time.perf_counter()  # the command is out: plan the next step ahead
+        if self.controller.prepare():
+            self._times[4].append(time.perf_counter() - preparing)
 
     def _report(self, reason: str, quiet: bool = False) -> None:
         """Log each change of state once (not every control step)."""
@@ -307,12 +312,18 @@ class Planner(TotalNode):
         if self._deadline is not None:
             values.setdefault("plans_cut_by_deadline", 0)
             values["latents_without_tick"] = self._deadline.unknown
-        episode, decide, publish, ages = self._times
+        episode, decide, publish, ages, ahead = self._times
         if decide:  # this episode's: the decision alone, and publishing command and PlanInfo
             values["times_episode"] = episode
             values["decide_us_p50"] = round(float(np.percentile(decide, 50)) * 1e6)
             values["decide_us_p95"] = round(float(np.percentile(decide, 95)) * 1e6)
             values["publish_us_p95"] = round(float(np.percentile(publish, 95)) * 1e6)
+        if ahead:  # plans made ahead (plan_ahead), after their step's command
+            values["ahead_us_p50"] = round(float(np.percentile(ahead, 50)) * 1e6)
+            values["ahead_us_p95"] = round(float(np.percentile(ahead, 95)) * 1e6)
+        deviations = self.controller.planner.deviations
+        if deviations:  # |latent - prediction| of the newest plans made ahead (latent units)
+            values["ahead_deviation_p95"] = round(float(np.percentile(deviations, 95)), 4)
         if ages:  # how old frames were when their plans started (tick to latent)
             values["frame_age_us_p50"] = round(float(np.percentile(ages, 50)) * 1e6)
             values["frame_age_us_p95"] = round(float(np.percentile(ages, 95)) * 1e6)

@@ -60,6 +60,12 @@ class PlannerConfig:
     # most what is left of it (README, "Deadlines"); 0 = off (lockstep has no deadline);
     # dlgpd control --realtime sets the sim's period minus DEADLINE_MARGIN
     deadline: float = 0.0
+    # plan each next step ahead, after its command, from the predicted next latent; the next
+    # latent then gets the prepared action plus its feedback correction (planner.methods):
+    # frame-to-command latency p95 35-40 -> 10-17 ms live at the same returns (README,
+    # "Planning ahead")
+    plan_ahead: bool = True
+    ahead_radius: float = 1.0  # latent units: a farther latent is planned from itself
     budget_quantile: float = 0.0  # planner.budget.BudgetTracker; 0 = off (README)
     latent_timeout: float = 0.25
     dynamics_timeout: float = 1.5
@@ -79,6 +85,8 @@ class PlannerConfig:
             raise ValueError("latent_timeout and dynamics_timeout must be > 0 s")
         if self.plan_budget < 0:
             raise ValueError(f"plan_budget must be >= 0 s, got {self.plan_budget}")
+        if not self.ahead_radius > 0:
+            raise ValueError(f"ahead_radius must be > 0, got {self.ahead_radius}")
         if self.deadline < 0:
             raise ValueError(f"deadline must be >= 0 s, got {self.deadline}")
         if not 0 <= self.budget_quantile <= 1:
@@ -181,6 +189,14 @@ DESCRIPTIONS = {
     f"sets 1 / rate minus {DEADLINE_MARGIN * 1e3:.0f} ms); a plan gets at most what is left of it "
     "when its latent arrives, so a frame delayed on its way here is planned shorter instead of "
     "answered late (0 = off)",
+    "plan_ahead": "cem: plan each next step ahead, right after this step's command, from the "
+    "latent the GP mean predicts for it (with plan_budget); the next latent then gets that "
+    "plan's first action plus its iLQR feedback gain times the latent's deviation from the "
+    "prediction, so no plan runs between frame and command (counters plans_ahead, "
+    "plans_ahead_refused; ahead_us_p95 the time of the plans made ahead, ahead_deviation_p95 "
+    "the latents' distance from their predictions)",
+    "ahead_radius": "cem, plan_ahead: a latent farther than this from its prediction (Euclidean, "
+    "in latent units) is planned from itself",
     "budget_quantile": "cem: > 0 makes plan_budget bound whole plans, not only the optimisers' "
     "iterations: this quantile of the recent plans' excess over their optimisers' share is kept "
     "back from the next plan (0 = off)",

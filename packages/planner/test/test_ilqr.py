@@ -79,6 +79,36 @@ def test_ilqr_equals_riccati_lqr_on_a_linear_quadratic_problem(terminal):
         assert np.abs(expected - riccati(a, b, q, r, x0, h).numpy()).max() > 1e-3
 
 
+def test_the_feedback_gain_gives_the_plan_of_a_deviated_start():
+    """On a linear-quadratic problem the optimal first action is affine in the start: the
+    plan from x plus the gain times (x' - x) is the plan from x' (planning ahead relies on it);
+    with the box active the clamped control gets no feedback."""
+    g = torch.Generator().manual_seed(3)
+    d, k, h = 3, 2, 12
+    a = torch.eye(d, dtype=torch.float64) + 0.1 * torch.randn(d, d, generator=g).double()
+    b = torch.randn(d, k, generator=g).double()
+    q, r = torch.eye(d, dtype=torch.float64), torch.diag(torch.tensor([0.5, 2.0])).double()
+    model = LinearQuadratic(a, b, q, r, 5.0 * q)
+    config = ILQRConfig(horizon=h, iterations=5, action_low=-1e6, action_high=1e6, mu_init=1e-8)
+    x = torch.randn(d, generator=g).double().numpy()
+    shifted = x + 0.3 * torch.randn(d, generator=g).double().numpy()
+    planner = ILQR(config, k)
+    plan = planner.plan(model, x).actions
+    gain = planner.feedback(model, x, plan)
+    assert gain.shape == (k, d)
+    direct = ILQR(config, k).plan(model, shifted).actions[0]
+    np.testing.assert_allclose(plan[0] + gain @ (shifted - x), direct, atol=1e-6)
+    assert np.abs(plan[0] - direct).max() > 1e-2  # the correction matters (the test can fail)
+    # a box that clamps the first control: its row of the gain is zero
+    low = float(plan[0].min()) + 1e-3
+    boxed = ILQRConfig(horizon=h, iterations=8, action_low=low, action_high=1e6, mu_init=1e-8)
+    clamped = ILQR(boxed, k)
+    actions = clamped.plan(model, x).actions
+    held = actions[0] <= low + 1e-9
+    assert held.any()
+    np.testing.assert_array_equal(clamped.feedback(model, x, actions)[held], 0.0)
+
+
 def test_box_qp_matches_brute_force_and_reports_the_free_set():
     rng = np.random.default_rng(1)
     for _ in range(20):

@@ -1,4 +1,5 @@
-"""A terminal value lets a short-horizon planner leave a local optimum (real GP snapshots)."""
+"""On real GP snapshots: a terminal value lets a short-horizon planner leave a local optimum;
+a plan made ahead answers the next latent with its feedback correction."""
 
 import numpy as np
 import pytest
@@ -7,6 +8,7 @@ from gp_dynamics.posterior import FusedMean, GPHyper, GPPosterior, snapshot
 from gp_dynamics.value import ValueConfig, fit_value
 
 from planner.cem import CEMConfig
+from planner.control import Controller, Snapshot
 from planner.ilqr import ILQRConfig
 from planner.methods import MethodPlanner
 
@@ -120,3 +122,49 @@ def test_the_batched_line_search_makes_the_plans_of_the_sequential_one(coast_ste
         accepted += a.accepted
         z = z + 0.1 * a.actions[0]
     assert accepted > 0 and z[0] > 2.2
+
+
+def test_a_plan_made_ahead_answers_the_next_latent_with_its_feedback_correction():
+    """plan_ahead: after a decision, ``prepare`` plans from the predicted next latent; the next
+    latent gets that plan's first action plus the gain times its deviation (closer to the plan
+    made from the latent itself than the uncorrected action); a latent too far from the
+    prediction, another step or a swapped snapshot plans from the latent as before."""
+    cem = CEMConfig(
+        horizon=5, candidates=30, elites=5, iterations=2, action_low=-1.0, action_high=1.0
+    )
+    ilqr = ILQRConfig(horizon=5, iterations=20, action_low=-1.0, action_high=1.0)
+
+    def controller(ahead: bool) -> Controller:
+        c = Controller(cem, 1, 1.0, method="ilqr", ilqr=ilqr, plan_ahead=ahead, ahead_radius=0.2)
+        c.on_snapshot(Snapshot("ev1", snap), 0.0)
+        c.on_heartbeat("ev1", 0.0)
+        return c
+
+    snap = trap()
+    c = controller(True)
+    assert not c.prepare()  # nothing decided yet
+    c.act(np.array([0.06]), 0, 0, 0.1)  # near the optimum at 0: actions inside the box
+    assert c.prepare()
+    ready = c.planner.prepared
+    d = c.act(ready.state.copy(), 0, 1, 0.1)  # exactly the predicted latent
+    assert c.counters["plans_ahead"] == 1
+    np.testing.assert_array_equal(d.action, ready.plan.actions[0])
+    assert c.prepare()
+    ready = c.planner.prepared
+    z = ready.state + 0.03
+    d = c.act(z, 0, 2, 0.1)
+    assert c.counters["plans_ahead"] == 2
+    direct = controller(False).act(z, 0, 2, 0.1).action
+    assert abs(ready.plan.actions[0, 0] - direct[0]) > 0.1  # the correction matters
+    assert abs(d.action[0] - direct[0]) < 0.2 * abs(ready.plan.actions[0, 0] - direct[0])
+    c.prepare()
+    c.act(c.planner.prepared.state + 0.5, 0, 3, 0.1)  # beyond ahead_radius
+    assert c.counters["plans_ahead_refused"] == 1
+    c.prepare()
+    c.act(np.array([0.3]), 0, 7, 0.1)  # not the step it was prepared for: planned, not counted
+    assert c.counters["plans_ahead"] == 2 and c.counters["plans_ahead_refused"] == 1
+    c.prepare()
+    c.on_snapshot(Snapshot("ev2", trap()), 0.1)  # a swap: the prepared plan is not used
+    c.on_heartbeat("ev2", 0.1)
+    c.act(np.array([0.3]), 0, 8, 0.1)
+    assert c.counters["plans_ahead"] == 2 and c.counters["plans"] == 6

@@ -338,6 +338,10 @@ def _add_control_parsers(sub) -> None:
     co.add_argument("--value-along", type=float, default=None, help=VALUE_ALONG_HELP)
     co.add_argument("--value-support", type=float, default=None, help=VALUE_SUPPORT_HELP)
     co.add_argument(
+        "--plan-ahead", action=argparse.BooleanOptionalAction, default=None, help=PLAN_AHEAD_HELP
+    )
+    co.add_argument("--ahead-radius", type=float, default=None, help=AHEAD_RADIUS_HELP)
+    co.add_argument(
         "--plan-budget",
         type=float,
         default=None,
@@ -453,6 +457,15 @@ def _add_control_parsers(sub) -> None:
 VALUE_SUPPORT_HELP = (
     "plan without the terminal value where its support at the start (kernel mass of the "
     "evidence states near it) is below this (default: the planner's; 0 = always use it)"
+)
+PLAN_AHEAD_HELP = (
+    "plan each next step ahead, right after its command, from the predicted next latent; the "
+    "next latent then gets the prepared action plus a feedback correction, without a plan "
+    "between frame and command (default: the planner's plan_ahead)"
+)
+AHEAD_RADIUS_HELP = (
+    "with --plan-ahead: a latent farther than this from its prediction (latent units) is "
+    "planned from itself (default: the planner's ahead_radius)"
 )
 VALUE_ALONG_HELP = (
     "weight of the terminal value at a plan's intermediate states (mean over them) in its "
@@ -816,6 +829,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ev.add_argument("--value-along", type=float, default=None, help=VALUE_ALONG_HELP)
     ev.add_argument("--value-support", type=float, default=None, help=VALUE_SUPPORT_HELP)
+    ev.add_argument(
+        "--plan-ahead", action=argparse.BooleanOptionalAction, default=None, help=PLAN_AHEAD_HELP
+    )
+    ev.add_argument("--ahead-radius", type=float, default=None, help=AHEAD_RADIUS_HELP)
     ev.add_argument(
         "--budget-quantile",
         type=float,

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from dlgpd_bringup.evaluation import TaskScore
+from dlgpd_bringup.evaluation import percentiles as _percentiles
 from dlgpd_bringup.explore import _check_alive, scripted_labeller_node, with_parameters
 from dlgpd_bringup.graphs import graph_path
 from dlgpd_bringup.launcher import Launcher, load_graph
@@ -38,6 +39,8 @@ PLANNER_TIMES = (
     "publish_us_p95",
     "frame_age_us_p50",
     "frame_age_us_p95",
+    "ahead_us_p50",
+    "ahead_us_p95",
 )
 
 
@@ -74,16 +77,11 @@ class EpisodeRecord(TaskScore):
     # plans made without the terminal value (planner value_support); None: the planner's
     # diagnostics after the episode did not arrive
     plans_without_value: int | None = None
+    plans_ahead: int | None = None  # decisions from a plan made ahead (planner plan_ahead)
 
     @property
     def success(self) -> bool:
         return not self.lost and TaskScore.success.fget(self)
-
-
-def _percentiles(values: list[float]) -> dict:
-    if not values:
-        return {"p50": float("nan"), "p95": float("nan")}
-    return {"p50": float(np.percentile(values, 50)), "p95": float(np.percentile(values, 95))}
 
 
 class GraphClient:
@@ -339,11 +337,14 @@ class GraphClient:
         planner_times = (
             {k: int(planner[k]) for k in PLANNER_TIMES if k in planner} if fresh else {}
         )
-        without_value = int(planner.get("plans_without_value", 0)) - int(
-            planned_before.get("plans_without_value", 0)
-        )
-        if not fresh or without_value < 0:  # no counters of this episode, or a new planner
-            without_value = None
+
+        def planned(key: str) -> int | None:
+            """This episode's count of a planner counter; None without its diagnostics (or
+            a new planner)."""
+            n = int(planner.get(key, 0)) - int(planned_before.get(key, 0))
+            return n if fresh and n >= 0 else None
+
+        without_value, ahead = planned("plans_without_value"), planned("plans_ahead")
         stamps = [stamp_ns(s.header.stamp) for s in infos if len(s.effort)]
         latency, compute, zeros, ids = [], [], 0, []
         time.sleep(0.05)  # the PlanInfo of the last frame
@@ -382,6 +383,7 @@ class GraphClient:
             compute_ms=compute,
             planner_times=planner_times,
             plans_without_value=without_value,
+            plans_ahead=ahead,
         )
 
     def wait_for_recorder(self, timeout: float = 10.0) -> bool:
@@ -439,6 +441,7 @@ def print_episode(k: int, r: EpisodeRecord) -> None:
         + ")  "
         f"deadline misses {r.deadline_misses}  zero plans {r.zero_plans}  "
         + (f"without value {r.plans_without_value}  " if r.plans_without_value else "")
+        + (f"planned ahead {r.plans_ahead}  " if r.plans_ahead else "")
         + "evidence "
         f"{','.join(r.evidence_ids) or '-'}" + (f"  LOST: {r.lost}" if r.lost else ""),
         flush=True,
@@ -464,6 +467,7 @@ def summary(records: list[EpisodeRecord], extra: dict) -> dict:
                 "command_timeouts": r.command_timeouts,
                 "zero_plans": r.zero_plans,
                 "plans_without_value": r.plans_without_value,
+                "plans_ahead": r.plans_ahead,
                 "evidence_ids": r.evidence_ids,
                 **({"growth": r.growth} if r.growth else {}),
                 **({"lost": r.lost} if r.lost else {}),
@@ -642,6 +646,8 @@ def control(args) -> int:
             ("coast_steps", args.coast_steps),
             ("value_along", getattr(args, "value_along", None)),
             ("value_support", getattr(args, "value_support", None)),
+            ("plan_ahead", getattr(args, "plan_ahead", None)),
+            ("ahead_radius", getattr(args, "ahead_radius", None)),
             ("plan_budget", getattr(args, "plan_budget", None)),
             ("budget_quantile", args.budget_quantile),
             ("deadline", realtime_deadline(args, task)),

@@ -121,6 +121,8 @@ def run_evaluation_d2e(args: argparse.Namespace) -> int:
             "terminal_weight": None,
             "coast_steps": None,
             "inducing_points": None,
+            "plan_ahead": None,
+            "ahead_radius": None,
         },
         "evaluate",
     )

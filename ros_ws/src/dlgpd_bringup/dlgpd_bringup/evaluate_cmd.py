@@ -151,8 +151,19 @@ def run_evaluation(args) -> int:
         args.value_along = PlannerConfig.value_along
     if args.value_support is None:
         args.value_support = PlannerConfig.value_support
+    sampled = bool(args.neural or args.reward_samples)  # no GP mean snapshot to plan ahead on
+    if args.plan_ahead and sampled:
+        raise SystemExit("--plan-ahead plans on the GP mean snapshot (no --neural or samples)")
+    if args.plan_ahead is None:
+        args.plan_ahead = PlannerConfig.plan_ahead and not sampled
+    if args.ahead_radius is None:
+        args.ahead_radius = PlannerConfig.ahead_radius
     try:  # the planner's own checks
-        PlannerConfig(value_along=args.value_along, value_support=args.value_support)
+        PlannerConfig(
+            value_along=args.value_along,
+            value_support=args.value_support,
+            ahead_radius=args.ahead_radius,
+        )
     except ValueError as exc:
         raise SystemExit(f"evaluate: {exc}") from None
     if args.budget_quantile is None:
@@ -204,6 +215,8 @@ def run_evaluation(args) -> int:
             policy=policy,
             value_along=args.value_along,
             value_support=args.value_support,
+            plan_ahead=args.plan_ahead,
+            ahead_radius=args.ahead_radius,
         ),
     )
     record = summary(trials) | {
@@ -229,6 +242,8 @@ def run_evaluation(args) -> int:
         "coast_steps": args.coast_steps,
         "value_along": args.value_along,
         "value_support": args.value_support,
+        "plan_ahead": args.plan_ahead,
+        "ahead_radius": args.ahead_radius,
         "budget_quantile": args.budget_quantile,
         "value_gamma": args.value_gamma,
         "value": value_info,

@@ -63,6 +63,16 @@ class Trial(TaskScore):
     solved: list[bool] = field(default_factory=list)
     task: str = "pendulum"
     plans_without_value: int = 0  # planned without the terminal value (value_support)
+    plans_ahead: int = 0  # actions from a plan made ahead (plan_ahead)
+    # |latent - its prediction| of each plan made ahead (latent units)
+    ahead_deviations: list[float] = field(default_factory=list)
+
+
+def percentiles(values: list[float]) -> dict:
+    """p50 and p95 of ``values`` (NaN for none)."""
+    if not values:
+        return {"p50": float("nan"), "p95": float("nan")}
+    return {"p50": float(np.percentile(values, 50)), "p95": float(np.percentile(values, 95))}
 
 
 def objective_factory(
@@ -122,6 +132,8 @@ def run_trial(
     policy: PolicyRuntime | None = None,
     value_along: float = PlannerConfig.value_along,
     value_support: float = PlannerConfig.value_support,
+    plan_ahead: bool | None = None,
+    ahead_radius: float = PlannerConfig.ahead_radius,
 ) -> Trial:
     """One trial of ``task`` from its evaluation start (``swingup``; the pendulum's: theta = pi
     +- 0.05, theta_dot = +-0.05, seeded), ``steps`` planned steps.
@@ -133,17 +145,24 @@ def run_trial(
     ``on_frame(latent, action, state, image)`` is called for every planned frame: the latent
     planned from, the action applied after it, the true state the frame shows (the joints'
     positions, then velocities: the pendulum's (theta, theta_dot)) and the rendered frame.
-    ``on_plan(latent, plan)`` gets the whole planned action sequence ``H x K`` of each step."""
+    ``on_plan(latent, plan)`` gets the whole planned action sequence ``H x K`` of each step.
+    ``plan_ahead`` plans each next step ahead, after its action, with the full ``plan_budget``
+    (``MethodPlanner.prepare``), as the live planner with ``plan_ahead``; ``plan_ms`` is then
+    the time from the latent to the action. None: the planner's default on a GP mean snapshot,
+    off on other dynamics (neural, sampled rewards)."""
     model = loaded.model
     env, stacker = trial_env(task, variant, seed, model.action_dim, model.network.resolution)
     cem = CEM(cem_config, model.action_dim, seed=seed)
     make = objective_factory(
         dynamics, reward_samples, seed, terminal_weight, coast_steps, value_along, value_support
     )
+    if plan_ahead is None:
+        plan_ahead = PlannerConfig.plan_ahead and isinstance(dynamics, FusedMean)
     planner = None
-    if method != "cem":
+    if method != "cem" or plan_ahead:
         if not isinstance(dynamics, FusedMean):
-            raise ValueError(f"method {method} plans on a mean snapshot (no --reward-samples)")
+            what = f"method {method}" if method != "cem" else "planning ahead"
+            raise ValueError(f"{what} plans on a GP mean snapshot (no --reward-samples)")
         ilqr = ILQRConfig(
             horizon=cem_config.horizon,
             iterations=ilqr_iterations,
@@ -178,18 +197,27 @@ def run_trial(
                     # the exact posteriors' objective (make_objective) has no terminal value
                     dropped = getattr(objective, "value_dropped", False)
                 else:
-                    plan = planner.plan(method, dynamics, latent.double().numpy(), plan_budget)
+                    z = latent.double().numpy()
+                    plan = planner.from_prepared(method, dynamics, z, ahead_radius)
+                    trial.plans_ahead += int(plan is not None)
+                    if plan is None:
+                        plan = planner.plan(method, dynamics, z, plan_budget)
                     actions, dropped = plan.actions, plan.value_dropped
                 trial.plans_without_value += int(dropped)
             trial.plan_ms.append((time.perf_counter() - started) * 1e3)
             if on_plan is not None:
                 on_plan(latent.double().numpy(), np.asarray(actions, dtype=float))
             action, _ = sanitize_action(np.asarray(actions[0], dtype=float), env.task)
+            if plan_ahead:
+                with torch.no_grad():
+                    planner.prepare(method, dynamics, latent.double().numpy(), action, plan_budget)
             if on_frame is not None:
                 on_frame(latent.double().numpy(), action, shown, image)
             trial.rewards.append(env.step(action).reward)
     finally:
         env.close()
+    if planner is not None:
+        trial.ahead_deviations = list(planner.deviations)
     return trial
 
 
@@ -209,6 +237,7 @@ def trial_series(episodes: int, seed: int, run: Callable[[int], Trial]) -> list[
                 if trial.plans_without_value
                 else ""
             )
+            + (f", {trial.plans_ahead} planned ahead" if trial.plans_ahead else "")
             + ")",
             flush=True,
         )
@@ -237,6 +266,8 @@ def summary(trials: list[Trial]) -> dict:
                 "plan_ms_p50": float(np.median(t.plan_ms)) if t.plan_ms else 0.0,
                 "plan_ms_p95": float(np.percentile(t.plan_ms, 95)) if t.plan_ms else 0.0,
                 "plans_without_value": t.plans_without_value,
+                "plans_ahead": t.plans_ahead,
+                "ahead_deviation": percentiles(t.ahead_deviations),
             }
             for t in trials
         ],
