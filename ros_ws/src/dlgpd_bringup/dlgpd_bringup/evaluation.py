@@ -59,7 +59,10 @@ class SwingupScore(TaskScore):
 class Trial(TaskScore):
     seed: int
     rewards: list[float] = field(default_factory=list)
+    # the planner's time per step (encoding, the decision and the plan made ahead) and the
+    # time from the frame to the action alone (encoding and the decision)
     plan_ms: list[float] = field(default_factory=list)
+    decide_ms: list[float] = field(default_factory=list)
     solved: list[bool] = field(default_factory=list)
     task: str = "pendulum"
     plans_without_value: int = 0  # planned without the terminal value (value_support)
@@ -147,9 +150,9 @@ def run_trial(
     positions, then velocities: the pendulum's (theta, theta_dot)) and the rendered frame.
     ``on_plan(latent, plan)`` gets the whole planned action sequence ``H x K`` of each step.
     ``plan_ahead`` plans each next step ahead, after its action, with the full ``plan_budget``
-    (``MethodPlanner.prepare``), as the live planner with ``plan_ahead``; ``plan_ms`` is then
-    the time from the latent to the action. None: the planner's default on a GP mean snapshot,
-    off on other dynamics (neural, sampled rewards)."""
+    (``MethodPlanner.prepare``), as the live planner with ``plan_ahead``; ``plan_ms`` counts
+    both plans of a step, ``decide_ms`` the frame-to-action part. None: the planner's default
+    on a GP mean snapshot, off on other dynamics (neural, sampled rewards)."""
     model = loaded.model
     env, stacker = trial_env(task, variant, seed, model.action_dim, model.network.resolution)
     cem = CEM(cem_config, model.action_dim, seed=seed)
@@ -204,13 +207,18 @@ def run_trial(
                         plan = planner.plan(method, dynamics, z, plan_budget)
                     actions, dropped = plan.actions, plan.value_dropped
                 trial.plans_without_value += int(dropped)
-            trial.plan_ms.append((time.perf_counter() - started) * 1e3)
+            decide_ms = (time.perf_counter() - started) * 1e3
+            trial.decide_ms.append(decide_ms)
             if on_plan is not None:
                 on_plan(latent.double().numpy(), np.asarray(actions, dtype=float))
             action, _ = sanitize_action(np.asarray(actions[0], dtype=float), env.task)
+            ahead_ms = 0.0
             if plan_ahead:
+                started = time.perf_counter()
                 with torch.no_grad():
                     planner.prepare(method, dynamics, latent.double().numpy(), action, plan_budget)
+                ahead_ms = (time.perf_counter() - started) * 1e3
+            trial.plan_ms.append(decide_ms + ahead_ms)
             if on_frame is not None:
                 on_frame(latent.double().numpy(), action, shown, image)
             trial.rewards.append(env.step(action).reward)
@@ -265,6 +273,7 @@ def summary(trials: list[Trial]) -> dict:
                 "seed": t.seed,
                 "plan_ms_p50": float(np.median(t.plan_ms)) if t.plan_ms else 0.0,
                 "plan_ms_p95": float(np.percentile(t.plan_ms, 95)) if t.plan_ms else 0.0,
+                "decide_ms": percentiles(t.decide_ms or t.plan_ms),
                 "plans_without_value": t.plans_without_value,
                 "plans_ahead": t.plans_ahead,
                 "ahead_deviation": percentiles(t.ahead_deviations),
