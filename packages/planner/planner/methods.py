@@ -39,6 +39,9 @@ from planner.gp_model import MeanModel
 from planner.ilqr import ILQR, ILQRConfig
 from planner.policies import METHODS  # noqa: F401 (re-exported: one list of methods)
 
+# the steps along a plan made ahead's feedback correction that its first action is chosen from
+AHEAD_STEPS = (1.0, 0.5, 0.25, 0.0)
+
 
 @dataclass
 class Prepared:
@@ -50,6 +53,7 @@ class Prepared:
     state: np.ndarray
     plan: Plan
     gain: np.ndarray
+    model: MeanModel  # the GP means the gain was computed on (checks the correction)
 
 
 @dataclass
@@ -130,7 +134,7 @@ class MethodPlanner:
         gain = self.ilqr.feedback(self._model(planned), predicted, plan.actions)
         if gain is None:  # the plan's Q_uu is not positive definite: no linear policy
             return None
-        self.prepared = Prepared(fused, method, predicted, plan, gain)
+        self.prepared = Prepared(fused, method, predicted, plan, gain, self._model(planned))
         return self.prepared
 
     def from_prepared(
@@ -147,10 +151,30 @@ class MethodPlanner:
         self.deviations.append(distance)
         if not np.isfinite(distance) or distance > radius:
             return None
-        c = self.ilqr.config
         actions = ready.plan.actions.copy()
-        actions[0] = np.clip(actions[0] + ready.gain @ deviation, c.action_low, c.action_high)
+        actions[0] = self._corrected(ready, np.asarray(latent, dtype=np.float64), deviation)
         return Plan(actions, ready.plan.predicted_return, method, ready.plan.value_dropped)
+
+    def _corrected(self, ready: Prepared, latent: np.ndarray, deviation: np.ndarray) -> np.ndarray:
+        """The prepared first action plus a step along its feedback correction: the full
+        step, or a shorter one where the model says the full one does worse. Near the top
+        the gains reach tens to hundreds (a latent 0.03 off then asks for more than the whole
+        torque range), so the first action is chosen among ``AHEAD_STEPS`` of the correction
+        by the cost of the prepared plan from ``latent`` with that first action (one batched
+        pass of the GP means, like iLQR's line search)."""
+        c = self.ilqr.config
+        steps = np.asarray(AHEAD_STEPS)[:, None]
+        firsts = np.clip(
+            ready.plan.actions[0] + steps * (ready.gain @ deviation), c.action_low, c.action_high
+        )
+        model, rest = ready.model, ready.plan.actions[1:]
+        states = np.repeat(latent[None], len(firsts), axis=0)
+        states, total = model.step_batch(states, firsts)
+        for u in rest:
+            states, cost = model.step_batch(states, np.repeat(u[None], len(firsts), axis=0))
+            total = total + cost
+        total = total + model.terminal_batch(states)
+        return firsts[int(np.argmin(total))]
 
     def _model(self, fused: FusedMean) -> MeanModel:
         model = self._mean_models.get(id(fused))

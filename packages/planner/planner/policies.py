@@ -62,7 +62,7 @@ class PlannerConfig:
     deadline: float = 0.0
     # plan each next step ahead, after its command, from the predicted next latent; the next
     # latent then gets the prepared action plus its feedback correction (planner.methods):
-    # frame-to-command latency p95 35-40 -> 10-17 ms live at the same returns (README,
+    # frame-to-command latency p95 35 -> 14 ms live (cem_ilqr) at the same returns (README,
     # "Planning ahead")
     plan_ahead: bool = True
     ahead_radius: float = 1.0  # latent units: a farther latent is planned from itself

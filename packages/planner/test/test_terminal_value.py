@@ -168,3 +168,24 @@ def test_a_plan_made_ahead_answers_the_next_latent_with_its_feedback_correction(
     c.on_heartbeat("ev2", 0.1)
     c.act(np.array([0.3]), 0, 8, 0.1)
     assert c.counters["plans_ahead"] == 2 and c.counters["plans"] == 6
+
+
+def test_a_harmful_feedback_correction_is_shortened_by_the_model():
+    """The correction's step is chosen by the model's cost of the prepared plan from the latent:
+    a gain that points the wrong way (ten times the true one, negated) is not followed, so the
+    action stays at least as good as the uncorrected one by that cost; the true gain's full
+    step is kept."""
+    import dataclasses
+
+    cem = CEMConfig(horizon=5, candidates=30, elites=5, iterations=2, action_low=-1.0,
+                    action_high=1.0)  # fmt: skip
+    ilqr = ILQRConfig(horizon=5, iterations=20, action_low=-1.0, action_high=1.0)
+    planner = MethodPlanner(cem, ilqr, 1, seed=0)
+    snap = trap()
+    ready = planner.prepare("ilqr", snap, np.array([0.06]), np.array([-0.6]))
+    z = ready.state + 0.03
+    good = planner.from_prepared("ilqr", snap, z, 1.0).actions[0]
+    np.testing.assert_allclose(good, ready.plan.actions[0] + ready.gain @ (z - ready.state))
+    planner.prepared = dataclasses.replace(ready, gain=-10.0 * ready.gain)
+    bad = planner.from_prepared("ilqr", snap, z, 1.0).actions[0]
+    np.testing.assert_allclose(bad, ready.plan.actions[0])  # no step along it helps
