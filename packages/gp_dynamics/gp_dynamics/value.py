@@ -341,6 +341,12 @@ def planning_snapshot(fused, start: torch.Tensor, min_support: float):
         return fused
     if float(value.support(start.reshape(1, -1))[0]) >= min_support:
         return fused
+    return without_value(fused)
+
+
+def without_value(fused):
+    """``fused``'s shallow twin without its terminal value (made once and kept on it): the
+    snapshot of the plans ``planning_snapshot`` runs without the value."""
     twin = fused.__dict__.get("_without_value")
     if twin is None:
         twin = copy.copy(fused)

@@ -244,6 +244,22 @@ class ILQR:
                 return backward[1][0]
         return None
 
+    def best_first_step(
+        self, model, x0: np.ndarray, actions: np.ndarray, change: np.ndarray, steps
+    ) -> np.ndarray:
+        """The first action ``actions[0] + a * change`` (clipped to the box), of the step sizes
+        ``steps``, whose plan (the rest of ``actions`` unchanged) costs least from ``x0``: one
+        ``_forward_all`` pass with ``change`` as the first step's feed-forward and no feedback
+        (needs a model with ``step_batch``)."""
+        h, d = actions.shape[0], np.asarray(x0).shape[-1]
+        k_ff = np.zeros_like(actions)
+        k_ff[0] = change
+        k_fb = np.zeros((h, self.action_dim, d))
+        _, tried, total = self._forward_all(
+            model, x0, np.zeros((h + 1, d)), actions, k_ff, k_fb, steps
+        )
+        return tried[int(np.argmin(total)), 0]
+
     @staticmethod
     def rollout(model, x0: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, float]:
         """States ``(H+1) x D`` and total cost of open-loop ``actions`` ``H x K`` (with the

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from gp_dynamics.objective import make_mean_objective
 from gp_dynamics.posterior import FusedMean
-from gp_dynamics.value import planning_snapshot
+from gp_dynamics.value import planning_snapshot, without_value
 
 from planner.actor import PolicyRuntime
 from planner.budget import BudgetTracker
@@ -130,11 +130,11 @@ class MethodPlanner:
         x = np.asarray(latent, dtype=np.float64)
         predicted = self._model(fused).step(x, np.asarray(action, dtype=np.float64))[0]
         plan = self.plan(method, fused, predicted, budget)
-        planned = planning_snapshot(fused, torch.from_numpy(predicted), self.value_support)
-        gain = self.ilqr.feedback(self._model(planned), predicted, plan.actions)
+        model = self._model(without_value(fused) if plan.value_dropped else fused)
+        gain = self.ilqr.feedback(model, predicted, plan.actions)
         if gain is None:  # the plan's Q_uu is not positive definite: no linear policy
             return None
-        self.prepared = Prepared(fused, method, predicted, plan, gain, self._model(planned))
+        self.prepared = Prepared(fused, method, predicted, plan, gain, model)
         return self.prepared
 
     def from_prepared(
@@ -146,35 +146,21 @@ class MethodPlanner:
         ready, self.prepared = self.prepared, None
         if ready is None or ready.fused is not fused or ready.method != method:
             return None
-        deviation = np.asarray(latent, dtype=np.float64) - ready.state
+        latent = np.asarray(latent, dtype=np.float64)
+        deviation = latent - ready.state
         distance = float(np.linalg.norm(deviation))
         self.deviations.append(distance)
         if not np.isfinite(distance) or distance > radius:
             return None
+        # the prepared first action plus a step along its feedback correction: near the top the
+        # gains reach tens to hundreds (a latent 0.03 off then asks for more than the whole
+        # torque range), so the step of AHEAD_STEPS is chosen by the cost of the prepared plan
+        # from the latent under the GP means (one batched pass, like iLQR's line search)
         actions = ready.plan.actions.copy()
-        actions[0] = self._corrected(ready, np.asarray(latent, dtype=np.float64), deviation)
-        return Plan(actions, ready.plan.predicted_return, method, ready.plan.value_dropped)
-
-    def _corrected(self, ready: Prepared, latent: np.ndarray, deviation: np.ndarray) -> np.ndarray:
-        """The prepared first action plus a step along its feedback correction: the full
-        step, or a shorter one where the model says the full one does worse. Near the top
-        the gains reach tens to hundreds (a latent 0.03 off then asks for more than the whole
-        torque range), so the first action is chosen among ``AHEAD_STEPS`` of the correction
-        by the cost of the prepared plan from ``latent`` with that first action (one batched
-        pass of the GP means, like iLQR's line search)."""
-        c = self.ilqr.config
-        steps = np.asarray(AHEAD_STEPS)[:, None]
-        firsts = np.clip(
-            ready.plan.actions[0] + steps * (ready.gain @ deviation), c.action_low, c.action_high
+        actions[0] = self.ilqr.best_first_step(
+            ready.model, latent, actions, ready.gain @ deviation, AHEAD_STEPS
         )
-        model, rest = ready.model, ready.plan.actions[1:]
-        states = np.repeat(latent[None], len(firsts), axis=0)
-        states, total = model.step_batch(states, firsts)
-        for u in rest:
-            states, cost = model.step_batch(states, np.repeat(u[None], len(firsts), axis=0))
-            total = total + cost
-        total = total + model.terminal_batch(states)
-        return firsts[int(np.argmin(total))]
+        return Plan(actions, ready.plan.predicted_return, method, ready.plan.value_dropped)
 
     def _model(self, fused: FusedMean) -> MeanModel:
         model = self._mean_models.get(id(fused))
