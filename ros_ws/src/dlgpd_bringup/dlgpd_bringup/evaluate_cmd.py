@@ -17,7 +17,7 @@ from gp_dynamics.posterior import FusedMean
 from gp_dynamics.store import GPDynamicsConfig
 from gp_dynamics.value import attach_value
 
-from dlgpd_bringup.evaluation import report, run_trial, summary, trial_series
+from dlgpd_bringup.evaluation import plans_ahead, report, run_trial, summary, trial_series
 from planner.cem import CEMConfig
 from planner.policies import PlannerConfig, labels_corners
 from sim_bridge.tasks import task_of_record
@@ -151,14 +151,10 @@ def run_evaluation(args) -> int:
         args.value_along = PlannerConfig.value_along
     if args.value_support is None:
         args.value_support = PlannerConfig.value_support
-    sampled = bool(args.neural or args.reward_samples)  # no GP mean snapshot to plan ahead on
-    if args.plan_ahead and sampled:
-        raise SystemExit("--plan-ahead plans on the GP mean snapshot (no --neural or samples)")
-    if args.plan_ahead is None:
-        args.plan_ahead = PlannerConfig.plan_ahead and not sampled
     if args.ahead_radius is None:
         args.ahead_radius = PlannerConfig.ahead_radius
     try:  # the planner's own checks
+        args.plan_ahead = plans_ahead(args.plan_ahead, dynamics)
         PlannerConfig(
             value_along=args.value_along,
             value_support=args.value_support,

@@ -78,6 +78,16 @@ def percentiles(values: list[float]) -> dict:
     return {"p50": float(np.percentile(values, 50)), "p95": float(np.percentile(values, 95))}
 
 
+def plans_ahead(requested: bool | None, dynamics) -> bool:
+    """Whether trials on ``dynamics`` plan ahead: as ``requested``, or (None) the planner's
+    default where it applies, on a GP mean snapshot (not the neural baseline's or the sampled
+    posteriors' dynamics, which have none); ValueError when requested where it cannot."""
+    mean = isinstance(dynamics, FusedMean)
+    if requested and not mean:
+        raise ValueError("planning ahead plans on a GP mean snapshot (no --neural or samples)")
+    return PlannerConfig.plan_ahead and mean if requested is None else bool(requested)
+
+
 def objective_factory(
     dynamics: Dynamics | FusedMean | NeuralMean,
     reward_samples: int = 0,
@@ -159,8 +169,7 @@ def run_trial(
     make = objective_factory(
         dynamics, reward_samples, seed, terminal_weight, coast_steps, value_along, value_support
     )
-    if plan_ahead is None:
-        plan_ahead = PlannerConfig.plan_ahead and isinstance(dynamics, FusedMean)
+    plan_ahead = plans_ahead(plan_ahead, dynamics)
     planner = None
     if method != "cem" or plan_ahead:
         if not isinstance(dynamics, FusedMean):
