@@ -237,6 +237,7 @@ def test_encoder_drops_malformed_images_and_keeps_running(run_graph, ros_probe):
     assert len(latents[0].mean) == len(latents[0].std) == network["latent_dim"]
     ros_probe.wait_for(lambda: diag.get("dropped_data_length") == "3", 5, "drop counters")
     assert diag["dropped_encoding"] == diag["dropped_size"] == diag["dropped_step"] == "3"
+    assert 0 < int(diag["encode_us_p50"]) <= int(diag["encode_us_p95"])  # its own compute
     assert launcher.child("latent_encoder").process.poll() is None
     text = node_log(launcher, "latent_encoder")
     assert text.count("dropped a frame (encoding") == 1  # logged once per kind

@@ -22,12 +22,13 @@ from dataclasses import asdict, dataclass, field
 
 import torch
 from latent_encoder.igmm import IGMMConfig, IGMMPrior, kl_gaussians, used_components
-from latent_encoder.networks import Decoder, Encoder, NetworkConfig
+from latent_encoder.networks import STD_FLOOR, Decoder, Encoder, NetworkConfig
 from torch import nn
 from torch.nn import functional as F
 
 from gp_dynamics.data import Rollouts
 from gp_dynamics.rgp import RGPConfig, RGPDynamics, input_dim, lagged_inputs, step_targets
+from gp_dynamics.training import motion_weights
 
 PRIORS = ("igmm", "gaussian")
 # D2E's network: 64x64 frames, 4 conv layers and the fully connected heads, latent size 10;
@@ -51,6 +52,11 @@ class D2EConfig:
     grad_clip: float = 1000.0
     transition_weight: float = 1.0
     reward_weight: float = 1.0
+    # DLGPD's two levers against the reconstruction plateau (``training.TrainConfig``): the
+    # encoder's sigma at initialisation (None: the network's own, about 1) and the weight of the
+    # pixels that move between an observation's two frames (0: plain BCE)
+    initial_std: float | None = None
+    motion_weight: float = 0.0
 
     def __post_init__(self) -> None:
         if self.prior not in PRIORS:
@@ -60,6 +66,12 @@ class D2EConfig:
         for name in ("learning_rate", "transition_weight", "reward_weight"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.initial_std is not None and not self.initial_std > STD_FLOOR:
+            raise ValueError(
+                f"initial_std must be > {STD_FLOOR} (the encoder's floor), got {self.initial_std}"
+            )
+        if not self.motion_weight >= 0:
+            raise ValueError(f"motion_weight must be >= 0, got {self.motion_weight}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -87,6 +99,8 @@ class D2EModel(nn.Module):
                 config.rgp.inducing, input_dim(d, action_dim, config.rgp.lag), generator=g
             )
         self.dynamics = RGPDynamics(d, action_dim, config.rgp, inducing)
+        if config.initial_std is not None:
+            self.encoder.start_std_at(config.initial_std)
 
     @property
     def latent_dim(self) -> int:
@@ -101,9 +115,13 @@ class D2EModel(nn.Module):
         eps = torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
         z = mean + std * eps
         logits = self.decoder(z)
+        mw = self.config.motion_weight
+        weight = motion_weights(obs, mw) if mw else None
         out = {
             "z": z,
-            "reconstruction": F.binary_cross_entropy_with_logits(logits, obs, reduction="none")
+            "reconstruction": F.binary_cross_entropy_with_logits(
+                logits, obs, weight=weight, reduction="none"
+            )
             .flatten(1)
             .sum(-1),
         }

@@ -89,6 +89,32 @@ def test_a_tiny_joint_run_lowers_its_loss(rollouts, prior):
     assert all(np.isfinite(p["loss"]) for p in logs)
 
 
+def test_initial_std_and_motion_weight_act_on_the_vae_terms(rollouts):
+    obs = rollouts.observations(slice(0, 2)).reshape(-1, 6, 16, 16)
+    plain = d2e.D2EModel(TINY, 1, d2e.D2EConfig(prior="gaussian"))
+    started = d2e.D2EModel(TINY, 1, d2e.D2EConfig(prior="gaussian", initial_std=0.05))
+    with torch.no_grad():
+        _, std = started.encoder.heads(started.encoder.features(obs))
+        _, plain_std = plain.encoder.heads(plain.encoder.features(obs))
+    torch.testing.assert_close(std, torch.full_like(std, 0.05))
+    assert float(plain_std.min()) > 0.3  # the network's own start: sigma about 1
+    # the moving dot's pixels weigh W + 1 times: reconstruction grows, the sample stays the same
+    weighted = d2e.D2EModel(TINY, 1, d2e.D2EConfig(prior="gaussian", motion_weight=30.0))
+    weighted.load_state_dict(plain.state_dict())
+    with torch.no_grad():
+        a = plain.vae_terms(obs, torch.Generator().manual_seed(0))
+        b = weighted.vae_terms(obs, torch.Generator().manual_seed(0))
+    torch.testing.assert_close(a["z"], b["z"])
+    moved = (obs[:, 3:] != obs[:, :3]).flatten(1).any(1)
+    assert 0 < int(moved.sum()) < len(moved)
+    assert torch.all(b["reconstruction"][moved] > 1.5 * a["reconstruction"][moved])
+    torch.testing.assert_close(b["reconstruction"][~moved], a["reconstruction"][~moved])
+    with pytest.raises(ValueError, match="initial_std"):
+        d2e.D2EConfig(initial_std=0.01)
+    with pytest.raises(ValueError, match="motion_weight"):
+        d2e.D2EConfig(motion_weight=-1.0)
+
+
 def test_train_saves_a_checkpoint_that_loads_validates_and_is_refused_as_dlgpd(rollouts, tmp_path):
     from gp_dynamics.model import CheckpointError
     from gp_dynamics.model import load_model as load_dlgpd

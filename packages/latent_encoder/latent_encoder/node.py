@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 
+import numpy as np
 import torch
 from diagnostic_msgs.msg import DiagnosticArray
 from dlgpd_interfaces.msg import Latent, StepInfo
@@ -108,6 +109,10 @@ class LatentEncoderNode(TotalNode):
         counts, dropped = self.stream.counters, self.stream.dropped
         keys = ("encoded", "restarts", "frames_without_step_info", "republished")
         values = {k: counts[k] for k in keys} | {f"dropped_{r}": dropped[r] for r in DROP_REASONS}
+        if self.stream.encode_seconds:  # the node's own compute per frame, newest 1000 frames
+            seconds = np.asarray(self.stream.encode_seconds)
+            for q in (50, 95):
+                values[f"encode_us_p{q}"] = round(float(np.percentile(seconds, q)) * 1e6)
         publish_counters(
             self,
             self.diag_pub,

@@ -8,7 +8,8 @@ episode is never stacked with the last frame of the one before.
 
 from __future__ import annotations
 
-from collections import Counter
+import time
+from collections import Counter, deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -95,6 +96,8 @@ class LatentStream:
         # the newest StepInfo: (stamp, episode, step, episode_end)
         self._info: tuple[int, int, int, bool] | None = None
         self._pending: tuple[Frame, float] | None = None
+        # seconds each of the newest encodings took (stacking and the network's forward pass)
+        self.encode_seconds: deque[float] = deque(maxlen=1000)
 
     @property
     def waiting(self) -> bool:
@@ -163,9 +166,11 @@ class LatentStream:
             self.stacker.reset()
         else:
             self._step += 1
+        started = time.perf_counter()
         pixels = np.frombuffer(frame.data, np.uint8).reshape(frame.height, frame.width, 3).copy()
         obs = self.stacker.push(pixels)
         mean, std = self.encoder.encode(obs[None])
+        self.encode_seconds.append(time.perf_counter() - started)
         self._last_stamp = frame.stamp
         self.counters["encoded"] += 1
         return [LatentOut(frame.stamp, mean[0].numpy(), std[0].numpy(), self._episode, self._step)]

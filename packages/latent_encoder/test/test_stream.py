@@ -60,6 +60,8 @@ def test_matches_offline_encoding_and_resets_at_episode_end(encoder, frames):
     fresh = FrameStacker(encoder.network.resolution)
     expected = encoder.encode(fresh.push(frames[2])[None])[0][0].numpy()
     np.testing.assert_allclose(out[0].mean, expected, atol=1e-6)
+    # one compute time per encoded frame (the node's encode_us_p50 / p95)
+    assert len(stream.encode_seconds) == 3 and all(0 < t < 5 for t in stream.encode_seconds)
 
 
 def test_frame_released_after_step_wait_without_step_info(encoder, frames):

@@ -580,6 +580,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="d2e: the VAE's prior, the infinite Gaussian mixture (default) or N(0, I) (the "
         "ablation)",
     )
+    tr.add_argument(
+        "--inducing",
+        type=int,
+        default=None,
+        metavar="M",
+        help="d2e: inducing points of each of the recurrent GP's sparse variational GPs "
+        "(default 64)",
+    )
     tr.add_argument("--epochs", type=int, default=None, help="override the recipe's epochs")
     tr.add_argument("--batch", type=int, default=None, help="transitions per batch")
     tr.add_argument(
@@ -677,7 +685,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="W",
         help="weight each pixel's reconstruction by 1 + W x its change between the two frames, "
-        "so the latent must carry the velocity (default: the recipe's; 0 = plain BCE)",
+        "so the latent must carry the velocity (default: the recipe's; 0 = plain BCE; also "
+        "--config d2e)",
     )
     tr.add_argument(
         "--initial-std",
@@ -685,7 +694,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="S",
         help="the encoder's sigma at initialisation, the same for every input (default: the "
-        "paper's, about 1; every trained encoder ends at its 0.01 floor)",
+        "paper's, about 1; every trained encoder ends at its 0.01 floor; also --config d2e)",
     )
     tr.add_argument(
         "--multistep-weight",

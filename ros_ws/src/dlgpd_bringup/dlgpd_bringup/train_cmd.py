@@ -205,7 +205,9 @@ def run_training(args) -> None:
     if args.retries < 0:
         raise ValueError(f"--retries must be >= 0, got {args.retries}")
     d2e_only = [
-        f for f in ("--updates", "--prior", "--network") if getattr(args, f[2:], None) is not None
+        f
+        for f in ("--updates", "--prior", "--network", "--inducing")
+        if getattr(args, f[2:], None) is not None
     ]
     if args.config == "d2e":
         _train_d2e(args)
@@ -460,8 +462,14 @@ def _train_d2e(args) -> None:
     """``dlgpd train --config d2e``: the D2E world model (iGMM-VAE + recurrent GP) trained
     offline on the bags; model folder with record, losses.png and components.png."""
     from gp_dynamics import d2e
+    from gp_dynamics.rgp import RGPConfig
 
-    shared = {"--lr": "learning_rate", "--transition-weight": "transition_weight"}
+    shared = {
+        "--lr": "learning_rate",
+        "--transition-weight": "transition_weight",
+        "--initial-std": "initial_std",
+        "--motion-weight": "motion_weight",
+    }
     refused = [
         flag
         for flag, _ in RECIPE_FLAGS
@@ -485,6 +493,8 @@ def _train_d2e(args) -> None:
         for flag, field in shared.items()
         if getattr(args, _attribute(flag)) is not None
     }
+    if args.inducing is not None:
+        overrides["rgp"] = RGPConfig(inducing=args.inducing)
     config = d2e.D2EConfig(prior=args.prior or "igmm", **overrides)
     started = time.monotonic()
     rollouts = load_rollouts(
@@ -524,7 +534,11 @@ def _train_d2e(args) -> None:
     bar.close()
     seconds = time.monotonic() - started
     cli = command_line(args).replace(" --config d2e", f" --config d2e --updates {updates}")
-    for flag, value in (("--network", args.network), ("--prior", args.prior)):
+    for flag, value in (
+        ("--network", args.network),
+        ("--prior", args.prior),
+        ("--inducing", args.inducing),
+    ):
         if value:
             cli += f" {flag} {value}"
     record = {
