@@ -307,17 +307,19 @@ def test_tiny_d2e_model_trains_learns_a_policy_and_runs_trials(
         "0.0101",
         "--inducing",
         "16",
+        "--lag",
+        "2",
     )
     assert result.returncode == 0, result.stderr[-2000:]
     record = json.loads((out / "model.json").read_text())
     assert record["family"] == "d2e" and record["updates"] == 3
     assert record["command"].endswith(
         " --config d2e --updates 3 --seed 1 --lr 0.002 --motion-weight 30.0 --initial-std 0.0101"
-        " --latent-dim 4 --network fast --inducing 16"
+        " --latent-dim 4 --network fast --inducing 16 --lag 2"
     )
     assert record["d2e"]["learning_rate"] == 0.002 and record["d2e"]["transition_weight"] == 1
     assert record["d2e"]["motion_weight"] == 30 and record["d2e"]["initial_std"] == 0.0101
-    assert record["d2e"]["rgp"]["inducing"] == 16
+    assert record["d2e"]["rgp"]["inducing"] == 16 and record["d2e"]["rgp"]["lag"] == 2
     assert record["network"]["latent_dim"] == 4 and record["network"]["resolution"] == 32
     assert 1 <= record["validation"]["used_components"] <= 12
     for name in ("losses.png", "components.png", "model.safetensors"):

@@ -588,6 +588,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="d2e: inducing points of each of the recurrent GP's sparse variational GPs "
         "(default 64)",
     )
+    tr.add_argument(
+        "--lag",
+        type=int,
+        default=None,
+        metavar="L",
+        help="d2e: the recurrent GP's lag on states and actions (default 2, the paper's)",
+    )
     tr.add_argument("--epochs", type=int, default=None, help="override the recipe's epochs")
     tr.add_argument("--batch", type=int, default=None, help="transitions per batch")
     tr.add_argument(

@@ -206,7 +206,7 @@ def run_training(args) -> None:
         raise ValueError(f"--retries must be >= 0, got {args.retries}")
     d2e_only = [
         f
-        for f in ("--updates", "--prior", "--network", "--inducing")
+        for f in ("--updates", "--prior", "--network", "--inducing", "--lag")
         if getattr(args, f[2:], None) is not None
     ]
     if args.config == "d2e":
@@ -493,8 +493,13 @@ def _train_d2e(args) -> None:
         for flag, field in shared.items()
         if getattr(args, _attribute(flag)) is not None
     }
-    if args.inducing is not None:
-        overrides["rgp"] = RGPConfig(inducing=args.inducing)
+    rgp = {
+        field: value
+        for field, value in (("inducing", args.inducing), ("lag", args.lag))
+        if value is not None
+    }
+    if rgp:
+        overrides["rgp"] = RGPConfig(**rgp)
     config = d2e.D2EConfig(prior=args.prior or "igmm", **overrides)
     started = time.monotonic()
     rollouts = load_rollouts(
@@ -538,6 +543,7 @@ def _train_d2e(args) -> None:
         ("--network", args.network),
         ("--prior", args.prior),
         ("--inducing", args.inducing),
+        ("--lag", args.lag),
     ):
         if value:
             cli += f" {flag} {value}"
