@@ -473,6 +473,7 @@ def test_every_node_killed_mid_episode_is_respawned_and_control_resumes(
     assert all(k["respawn_s"] <= 2.0 for k in kills.values()), kills
     assert launcher.restarts() == {n: 1 for n in kills}
     client.wait_for_recorder()
+    stopping = time.monotonic()  # the realtime sim publishes on while the graph stops
     codes = launcher.stop()
     # the bag: the killed recorder's file repaired and kept, the respawned one's continues it
     info = bag_info(bag)
@@ -489,11 +490,12 @@ def test_every_node_killed_mid_episode_is_respawned_and_control_resumes(
     with lock:
         seen = list(image_times)
     before = [t for t, arrival in seen if arrival < killed_at - 0.5]
-    after = [t for t, arrival in seen if arrival > killed_at + 5.0]
+    after = [t for t, arrival in seen if killed_at + 5.0 < arrival < stopping - 0.5]
     lost_before_kill = [t for t in before if t not in stamps]
     # everything that reached the recorder up to its last complete chunk is in the bag
     assert len(lost_before_kill) * 64 * 64 * 3 <= 2 * chunk, len(lost_before_kill)
-    assert after and all(t in stamps for t in after)  # and the respawned one records again
+    missing = [t for t in after if t not in stamps]
+    assert after and not missing, (len(after), missing[:20])  # the respawned one records again
     print(
         f"recorder kill: {len(lost_before_kill)} frames lost from before the kill, gap "
         f"{[f.get('gap_s') for f in info['files'] if f.get('continued_after_crash')]} s"
