@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.node import Node
 
@@ -19,6 +20,13 @@ def matched_readers(node: Node) -> dict[str, int]:
         for pub in node.publishers
         if pub.topic_name not in _PLUMBING
     }
+
+
+def microseconds(name: str, seconds, quantiles=(50, 95)) -> dict[str, int]:
+    """``"<name>_us_p<q>"`` -> the ``q``-th percentile of the durations ``seconds``, in whole
+    microseconds (the timing keys of the nodes' counters)."""
+    values = np.asarray(seconds, dtype=np.float64)
+    return {f"{name}_us_p{q}": round(float(np.percentile(values, q)) * 1e6) for q in quantiles}
 
 
 def publish_counters(

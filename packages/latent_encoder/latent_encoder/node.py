@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import time
 
-import numpy as np
 import torch
 from diagnostic_msgs.msg import DiagnosticArray
 from dlgpd_interfaces.msg import Latent, StepInfo
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image
 
-from dlgpd_common.diagnostics import OK, WARN, publish_counters
+from dlgpd_common.diagnostics import OK, WARN, microseconds, publish_counters
 from dlgpd_common.ros_params import declare_config
 from dlgpd_common.spin import spin_node
 from dlgpd_common.stamps import stamp_ns
@@ -110,9 +109,7 @@ class LatentEncoderNode(TotalNode):
         keys = ("encoded", "restarts", "frames_without_step_info", "republished")
         values = {k: counts[k] for k in keys} | {f"dropped_{r}": dropped[r] for r in DROP_REASONS}
         if self.stream.encode_seconds:  # the node's own compute per frame, newest 1000 frames
-            seconds = np.asarray(self.stream.encode_seconds)
-            for q in (50, 95):
-                values[f"encode_us_p{q}"] = round(float(np.percentile(seconds, q)) * 1e6)
+            values |= microseconds("encode", self.stream.encode_seconds)
         publish_counters(
             self,
             self.diag_pub,

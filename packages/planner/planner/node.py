@@ -19,7 +19,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import Image
 from std_msgs.msg import Float64MultiArray
 
-from dlgpd_common.diagnostics import OK, WARN, publish_counters
+from dlgpd_common.diagnostics import OK, WARN, microseconds, publish_counters
 from dlgpd_common.ros_params import declare_config
 from dlgpd_common.spin import spin_node
 from dlgpd_common.stamps import stamp_ns
@@ -315,18 +315,14 @@ class Planner(TotalNode):
         episode, decide, publish, ages, ahead = self._times
         if decide:  # this episode's: the decision alone, and publishing command and PlanInfo
             values["times_episode"] = episode
-            values["decide_us_p50"] = round(float(np.percentile(decide, 50)) * 1e6)
-            values["decide_us_p95"] = round(float(np.percentile(decide, 95)) * 1e6)
-            values["publish_us_p95"] = round(float(np.percentile(publish, 95)) * 1e6)
+            values |= microseconds("decide", decide) | microseconds("publish", publish, (95,))
         if ahead:  # plans made ahead (plan_ahead), after their step's command
-            values["ahead_us_p50"] = round(float(np.percentile(ahead, 50)) * 1e6)
-            values["ahead_us_p95"] = round(float(np.percentile(ahead, 95)) * 1e6)
+            values |= microseconds("ahead", ahead)
         deviations = self.controller.planner.deviations
         if deviations:  # |latent - prediction| of the newest plans made ahead (latent units)
             values["ahead_deviation_p95"] = round(float(np.percentile(deviations, 95)), 4)
         if ages:  # how old frames were when their plans started (tick to latent)
-            values["frame_age_us_p50"] = round(float(np.percentile(ages, 50)) * 1e6)
-            values["frame_age_us_p95"] = round(float(np.percentile(ages, 95)) * 1e6)
+            values |= microseconds("frame_age", ages)
         publish_counters(
             self,
             self.diag_pub,

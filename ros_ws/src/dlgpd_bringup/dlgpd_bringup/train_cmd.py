@@ -138,6 +138,11 @@ RECIPE_FLAGS = (
 )
 
 
+# the flags of `dlgpd train --config d2e` alone (besides --updates), in the order its
+# reproducing command lists them
+D2E_FLAGS = ("--network", "--prior", "--inducing", "--lag")
+
+
 def _attribute(flag: str) -> str:
     """argparse's attribute name of ``flag`` (--final-lr -> final_lr)."""
     return flag[2:].replace("-", "_")
@@ -205,9 +210,7 @@ def run_training(args) -> None:
     if args.retries < 0:
         raise ValueError(f"--retries must be >= 0, got {args.retries}")
     d2e_only = [
-        f
-        for f in ("--updates", "--prior", "--network", "--inducing", "--lag")
-        if getattr(args, f[2:], None) is not None
+        f for f in ("--updates", *D2E_FLAGS) if getattr(args, _attribute(f), None) is not None
     ]
     if args.config == "d2e":
         _train_d2e(args)
@@ -539,12 +542,8 @@ def _train_d2e(args) -> None:
     bar.close()
     seconds = time.monotonic() - started
     cli = command_line(args).replace(" --config d2e", f" --config d2e --updates {updates}")
-    for flag, value in (
-        ("--network", args.network),
-        ("--prior", args.prior),
-        ("--inducing", args.inducing),
-        ("--lag", args.lag),
-    ):
+    for flag in D2E_FLAGS:
+        value = getattr(args, _attribute(flag))
         if value:
             cli += f" {flag} {value}"
     record = {
