@@ -305,6 +305,10 @@ def test_tiny_d2e_model_trains_learns_a_policy_and_runs_trials(
         "30",
         "--initial-std",
         "0.0101",
+        "--multistep-weight",
+        "2",
+        "--multistep-horizon",
+        "4",
         "--inducing",
         "16",
         "--lag",
@@ -315,10 +319,11 @@ def test_tiny_d2e_model_trains_learns_a_policy_and_runs_trials(
     assert record["family"] == "d2e" and record["updates"] == 3
     assert record["command"].endswith(
         " --config d2e --updates 3 --seed 1 --lr 0.002 --motion-weight 30.0 --initial-std 0.0101"
-        " --latent-dim 4 --network fast --inducing 16 --lag 2"
+        " --multistep-weight 2.0 --multistep-horizon 4 --latent-dim 4 --network fast --inducing 16 --lag 2"
     )
     assert record["d2e"]["learning_rate"] == 0.002 and record["d2e"]["transition_weight"] == 1
     assert record["d2e"]["motion_weight"] == 30 and record["d2e"]["initial_std"] == 0.0101
+    assert record["d2e"]["multistep_weight"] == 2 and record["d2e"]["multistep_horizon"] == 4
     assert record["d2e"]["rgp"]["inducing"] == 16 and record["d2e"]["rgp"]["lag"] == 2
     assert record["network"]["latent_dim"] == 4 and record["network"]["resolution"] == 32
     assert 1 <= record["validation"]["used_components"] <= 12

@@ -27,7 +27,15 @@ from torch import nn
 from torch.nn import functional as F
 
 from gp_dynamics.data import Rollouts
-from gp_dynamics.rgp import RGPConfig, RGPDynamics, input_dim, lagged_inputs, step_targets
+from gp_dynamics.rgp import (
+    RGPConfig,
+    RGPDynamics,
+    input_dim,
+    lagged_inputs,
+    shift,
+    step_targets,
+    transition_mean,
+)
 from gp_dynamics.training import motion_weights
 
 PRIORS = ("igmm", "gaussian")
@@ -57,6 +65,10 @@ class D2EConfig:
     # pixels that move between an observation's two frames (0: plain BCE)
     initial_std: float | None = None
     motion_weight: float = 0.0
+    # the open-loop term (``open_loop_error``; DLGPD's ``multistep_weight``): the RGP mean rolled
+    # ``multistep_horizon`` steps from every chunk step that leaves them (0: off, the paper's loss)
+    multistep_weight: float = 0.0
+    multistep_horizon: int = 5
 
     def __post_init__(self) -> None:
         if self.prior not in PRIORS:
@@ -72,6 +84,13 @@ class D2EConfig:
             )
         if not self.motion_weight >= 0:
             raise ValueError(f"motion_weight must be >= 0, got {self.motion_weight}")
+        if not self.multistep_weight >= 0:
+            raise ValueError(f"multistep_weight must be >= 0, got {self.multistep_weight}")
+        if not 1 <= self.multistep_horizon <= self.chunk:
+            raise ValueError(
+                f"multistep_horizon must be in 1..chunk ({self.chunk}), "
+                f"got {self.multistep_horizon}"
+            )
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -177,6 +196,41 @@ def sample_chunks(
     return Chunks(obs, real, actions.float(), rewards.float())
 
 
+def open_loop_error(
+    dynamics: RGPDynamics, z: torch.Tensor, actions: torch.Tensor, horizon: int
+) -> torch.Tensor:
+    """The RGP mean's open-loop error on chunks, differentiable in the latents and the GPs.
+
+    ``z`` B x (lag - 1 + L + 1) x D (history filled), ``actions`` B x (lag - 1 + L) x K. From
+    every chunk step that leaves ``horizon`` steps the RGP mean is rolled forward with the
+    recorded actions from the true lag-stacked state; returns the mean squared error against the
+    chunk's latents over starts, horizons and dimensions, each dimension in units of its spread in
+    the batch (so shrinking the latents does not lower it). The one-step ELBO sees each step from
+    the true history only; this term sees how the predictions compound, which the planner uses.
+    The mean is the closed form (``rgp.transition_mean``): one factorisation per call.
+    """
+    lag, d = dynamics.config.lag, dynamics.latent_dim
+    n = z.shape[1]
+    steps = n - lag  # transitions with a full history: t = lag-1 .. n-2
+    starts = steps - horizon + 1
+    if starts < 1:
+        raise ValueError(f"chunks of {steps} transitions leave no {horizon}-step rollout")
+    spread = z[:, lag - 1 :].reshape(-1, d).std(0).clamp_min(1e-6)
+    # the lag-stacked state at each start t = lag-1+j, j < starts
+    zs = [z[:, lag - 1 - i : lag - 1 - i + starts] for i in range(lag)]
+    hist = [actions[:, lag - 2 - i : lag - 2 - i + starts] for i in range(lag - 1)]
+    state = torch.cat(zs + hist, dim=-1).reshape(-1, dynamics.state_dim)
+    mean = transition_mean(dynamics, z.dtype)
+    error = z.new_zeros(())
+    for h in range(horizon):
+        a = actions[:, lag - 1 + h : lag - 1 + h + starts].reshape(-1, actions.shape[-1])
+        step = mean(dynamics.to_input(state, a))
+        state = shift(state, a, step, lag, d)
+        target = z[:, lag + h : lag + h + starts].reshape(-1, d)
+        error = error + (((state[:, :d] - target) / spread) ** 2).mean()
+    return error / horizon
+
+
 def chunk_loss(
     model: D2EModel, batch: Chunks, num_data: int, generator: torch.Generator | None = None
 ) -> tuple[torch.Tensor, dict[str, float]]:
@@ -194,12 +248,17 @@ def chunk_loss(
     steps = step_targets(z, lag).reshape(-1, model.latent_dim)
     t_elbo, r_elbo = model.dynamics.elbo(inputs, steps, batch.rewards.reshape(-1), num_data)
     loss = vae - cfg.transition_weight * t_elbo - cfg.reward_weight * r_elbo
+    multistep = z.new_zeros(())
+    if cfg.multistep_weight:
+        multistep = open_loop_error(model.dynamics, z, batch.actions, cfg.multistep_horizon)
+        loss = loss + cfg.multistep_weight * multistep
     parts = {
         "loss": loss.item(),
         "reconstruction": terms["reconstruction"][real].mean().item(),
         "kl": terms["kl"][real].mean().item(),
         "transition_elbo": t_elbo.item(),
         "reward_elbo": r_elbo.item(),
+        "multistep": multistep.item(),
     }
     if "responsibilities" in terms:
         parts["used_components"] = used_components(terms["responsibilities"][real].detach())

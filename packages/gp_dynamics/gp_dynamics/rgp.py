@@ -209,7 +209,8 @@ class RGPMean(torch.nn.Module):
         super().__init__()
         self.latent_dim, self.action_dim = dynamics.latent_dim, dynamics.action_dim
         self.lag = dynamics.config.lag
-        parts = [_closed_form(dynamics.transition, dtype), _closed_form(dynamics.reward, dtype)]
+        with torch.no_grad():
+            parts = [closed_form(dynamics.transition, dtype), closed_form(dynamics.reward, dtype)]
         names = ("points", "scales", "weights", "constants")
         for name, values in zip(names, zip(*parts, strict=True), strict=True):
             self.register_buffer(name, torch.cat(values))  # transition outputs, then the reward
@@ -224,10 +225,7 @@ class RGPMean(torch.nn.Module):
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """GP inputs ``N x input_dim`` -> (latent steps ``N x D``, rewards ``N``)."""
-        u = x.to(self.points.dtype)[None] / self.scales[:, None]  # G x N x Din
-        sq = (u * u).sum(-1)[..., None] + self.scaled_sq - 2 * u @ self.scaled.transpose(1, 2)
-        out = (torch.exp(-0.5 * sq.clamp_min(0)) @ self.weights[..., None])[..., 0]  # G x N
-        out = out + self.constants[:, None]
+        out = rbf_sum(x, self.scaled, self.scaled_sq, self.scales, self.weights, self.constants)
         return out[: self.latent_dim].T, out[self.latent_dim]
 
     def step(self, state: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -243,10 +241,41 @@ class RGPMean(torch.nn.Module):
         return self.step(x[:, :s], x[:, s:])
 
 
-@torch.no_grad()
-def _closed_form(gp: SparseGP, dtype: torch.dtype):
+def rbf_sum(
+    x: torch.Tensor,
+    scaled: torch.Tensor,
+    scaled_sq: torch.Tensor,
+    scales: torch.Tensor,
+    weights: torch.Tensor,
+    constants: torch.Tensor,
+) -> torch.Tensor:
+    """``G x N`` closed-form means at inputs ``x`` (``N x Din``) of ``G`` GPs: inducing inputs
+    in lengthscale units ``scaled`` (``G x M x Din``) with their squared norms ``scaled_sq``
+    (``G x 1 x M``), lengthscales ``G x Din``, weights ``G x M``, constants ``G``."""
+    u = x.to(scaled.dtype)[None] / scales[:, None]  # G x N x Din
+    sq = (u * u).sum(-1)[..., None] + scaled_sq - 2 * u @ scaled.transpose(1, 2)
+    out = (torch.exp(-0.5 * sq.clamp_min(0)) @ weights[..., None])[..., 0]
+    return out + constants[:, None]
+
+
+def transition_mean(dynamics: RGPDynamics, dtype: torch.dtype = torch.float32):
+    """The transition GPs' predictive mean as a function ``N x in_dim -> N x D``, differentiable
+    in its inputs and in the GPs' parameters (one factorisation now, none per call: for rolling
+    the mean forward inside a training step; ``RGPMean`` is the fixed, planning copy)."""
+    points, scales, weights, constants = closed_form(dynamics.transition, dtype)
+    scaled = points / scales[:, None]
+    scaled_sq = (scaled * scaled).sum(-1)[:, None]
+
+    def mean(x: torch.Tensor) -> torch.Tensor:
+        return rbf_sum(x, scaled, scaled_sq, scales, weights, constants).T
+
+    return mean
+
+
+def closed_form(gp: SparseGP, dtype: torch.dtype):
     """(inducing inputs ``G x M x Din``, lengthscales ``G x Din``, weights ``G x M`` with the
-    outputscale folded in, constant means ``G``) of a ``SparseGP`` (G = its outputs, or 1)."""
+    outputscale folded in, constant means ``G``) of a ``SparseGP`` (G = its outputs, or 1);
+    differentiable in the GP's parameters (wrap in ``torch.no_grad`` for a fixed copy)."""
     strategy = gp.variational_strategy
     base = getattr(strategy, "base_variational_strategy", strategy)
     if not bool(base.variational_params_initialized):

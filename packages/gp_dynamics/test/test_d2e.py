@@ -115,6 +115,53 @@ def test_initial_std_and_motion_weight_act_on_the_vae_terms(rollouts):
         d2e.D2EConfig(motion_weight=-1.0)
 
 
+def test_the_open_loop_term_rolls_the_rgp_from_the_true_history(rollouts):
+    torch.manual_seed(0)
+    for lag in (1, 2, 3):
+        config = d2e.D2EConfig(prior="gaussian", rgp=RGPConfig(inducing=8, lag=lag), chunk=5)
+        model = d2e.D2EModel(TINY, 1, config)
+        g = torch.Generator().manual_seed(2)
+        d2e.initialise_inducing(model, rollouts, g)
+        batch = d2e.sample_chunks(rollouts, 5, 6, lag, g)
+        b, n = batch.obs.shape[:2]
+        with torch.no_grad():
+            z = model.encoder(batch.obs.reshape(b * n, 6, 16, 16))[0].reshape(b, n, -1)
+            z = batch.fill_history(z)
+            spread = z[:, lag - 1 :].reshape(-1, 3).std(0)
+            # horizon 1 is the one-step error of the ELBO's own rows
+            rows = lagged_inputs(z, batch.actions, lag)
+            step = model.dynamics.transition(rows.reshape(-1, rows.shape[-1])).mean
+            one = ((step.reshape(b, -1, 3) + z[:, lag - 1 : -1] - z[:, lag:]) / spread) ** 2
+            torch.testing.assert_close(
+                d2e.open_loop_error(model.dynamics, z, batch.actions, 1), one.mean()
+            )
+            # horizon 5 from the chunk's first step: the RGP's own step, five times
+            state = rows[:, 0, : model.dynamics.state_dim]
+            errors = []
+            for h in range(5):
+                state, _ = model.dynamics.step(state, rows[:, h, -1:])
+                errors.append((((state[:, :3] - z[:, lag + h]) / spread) ** 2).mean())
+            torch.testing.assert_close(
+                d2e.open_loop_error(model.dynamics, z, batch.actions, 5),
+                torch.stack(errors).mean(),
+            )
+    # it trains the encoder and the GPs: gradients reach both
+    z = model.encoder(batch.obs.reshape(b * n, 6, 16, 16))[0].reshape(b, n, -1)
+    d2e.open_loop_error(model.dynamics, batch.fill_history(z), batch.actions, 3).backward()
+    strategy = model.dynamics.transition.variational_strategy.base_variational_strategy
+    for param in (
+        next(model.encoder.parameters()),
+        strategy._variational_distribution.variational_mean,
+        strategy.inducing_points,
+        model.dynamics.transition.covar_module.base_kernel.raw_lengthscale,
+    ):
+        assert param.grad is not None and float(param.grad.abs().max()) > 0
+    with pytest.raises(ValueError, match="multistep_horizon"):
+        d2e.D2EConfig(chunk=5, multistep_horizon=6)
+    with pytest.raises(ValueError, match="multistep_weight"):
+        d2e.D2EConfig(multistep_weight=-1.0)
+
+
 def test_train_saves_a_checkpoint_that_loads_validates_and_is_refused_as_dlgpd(rollouts, tmp_path):
     from gp_dynamics.model import CheckpointError
     from gp_dynamics.model import load_model as load_dlgpd

@@ -708,16 +708,18 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=None,
         metavar="W",
-        help="weight of the held-out open-loop term: the transition GP conditioned on half of "
-        "each batch's episodes predicts the other half --multistep-horizon steps ahead "
-        "(default: the recipe's; 0 = the paper's one-step objective alone)",
+        help="weight of the open-loop term: the transition GP conditioned on half of each "
+        "batch's episodes predicts the other half --multistep-horizon steps ahead (--config "
+        "d2e: the RGP mean rolled that far from every chunk step) (default: the recipe's; "
+        "d2e: 0; 0 = the paper's one-step objective alone)",
     )
     tr.add_argument(
         "--multistep-horizon",
         type=int,
         default=None,
         metavar="H",
-        help="steps ahead of the held-out open-loop term (default: the recipe's)",
+        help="steps ahead of the open-loop term (default: the recipe's; d2e: 5, at most its "
+        "chunk of 10)",
     )
     tr.add_argument(
         "--candidates",

@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 from gp_dynamics.data import bag_digest, load_rollouts, unfinished_note
 from gp_dynamics.evidence import encode_rollouts
@@ -472,6 +473,8 @@ def _train_d2e(args) -> None:
         "--transition-weight": "transition_weight",
         "--initial-std": "initial_std",
         "--motion-weight": "motion_weight",
+        "--multistep-weight": "multistep_weight",
+        "--multistep-horizon": "multistep_horizon",
     }
     refused = [
         flag
@@ -607,11 +610,18 @@ def plot_d2e(logs: list[dict], validations: list[dict], losses: Path, components
     axes[1].set(title="RGP ELBO per transition (first 10 % cut)", xlabel="update")
     axes[1].legend()
     axes[2].plot(
-        [v["update"] for v in validations], [v["latent_rmse"][-1] for v in validations], "o-"
+        [v["update"] for v in validations],
+        [v["latent_rmse"][-1] for v in validations],
+        "o-",
+        label="held out, h10 from episode starts",
     )
-    axes[2].set(
-        title="held-out open-loop latent RMSE, h10", xlabel="update", ylabel="latent spreads"
-    )
+    multistep = np.sqrt([p.get("multistep", 0.0) for p in logs])
+    if multistep.any():  # the open-loop training term (--multistep-weight), 10-update means
+        k = min(10, len(multistep))
+        smooth = np.convolve(multistep, np.ones(k) / k, mode="valid")
+        axes[2].plot(steps[k - 1 :], smooth, label="training chunks (--multistep-horizon)")
+    axes[2].set(title="open-loop latent RMSE", xlabel="update", ylabel="latent spreads")
+    axes[2].legend()
     fig.tight_layout()
     fig.savefig(losses, dpi=110)
     plt.close(fig)
