@@ -32,9 +32,9 @@ from gp_dynamics.rgp import (
     RGPDynamics,
     input_dim,
     lagged_inputs,
+    mean_function,
     shift,
     step_targets,
-    transition_mean,
 )
 from gp_dynamics.training import motion_weights
 
@@ -65,8 +65,9 @@ class D2EConfig:
     # pixels that move between an observation's two frames (0: plain BCE)
     initial_std: float | None = None
     motion_weight: float = 0.0
-    # the open-loop term (``open_loop_error``; DLGPD's ``multistep_weight``): the RGP mean rolled
-    # ``multistep_horizon`` steps from every chunk step that leaves them (0: off, the paper's loss)
+    # the open-loop term (``open_loop_error``; DLGPD's ``multistep_weight``): the RGP means rolled
+    # ``multistep_horizon`` steps from every chunk step that leaves them, latent and reward errors
+    # (0: off, the paper's loss; D2E's RGP imagines 5 steps)
     multistep_weight: float = 0.0
     multistep_horizon: int = 5
 
@@ -197,17 +198,23 @@ def sample_chunks(
 
 
 def open_loop_error(
-    dynamics: RGPDynamics, z: torch.Tensor, actions: torch.Tensor, horizon: int
-) -> torch.Tensor:
-    """The RGP mean's open-loop error on chunks, differentiable in the latents and the GPs.
+    dynamics: RGPDynamics,
+    z: torch.Tensor,
+    actions: torch.Tensor,
+    rewards: torch.Tensor,
+    horizon: int,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The RGP means' open-loop errors on chunks, differentiable in the latents and the GPs.
 
-    ``z`` B x (lag - 1 + L + 1) x D (history filled), ``actions`` B x (lag - 1 + L) x K. From
-    every chunk step that leaves ``horizon`` steps the RGP mean is rolled forward with the
-    recorded actions from the true lag-stacked state; returns the mean squared error against the
-    chunk's latents over starts, horizons and dimensions, each dimension in units of its spread in
-    the batch (so shrinking the latents does not lower it). The one-step ELBO sees each step from
-    the true history only; this term sees how the predictions compound, which the planner uses.
-    The mean is the closed form (``rgp.transition_mean``): one factorisation per call.
+    ``z`` B x (lag - 1 + L + 1) x D (history filled), ``actions`` B x (lag - 1 + L) x K,
+    ``rewards`` B x L. From every chunk step that leaves ``horizon`` steps the RGP mean is rolled
+    forward with the recorded actions from the true lag-stacked state; returns the mean squared
+    errors of (the latents, the rewards predicted along the way) against the chunk's, over starts,
+    horizons and dimensions, each latent dimension in units of its spread in the batch (so
+    shrinking the latents does not lower it) and the rewards in units of theirs. The one-step
+    ELBOs see each step from the true history only; this term sees how the predictions compound,
+    which is what the planner and the actor use. The means are the closed form
+    (``rgp.mean_function``): one factorisation per call.
     """
     lag, d = dynamics.config.lag, dynamics.latent_dim
     n = z.shape[1]
@@ -216,19 +223,22 @@ def open_loop_error(
     if starts < 1:
         raise ValueError(f"chunks of {steps} transitions leave no {horizon}-step rollout")
     spread = z[:, lag - 1 :].reshape(-1, d).std(0).clamp_min(1e-6)
+    reward_spread = rewards.std().clamp_min(1e-6)
     # the lag-stacked state at each start t = lag-1+j, j < starts
     zs = [z[:, lag - 1 - i : lag - 1 - i + starts] for i in range(lag)]
     hist = [actions[:, lag - 2 - i : lag - 2 - i + starts] for i in range(lag - 1)]
     state = torch.cat(zs + hist, dim=-1).reshape(-1, dynamics.state_dim)
-    mean = transition_mean(dynamics, z.dtype)
-    error = z.new_zeros(())
+    mean = mean_function(dynamics, z.dtype)
+    latent_error, reward_error = z.new_zeros(()), z.new_zeros(())
     for h in range(horizon):
         a = actions[:, lag - 1 + h : lag - 1 + h + starts].reshape(-1, actions.shape[-1])
-        step = mean(dynamics.to_input(state, a))
+        step, reward = mean(dynamics.to_input(state, a))
         state = shift(state, a, step, lag, d)
         target = z[:, lag + h : lag + h + starts].reshape(-1, d)
-        error = error + (((state[:, :d] - target) / spread) ** 2).mean()
-    return error / horizon
+        latent_error = latent_error + (((state[:, :d] - target) / spread) ** 2).mean()
+        r_target = rewards[:, h : h + starts].reshape(-1)
+        reward_error = reward_error + (((reward - r_target) / reward_spread) ** 2).mean()
+    return latent_error / horizon, reward_error / horizon
 
 
 def chunk_loss(
@@ -248,10 +258,12 @@ def chunk_loss(
     steps = step_targets(z, lag).reshape(-1, model.latent_dim)
     t_elbo, r_elbo = model.dynamics.elbo(inputs, steps, batch.rewards.reshape(-1), num_data)
     loss = vae - cfg.transition_weight * t_elbo - cfg.reward_weight * r_elbo
-    multistep = z.new_zeros(())
+    multistep = multistep_reward = z.new_zeros(())
     if cfg.multistep_weight:
-        multistep = open_loop_error(model.dynamics, z, batch.actions, cfg.multistep_horizon)
-        loss = loss + cfg.multistep_weight * multistep
+        multistep, multistep_reward = open_loop_error(
+            model.dynamics, z, batch.actions, batch.rewards, cfg.multistep_horizon
+        )
+        loss = loss + cfg.multistep_weight * (multistep + multistep_reward)
     parts = {
         "loss": loss.item(),
         "reconstruction": terms["reconstruction"][real].mean().item(),
@@ -259,6 +271,7 @@ def chunk_loss(
         "transition_elbo": t_elbo.item(),
         "reward_elbo": r_elbo.item(),
         "multistep": multistep.item(),
+        "multistep_reward": multistep_reward.item(),
     }
     if "responsibilities" in terms:
         parts["used_components"] = used_components(terms["responsibilities"][real].detach())

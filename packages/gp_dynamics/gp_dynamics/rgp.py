@@ -258,16 +258,20 @@ def rbf_sum(
     return out + constants[:, None]
 
 
-def transition_mean(dynamics: RGPDynamics, dtype: torch.dtype = torch.float32):
-    """The transition GPs' predictive mean as a function ``N x in_dim -> N x D``, differentiable
-    in its inputs and in the GPs' parameters (one factorisation now, none per call: for rolling
-    the mean forward inside a training step; ``RGPMean`` is the fixed, planning copy)."""
-    points, scales, weights, constants = closed_form(dynamics.transition, dtype)
+def mean_function(dynamics: RGPDynamics, dtype: torch.dtype = torch.float32):
+    """The RGP's predictive means as a function ``N x in_dim -> (N x D steps, N rewards)``,
+    differentiable in its inputs and in the GPs' parameters (one factorisation now, none per
+    call: for rolling the means forward inside a training step; ``RGPMean`` is the fixed,
+    planning copy)."""
+    parts = [closed_form(dynamics.transition, dtype), closed_form(dynamics.reward, dtype)]
+    points, scales, weights, constants = (torch.cat(v) for v in zip(*parts, strict=True))
     scaled = points / scales[:, None]
     scaled_sq = (scaled * scaled).sum(-1)[:, None]
+    d = dynamics.latent_dim
 
-    def mean(x: torch.Tensor) -> torch.Tensor:
-        return rbf_sum(x, scaled, scaled_sq, scales, weights, constants).T
+    def mean(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        out = rbf_sum(x, scaled, scaled_sq, scales, weights, constants)
+        return out[:d].T, out[d]
 
     return mean
 

@@ -128,32 +128,43 @@ def test_the_open_loop_term_rolls_the_rgp_from_the_true_history(rollouts):
             z = model.encoder(batch.obs.reshape(b * n, 6, 16, 16))[0].reshape(b, n, -1)
             z = batch.fill_history(z)
             spread = z[:, lag - 1 :].reshape(-1, 3).std(0)
-            # horizon 1 is the one-step error of the ELBO's own rows
+            r_spread = batch.rewards.std()
+            # horizon 1 is the one-step error of the ELBOs' own rows
             rows = lagged_inputs(z, batch.actions, lag)
-            step = model.dynamics.transition(rows.reshape(-1, rows.shape[-1])).mean
+            step, reward = model.dynamics.predict(rows.reshape(-1, rows.shape[-1]))
             one = ((step.reshape(b, -1, 3) + z[:, lag - 1 : -1] - z[:, lag:]) / spread) ** 2
-            torch.testing.assert_close(
-                d2e.open_loop_error(model.dynamics, z, batch.actions, 1), one.mean()
+            r_one = ((reward.reshape(b, -1) - batch.rewards) / r_spread) ** 2
+            latent, rewarded = d2e.open_loop_error(
+                model.dynamics, z, batch.actions, batch.rewards, 1
             )
+            torch.testing.assert_close(latent, one.mean())
+            torch.testing.assert_close(rewarded, r_one.mean())
             # horizon 5 from the chunk's first step: the RGP's own step, five times
             state = rows[:, 0, : model.dynamics.state_dim]
-            errors = []
+            errors, r_errors = [], []
             for h in range(5):
-                state, _ = model.dynamics.step(state, rows[:, h, -1:])
+                state, reward = model.dynamics.step(state, rows[:, h, -1:])
                 errors.append((((state[:, :3] - z[:, lag + h]) / spread) ** 2).mean())
-            torch.testing.assert_close(
-                d2e.open_loop_error(model.dynamics, z, batch.actions, 5),
-                torch.stack(errors).mean(),
+                r_errors.append((((reward - batch.rewards[:, h]) / r_spread) ** 2).mean())
+            latent, rewarded = d2e.open_loop_error(
+                model.dynamics, z, batch.actions, batch.rewards, 5
             )
+            torch.testing.assert_close(latent, torch.stack(errors).mean())
+            torch.testing.assert_close(rewarded, torch.stack(r_errors).mean())
     # it trains the encoder and the GPs: gradients reach both
     z = model.encoder(batch.obs.reshape(b * n, 6, 16, 16))[0].reshape(b, n, -1)
-    d2e.open_loop_error(model.dynamics, batch.fill_history(z), batch.actions, 3).backward()
-    strategy = model.dynamics.transition.variational_strategy.base_variational_strategy
+    latent, rewarded = d2e.open_loop_error(
+        model.dynamics, batch.fill_history(z), batch.actions, batch.rewards, 3
+    )
+    (latent + rewarded).backward()
+    transition = model.dynamics.transition.variational_strategy.base_variational_strategy
+    reward_gp = model.dynamics.reward.variational_strategy
     for param in (
         next(model.encoder.parameters()),
-        strategy._variational_distribution.variational_mean,
-        strategy.inducing_points,
+        transition._variational_distribution.variational_mean,
+        transition.inducing_points,
         model.dynamics.transition.covar_module.base_kernel.raw_lengthscale,
+        reward_gp._variational_distribution.variational_mean,
     ):
         assert param.grad is not None and float(param.grad.abs().max()) > 0
     with pytest.raises(ValueError, match="multistep_horizon"):
