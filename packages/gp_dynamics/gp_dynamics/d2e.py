@@ -381,10 +381,13 @@ def load_model(folder) -> tuple[D2EModel, dict]:
 
 @torch.no_grad()
 def validate(model: D2EModel, val_set: Rollouts, horizon: int = 10) -> dict:
-    """Open-loop prediction on held-out episodes: from each episode's first step (history
-    padded as at an episode start) the RGP mean is rolled ``horizon`` steps with the recorded
-    actions; latent RMSE in units of the latents' per-dimension spread, image MAE of the decoded
-    prediction, reward RMSE along the way, and the mixture components the data use."""
+    """Open-loop prediction on held-out episodes: from every step that leaves ``horizon`` steps
+    (its true history, padded as at an episode start before the first step) the RGP mean is
+    rolled ``horizon`` steps with the recorded actions; latent RMSE in units of the latents'
+    per-dimension spread, image MAE of the decoded prediction, reward RMSE along the way (each
+    over all starts), and the mixture components the data use. (From the first step alone the
+    stacked pair shows no motion yet, so that error says little about the rest of an episode,
+    which is what the planner and the actor use.)"""
     was_training = model.training
     model.eval()
     obs = val_set.observations(slice(None))
@@ -396,18 +399,31 @@ def validate(model: D2EModel, val_set: Rollouts, horizon: int = 10) -> dict:
     spread = truth.reshape(-1, model.latent_dim).std(0).clamp_min(1e-6)
     horizon = min(horizon, t1 - 1)
     lag = model.config.rgp.lag
-    state = RGPDynamics.initial_state(truth[:, :1], val_set.actions[:, :0].float(), lag)
+    actions, rewards = val_set.actions.float(), val_set.rewards.float()
+    starts = range(t1 - horizon)  # step s leaves horizon steps when s + horizon <= T
+    state = torch.cat(
+        [
+            RGPDynamics.initial_state(
+                truth[:, max(0, s - lag + 1) : s + 1], actions[:, max(0, s - lag + 1) : s], lag
+            )
+            for s in starts
+        ]
+    )  # start-major: row j * e + i is episode i from start j
     latent_rmse, image_mae, reward_rmse = [], [], []
     for h in range(horizon):
-        action = val_set.actions[:, h].float()
-        state, reward = model.dynamics.step(state, action)
+        steps = [s + h for s in starts]
+        state, reward = model.dynamics.step(state, actions[:, steps].transpose(0, 1).flatten(0, 1))
         z = state[:, : model.latent_dim]
-        latent_rmse.append(float((((z - truth[:, h + 1]) / spread) ** 2).mean().sqrt()))
+        target = truth[:, [s + 1 for s in steps]].transpose(0, 1).flatten(0, 1)
+        latent_rmse.append(float((((z - target) / spread) ** 2).mean().sqrt()))
         image = torch.sigmoid(model.decoder(z))
-        image_mae.append(float((image - obs[:, h + 1]).abs().mean()))
-        reward_rmse.append(float((reward - val_set.rewards[:, h].float()).pow(2).mean().sqrt()))
+        frames = obs[:, [s + 1 for s in steps]].transpose(0, 1).flatten(0, 1)
+        image_mae.append(float((image - frames).abs().mean()))
+        r_target = rewards[:, steps].transpose(0, 1).flatten()
+        reward_rmse.append(float((reward - r_target).pow(2).mean().sqrt()))
     out = {
         "episodes": e,
+        "starts": len(starts),
         "horizon": horizon,
         "latent_rmse": latent_rmse,
         "image_mae": image_mae,

@@ -173,6 +173,29 @@ def test_the_open_loop_term_rolls_the_rgp_from_the_true_history(rollouts):
         d2e.D2EConfig(multistep_weight=-1.0)
 
 
+def test_validation_rolls_from_every_step_of_the_held_out_episodes(rollouts):
+    torch.manual_seed(0)
+    config = d2e.D2EConfig(prior="gaussian", rgp=RGPConfig(inducing=8, lag=2), chunk=5)
+    model = d2e.D2EModel(TINY, 1, config)
+    d2e._identity_normalisation(model)
+    d2e.initialise_inducing(model, rollouts, torch.Generator().manual_seed(2))
+    one, ten = d2e.validate(model, rollouts, horizon=1), d2e.validate(model, rollouts, horizon=10)
+    assert (one["starts"], ten["starts"]) == (12, 3) and len(ten["latent_rmse"]) == 10
+    # horizon 1 from every step is the one-step error on the whole episodes' ELBO rows
+    with torch.no_grad():
+        obs = rollouts.observations(slice(None))
+        e, t1 = obs.shape[:2]
+        z = model.encoder(obs.reshape(e * t1, 6, 16, 16))[0].reshape(e, t1, -1)
+        spread = z.reshape(-1, 3).std(0)
+        zp, ap = pad_history(z, rollouts.actions.float(), 2)
+        step, reward = model.dynamics.predict(lagged_inputs(zp, ap, 2).reshape(-1, 8))
+    latent = (((step.reshape(e, -1, 3) + z[:, :-1] - z[:, 1:]) / spread) ** 2).mean().sqrt()
+    rewarded = (reward.reshape(e, -1) - rollouts.rewards.float()).pow(2).mean().sqrt()
+    assert one["latent_rmse"][0] == pytest.approx(float(latent), rel=1e-5)
+    assert one["reward_rmse_open_loop"][0] == pytest.approx(float(rewarded), rel=1e-5)
+    assert ten["latent_rmse"][0] != pytest.approx(one["latent_rmse"][0])  # fewer starts
+
+
 def test_train_saves_a_checkpoint_that_loads_validates_and_is_refused_as_dlgpd(rollouts, tmp_path):
     from gp_dynamics.model import CheckpointError
     from gp_dynamics.model import load_model as load_dlgpd

@@ -571,8 +571,8 @@ def _train_d2e(args) -> None:
     last = validations[-1]
     print(f"train: d2e done in {seconds / 60:.1f} min, checkpoint {checkpoint} in {out}")
     print(
-        f"  validation ({last['episodes']} held-out episodes, open loop from their first "
-        f"step): latent RMSE h1 {last['latent_rmse'][0]:.3f} h{last['horizon']} "
+        f"  validation ({last['episodes']} held-out episodes, open loop from each of their "
+        f"first {last['starts']} steps): latent RMSE h1 {last['latent_rmse'][0]:.3f} h{last['horizon']} "
         f"{last['latent_rmse'][-1]:.3f} (units of the latents' spread); image MAE "
         f"h{last['horizon']} {last['image_mae'][-1]:.4f}"
         + (
@@ -613,7 +613,7 @@ def plot_d2e(logs: list[dict], validations: list[dict], losses: Path, components
         [v["update"] for v in validations],
         [v["latent_rmse"][-1] for v in validations],
         "o-",
-        label="held out, h10 from episode starts",
+        label="held out, h10 from every step",
     )
     multistep = np.sqrt([p.get("multistep", 0.0) for p in logs])
     if multistep.any():  # the open-loop training term (--multistep-weight), 10-update means
