@@ -33,6 +33,7 @@ from gp_dynamics.rgp import (
     input_dim,
     lagged_inputs,
     mean_function,
+    pad_history,
     shift,
     step_targets,
 )
@@ -224,14 +225,14 @@ def open_loop_error(
         raise ValueError(f"chunks of {steps} transitions leave no {horizon}-step rollout")
     spread = z[:, lag - 1 :].reshape(-1, d).std(0).clamp_min(1e-6)
     reward_spread = rewards.std().clamp_min(1e-6)
-    # the lag-stacked state at each start t = lag-1+j, j < starts
-    zs = [z[:, lag - 1 - i : lag - 1 - i + starts] for i in range(lag)]
-    hist = [actions[:, lag - 2 - i : lag - 2 - i + starts] for i in range(lag - 1)]
-    state = torch.cat(zs + hist, dim=-1).reshape(-1, dynamics.state_dim)
+    # row j of each chunk: the lag-stacked state of step t = lag-1+j, then its action
+    rows = lagged_inputs(z, actions, lag)
+    s = dynamics.state_dim
+    state = rows[:, :starts, :s].reshape(-1, s)
     mean = mean_function(dynamics, z.dtype)
     latent_error, reward_error = z.new_zeros(()), z.new_zeros(())
     for h in range(horizon):
-        a = actions[:, lag - 1 + h : lag - 1 + h + starts].reshape(-1, actions.shape[-1])
+        a = rows[:, h : h + starts, s:].reshape(-1, rows.shape[-1] - s)
         step, reward = mean(dynamics.to_input(state, a))
         state = shift(state, a, step, lag, d)
         target = z[:, lag + h : lag + h + starts].reshape(-1, d)
@@ -399,31 +400,28 @@ def validate(model: D2EModel, val_set: Rollouts, horizon: int = 10) -> dict:
     spread = truth.reshape(-1, model.latent_dim).std(0).clamp_min(1e-6)
     horizon = min(horizon, t1 - 1)
     lag = model.config.rgp.lag
-    actions, rewards = val_set.actions.float(), val_set.rewards.float()
-    starts = range(t1 - horizon)  # step s leaves horizon steps when s + horizon <= T
-    state = torch.cat(
-        [
-            RGPDynamics.initial_state(
-                truth[:, max(0, s - lag + 1) : s + 1], actions[:, max(0, s - lag + 1) : s], lag
-            )
-            for s in starts
-        ]
-    )  # start-major: row j * e + i is episode i from start j
+    # row t of each episode: the lag-stacked state of step t (padded before the first), then a_t
+    rows = lagged_inputs(*pad_history(truth, val_set.actions.float(), lag), lag)
+    s = model.dynamics.state_dim
+    starts = t1 - horizon  # step t leaves horizon steps when t + horizon <= T
+    state = rows[:, :starts, :s].flatten(0, 1)
+    rewards = val_set.rewards.float()
     latent_rmse, image_mae, reward_rmse = [], [], []
     for h in range(horizon):
-        steps = [s + h for s in starts]
-        state, reward = model.dynamics.step(state, actions[:, steps].transpose(0, 1).flatten(0, 1))
+        state, reward = model.dynamics.step(state, rows[:, h : h + starts, s:].flatten(0, 1))
         z = state[:, : model.latent_dim]
-        target = truth[:, [s + 1 for s in steps]].transpose(0, 1).flatten(0, 1)
+        target = truth[:, h + 1 : h + 1 + starts].flatten(0, 1)
         latent_rmse.append(float((((z - target) / spread) ** 2).mean().sqrt()))
         image = torch.sigmoid(model.decoder(z))
-        frames = obs[:, [s + 1 for s in steps]].transpose(0, 1).flatten(0, 1)
-        image_mae.append(float((image - frames).abs().mean()))
-        r_target = rewards[:, steps].transpose(0, 1).flatten()
-        reward_rmse.append(float((reward - r_target).pow(2).mean().sqrt()))
+        image_mae.append(
+            float((image - obs[:, h + 1 : h + 1 + starts].flatten(0, 1)).abs().mean())
+        )
+        reward_rmse.append(
+            float((reward - rewards[:, h : h + starts].flatten()).pow(2).mean().sqrt())
+        )
     out = {
         "episodes": e,
-        "starts": len(starts),
+        "starts": starts,
         "horizon": horizon,
         "latent_rmse": latent_rmse,
         "image_mae": image_mae,

@@ -210,14 +210,9 @@ class RGPMean(torch.nn.Module):
         self.latent_dim, self.action_dim = dynamics.latent_dim, dynamics.action_dim
         self.lag = dynamics.config.lag
         with torch.no_grad():
-            parts = [closed_form(dynamics.transition, dtype), closed_form(dynamics.reward, dtype)]
-        names = ("points", "scales", "weights", "constants")
-        for name, values in zip(names, zip(*parts, strict=True), strict=True):
-            self.register_buffer(name, torch.cat(values))  # transition outputs, then the reward
+            for name, value in _mean_parts(dynamics, dtype).items():
+                self.register_buffer(name, value)
         self.input_dim = self.points.shape[-1]
-        # the inducing points in lengthscale units and their squared norms, fixed per build
-        self.register_buffer("scaled", self.points / self.scales[:, None])  # G x M x Din
-        self.register_buffer("scaled_sq", (self.scaled * self.scaled).sum(-1)[:, None])
 
     @property
     def state_dim(self) -> int:
@@ -263,17 +258,26 @@ def mean_function(dynamics: RGPDynamics, dtype: torch.dtype = torch.float32):
     differentiable in its inputs and in the GPs' parameters (one factorisation now, none per
     call: for rolling the means forward inside a training step; ``RGPMean`` is the fixed,
     planning copy)."""
-    parts = [closed_form(dynamics.transition, dtype), closed_form(dynamics.reward, dtype)]
-    points, scales, weights, constants = (torch.cat(v) for v in zip(*parts, strict=True))
-    scaled = points / scales[:, None]
-    scaled_sq = (scaled * scaled).sum(-1)[:, None]
+    p = _mean_parts(dynamics, dtype)
     d = dynamics.latent_dim
 
     def mean(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        out = rbf_sum(x, scaled, scaled_sq, scales, weights, constants)
+        out = rbf_sum(x, p["scaled"], p["scaled_sq"], p["scales"], p["weights"], p["constants"])
         return out[:d].T, out[d]
 
     return mean
+
+
+def _mean_parts(dynamics: RGPDynamics, dtype: torch.dtype) -> dict[str, torch.Tensor]:
+    """``closed_form`` of the transition GPs then the reward GP, stacked (``points``, ``scales``,
+    ``weights``, ``constants``), with the inducing points in lengthscale units (``scaled``,
+    G x M x Din) and their squared norms (``scaled_sq``): what ``rbf_sum`` evaluates."""
+    parts = [closed_form(dynamics.transition, dtype), closed_form(dynamics.reward, dtype)]
+    names = ("points", "scales", "weights", "constants")
+    out = {name: torch.cat(v) for name, v in zip(names, zip(*parts, strict=True), strict=True)}
+    out["scaled"] = out["points"] / out["scales"][:, None]
+    out["scaled_sq"] = (out["scaled"] * out["scaled"]).sum(-1)[:, None]
+    return out
 
 
 def closed_form(gp: SparseGP, dtype: torch.dtype):
