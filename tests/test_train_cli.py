@@ -365,8 +365,12 @@ def test_tiny_d2e_model_trains_learns_a_policy_and_runs_trials(
     ran = dlgpd(
         "d2e", "--init", out, "--bags", bag, "--out", loop, "--iterations", "2",
         "--model-updates", "2", "--policy-updates", "3", "--steps", "30",
+        "--init-policy", policy,
     )  # fmt: skip
     assert ran.returncode == 0, ran.stderr[-2000:]
+    continued = json.loads((loop / "policy.json").read_text())["history"]
+    assert continued[: len(policy_record["history"])] == policy_record["history"]
+    assert continued[-1]["update"] == 20 + 2 * 3  # train-policy's 20, then 3 per iteration
     curve = json.loads((loop / "curve.json").read_text())["curve"]
     assert [c["iteration"] for c in curve] == [1, 2]
     assert curve[1]["env_steps"] - curve[0]["env_steps"] == 30  # one real episode each

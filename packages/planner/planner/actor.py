@@ -347,9 +347,8 @@ class PolicyRuntime:
         return float(self._run(self._critic, np.asarray(z, dtype=np.float64))[0] * self._scale)
 
 
-def load_policy(path: str | Path, checkpoint_id: str | None = None) -> PolicyRuntime:
-    """The policy at ``path`` (.safetensors, record beside it), checked against its record and,
-    when given, the model ``checkpoint_id`` it must act for."""
+def _read_policy(path: str | Path, checkpoint_id: str | None) -> tuple[Path, dict, dict]:
+    """The checked record and raw tensors of the policy at ``path`` (see ``load_policy``)."""
     path = Path(path).with_suffix(".safetensors")
     record, raw = read_hashed(
         path,
@@ -364,8 +363,34 @@ def load_policy(path: str | Path, checkpoint_id: str | None = None) -> PolicyRun
             f"{path} acts in the latent space of model {record.get('checkpoint_id')}, not "
             f"{checkpoint_id}; learn one for this model with `dlgpd train-policy`"
         )
+    return path, record, raw
+
+
+def load_policy(path: str | Path, checkpoint_id: str | None = None) -> PolicyRuntime:
+    """The policy at ``path`` (.safetensors, record beside it), checked against its record and,
+    when given, the model ``checkpoint_id`` it must act for."""
+    path, record, raw = _read_policy(path, checkpoint_id)
     try:
         tensors = {k: v.double().numpy() for k, v in raw.items()}
         return PolicyRuntime(tensors, record)
     except (KeyError, ValueError, RuntimeError) as exc:
         raise PolicyError(f"{path} cannot be read as a policy: {exc}") from None
+
+
+def load_trained(path: str | Path, checkpoint_id: str | None = None) -> TrainedPolicy:
+    """The policy at ``path`` as a trainable actor and critic (torch) with its learning curve,
+    to continue training it (``train_policy(init=...)``); checked as ``load_policy``."""
+    path, record, raw = _read_policy(path, checkpoint_id)
+    try:
+        config = ActorConfig(hidden=int(record["config"]["hidden"]))
+        low = np.asarray(record["action_low"], dtype=np.float64)
+        high = np.asarray(record["action_high"], dtype=np.float64)
+        actor = Actor(int(record["latent_dim"]), low, high, config)
+        critic = Critic(int(record["latent_dim"]), config, float(raw["critic.scale"]))
+        for prefix, net in (("actor.", actor), ("critic.", critic)):
+            net.load_state_dict(
+                {k[len(prefix) :]: v.float() for k, v in raw.items() if k.startswith(prefix)}
+            )
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        raise PolicyError(f"{path} cannot be read as a policy: {exc}") from None
+    return TrainedPolicy(actor, critic, list(record.get("history", [])))

@@ -12,6 +12,7 @@ from planner.actor import (
     PolicyError,
     lambda_returns,
     load_policy,
+    load_trained,
     save_policy,
     train_policy,
 )
@@ -88,6 +89,29 @@ def test_the_runtime_equals_the_networks_and_bad_files_are_refused(trained, tmp_
     (tmp_path / "q.json").write_text(json.dumps({"format": "x"}))
     with pytest.raises(PolicyError, match="missing"):
         load_policy(tmp_path / "q")
+
+
+def test_a_saved_policy_loads_as_the_same_networks_and_trains_on(trained, tmp_path):
+    """``load_trained`` gives back the actor and critic that were saved (their outputs and
+    the learning curve), refuses another model's policy, and ``train_policy`` continues it."""
+    save_policy(tmp_path / "p", trained, {"checkpoint_id": "m1", "config": {"hidden": 32}})
+    loaded = load_trained(tmp_path / "p", "m1")
+    z = torch.tensor([[0.3, -0.7], [1.2, 0.4]])
+    with torch.no_grad():
+        assert torch.equal(loaded.actor(z)[0], trained.actor(z)[0])
+        assert torch.equal(loaded.actor(z)[1], trained.actor(z)[1])
+        assert torch.equal(loaded.critic(z), trained.critic(z))
+    assert loaded.history == trained.history
+    with pytest.raises(PolicyError, match="latent space of model m1"):
+        load_trained(tmp_path / "p", "other")
+    starts = torch.rand(100, 2, generator=torch.Generator().manual_seed(1)) * 4 - 2
+    more = ActorConfig(hidden=32, horizon=8, batch=64, updates=20, eval_every=10, seed=4)
+    on = train_policy(point_mass, starts, [-1.0, -1.0], [1.0, 1.0], more, init=loaded)
+    assert [h["update"] for h in on.history[-2:]] == [SMALL.updates + 10, SMALL.updates + 20]
+    assert float(on.critic.scale) == float(trained.critic.scale)  # the critic keeps its unit
+    save_policy(tmp_path / "q", trained, {"checkpoint_id": "m1"})  # no config: not loadable
+    with pytest.raises(PolicyError, match="cannot be read as a policy"):
+        load_trained(tmp_path / "q")
 
 
 def _fused() -> FusedMean:

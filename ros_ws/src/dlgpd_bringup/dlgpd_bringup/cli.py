@@ -1045,6 +1045,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--bags", nargs="+", required=True, help="initial replay (e.g. exploration bags)"
     )
     dl.add_argument("--out", required=True, help="output folder")
+    dl.add_argument(
+        "--init-policy",
+        default=None,
+        help="continue this policy's actor and critic (from `dlgpd train-policy` on --init); "
+        "default: a new actor",
+    )
     dl.add_argument("--iterations", type=int, default=10, help="loop iterations (K)")
     dl.add_argument(
         "--model-updates", type=int, default=100, help="world-model updates per iteration"

@@ -34,6 +34,7 @@ from planner.actor import (
     PolicyRuntime,
     TrainedPolicy,
     load_policy,
+    load_trained,
     save_policy,
     train_policy,
 )
@@ -179,11 +180,14 @@ def run_d2e_loop(args: argparse.Namespace) -> int:
     bound, k = task.action_bound, model.action_dim
     cem = CEMConfig(action_low=-bound, action_high=bound)
     trained: TrainedPolicy | None = None
+    if args.init_policy:  # the actor of --init, continued (checked against its latent space)
+        trained = load_trained(args.init_policy, record["checkpoint_id"])
     curve: list[dict] = []
     print(
         f"d2e: {config.iterations} iterations of {config.model_updates} world-model and "
         f"{config.policy_updates} actor-critic updates and one {config.episode_steps}-step "
-        f"episode; init {args.init} ({record['checkpoint_id']}), replay {replay.episodes} "
+        f"episode; init {args.init} ({record['checkpoint_id']})"
+        f"{', policy ' + str(args.init_policy) if args.init_policy else ''}, replay {replay.episodes} "
         f"rollouts of {list(map(str, args.bags))}",
         flush=True,
     )
@@ -272,7 +276,11 @@ def run_d2e_loop(args: argparse.Namespace) -> int:
         {
             "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
             "command": "./dlgpd d2e " + " ".join(_command(args)),
-            "init": {"model": str(args.init), "checkpoint_id": record["checkpoint_id"]},
+            "init": {
+                "model": str(args.init),
+                "checkpoint_id": record["checkpoint_id"],
+                "policy": str(args.init_policy) if args.init_policy else None,
+            },
             "task": task.name,
             "source_bags": [{"path": str(b), "sha256": bag_digest(b)} for b in args.bags],
             "loop": dataclasses.asdict(config),
@@ -307,6 +315,8 @@ def run_d2e_loop(args: argparse.Namespace) -> int:
 
 def _command(args) -> list[str]:
     parts = ["--init", str(args.init), "--bags", *map(str, args.bags), "--out", str(args.out)]
+    if args.init_policy:
+        parts += ["--init-policy", str(args.init_policy)]
     for flag in ("iterations", "model_updates", "policy_updates", "steps", "seed", "eval_seed"):
         parts += ["--" + flag.replace("_", "-"), str(getattr(args, flag))]
     return parts
