@@ -372,7 +372,12 @@ def recorded_verdict(record: dict) -> Verdict | None:
 
 
 def unfit_warning(record: dict, model: str) -> str | None:
-    """The warning ``dlgpd control`` and ``evaluate`` print for a model judged unfit."""
+    """The warning ``dlgpd control`` and ``evaluate`` print for a model judged unfit. None
+    for a d2e model: the verdict's limits were set on DLGPD models (their latents, their
+    decision rule), and a D2E model's validation, though kept under the same keys, is in its
+    own latent units (the D2E world model that controls 9/9 has h10 1.09, over every limit)."""
+    if record.get("family") == "d2e":
+        return None
     judged = recorded_verdict(record)
     if judged is None:
         return f"WARNING: model {model} has no held-out validation; its fitness is unknown"

@@ -18,6 +18,7 @@ from gp_dynamics.fitness import (
     RULE,
     margin,
     recorded_verdict,
+    unfit_warning,
     verdict,
 )
 
@@ -79,6 +80,14 @@ def test_an_older_record_is_judged_on_its_held_out_episodes_by_the_old_limit():
 def test_no_validation_is_unfit_and_says_why():
     v = verdict({})
     assert not v.fit and "no held-out validation" in v.reasons[0]
+
+
+def test_the_warning_is_for_dlgpd_models_only():
+    bad = {"validation": {"horizon": 10, "latent_rmse": _curve(1.09), "image_mae": _curve(0.04)}}
+    assert "was judged NOT FIT" in unfit_warning(bad, "m")
+    assert unfit_warning({"validation": _validation(0.1, 0.01)}, "m") is None
+    assert "no held-out validation" in unfit_warning({}, "m")
+    assert unfit_warning(bad | {"family": "d2e"}, "m") is None  # DLGPD's limits do not apply
 
 
 def test_the_newest_judgement_is_the_models_verdict():
