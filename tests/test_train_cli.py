@@ -365,9 +365,10 @@ def test_tiny_d2e_model_trains_learns_a_policy_and_runs_trials(
     ran = dlgpd(
         "d2e", "--init", out, "--bags", bag, "--out", loop, "--iterations", "2",
         "--model-updates", "2", "--policy-updates", "3", "--steps", "30",
-        "--init-policy", policy,
+        "--init-policy", policy, "--collected-share", "0.5",
     )  # fmt: skip
     assert ran.returncode == 0, ran.stderr[-2000:]
+    assert json.loads((loop / "curve.json").read_text())["config"]["collected_share"] == 0.5
     continued = json.loads((loop / "policy.json").read_text())["history"]
     assert continued[: len(policy_record["history"])] == policy_record["history"]
     assert continued[-1]["update"] == 20 + 2 * 3  # train-policy's 20, then 3 per iteration
@@ -381,6 +382,20 @@ def test_tiny_d2e_model_trains_learns_a_policy_and_runs_trials(
         looped["updates"] == 3 + 2 * 2
         and looped["init"]["checkpoint_id"] == record["checkpoint_id"]
     )
+    # train-policy continues a policy of the same model, and refuses another model's
+    more = dlgpd(
+        "train-policy", "--model", out, "--evidence", bag, "--updates", "4",
+        "--init-policy", policy, "--out", tmp_path / "more",
+    )  # fmt: skip
+    assert more.returncode == 0, more.stderr[-2000:]
+    history = json.loads((tmp_path / "more.json").read_text())["history"]
+    assert history[-1]["update"] == 20 + 4
+    refused = dlgpd(
+        "train-policy", "--model", out, "--evidence", bag, "--init-policy", loop / "policy",
+        "--out", tmp_path / "other",
+    )  # fmt: skip
+    assert refused.returncode != 0 and "--init-policy" in refused.stderr
+    assert "latent space of model" in refused.stderr
     trial = dlgpd(
         "evaluate", "--model", loop / "model", "--method", "policy", "--policy", loop / "policy",
         *short, tmp_path / "looped",

@@ -279,6 +279,31 @@ def chunk_loss(
     return loss, parts
 
 
+def sample_mixed(
+    rollouts: Rollouts,
+    collected: Rollouts | None,
+    share: float,
+    chunk: int,
+    count: int,
+    lag: int,
+    generator: torch.Generator,
+) -> Chunks:
+    """``count`` chunks, ``round(share x count)`` of them from ``collected`` (the D2E loop's own
+    episodes) and the rest from ``rollouts``, each part uniform as ``sample_chunks``; all from
+    ``rollouts`` without collected episodes or with share 0."""
+    if not 0.0 <= share <= 1.0:
+        raise ValueError(f"share must be in [0, 1], got {share}")
+    own = round(share * count) if collected is not None and collected.episodes else 0
+    parts = [
+        sample_chunks(r, chunk, n, lag, generator)
+        for r, n in ((rollouts, count - own), (collected, own))
+        if n
+    ]
+    return Chunks(
+        *(torch.cat([getattr(p, f) for p in parts]) for f in ("obs", "real", "actions", "rewards"))
+    )
+
+
 def optimiser(model: D2EModel) -> torch.optim.Optimizer:
     c = model.config
     return torch.optim.Adam(model.parameters(), lr=c.learning_rate, eps=c.adam_eps)
@@ -289,10 +314,15 @@ def update(
     opt: torch.optim.Optimizer,
     rollouts: Rollouts,
     generator: torch.Generator,
+    collected: Rollouts | None = None,
+    collected_share: float = 0.0,
 ) -> dict[str, float]:
-    """One world-model update on ``config.chunks`` freshly drawn chunks."""
+    """One world-model update on ``config.chunks`` freshly drawn chunks (``collected_share``
+    of them from ``collected``, see ``sample_mixed``; ``rollouts`` is then the rest)."""
     c = model.config
-    batch = sample_chunks(rollouts, c.chunk, c.chunks, c.rgp.lag, generator)
+    batch = sample_mixed(
+        rollouts, collected, collected_share, c.chunk, c.chunks, c.rgp.lag, generator
+    )
     opt.zero_grad()
     loss, parts = chunk_loss(model, batch, rollouts.transitions, generator)
     loss.backward()

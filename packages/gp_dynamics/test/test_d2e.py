@@ -62,6 +62,30 @@ def test_chunks_carry_their_history_and_zero_it_before_the_episode(rollouts):
         d2e.sample_chunks(rollouts, chunk=13, count=2, lag=2, generator=g)
 
 
+def test_mixed_chunks_take_their_share_from_the_collected_episodes(rollouts):
+    """The D2E loop's share: round(share x count) chunks from the collected episodes (told
+    apart here by their frames: the collected dot is black on black), the rest from the
+    replay; share 0 or no collected episodes draw exactly as ``sample_chunks``."""
+    dark = from_episodes([moving_dot(12, 99)], 16, ["loop"], window=12)
+    dark.frames.zero_()
+    g = torch.Generator().manual_seed(0)
+    batch = d2e.sample_mixed(rollouts, dark, 0.3, 5, 50, 2, g)
+    from_dark = batch.obs.flatten(1).amax(1) == 0
+    assert batch.obs.shape[0] == 50 and int(from_dark.sum()) == 15
+    assert not from_dark[:35].any()  # the replay's first, then the collected ones
+    for collected, share in ((dark, 0.0), (None, 0.5)):
+        a = d2e.sample_mixed(
+            rollouts, collected, share, 5, 20, 2, torch.Generator().manual_seed(1)
+        )
+        b = d2e.sample_chunks(rollouts, 5, 20, 2, torch.Generator().manual_seed(1))
+        torch.testing.assert_close(a.obs, b.obs)
+        torch.testing.assert_close(a.actions, b.actions)
+    everything = d2e.sample_mixed(rollouts, dark, 1.0, 5, 8, 2, g)
+    assert (everything.obs.flatten(1).amax(1) == 0).all()
+    with pytest.raises(ValueError, match="share"):
+        d2e.sample_mixed(rollouts, dark, 1.5, 5, 8, 2, g)
+
+
 @pytest.mark.parametrize("prior", ["igmm", "gaussian"])
 def test_a_tiny_joint_run_lowers_its_loss(rollouts, prior):
     torch.manual_seed(0)

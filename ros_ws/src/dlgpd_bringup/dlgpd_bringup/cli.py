@@ -1028,6 +1028,11 @@ def build_parser() -> argparse.ArgumentParser:
     tp.add_argument("--gamma", type=float, default=None, help="discount")
     tp.add_argument("--temperature", type=float, default=None, help="entropy weight")
     tp.add_argument("--seed", type=int, default=None, help="initialisation and sampling seed")
+    tp.add_argument(
+        "--init-policy",
+        default=None,
+        help="continue this policy's actor and critic (learned on --model) instead of new ones",
+    )
     tp.set_defaults(func=_cmd_train_policy)
 
     dl = sub.add_parser(
@@ -1059,6 +1064,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--policy-updates", type=int, default=300, help="actor-critic updates per iteration"
     )
     dl.add_argument("--steps", type=int, default=150, help="steps of each real episode")
+    dl.add_argument(
+        "--collected-share",
+        type=float,
+        default=0.0,
+        help="share of the world model's chunks and the actor's start states drawn from the "
+        "loop's own episodes (default 0: uniform over the replay, the paper's)",
+    )
     dl.add_argument("--seed", type=int, default=0, help="update, start-state and action seed")
     dl.add_argument(
         "--eval-seed", type=int, default=0, help="start-state seed of the evaluation trials"

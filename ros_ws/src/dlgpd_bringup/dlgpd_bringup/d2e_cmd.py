@@ -53,7 +53,7 @@ def _refuse(args, flags: dict[str, object], command: str) -> None:
 def run_train_policy_d2e(args: argparse.Namespace) -> int:
     from gp_dynamics.d2e_control import encoded_states
 
-    from dlgpd_bringup.policy_cmd import _plot, actor_config, progress
+    from dlgpd_bringup.policy_cmd import _plot, actor_config, initial_policy, progress
     from planner.actor import save_policy, train_policy
 
     _refuse(args, {"success_model": None, "inducing_points": None}, "train-policy")
@@ -74,7 +74,13 @@ def run_train_policy_d2e(args: argparse.Namespace) -> int:
     started = time.monotonic()
 
     trained = train_policy(
-        mean.imagine, starts, [-bound] * k, [bound] * k, config, progress=progress
+        mean.imagine,
+        starts,
+        [-bound] * k,
+        [bound] * k,
+        config,
+        progress=progress,
+        init=initial_policy(args, record["checkpoint_id"]),
     )
     saved = save_policy(
         out,

@@ -29,12 +29,12 @@ from gp_dynamics.data import Rollouts, bag_digest, from_episodes, load_rollouts
 from gp_dynamics.rgp import RGPMean
 
 from dlgpd_bringup.evaluation import TRIAL_STEPS, run_d2e_trial
+from dlgpd_bringup.policy_cmd import initial_policy
 from planner.actor import (
     ActorConfig,
     PolicyRuntime,
     TrainedPolicy,
     load_policy,
-    load_trained,
     save_policy,
     train_policy,
 )
@@ -50,12 +50,18 @@ class LoopConfig:
     policy_updates: int = 300
     episode_steps: int = TRIAL_STEPS
     start_states: int = 200  # replay rollouts the actor imagines from (drawn each iteration)
+    # share of the world model's chunks and of the actor's start rollouts drawn from the loop's
+    # own episodes (0: uniform over the whole replay, the paper's; its replay starts from a few
+    # seed episodes, ours from the bags' hundreds, where a collected episode is one in ~100)
+    collected_share: float = 0.0
     seed: int = 0
 
     def __post_init__(self) -> None:
         for name in ("iterations", "model_updates", "policy_updates", "start_states"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 0.0 <= self.collected_share <= 1.0:
+            raise ValueError(f"collected_share must be in [0, 1], got {self.collected_share}")
         if self.episode_steps < 30:
             raise ValueError(
                 f"episode_steps must be >= 30 (one 28-transition window), got {self.episode_steps}"
@@ -125,6 +131,22 @@ def concat(a: Rollouts, b: Rollouts) -> Rollouts:
     )
 
 
+def _start_rollouts(
+    replay: Rollouts, collected: Rollouts | None, config: LoopConfig, g: torch.Generator
+) -> Rollouts:
+    """The rollouts the actor imagines from: ``start_states`` of the replay, drawn anew, a
+    ``collected_share`` of them (at most all) from the loop's own episodes."""
+    own = 0
+    if collected is not None and config.collected_share:
+        own = min(collected.episodes, round(config.collected_share * config.start_states))
+    pick = torch.randperm(replay.episodes, generator=g)[: config.start_states - own]
+    chosen = replay.subset(pick.tolist())
+    if own:
+        mine = torch.randperm(collected.episodes, generator=g)[:own]
+        chosen = concat(chosen, collected.subset(mine.tolist()))
+    return chosen
+
+
 def _plot(path: Path, curve: list[dict], steps_per_episode: int) -> None:
     import matplotlib
 
@@ -159,6 +181,7 @@ def run_d2e_loop(args: argparse.Namespace) -> int:
         policy_updates=args.policy_updates,
         episode_steps=args.steps,
         seed=args.seed,
+        collected_share=args.collected_share,
     )
     out = Path(args.out)
     if out.exists() and any(out.iterdir()) and not args.force:
@@ -179,9 +202,9 @@ def run_d2e_loop(args: argparse.Namespace) -> int:
     )
     bound, k = task.action_bound, model.action_dim
     cem = CEMConfig(action_low=-bound, action_high=bound)
-    trained: TrainedPolicy | None = None
-    if args.init_policy:  # the actor of --init, continued (checked against its latent space)
-        trained = load_trained(args.init_policy, record["checkpoint_id"])
+    # the actor of --init-policy, continued (checked against --init's latent space), or none
+    trained: TrainedPolicy | None = initial_policy(args, record["checkpoint_id"], "d2e")
+    own: Rollouts | None = None  # the loop's own episodes (also in the replay)
     curve: list[dict] = []
     print(
         f"d2e: {config.iterations} iterations of {config.model_updates} world-model and "
@@ -194,11 +217,13 @@ def run_d2e_loop(args: argparse.Namespace) -> int:
     started = time.monotonic()
     for it in range(1, config.iterations + 1):
         t0 = time.monotonic()
-        parts = [d2e.update(model, opt, replay, g) for _ in range(config.model_updates)]
+        share = config.collected_share
+        parts = [
+            d2e.update(model, opt, replay, g, own, share) for _ in range(config.model_updates)
+        ]
         model.eval()
         mean = RGPMean(model.dynamics)
-        pick = torch.randperm(replay.episodes, generator=g)[: config.start_states]
-        starts = encoded_states(model, replay.subset(pick.tolist()))
+        starts = encoded_states(model, _start_rollouts(replay, own, config, g))
         trained = train_policy(  # each iteration's imagination draws its own noise
             mean.imagine,
             starts,
@@ -230,7 +255,9 @@ def run_d2e_loop(args: argparse.Namespace) -> int:
             it,
             replay.states.shape[-1],
         )
-        replay = concat(replay, from_episodes([episode], model.network.resolution, ["d2e-loop"]))
+        new = from_episodes([episode], model.network.resolution, ["d2e-loop"])
+        replay = concat(replay, new)
+        own = new if own is None else concat(own, new)
         real_steps += len(steps.images)
         runtime = PolicyRuntime.of(trained, f"iteration{it}")
         evaluated = run_d2e_trial(
@@ -317,6 +344,14 @@ def _command(args) -> list[str]:
     parts = ["--init", str(args.init), "--bags", *map(str, args.bags), "--out", str(args.out)]
     if args.init_policy:
         parts += ["--init-policy", str(args.init_policy)]
-    for flag in ("iterations", "model_updates", "policy_updates", "steps", "seed", "eval_seed"):
+    for flag in (
+        "iterations",
+        "model_updates",
+        "policy_updates",
+        "steps",
+        "seed",
+        "eval_seed",
+        "collected_share",
+    ):
         parts += ["--" + flag.replace("_", "-"), str(getattr(args, flag))]
     return parts

@@ -22,7 +22,14 @@ from gp_dynamics.model import load_model, mean_snapshots
 from gp_dynamics.posterior import FusedMean
 from gp_dynamics.store import GPDynamicsConfig
 
-from planner.actor import ActorConfig, save_policy, train_policy
+from planner.actor import (
+    ActorConfig,
+    PolicyError,
+    TrainedPolicy,
+    load_trained,
+    save_policy,
+    train_policy,
+)
 from sim_bridge.tasks import task_of_record
 
 
@@ -65,6 +72,19 @@ def actor_config(args: argparse.Namespace) -> ActorConfig:
     )
 
 
+def initial_policy(
+    args: argparse.Namespace, checkpoint_id: str, command: str = "train-policy"
+) -> TrainedPolicy | None:
+    """``--init-policy``'s actor and critic to continue (None without it), checked to act in
+    the latent space of model ``checkpoint_id``; a clear exit when it cannot be used."""
+    if not getattr(args, "init_policy", None):
+        return None
+    try:
+        return load_trained(args.init_policy, checkpoint_id)
+    except PolicyError as exc:
+        raise SystemExit(f"{command}: --init-policy: {exc}") from None
+
+
 def run_train_policy(args: argparse.Namespace) -> int:
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
     loaded = load_model(args.model)
@@ -101,7 +121,13 @@ def run_train_policy(args: argparse.Namespace) -> int:
     started = time.monotonic()
 
     trained = train_policy(
-        step, evidence.states, [-bound] * k, [bound] * k, config, progress=progress
+        step,
+        evidence.states,
+        [-bound] * k,
+        [bound] * k,
+        config,
+        progress=progress,
+        init=initial_policy(args, loaded.checkpoint_id),
     )
     record = save_policy(
         out,
