@@ -59,6 +59,7 @@ def run_train_policy_d2e(args: argparse.Namespace) -> int:
     _refuse(args, {"success_model": None, "inducing_points": None}, "train-policy")
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
     model, record, mean, task = _load(args)
+    init = initial_policy(args, record["checkpoint_id"])  # checked before the replay is encoded
     pool = load_rollouts(args.evidence, model.network.resolution, task=task.name)
     chosen = select_rollouts(pool, args.max_rollouts, args.evidence_seed)
     starts = encoded_states(model, chosen)
@@ -80,7 +81,7 @@ def run_train_policy_d2e(args: argparse.Namespace) -> int:
         [bound] * k,
         config,
         progress=progress,
-        init=initial_policy(args, record["checkpoint_id"]),
+        init=init,
     )
     saved = save_policy(
         out,

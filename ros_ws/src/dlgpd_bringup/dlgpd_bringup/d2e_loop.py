@@ -204,7 +204,7 @@ def run_d2e_loop(args: argparse.Namespace) -> int:
     cem = CEMConfig(action_low=-bound, action_high=bound)
     # the actor of --init-policy, continued (checked against --init's latent space), or none
     trained: TrainedPolicy | None = initial_policy(args, record["checkpoint_id"], "d2e")
-    own: Rollouts | None = None  # the loop's own episodes (also in the replay)
+    seeded = replay.episodes  # the replay's rollouts from the bags; the loop's own follow them
     curve: list[dict] = []
     print(
         f"d2e: {config.iterations} iterations of {config.model_updates} world-model and "
@@ -218,6 +218,7 @@ def run_d2e_loop(args: argparse.Namespace) -> int:
     for it in range(1, config.iterations + 1):
         t0 = time.monotonic()
         share = config.collected_share
+        own = replay.subset(list(range(seeded, replay.episodes))) if it > 1 else None
         parts = [
             d2e.update(model, opt, replay, g, own, share) for _ in range(config.model_updates)
         ]
@@ -255,9 +256,7 @@ def run_d2e_loop(args: argparse.Namespace) -> int:
             it,
             replay.states.shape[-1],
         )
-        new = from_episodes([episode], model.network.resolution, ["d2e-loop"])
-        replay = concat(replay, new)
-        own = new if own is None else concat(own, new)
+        replay = concat(replay, from_episodes([episode], model.network.resolution, ["d2e-loop"]))
         real_steps += len(steps.images)
         runtime = PolicyRuntime.of(trained, f"iteration{it}")
         evaluated = run_d2e_trial(

@@ -77,7 +77,7 @@ def initial_policy(
 ) -> TrainedPolicy | None:
     """``--init-policy``'s actor and critic to continue (None without it), checked to act in
     the latent space of model ``checkpoint_id``; a clear exit when it cannot be used."""
-    if not getattr(args, "init_policy", None):
+    if not args.init_policy:
         return None
     try:
         return load_trained(args.init_policy, checkpoint_id)
@@ -91,6 +91,7 @@ def run_train_policy(args: argparse.Namespace) -> int:
     warning = unfit_warning(loaded.record, args.model)
     if warning:
         print(f"train-policy: {warning}", flush=True)
+    init = initial_policy(args, loaded.checkpoint_id)  # checked before the evidence is built
     model = loaded.model
     task = task_of_record(loaded.record)
     inducing = args.inducing_points or GPDynamicsConfig.inducing_points
@@ -127,7 +128,7 @@ def run_train_policy(args: argparse.Namespace) -> int:
         [bound] * k,
         config,
         progress=progress,
-        init=initial_policy(args, loaded.checkpoint_id),
+        init=init,
     )
     record = save_policy(
         out,
