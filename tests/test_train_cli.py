@@ -3,6 +3,7 @@
 import json
 import subprocess
 
+import numpy as np
 import pytest
 from gp_dynamics.training import PRESETS
 
@@ -365,23 +366,39 @@ def test_tiny_d2e_model_trains_learns_a_policy_and_runs_trials(
     ran = dlgpd(
         "d2e", "--init", out, "--bags", bag, "--out", loop, "--iterations", "2",
         "--model-updates", "2", "--policy-updates", "3", "--steps", "30",
-        "--init-policy", policy, "--collected-share", "0.5",
+        "--init-policy", policy, "--collected-share", "0.5", "--select-trials", "2",
     )  # fmt: skip
     assert ran.returncode == 0, ran.stderr[-2000:]
-    assert json.loads((loop / "curve.json").read_text())["config"]["collected_share"] == 0.5
-    continued = json.loads((loop / "policy.json").read_text())["history"]
-    assert continued[: len(policy_record["history"])] == policy_record["history"]
-    assert continued[-1]["update"] == 20 + 2 * 3  # train-policy's 20, then 3 per iteration
-    curve = json.loads((loop / "curve.json").read_text())["curve"]
+    written = json.loads((loop / "curve.json").read_text())
+    assert written["config"]["collected_share"] == 0.5
+    curve = written["curve"]
     assert [c["iteration"] for c in curve] == [1, 2]
-    assert curve[1]["env_steps"] - curve[0]["env_steps"] == 30  # one real episode each
+    # one real episode and two selection trials each
+    assert curve[1]["env_steps"] - curve[0]["env_steps"] == 30 + 2 * 30
     assert curve[1]["replay_rollouts"] == curve[0]["replay_rollouts"] + 1  # 28 transitions
     assert (loop / "curve.png").stat().st_size > 1000
+    # the loop keeps the iteration whose actor did best in its selection trials (a tie: later)
+    scores = [c["selection_return"] for c in curve]
+    kept = 2 if scores[1] >= scores[0] else 1
+    assert written["selected_iteration"] == kept
+    continued = json.loads((loop / "policy.json").read_text())
+    assert continued["history"][: len(policy_record["history"])] == policy_record["history"]
+    # train-policy's 20 updates, then 3 per iteration up to the kept one
+    assert continued["history"][-1]["update"] == 20 + kept * 3
+    assert continued["kept_iteration"] == kept
     looped = json.loads((loop / "model" / "model.json").read_text())
-    assert (
-        looped["updates"] == 3 + 2 * 2
-        and looped["init"]["checkpoint_id"] == record["checkpoint_id"]
-    )
+    assert looped["kept_iteration"] == kept and looped["updates"] == 3 + kept * 2
+    assert looped["init"]["checkpoint_id"] == record["checkpoint_id"]
+    # the kept model and policy are that iteration's: they replay its selection trials
+    replayed = tmp_path / "replayed.json"
+    again = dlgpd(
+        "evaluate", "--model", loop / "model", "--method", "policy", "--policy", loop / "policy",
+        "--episodes", "2", "--seed", "5000", "--steps", "30", "--evidence", bag, "--json",
+        replayed,
+    )  # fmt: skip
+    assert again.returncode == 0, again.stderr[-2000:]
+    returns = [e["return"] for e in json.loads(replayed.read_text())["episodes"]]
+    assert np.mean(returns) == pytest.approx(scores[kept - 1], abs=1e-6)
     # train-policy continues a policy of the same model, and refuses another model's
     more = dlgpd(
         "train-policy", "--model", out, "--evidence", bag, "--updates", "4",

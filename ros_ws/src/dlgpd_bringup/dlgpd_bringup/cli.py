@@ -1071,6 +1071,21 @@ def build_parser() -> argparse.ArgumentParser:
         help="share of the world model's chunks and the actor's start states drawn from the "
         "loop's own episodes (default 0: uniform over the replay, the paper's)",
     )
+    dl.add_argument(
+        "--select-trials",
+        type=int,
+        default=0,
+        help="after each iteration, this many more deterministic trials (real steps) from "
+        "starts of their own; keep the iteration (world model and policy) with the best mean "
+        "return (default 0: keep the last iteration's)",
+    )
+    dl.add_argument(
+        "--select-seed",
+        type=int,
+        default=None,
+        help="start-state seed of the first selection trial, the next add 1 each (default: "
+        "dlgpd_bringup.d2e_loop.LoopConfig.select_seed)",
+    )
     dl.add_argument("--seed", type=int, default=0, help="update, start-state and action seed")
     dl.add_argument(
         "--eval-seed", type=int, default=0, help="start-state seed of the evaluation trials"

@@ -8,12 +8,15 @@ its sampled policy), appended to the replay; and a trial of the deterministic ac
 evaluation start, whose return is the learning curve's point. The replay starts from the
 ``--bags`` (random exploration, as D2E's initial random episodes). The learning curve (real
 environment steps vs return, as the paper's figures) is written after every iteration
-(``curve.json``, ``curve.png``), the world model and the policy at the end.
+(``curve.json``, ``curve.png``), the world model and the policy at the end: the last
+iteration's, or with ``select_trials`` N the iteration whose deterministic actor did best in N
+more real trials from starts of their own (``select_seed`` on; they count as real steps).
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import json
 import os
@@ -54,12 +57,19 @@ class LoopConfig:
     # own episodes (0: uniform over the whole replay, the paper's; its replay starts from a few
     # seed episodes, ours from the bags' hundreds, where a collected episode is one in ~100)
     collected_share: float = 0.0
+    # 0: keep the last iteration's world model and policy; N: after each iteration N more
+    # deterministic trials from starts select_seed + k (none of the evaluation's or the
+    # collected episodes' starts), and the iteration with the best mean return is kept
+    select_trials: int = 0
+    select_seed: int = 5000
     seed: int = 0
 
     def __post_init__(self) -> None:
         for name in ("iterations", "model_updates", "policy_updates", "start_states"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.select_trials < 0:
+            raise ValueError(f"select_trials must be >= 0, got {self.select_trials}")
         if not 0.0 <= self.collected_share <= 1.0:
             raise ValueError(f"collected_share must be in [0, 1], got {self.collected_share}")
         if self.episode_steps < 30:
@@ -147,7 +157,9 @@ def _start_rollouts(
     return chosen
 
 
-def _plot(path: Path, curve: list[dict], steps_per_episode: int) -> None:
+def _plot(
+    path: Path, curve: list[dict], steps_per_episode: int, selected: int | None = None
+) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -163,6 +175,25 @@ def _plot(path: Path, curve: list[dict], steps_per_episode: int) -> None:
         alpha=0.7,
         label="collected episode (sampled actions)",
     )
+    if any("selection_return" in c for c in curve):
+        ax.plot(
+            steps,
+            [c["selection_return"] for c in curve],
+            "s:",
+            alpha=0.7,
+            label="selection trials (mean)",
+        )
+    if selected is not None:
+        chosen = curve[selected - 1]
+        ax.plot(
+            [chosen["env_steps"]],
+            [chosen.get("selection_return", chosen["eval_return"])],
+            "*",
+            markersize=16,
+            color="gold",
+            markeredgecolor="k",
+            label=f"kept: iteration {selected}",
+        )
     ax.set_xlabel("real environment steps (incl. the initial bags)")
     ax.set_ylabel(f"return of a {steps_per_episode}-step swing-up")
     ax.legend(fontsize=8)
@@ -182,6 +213,8 @@ def run_d2e_loop(args: argparse.Namespace) -> int:
         episode_steps=args.steps,
         seed=args.seed,
         collected_share=args.collected_share,
+        select_trials=args.select_trials,
+        **({} if args.select_seed is None else {"select_seed": args.select_seed}),
     )
     out = Path(args.out)
     if out.exists() and any(out.iterdir()) and not args.force:
@@ -206,6 +239,7 @@ def run_d2e_loop(args: argparse.Namespace) -> int:
     trained: TrainedPolicy | None = initial_policy(args, record["checkpoint_id"], "d2e")
     seeded = replay.episodes  # the replay's rollouts from the bags; the loop's own follow them
     curve: list[dict] = []
+    best: tuple[float, int, dict, TrainedPolicy] | None = None  # (score, iteration, model, policy)
     print(
         f"d2e: {config.iterations} iterations of {config.model_updates} world-model and "
         f"{config.policy_updates} actor-critic updates and one {config.episode_steps}-step "
@@ -270,6 +304,21 @@ def run_d2e_loop(args: argparse.Namespace) -> int:
             task.name,
             policy=runtime,
         )
+        selection = [
+            run_d2e_trial(
+                model,
+                mean,
+                "policy",
+                cem,
+                "standard",
+                config.select_seed + j,
+                config.episode_steps,
+                task.name,
+                policy=runtime,
+            )
+            for j in range(config.select_trials)
+        ]
+        real_steps += config.select_trials * config.episode_steps
         model.train()
         point = {
             "iteration": it,
@@ -283,18 +332,38 @@ def run_d2e_loop(args: argparse.Namespace) -> int:
             "replay_rollouts": replay.episodes,
             "seconds": time.monotonic() - t0,
         }
+        if selection:
+            score = float(np.mean([t.total for t in selection]))
+            point["selection_return"] = score
+            point["selection_solved"] = sum(bool(t.success) for t in selection)
+            if best is None or score >= best[0]:  # a tie goes to the later, more data
+                best = (score, it, copy.deepcopy(model.state_dict()), copy.deepcopy(trained))
         curve.append(point)
+        kept = best[1] if best is not None else None
         (out / "curve.json").write_text(
-            json.dumps({"config": dataclasses.asdict(config), "curve": curve}, indent=2)
+            json.dumps(
+                {"config": dataclasses.asdict(config), "curve": curve, "selected_iteration": kept},
+                indent=2,
+            )
         )
-        _plot(out / "curve.png", curve, config.episode_steps)
+        _plot(out / "curve.png", curve, config.episode_steps, kept)
+        chosen = (
+            f", selection {point['selection_return']:8.1f} ({point['selection_solved']}/"
+            f"{config.select_trials} solved)"
+            if selection
+            else ""
+        )
         print(
             f"  iteration {it}: {real_steps} real steps, trial return {evaluated.total:8.1f} "
             f"({'solved' if evaluated.success else 'not solved'}), collected "
             f"{collected.total:8.1f}, imagined {point['imagined_return']:8.1f}, reconstruction "
-            f"{point['reconstruction']:.1f} ({point['seconds']:.0f} s)",
+            f"{point['reconstruction']:.1f}{chosen} ({point['seconds']:.0f} s)",
             flush=True,
         )
+    kept = config.iterations
+    if best is not None:  # the selected iteration's world model and its policy, together
+        _, kept, state, trained = best
+        model.load_state_dict(state)
     model.eval()
     checkpoint = d2e.save_model(
         model,
@@ -310,8 +379,9 @@ def run_d2e_loop(args: argparse.Namespace) -> int:
             "task": task.name,
             "source_bags": [{"path": str(b), "sha256": bag_digest(b)} for b in args.bags],
             "loop": dataclasses.asdict(config),
-            "updates": record.get("updates", 0) + config.iterations * config.model_updates,
+            "updates": record.get("updates", 0) + kept * config.model_updates,
             "collected_episodes": config.iterations,
+            "kept_iteration": kept,
             "duration_s": time.monotonic() - started,
         },
     )
@@ -328,11 +398,13 @@ def run_d2e_loop(args: argparse.Namespace) -> int:
             "config": dataclasses.asdict(actor_config),
             "reward": "dense",
             "loop": "dlgpd d2e",
+            "kept_iteration": kept,
         },
     )
     load_policy(out / "policy", checkpoint)  # what was written reads back
     print(
-        f"d2e: done in {(time.monotonic() - started) / 60:.1f} min: model {out / 'model'} "
+        f"d2e: done in {(time.monotonic() - started) / 60:.1f} min, kept iteration {kept}"
+        f"{' (best selection return)' if best is not None else ''}: model {out / 'model'} "
         f"({checkpoint}), policy {out / 'policy.safetensors'} ({saved['policy_id']}), learning "
         f"curve {out / 'curve.png'}"
     )
@@ -343,6 +415,8 @@ def _command(args) -> list[str]:
     parts = ["--init", str(args.init), "--bags", *map(str, args.bags), "--out", str(args.out)]
     if args.init_policy:
         parts += ["--init-policy", str(args.init_policy)]
+    if args.select_seed is not None:
+        parts += ["--select-seed", str(args.select_seed)]
     for flag in (
         "iterations",
         "model_updates",
@@ -351,6 +425,7 @@ def _command(args) -> list[str]:
         "seed",
         "eval_seed",
         "collected_share",
+        "select_trials",
     ):
         parts += ["--" + flag.replace("_", "-"), str(getattr(args, flag))]
     return parts
