@@ -64,12 +64,25 @@ class LoopConfig:
     select_seed: int = 5000
     seed: int = 0
 
+    def collect_seed(self, iteration: int) -> int:
+        """The seed of iteration ``iteration``'s actor-critic noise, collected episode's start
+        and sampled actions."""
+        return self.seed * 1000 + iteration
+
     def __post_init__(self) -> None:
         for name in ("iterations", "model_updates", "policy_updates", "start_states"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.select_trials < 0:
             raise ValueError(f"select_trials must be >= 0, got {self.select_trials}")
+        selecting = range(self.select_seed, self.select_seed + self.select_trials)
+        collecting = range(self.collect_seed(1), self.collect_seed(self.iterations) + 1)
+        if set(selecting) & set(collecting):
+            raise ValueError(
+                f"the selection trials' starts {selecting.start}..{selecting.stop - 1} overlap "
+                f"the collected episodes' {collecting.start}..{collecting.stop - 1} (seed "
+                f"{self.seed}); choose another select_seed"
+            )
         if not 0.0 <= self.collected_share <= 1.0:
             raise ValueError(f"collected_share must be in [0, 1], got {self.collected_share}")
         if self.episode_steps < 30:
@@ -264,11 +277,11 @@ def run_d2e_loop(args: argparse.Namespace) -> int:
             starts,
             [-bound] * k,
             [bound] * k,
-            dataclasses.replace(actor_config, seed=config.seed * 1000 + it),
+            dataclasses.replace(actor_config, seed=config.collect_seed(it)),
             init=trained,
         )
         steps = _Steps()
-        seed = config.seed * 1000 + it
+        seed = config.collect_seed(it)
         collected = run_d2e_trial(
             model,
             mean,
