@@ -428,6 +428,7 @@ def test_tiny_d2e_model_trains_learns_a_policy_and_runs_trials(
     )  # fmt: skip
     assert live.returncode == 0, live.stdout[-2000:] + live.stderr[-2000:]
     assert "no gp_dynamics" in live.stdout
+    assert "no evidence (a d2e model" in live.stdout and "evidence [" not in live.stdout
     result = json.loads(run.read_text())
     assert result["family"] == "d2e" and result["evidence"] is None
     (episode,) = result["episodes"]

@@ -716,8 +716,13 @@ def control(args) -> int:
         output=sys.stdout if args.verbose else None,
     )
     print(
-        f"control: model {args.model}, evidence {evidence} ({args.max_rollouts} rollouts), "
-        f"variant {args.variant}, {'real time' if args.realtime else 'lockstep'}, "
+        f"control: model {args.model}, "
+        + (
+            "no evidence (a d2e model: its recurrent GP carries its own inducing points), "
+            if d2e
+            else f"evidence {evidence} ({args.max_rollouts} rollouts), "
+        )
+        + f"variant {args.variant}, {'real time' if args.realtime else 'lockstep'}, "
         f"ROS_DOMAIN_ID={os.environ['ROS_DOMAIN_ID']}, bag {bag}, logs {log_dir}",
         flush=True,
     )
