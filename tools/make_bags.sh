@@ -32,7 +32,8 @@ explore train_s41 500 41 standard
 explore train_s42 500 42 standard
 explore train_s81 500 81 standard  # the 10-run study with the 3-step value planner
 explore train_s82 500 82 standard
-explore train_s83 500 83 standard  # D2E's fresh training draw (issue 11, 2026-12-24)
+explore train_s83 500 83 standard  # D2E's fresh training draws (issue 11, 2026-12-24)
+explore train_s84 500 84 standard
 # the position-and-difference latent (--frame-code; README "Training"): fresh bags for its study
 explore train_s91 500 91 standard
 explore train_s92 500 92 standard

@@ -1,0 +1,34 @@
+#!/usr/bin/env bash
+# The D2E recipe (issue 11; README "The D2E world model"), end to end: the world model (iGMM-VAE +
+# recurrent GP, horizon-5 open-loop term), ten iterations of the D2E loop from a new actor with
+# half of its batches from its own episodes and 5 selection trials per iteration, then 9 trials
+# of the kept policy. Prints and writes (OUT/recipe.json) each stage's minutes.
+# usage: tools/d2e_recipe.sh BAG OUT [more train args, e.g. --seed 1 or --prior gaussian]
+set -euo pipefail
+cd "$(dirname "$0")/.."
+[ $# -ge 2 ] || { echo "usage: tools/d2e_recipe.sh BAG OUT [train args...]" >&2; exit 2; }
+bag="$1"; out="$2"; shift 2
+[ -f "$bag/metadata.yaml" ] || { echo "d2e_recipe: no bag at $bag (tools/make_bags.sh records them)" >&2; exit 2; }
+mkdir -p "$out"
+t0=$(date +%s)
+./dlgpd train --config d2e --network fast --bags "$bag" --updates 1500 --lr 3e-3 \
+  --transition-weight 20 --initial-std 0.0101 --motion-weight 30 --inducing 256 --lag 1 \
+  --multistep-weight 300 --multistep-horizon 5 --out "$out/world" "$@" 2> "$out/train.log"
+t1=$(date +%s)
+./dlgpd d2e --init "$out/world" --bags "$bag" --out "$out/loop" --iterations 10 \
+  --collected-share 0.5 --select-trials 5
+t2=$(date +%s)
+./dlgpd evaluate --model "$out/loop/model" --evidence bags/pendulum_evidence --method policy \
+  --policy "$out/loop/policy" --episodes 9 --seed 0 --json "$out/eval9.json"
+python3 - "$out" "$t0" "$t1" "$t2" <<'PY'
+import json, sys
+out, t0, t1, t2 = sys.argv[1], *map(int, sys.argv[2:])
+trials = json.load(open(f"{out}/eval9.json"))
+record = {"train_min": round((t1 - t0) / 60, 1), "loop_min": round((t2 - t1) / 60, 1),
+          "total_min": round((t2 - t0) / 60, 1), "mean_return": trials["mean_return"],
+          "successes": trials["successes"], "episodes": len(trials["episodes"])}
+json.dump(record, open(f"{out}/recipe.json", "w"), indent=2)
+print(f"d2e_recipe: world model {record['train_min']} min + loop {record['loop_min']} min = "
+      f"{record['total_min']} min; policy {record['successes']}/{record['episodes']}, "
+      f"mean return {record['mean_return']:.1f} ({out}/recipe.json)")
+PY
