@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import copy
 import dataclasses
+import functools
 import json
 import os
 import time
@@ -305,32 +306,19 @@ def run_d2e_loop(args: argparse.Namespace) -> int:
         )
         replay = concat(replay, from_episodes([episode], model.network.resolution, ["d2e-loop"]))
         real_steps += len(steps.images)
-        runtime = PolicyRuntime.of(trained, f"iteration{it}")
-        evaluated = run_d2e_trial(
+        deterministic = functools.partial(  # a trial of the deterministic actor from a start
+            run_d2e_trial,
             model,
             mean,
             "policy",
             cem,
             "standard",
-            args.eval_seed,
-            config.episode_steps,
-            task.name,
-            policy=runtime,
+            steps=config.episode_steps,
+            task=task.name,
+            policy=PolicyRuntime.of(trained, f"iteration{it}"),
         )
-        selection = [
-            run_d2e_trial(
-                model,
-                mean,
-                "policy",
-                cem,
-                "standard",
-                config.select_seed + j,
-                config.episode_steps,
-                task.name,
-                policy=runtime,
-            )
-            for j in range(config.select_trials)
-        ]
+        evaluated = deterministic(args.eval_seed)
+        selection = [deterministic(config.select_seed + j) for j in range(config.select_trials)]
         real_steps += config.select_trials * config.episode_steps
         model.train()
         point = {
