@@ -6,7 +6,7 @@ import signal
 from collections.abc import Callable
 
 import rclpy
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
@@ -24,14 +24,15 @@ def _stop_without_raising(signum, frame) -> None:
 
 
 def spin_node(
-    make_node: Callable[[], Node], args: list[str] | None = None, threads: int = 1
+    make_node: Callable[[], Node], args: list[str] | None = None
 ) -> None:
     """Create the node, spin it until Ctrl-C or SIGTERM, then destroy it and shut down.
 
     A stop signal never interrupts a callback: the callback running when it arrives finishes,
-    then ``destroy_node`` runs (where nodes close files). ``threads`` > 1 spins a
-    MultiThreadedExecutor (for nodes whose slow callbacks, in their own callback group, must not
-    block the others); one thread is much cheaper per message.
+    then ``destroy_node`` runs (where nodes close files). One executor thread: rclpy's
+    MultiThreadedExecutor kept a 20 Hz node at 30-96 % of a core, spinning in its wait-set loop
+    (py-spy), with its timers late by up to 2.5 s (gp_dynamics.node), so work that must go on
+    beside a slow callback gets a thread of its own in the node.
     """
     for sig in STOP_SIGNALS:
         signal.signal(sig, _stop_without_raising)
@@ -39,12 +40,7 @@ def spin_node(
     node = None
     try:
         node = make_node()
-        if threads > 1:
-            executor = MultiThreadedExecutor(num_threads=threads)
-            executor.add_node(node)
-            executor.spin()
-        else:
-            rclpy.spin(node)
+        rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception:

@@ -6,6 +6,13 @@ It also follows ``latent`` and ``sim/step`` and collects each episode the graph 
 
 Planners evaluate the published snapshot locally (one plan = one snapshot), so prediction never
 waits for this node and continues on the old evidence while a swap is being built here.
+
+One executor thread runs every callback; a swap or growth (seconds) holds it while the latents
+and steps that arrive meanwhile wait in their queues. The heartbeat has a thread of its own, so
+planners hear it during a swap too. (rclpy's MultiThreadedExecutor, used here before, kept
+this node at 30-96 % of a core in a 20 Hz run, spinning in its wait-set loop, and its heartbeat
+fell silent for up to 2.5 s, so the planner held zero effort for up to 15 steps of an episode;
+docs/NOTEBOOK.md, "The gp_dynamics heartbeat".)
 """
 
 from __future__ import annotations
@@ -19,7 +26,6 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 from dlgpd_interfaces.msg import DynamicsSnapshot, EvidenceInfo, Latent, StepInfo
 from dlgpd_interfaces.srv import SwapEvidence
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
 from dlgpd_common.diagnostics import ERROR, OK, publish_counters
@@ -58,6 +64,8 @@ class GPDynamicsNode(TotalNode):
         self.snapshot_pub = self.create_publisher(DynamicsSnapshot, "~/snapshot", LATCHED)
         self.evidence_pub = self.create_publisher(EvidenceInfo, "~/evidence", LATCHED)
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self._announcing = threading.Lock()  # a snapshot and its announcement, then heartbeats
+        self._announced = None  # the version whose snapshot was published last
         log = self.get_logger()
         try:
             version, how = self.store.start()
@@ -88,18 +96,15 @@ class GPDynamicsNode(TotalNode):
             self.config.task,
             rewards=not self.config.labels,
         )
-        self._collector_lock = threading.Lock()
         deep = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
         self.create_subscription(Latent, "latent", self._on_latent, deep)
         self.create_subscription(StepInfo, "sim/step", self._on_step, deep)
-        building = MutuallyExclusiveCallbackGroup()  # swaps and growth, one at a time
-        self.create_service(
-            SwapEvidence, "~/swap_evidence", self._on_swap, callback_group=building
-        )
-        self.create_timer(0.5, self._grow_live, callback_group=building)
-        periodic = MutuallyExclusiveCallbackGroup()
-        self.create_timer(self.config.heartbeat_period, self._heartbeat, callback_group=periodic)
-        self.create_timer(1.0, self._publish_diagnostics, callback_group=periodic)
+        self.create_service(SwapEvidence, "~/swap_evidence", self._on_swap)
+        self.create_timer(0.5, self._grow_live)
+        self.create_timer(1.0, self._publish_diagnostics)
+        self._stopping = threading.Event()
+        self._beating = threading.Thread(target=self._heartbeats, name="heartbeat", daemon=True)
+        self._beating.start()
 
     def _evidence_info(self, version) -> EvidenceInfo:
         e = version.evidence
@@ -128,12 +133,26 @@ class GPDynamicsNode(TotalNode):
         )
         msg.header.stamp = self.get_clock().now().to_msg()
         self.snapshot_pub.publish(msg)  # the snapshot first: its id is announced only after
-        self.evidence_pub.publish(self._evidence_info(version))
-
-    def _heartbeat(self) -> None:
-        version = self.store.current
-        if version is not None:
+        with self._announcing:  # no heartbeat of the version before can follow this one
+            self._announced = version
             self.evidence_pub.publish(self._evidence_info(version))
+
+    def _heartbeats(self) -> None:
+        """The heartbeat thread: republish the announced evidence every ``heartbeat_period``
+        (never a version whose snapshot is not out yet) until the node is destroyed."""
+        while not self._stopping.wait(self.config.heartbeat_period):
+            with self._announcing:
+                if self._announced is None:
+                    continue
+                try:
+                    self.evidence_pub.publish(self._evidence_info(self._announced))
+                except Exception:  # noqa: BLE001 (shutdown under a publish: the thread ends)
+                    return
+
+    def destroy_node(self) -> None:
+        self._stopping.set()
+        self._beating.join(timeout=2 * self.config.heartbeat_period + 1.0)
+        super().destroy_node()
 
     def _refusal(self, response, started: float, reason: str, old):
         self.counters["swaps_failed"] += 1
@@ -196,13 +215,11 @@ class GPDynamicsNode(TotalNode):
         """Append bags' rollouts, or (no bags) the live episodes collected since last time."""
         started = time.monotonic()
         old = self.store.current
-        with self._collector_lock:
-            live = [] if bag_paths else self.collector.take()
+        live = [] if bag_paths else self.collector.take()
         try:
             version, appended, evicted = self.store.grow(bag_paths, max_rollouts, live)
         except SwapError as exc:
-            with self._collector_lock:
-                self.collector.put_back(live)
+            self.collector.put_back(live)
             if response is None:
                 self.get_logger().warning(f"growth failed: {exc}", throttle_duration_sec=10.0)
                 return None
@@ -234,22 +251,20 @@ class GPDynamicsNode(TotalNode):
             self._grow([], 0)
 
     def _on_latent(self, msg: Latent) -> None:
-        with self._collector_lock:
-            self.collector.on_latent(stamp_ns(msg.header.stamp), msg.mean, msg.model_id)
+        self.collector.on_latent(stamp_ns(msg.header.stamp), msg.mean, msg.model_id)
 
     def _on_step(self, msg: StepInfo) -> None:
-        with self._collector_lock:
-            self.collector.on_step(
-                stamp_ns(msg.header.stamp),
-                int(msg.episode),
-                int(msg.step),
-                msg.effort,
-                float(msg.reward),
-                bool(msg.episode_end),
-                bool(msg.truncated),
-                msg.task,
-                msg.variant,
-            )
+        self.collector.on_step(
+            stamp_ns(msg.header.stamp),
+            int(msg.episode),
+            int(msg.step),
+            msg.effort,
+            float(msg.reward),
+            bool(msg.episode_end),
+            bool(msg.truncated),
+            msg.task,
+            msg.variant,
+        )
 
     def _publish_diagnostics(self) -> None:
         version = self.store.current
@@ -271,7 +286,7 @@ class GPDynamicsNode(TotalNode):
 
 
 def main(args=None) -> None:
-    spin_node(GPDynamicsNode, args, threads=2)
+    spin_node(GPDynamicsNode, args)
 
 
 if __name__ == "__main__":
