@@ -372,18 +372,24 @@ def test_tiny_d2e_model_trains_learns_a_policy_and_runs_trials(
     written = json.loads((loop / "curve.json").read_text())
     assert written["config"]["collected_share"] == 0.5
     curve = written["curve"]
-    assert [c["iteration"] for c in curve] == [1, 2]
+    # iteration 0: the --init-policy actor on --init, its two selection trials and no episode
+    assert [c["iteration"] for c in curve] == [0, 1, 2]
+    assert curve[0]["collected_return"] is None and curve[0]["reconstruction"] is None
+    assert curve[0]["replay_rollouts"] == curve[1]["replay_rollouts"] - 1
     # one real episode and two selection trials each
+    assert curve[2]["env_steps"] - curve[1]["env_steps"] == 30 + 2 * 30
     assert curve[1]["env_steps"] - curve[0]["env_steps"] == 30 + 2 * 30
-    assert curve[1]["replay_rollouts"] == curve[0]["replay_rollouts"] + 1  # 28 transitions
+    assert curve[2]["replay_rollouts"] == curve[1]["replay_rollouts"] + 1  # 28 transitions
     assert (loop / "curve.png").stat().st_size > 1000
-    # the loop keeps the iteration whose actor did best in its selection trials (a tie: later)
+    assert "iteration 0 (--init-policy on --init)" in ran.stdout
+    # the loop keeps the iteration whose actor did best in its selection trials (a tie: later),
+    # iteration 0 included
     scores = [c["selection_return"] for c in curve]
-    kept = 2 if scores[1] >= scores[0] else 1
+    kept = max(i for i, score in enumerate(scores) if score == max(scores))
     assert written["selected_iteration"] == kept
     continued = json.loads((loop / "policy.json").read_text())
     assert continued["history"][: len(policy_record["history"])] == policy_record["history"]
-    # train-policy's 20 updates, then 3 per iteration up to the kept one
+    # train-policy's 20 updates, then 3 per iteration up to the kept one (none for iteration 0)
     assert continued["history"][-1]["update"] == 20 + kept * 3
     assert continued["kept_iteration"] == kept
     looped = json.loads((loop / "model" / "model.json").read_text())
@@ -398,7 +404,7 @@ def test_tiny_d2e_model_trains_learns_a_policy_and_runs_trials(
     )  # fmt: skip
     assert again.returncode == 0, again.stderr[-2000:]
     returns = [e["return"] for e in json.loads(replayed.read_text())["episodes"]]
-    assert np.mean(returns) == pytest.approx(scores[kept - 1], abs=1e-6)
+    assert np.mean(returns) == pytest.approx(scores[kept], abs=1e-6)
     # train-policy continues a policy of the same model, and refuses another model's
     more = dlgpd(
         "train-policy", "--model", out, "--evidence", bag, "--updates", "4",

@@ -23,9 +23,7 @@ def _stop_without_raising(signum, frame) -> None:
     """
 
 
-def spin_node(
-    make_node: Callable[[], Node], args: list[str] | None = None
-) -> None:
+def spin_node(make_node: Callable[[], Node], args: list[str] | None = None) -> None:
     """Create the node, spin it until Ctrl-C or SIGTERM, then destroy it and shut down.
 
     A stop signal never interrupts a callback: the callback running when it arrives finishes,

@@ -10,7 +10,10 @@ evaluation start, whose return is the learning curve's point. The replay starts 
 environment steps vs return, as the paper's figures) is written after every iteration
 (``curve.json``, ``curve.png``), the world model and the policy at the end: the last
 iteration's, or with ``select_trials`` N the iteration whose deterministic actor did best in N
-more real trials from starts of their own (``select_seed`` on; they count as real steps).
+more real trials from starts of their own (``select_seed`` on; they count as real steps). With
+``--init-policy`` and selection, the given actor on the given world model is iteration 0, a
+candidate like the others, so the loop keeps nothing that did worse in its trials than what it
+was given.
 """
 
 from __future__ import annotations
@@ -171,6 +174,41 @@ def _start_rollouts(
     return chosen
 
 
+def _trials(
+    model: d2e.D2EModel,
+    mean: RGPMean,
+    trained: TrainedPolicy,
+    cem: CEMConfig,
+    config: LoopConfig,
+    task: str,
+    label: str,
+):
+    """Trials of ``trained``'s deterministic actor on ``model`` and its RGP means ``mean``
+    (call with a start seed)."""
+    return functools.partial(
+        run_d2e_trial,
+        model,
+        mean,
+        "policy",
+        cem,
+        "standard",
+        steps=config.episode_steps,
+        task=task,
+        policy=PolicyRuntime.of(trained, label),
+    )
+
+
+def _selected(point: dict, selection: list, best: tuple | None, iteration: int, model, trained):
+    """Record ``selection``'s trials in ``point``; the new best (score, iteration, model state,
+    policy) when this iteration scores at least ``best``'s (a tie goes to the later one)."""
+    score = float(np.mean([t.total for t in selection]))
+    point["selection_return"] = score
+    point["selection_solved"] = sum(bool(t.success) for t in selection)
+    if best is None or score >= best[0]:
+        return score, iteration, copy.deepcopy(model.state_dict()), copy.deepcopy(trained)
+    return best
+
+
 def _plot(
     path: Path, curve: list[dict], steps_per_episode: int, selected: int | None = None
 ) -> None:
@@ -184,7 +222,7 @@ def _plot(
     ax.plot(steps, [c["eval_return"] for c in curve], "o-", label="deterministic actor (trial)")
     ax.plot(
         steps,
-        [c["collected_return"] for c in curve],
+        [np.nan if c["collected_return"] is None else c["collected_return"] for c in curve],
         "x--",
         alpha=0.7,
         label="collected episode (sampled actions)",
@@ -198,7 +236,7 @@ def _plot(
             label="selection trials (mean)",
         )
     if selected is not None:
-        chosen = curve[selected - 1]
+        (chosen,) = [c for c in curve if c["iteration"] == selected]
         ax.plot(
             [chosen["env_steps"]],
             [chosen.get("selection_return", chosen["eval_return"])],
@@ -263,6 +301,35 @@ def run_d2e_loop(args: argparse.Namespace) -> int:
         flush=True,
     )
     started = time.monotonic()
+    if trained is not None and config.select_trials:  # iteration 0: what the loop was given
+        model.eval()
+        mean = RGPMean(model.dynamics)
+        deterministic = _trials(model, mean, trained, cem, config, task.name, "iteration0")
+        evaluated = deterministic(args.eval_seed)
+        selection = [deterministic(config.select_seed + j) for j in range(config.select_trials)]
+        real_steps += config.select_trials * config.episode_steps
+        model.train()
+        point = {
+            "iteration": 0,
+            "env_steps": real_steps,
+            "collected_return": None,
+            "eval_return": evaluated.total,
+            "eval_success": evaluated.success,
+            "imagined_return": (trained.history or [{}])[-1].get("imagined_return"),
+            "reconstruction": None,
+            "transition_elbo": None,
+            "replay_rollouts": replay.episodes,
+            "seconds": time.monotonic() - started,
+        }
+        best = _selected(point, selection, best, 0, model, trained)
+        curve.append(point)
+        print(
+            f"  iteration 0 (--init-policy on --init): trial return {evaluated.total:8.1f} "
+            f"({'solved' if evaluated.success else 'not solved'}), selection "
+            f"{point['selection_return']:8.1f} ({point['selection_solved']}/"
+            f"{config.select_trials} solved)",
+            flush=True,
+        )
     for it in range(1, config.iterations + 1):
         t0 = time.monotonic()
         share = config.collected_share
@@ -306,17 +373,7 @@ def run_d2e_loop(args: argparse.Namespace) -> int:
         )
         replay = concat(replay, from_episodes([episode], model.network.resolution, ["d2e-loop"]))
         real_steps += len(steps.images)
-        deterministic = functools.partial(  # a trial of the deterministic actor from a start
-            run_d2e_trial,
-            model,
-            mean,
-            "policy",
-            cem,
-            "standard",
-            steps=config.episode_steps,
-            task=task.name,
-            policy=PolicyRuntime.of(trained, f"iteration{it}"),
-        )
+        deterministic = _trials(model, mean, trained, cem, config, task.name, f"iteration{it}")
         evaluated = deterministic(args.eval_seed)
         selection = [deterministic(config.select_seed + j) for j in range(config.select_trials)]
         real_steps += config.select_trials * config.episode_steps
@@ -334,11 +391,7 @@ def run_d2e_loop(args: argparse.Namespace) -> int:
             "seconds": time.monotonic() - t0,
         }
         if selection:
-            score = float(np.mean([t.total for t in selection]))
-            point["selection_return"] = score
-            point["selection_solved"] = sum(bool(t.success) for t in selection)
-            if best is None or score >= best[0]:  # a tie goes to the later, more data
-                best = (score, it, copy.deepcopy(model.state_dict()), copy.deepcopy(trained))
+            best = _selected(point, selection, best, it, model, trained)
         curve.append(point)
         kept = best[1] if best is not None else None
         (out / "curve.json").write_text(
