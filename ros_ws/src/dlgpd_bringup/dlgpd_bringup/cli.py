@@ -1077,7 +1077,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=0,
         help="after each iteration, this many more deterministic trials (real steps) from "
         "starts of their own; keep the iteration (world model and policy) with the best mean "
-        "return (default 0: keep the last iteration's)",
+        "return, with --init-policy the given actor on --init as iteration 0 too (default 0: "
+        "keep the last iteration's)",
     )
     dl.add_argument(
         "--select-seed",
