@@ -59,12 +59,16 @@ class GPDynamicsNode(TotalNode):
         self.loaded = load_model(self.config.model)
         self.store = EvidenceStore(self.loaded, self.config)
         self.counters = Counter(
-            swaps_succeeded=0, swaps_failed=0, growths=0, versions_from_unfinished_bags=0
+            swaps_succeeded=0,
+            swaps_failed=0,
+            growths=0,
+            versions_from_unfinished_bags=0,
+            heartbeat_errors=0,
         )
         self.snapshot_pub = self.create_publisher(DynamicsSnapshot, "~/snapshot", LATCHED)
         self.evidence_pub = self.create_publisher(EvidenceInfo, "~/evidence", LATCHED)
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self._announcing = threading.Lock()  # a snapshot and its announcement, then heartbeats
+        self._announcing = threading.Lock()  # announcements and heartbeats, one at a time
         self._announced = None  # the version whose snapshot was published last
         log = self.get_logger()
         try:
@@ -146,8 +150,14 @@ class GPDynamicsNode(TotalNode):
                     continue
                 try:
                     self.evidence_pub.publish(self._evidence_info(self._announced))
-                except Exception:  # noqa: BLE001 (shutdown under a publish: the thread ends)
-                    return
+                except Exception as exc:  # noqa: BLE001 (never let the heartbeat thread die)
+                    if self._stopping.is_set() or not self.context.ok():
+                        return  # shutdown under a publish: the thread ends
+                    self.counters["heartbeat_errors"] += 1
+                    self.get_logger().error(
+                        f"heartbeat failed: {type(exc).__name__}: {exc}",
+                        throttle_duration_sec=10.0,
+                    )
 
     def destroy_node(self) -> None:
         self._stopping.set()
