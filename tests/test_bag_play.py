@@ -129,7 +129,9 @@ def test_rate_two_halves_the_wall_time_and_a_truncated_bag_plays_to_its_damage(
     topics = ("--topics", "camera/image_raw", "sim/step", "joint_states")
     once = wall_seconds(play(control_bag, ros_domain, *topics))
     twice = wall_seconds(play(control_bag, ros_domain, *topics, "--rate", "2"))
-    assert once > 1.0
+    # the lockstep run's 60 steps span 0.8-1.2 s of bag time, depending on the machine's load
+    # (0.78 s once gp_dynamics stopped busy-polling); long enough to time a rate of 2
+    assert once > 0.5
     assert twice == pytest.approx(once / 2, rel=0.10), (once, twice)
     damaged = tmp_path / "damaged"
     shutil.copytree(control_bag, damaged)
