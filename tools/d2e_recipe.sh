@@ -38,11 +38,11 @@ import json, sys
 out, t0, t1, tp, t2 = sys.argv[1], *map(int, sys.argv[2:])
 trials = json.load(open(f"{out}/eval9.json"))
 record = {"train_min": round((t1 - t0) / 60, 1), "policy_min": round((tp - t1) / 60, 1),
-          "loop_min": round((t2 - tp) / 60, 1), "total_min": round((t2 - t0) / 60, 1), "mean_return": trials["mean_return"],
-          "successes": trials["successes"], "episodes": len(trials["episodes"])}
+          "loop_min": round((t2 - tp) / 60, 1), "total_min": round((t2 - t0) / 60, 1),
+          "mean_return": trials["mean_return"], "successes": trials["successes"],
+          "episodes": len(trials["episodes"])}
 json.dump(record, open(f"{out}/recipe.json", "w"), indent=2)
 print(f"d2e_recipe: world model {record['train_min']} min + policy {record['policy_min']} min + "
-      f"loop {record['loop_min']} min = "
-      f"{record['total_min']} min; policy {record['successes']}/{record['episodes']}, "
+      f"loop {record['loop_min']} min = {record['total_min']} min; policy {record['successes']}/{record['episodes']}, "
       f"mean return {record['mean_return']:.1f} ({out}/recipe.json)")
 PY

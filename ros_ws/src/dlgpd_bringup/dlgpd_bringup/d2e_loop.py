@@ -174,7 +174,7 @@ def _start_rollouts(
     return chosen
 
 
-def _trials(
+def _judge(
     model: d2e.D2EModel,
     mean: RGPMean,
     trained: TrainedPolicy,
@@ -182,10 +182,11 @@ def _trials(
     config: LoopConfig,
     task: str,
     label: str,
-):
-    """Trials of ``trained``'s deterministic actor on ``model`` and its RGP means ``mean``
-    (call with a start seed)."""
-    return functools.partial(
+    eval_seed: int,
+) -> tuple:
+    """``trained``'s deterministic actor on ``model`` and its RGP means ``mean``: the curve's
+    trial from ``eval_seed`` and the ``select_trials`` selection trials."""
+    trial = functools.partial(
         run_d2e_trial,
         model,
         mean,
@@ -196,6 +197,7 @@ def _trials(
         task=task,
         policy=PolicyRuntime.of(trained, label),
     )
+    return trial(eval_seed), [trial(config.select_seed + j) for j in range(config.select_trials)]
 
 
 def _selected(point: dict, selection: list, best: tuple | None, iteration: int, model, trained):
@@ -303,10 +305,10 @@ def run_d2e_loop(args: argparse.Namespace) -> int:
     started = time.monotonic()
     if trained is not None and config.select_trials:  # iteration 0: what the loop was given
         model.eval()
-        mean = RGPMean(model.dynamics)
-        deterministic = _trials(model, mean, trained, cem, config, task.name, "iteration0")
-        evaluated = deterministic(args.eval_seed)
-        selection = [deterministic(config.select_seed + j) for j in range(config.select_trials)]
+        evaluated, selection = _judge(
+            model, RGPMean(model.dynamics), trained, cem, config, task.name, "iteration0",
+            args.eval_seed,
+        )  # fmt: skip
         real_steps += config.select_trials * config.episode_steps
         model.train()
         point = {
@@ -373,9 +375,9 @@ def run_d2e_loop(args: argparse.Namespace) -> int:
         )
         replay = concat(replay, from_episodes([episode], model.network.resolution, ["d2e-loop"]))
         real_steps += len(steps.images)
-        deterministic = _trials(model, mean, trained, cem, config, task.name, f"iteration{it}")
-        evaluated = deterministic(args.eval_seed)
-        selection = [deterministic(config.select_seed + j) for j in range(config.select_trials)]
+        evaluated, selection = _judge(
+            model, mean, trained, cem, config, task.name, f"iteration{it}", args.eval_seed
+        )
         real_steps += config.select_trials * config.episode_steps
         model.train()
         point = {
