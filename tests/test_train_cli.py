@@ -105,6 +105,25 @@ def test_tiny_train_and_evaluate_end_to_end(tmp_path, ros_domain):
     assert len(data["episodes"][0]["rewards"]) == 10
     result = dlgpd(*run)
     assert result.returncode != 0 and "needs --policy" in result.stderr
+    # two seeds judged by two real trials each; the kept one replays its selection returns
+    chosen = tmp_path / "chosen"
+    select = ("--updates", "20", "--seeds", "2", "--select-trials", "2", "--select-seed", "7")
+    result = dlgpd("train-policy", *common, *select, "--out", chosen)
+    assert result.returncode == 0, result.stderr[-2000:]
+    selection = json.loads(chosen.with_suffix(".json").read_text())["selection"]
+    rows = selection["candidates"]
+    assert [r["seed"] for r in rows] == [0, 1] and selection["variant"] == "standard"
+    assert selection["real_steps"] == 2 * 2 * 150 and selection["select_seed"] == 7
+    best = max(rows, key=lambda r: r["selection_return"])
+    assert selection["kept_seed"] == best["seed"]
+    replay = tmp_path / "replay.json"
+    again = ("--episodes", "2", "--seed", "7", "--method", "policy", "--policy", chosen)
+    result = dlgpd("evaluate", *common, *again, "--json", replay)
+    assert result.returncode == 0, result.stderr[-2000:]
+    returns = [e["return"] for e in json.loads(replay.read_text())["episodes"]]
+    assert returns == pytest.approx(best["selection_returns"], abs=1e-2)
+    result = dlgpd("train-policy", *common, "--seeds", "2", "--out", tmp_path / "no")
+    assert result.returncode != 0 and "--seeds needs --select-trials" in result.stderr
     # the verdict set: the held-out episodes and the training episodes after the GP evidence
     judged = record["validation"]["verdict_set"]
     assert judged["held_out"] == 10 and judged["episodes"] == 10  # 2 training < 50 evidence
@@ -345,6 +364,8 @@ def test_tiny_d2e_model_trains_learns_a_policy_and_runs_trials(
     for method, extra in (
         ("policy", ["--policy", policy]),
         ("cem", ["--candidates", "20", "--iterations", "2", "--horizon", "5"]),
+        ("ilqr", ["--horizon", "5"]),
+        ("cem_ilqr", ["--candidates", "20", "--iterations", "2", "--horizon", "5"]),
     ):
         trial = dlgpd(
             "evaluate", "--model", out, "--method", method, *extra, *short, tmp_path / method
@@ -353,8 +374,15 @@ def test_tiny_d2e_model_trains_learns_a_policy_and_runs_trials(
         result = json.loads((tmp_path / method).read_text())
         assert result["family"] == "d2e" and result["method"] == method
         assert len(result["episodes"]) == 1 and len(result["episodes"][0]["rewards"]) == 6
-    refused = dlgpd("evaluate", "--model", out, "--evidence", bag, "--method", "ilqr")
-    assert refused.returncode != 0 and "no iLQR on the recurrent GP yet" in refused.stderr
+    assert result["ilqr_iterations"] == PlannerConfig().ilqr_iterations
+    # two seeds, each judged by one real trial from start 9 (d2e's trials: the lagged state)
+    chosen = tmp_path / "chosen"
+    select = ("--updates", "4", "--seeds", "2", "--select-trials", "1", "--select-seed", "9")
+    learned = dlgpd("train-policy", "--model", out, "--evidence", bag, *select, "--out", chosen)
+    assert learned.returncode == 0, learned.stderr[-2000:]
+    selection = json.loads(chosen.with_suffix(".json").read_text())["selection"]
+    assert [r["seed"] for r in selection["candidates"]] == [0, 1]
+    assert selection["real_steps"] == 2 * 150 and selection["kept_seed"] in (0, 1)
     refused = dlgpd("evaluate", "--model", out, "--evidence", bag, "--reward-samples", "3")
     assert refused.returncode != 0 and "--reward-samples apply to DLGPD models" in refused.stderr
     refused = dlgpd("evaluate", "--model", out, "--evidence", bag, "--plan-ahead")

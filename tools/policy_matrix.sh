@@ -3,21 +3,22 @@
 # the GPs conditioned on that draw (dlgpd train-policy), then 3 trials with it (dlgpd evaluate
 # --method policy); 3 draws x 3 start seeds, as tools/eval_matrix.sh.
 # usage: tools/policy_matrix.sh MODEL OUTDIR [VARIANT] [EVIDENCE_BAG] [extra train-policy args...]
-# env: DRAWS (default "0 1 2"), SEED (first start seed, default 0). Policies already in OUTDIR
-# are reused.
+# env: DRAWS (default "0 1 2"), SEED (first start seed, default 0), DLGPD (the dlgpd command,
+# default ./dlgpd). Policies already in OUTDIR are reused.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 model="$1"; out="$2"; variant="${3:-standard}"; evidence="${4:-bags/pendulum_evidence}"
 shift $(( $# < 4 ? $# : 4 ))
 mkdir -p "$out"
 export OMP_NUM_THREADS=1
+dlgpd="${DLGPD:-./dlgpd}"
 run_draw() {
   local draw="$1"; shift
   if [ ! -f "$out/policy_draw$draw.json" ]; then
-    ./dlgpd train-policy --model "$model" --evidence "$evidence" --max-rollouts 50 \
+    "$dlgpd" train-policy --model "$model" --evidence "$evidence" --max-rollouts 50 \
       --evidence-seed "$draw" --out "$out/policy_draw$draw" "$@" > "$out/train_draw$draw.log" 2>&1
   fi
-  ./dlgpd evaluate --model "$model" --evidence "$evidence" --max-rollouts 50 --evidence-seed "$draw" \
+  "$dlgpd" evaluate --model "$model" --evidence "$evidence" --max-rollouts 50 --evidence-seed "$draw" \
     --variant "$variant" --episodes 3 --seed "${SEED:-0}" --cem fast --posterior sparse \
     --method policy --policy "$out/policy_draw$draw" --json "$out/draw$draw.json" \
     > "$out/draw$draw.log" 2>&1

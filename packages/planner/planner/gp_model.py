@@ -138,3 +138,110 @@ class MeanModel:
             vx=vx,
             vxx=vxx,
         )
+
+
+class RGPMeanModel:
+    """A D2E world model's recurrent-GP means (``gp_dynamics.rgp.RGPMean``) as an iLQR model
+    (``planner.ilqr``) on its lag-stacked state s = (z_t .. z_t-L+1, a_t-1 .. a_t-L+1): the next
+    state moves the newest latent by the transition GPs' mean step and shifts the history
+    (``rgp.shift``); cost = -the reward GP's mean of (s, a).
+
+    Each GP's mean is c + sum_i w_i exp(-|x / l - p_i|^2 / 2) (inducing inputs ``p`` in
+    lengthscale units), so its gradient and Hessian are closed form: with d_i = x / l - p_i and
+    k_i the bump, grad = -sum_i w_i k_i d_i / l and Hess = sum_i w_i k_i (d_i d_i' - I) / (l l').
+    The cost Hessian is made positive definite by clipping its eigenvalues at ``min_curvature``
+    (as ``MeanModel``). Any latent, action and lag size.
+    """
+
+    def __init__(self, mean, min_curvature: float = 1e-4) -> None:
+        self.min_curvature = min_curvature
+        self.latent_dim, self.action_dim, self.lag = mean.latent_dim, mean.action_dim, mean.lag
+        self.state_dim = mean.state_dim
+        self._scaled = mean.scaled.double().numpy()  # G x M x Din
+        self._scaled_sq = mean.scaled_sq.double().numpy()[:, 0]  # G x M
+        self._scales = mean.scales.double().numpy()  # G x Din
+        self._weights = mean.weights.double().numpy()  # G x M
+        self._constants = mean.constants.double().numpy()  # G
+        self.input_dim = self._scaled.shape[-1]
+        if self.input_dim != self.state_dim + self.action_dim:
+            raise ValueError(
+                f"RGP inputs {self.input_dim} != state {self.state_dim} + actions "
+                f"{self.action_dim}"
+            )
+
+    def _means(self, x: np.ndarray) -> np.ndarray:
+        """``G x N`` means at GP inputs ``N x Din``."""
+        u = x[None] / self._scales[:, None]  # G x N x Din
+        sq = (
+            (u * u).sum(-1)[..., None]
+            + self._scaled_sq[:, None]
+            - 2 * u @ self._scaled.transpose(0, 2, 1)
+        )
+        return (np.exp(-0.5 * np.maximum(sq, 0.0)) * self._weights[:, None]).sum(
+            -1
+        ) + self._constants[:, None]
+
+    def _shift(self, state: np.ndarray, action: np.ndarray, z_step: np.ndarray) -> np.ndarray:
+        d, k, lag = self.latent_dim, self.action_dim, self.lag
+        history_a = np.concatenate([action, state[..., lag * d :]], axis=-1)[..., : (lag - 1) * k]
+        return np.concatenate(
+            [state[..., :d] + z_step, state[..., : (lag - 1) * d], history_a], axis=-1
+        )
+
+    def step(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, float]:
+        nxt, cost = self.step_batch(np.asarray(x)[None], np.asarray(u)[None])
+        return nxt[0], float(cost[0])
+
+    def step_batch(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``M`` states ``M x S`` and actions ``M x K`` -> next states ``M x S``, costs ``M``."""
+        out = self._means(np.concatenate([x, u], axis=1))
+        d = self.latent_dim
+        return self._shift(x, u, out[:d].T), -out[d]
+
+    def _positive(self, hessian: np.ndarray) -> np.ndarray:
+        values, vectors = np.linalg.eigh(hessian)
+        return (vectors * np.maximum(values, self.min_curvature)[..., None, :]) @ np.swapaxes(
+            vectors, -1, -2
+        )
+
+    def derivatives(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """At GP inputs ``N x Din``: the means ``G x N``, their gradients ``G x N x Din`` and the
+        reward GP's Hessian ``N x Din x Din``."""
+        diff = (
+            x[None, :, None, :] / self._scales[:, None, None] - self._scaled[:, None]
+        )  # GxNxMxDin
+        wk = np.exp(-0.5 * (diff * diff).sum(-1)) * self._weights[:, None]  # G x N x M
+        means = wk.sum(-1) + self._constants[:, None]
+        grads = -np.einsum("gnm,gnmi->gni", wk, diff) / self._scales[:, None]
+        r = self.latent_dim  # the reward GP
+        outer = np.einsum("nm,nmi,nmj->nij", wk[r], diff[r], diff[r])
+        scale = self._scales[r]
+        hessian = (outer - wk[r].sum(-1)[:, None, None] * np.eye(x.shape[1])) / np.outer(
+            scale, scale
+        )
+        return means, grads, hessian
+
+    def linearize(self, states: np.ndarray, actions: np.ndarray) -> Expansion:
+        d, k, lag, s = self.latent_dim, self.action_dim, self.lag, self.state_dim
+        x = np.concatenate([states[:-1], actions], axis=1)  # H x Din
+        h = x.shape[0]
+        _, grads, hessian = self.derivatives(x)
+        jac = np.zeros((h, s, s + k))  # d next state / d (state, action)
+        jac[:, :d, :d] = np.eye(d)
+        jac[:, :d] += np.transpose(grads[:d], (1, 0, 2))  # the newest latent's mean step
+        jac[:, d : lag * d, : (lag - 1) * d] = np.eye((lag - 1) * d)  # latents move back one
+        if lag > 1:  # the action becomes the newest history action, the older ones move back
+            rows = lag * d
+            jac[:, rows : rows + k, s : s + k] = np.eye(k)
+            older = (lag - 2) * k
+            jac[:, rows + k : rows + k + older, lag * d : lag * d + older] = np.eye(older)
+        cost_h = self._positive(-hessian)
+        return Expansion(
+            fx=jac[:, :, :s],
+            fu=jac[:, :, s:],
+            lx=-grads[d, :, :s],
+            lu=-grads[d, :, s:],
+            lxx=cost_h[:, :s, :s],
+            luu=cost_h[:, s:, s:],
+            lux=cost_h[:, s:, :s],
+        )

@@ -35,10 +35,11 @@ from gp_dynamics.value import planning_snapshot, without_value
 from planner.actor import PolicyRuntime
 from planner.budget import BudgetTracker
 from planner.cem import CEM, CEMConfig
-from planner.gp_model import MeanModel
+from planner.gp_model import MeanModel, RGPMeanModel
 from planner.ilqr import ILQR, ILQRConfig
 from planner.policies import METHODS  # noqa: F401 (re-exported: one list of methods)
 
+CEM_SHARE = 0.6  # cem_ilqr: CEM's share of the plan budget; iLQR refines in the rest
 # the steps along a plan made ahead's feedback correction that its first action is chosen from
 AHEAD_STEPS = (1.0, 0.5, 0.25, 0.0)
 
@@ -73,7 +74,7 @@ class MethodPlanner:
         ilqr: ILQRConfig,
         action_dim: int,
         seed: int = 0,
-        cem_share: float = 0.6,
+        cem_share: float = CEM_SHARE,
         terminal_weight: float = 0.0,
         coast_steps: int = 0,
         budget_quantile: float = 0.0,
@@ -219,16 +220,78 @@ class MethodPlanner:
             return Plan(
                 proposal.actions.double().numpy(), proposal.predicted_return, method, dropped
             )
-        remaining = None if budget is None else max(1e-3, budget - (time.perf_counter() - started))
-        refined = self.ilqr.plan(
-            self._model(fused), start.numpy(), remaining, proposal.actions.double().numpy()
+        actions, predicted = refine(
+            self.cem,
+            self.ilqr,
+            self._model(fused),
+            start.numpy(),
+            objective,
+            proposal,
+            budget,
+            started,
         )
-        candidates = torch.stack(
-            [proposal.actions.float(), torch.from_numpy(refined.actions).float()]
+        return Plan(actions, predicted, method, dropped)
+
+
+def refine(cem: CEM, ilqr: ILQR, model, x0: np.ndarray, objective, proposal, budget, started):
+    """``cem_ilqr``'s second half: iLQR on ``model`` refines CEM's ``proposal`` from ``x0`` in
+    what is left of ``budget`` (s, since ``started``); the better plan by ``objective`` (the
+    one CEM optimised) is returned as ``(actions H x K, predicted return)``, and both
+    optimisers warm-start from it."""
+    remaining = None if budget is None else max(1e-3, budget - (time.perf_counter() - started))
+    refined = ilqr.plan(model, x0, remaining, proposal.actions.double().numpy())
+    candidates = torch.stack([proposal.actions.float(), torch.from_numpy(refined.actions).float()])
+    returns = objective(candidates)
+    best = int(torch.argmax(returns))
+    actions = candidates[best].double().numpy()
+    cem.remember(candidates[best])
+    ilqr.remember(actions)
+    return actions, float(returns[best])
+
+
+class RGPPlanner:
+    """``cem``, ``ilqr`` and ``cem_ilqr`` on a D2E world model's recurrent-GP means
+    (``gp_dynamics.rgp.RGPMean``), from its lag-stacked state (``d2e_control.LaggedState``):
+    CEM on the means' rollout objective (``d2e_control.rollout_objective``), iLQR on
+    ``planner.gp_model.RGPMeanModel``; stateful (warm starts) like ``MethodPlanner``."""
+
+    METHODS = ("cem", "ilqr", "cem_ilqr")
+
+    def __init__(
+        self,
+        mean,
+        cem: CEMConfig,
+        ilqr_iterations: int,
+        action_dim: int,
+        seed: int = 0,
+        cem_share: float = CEM_SHARE,
+    ) -> None:
+        self.mean, self.model = mean, RGPMeanModel(mean)
+        self.cem = CEM(cem, action_dim, seed)
+        config = ILQRConfig(
+            horizon=cem.horizon,
+            iterations=ilqr_iterations,
+            action_low=cem.action_low,
+            action_high=cem.action_high,
         )
-        returns = objective(candidates)
-        best = int(torch.argmax(returns))
-        actions = candidates[best].double().numpy()
-        self.cem.remember(candidates[best])  # both warm-start from the executed plan
-        self.ilqr.remember(actions)
-        return Plan(actions, float(returns[best]), method, dropped)
+        self.ilqr = ILQR(config, action_dim)
+        self.cem_share = cem_share
+
+    def plan(self, method: str, state: np.ndarray, budget: float | None = None) -> np.ndarray:
+        """The plan ``H x K`` from ``state``; ``budget`` (s) bounds the optimisers."""
+        from gp_dynamics.d2e_control import rollout_objective
+
+        if method not in self.METHODS:
+            raise ValueError(f"method must be one of {self.METHODS}, got {method!r}")
+        started = time.perf_counter()
+        x0 = np.asarray(state, dtype=np.float64)
+        if method == "ilqr":
+            result = self.ilqr.plan(self.model, x0, budget)
+            self.cem.remember(torch.from_numpy(result.actions))
+            return result.actions
+        objective = rollout_objective(self.mean, x0)
+        share = self.cem_share if method == "cem_ilqr" else 1.0
+        proposal = self.cem.plan(objective, None if budget is None else budget * share)
+        if method == "cem":
+            return proposal.actions.double().numpy()
+        return refine(self.cem, self.ilqr, self.model, x0, objective, proposal, budget, started)[0]

@@ -1033,6 +1033,32 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="continue this policy's actor and critic (learned on --model) instead of new ones",
     )
+    tp.add_argument(
+        "--seeds",
+        type=int,
+        default=1,
+        help="learn this many policies, seeds SEED .. SEED+C-1, and keep the best by "
+        "--select-trials (default 1)",
+    )
+    tp.add_argument(
+        "--select-trials",
+        type=int,
+        default=0,
+        help="judge each policy by this many real trials of the model's task (ROS-free env, "
+        "deterministic actor) and keep the best mean return; they are real-environment steps, "
+        "counted in the policy's record (default 0: no trials)",
+    )
+    tp.add_argument(
+        "--select-seed",
+        type=int,
+        default=None,
+        help="first start seed of the selection trials (default 5000: none of the evaluations')",
+    )
+    tp.add_argument(
+        "--variant",
+        default=None,
+        help="the world the selection trials run in (default: the evidence's one variant)",
+    )
     tp.set_defaults(func=_cmd_train_policy)
 
     dl = sub.add_parser(

@@ -3,8 +3,8 @@
 A D2E model's recurrent GP is sparse and carries its own inducing points, so nothing is
 conditioned on evidence: the bags given as ``--evidence`` are the replay states the actor
 imagines from (train-policy), and are not used by evaluate. Control runs on the lag-stacked
-RGP state (``gp_dynamics.d2e_control``): method ``policy`` (the actor) or ``cem`` (CEM on the
-RGP's closed-form means); iLQR is not there yet for this family.
+RGP state (``gp_dynamics.d2e_control``): method ``policy`` (the actor), or ``cem``, ``ilqr`` or
+``cem_ilqr`` on the RGP's closed-form means (``planner.methods.RGPPlanner``).
 """
 
 from __future__ import annotations
@@ -53,10 +53,21 @@ def _refuse(args, flags: dict[str, object], command: str) -> None:
 def run_train_policy_d2e(args: argparse.Namespace) -> int:
     from gp_dynamics.d2e_control import encoded_states
 
-    from dlgpd_bringup.policy_cmd import _plot, actor_config, initial_policy, progress
-    from planner.actor import save_policy, train_policy
+    from dlgpd_bringup.evaluation import run_d2e_trial
+    from dlgpd_bringup.policy_cmd import (
+        _plot,
+        actor_config,
+        check_selection,
+        initial_policy,
+        learn_and_select,
+        progress,
+        selection_variant,
+    )
+    from planner.actor import PolicyRuntime, save_policy, train_policy
+    from planner.cem import CEMConfig
 
     _refuse(args, {"success_model": None, "inducing_points": None}, "train-policy")
+    check_selection(args)
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
     model, record, mean, task = _load(args)
     init = initial_policy(args, record["checkpoint_id"])  # checked before the replay is encoded
@@ -66,6 +77,7 @@ def run_train_policy_d2e(args: argparse.Namespace) -> int:
     config = actor_config(args)
     bound, k = task.action_bound, model.action_dim
     out = Path(args.out or Path(args.model) / "policy").with_suffix(".safetensors")
+    variant = selection_variant(args, chosen.variants) if args.select_trials else None
     print(
         f"train-policy: d2e model {args.model} ({record['checkpoint_id']}), imagining from "
         f"{starts.shape[0]} lag-stacked states (size {starts.shape[1]}) of {chosen.episodes} "
@@ -74,15 +86,25 @@ def run_train_policy_d2e(args: argparse.Namespace) -> int:
     )
     started = time.monotonic()
 
-    trained = train_policy(
-        mean.imagine,
-        starts,
-        [-bound] * k,
-        [bound] * k,
-        config,
-        progress=progress,
-        init=init,
-    )
+    def learn(cfg):
+        return train_policy(
+            mean.imagine, starts, [-bound] * k, [bound] * k, cfg, progress=progress, init=init
+        )
+
+    def judge(trained, label: str, seed: int):
+        cem = CEMConfig(action_low=-bound, action_high=bound)
+        return run_d2e_trial(
+            model,
+            mean,
+            "policy",
+            cem,
+            variant,
+            seed,
+            task=task.name,
+            policy=PolicyRuntime.of(trained, label),
+        )
+
+    trained, config, selection = learn_and_select(args, config, learn, judge, variant)
     saved = save_policy(
         out,
         trained,
@@ -101,6 +123,7 @@ def run_train_policy_d2e(args: argparse.Namespace) -> int:
                 "use": "replay start states",
             },
             "reward": "dense",
+            "selection": selection,
         },
     )
     _plot(out.with_suffix(".png"), trained.history, config.eval_steps)
@@ -117,6 +140,7 @@ def run_evaluation_d2e(args: argparse.Namespace) -> int:
     from dlgpd_bringup.evaluate_cmd import cem_config
     from dlgpd_bringup.evaluation import D2E_METHODS, report, run_d2e_trial, summary, trial_series
     from planner.actor import PolicyError, load_policy
+    from planner.policies import PlannerConfig
 
     _refuse(
         args,
@@ -139,8 +163,7 @@ def run_evaluation_d2e(args: argparse.Namespace) -> int:
     method = args.method or "cem"
     if method not in D2E_METHODS:
         raise SystemExit(
-            f"evaluate: a d2e model plans with --method {' or '.join(D2E_METHODS)} (no iLQR on "
-            f"the recurrent GP yet), got {method}"
+            f"evaluate: a d2e model plans with --method {' or '.join(D2E_METHODS)}, got {method}"
         )
     policy = None
     if method == "policy":
@@ -156,6 +179,7 @@ def run_evaluation_d2e(args: argparse.Namespace) -> int:
         cem_config(args), action_low=-task.action_bound, action_high=task.action_bound
     )
     budget = args.plan_budget or None
+    iterations = args.ilqr_iterations or PlannerConfig.ilqr_iterations
     print(
         f"evaluate: d2e model {args.model} ({record['checkpoint_id']}), variant {args.variant}, "
         f"method {method}"
@@ -163,6 +187,11 @@ def run_evaluation_d2e(args: argparse.Namespace) -> int:
         + (
             f", CEM {config.candidates} x {config.iterations} h{config.horizon} on the RGP means"
             if method == "cem"
+            else f", iLQR h{config.horizon} ({iterations} iterations per step) on the RGP means"
+            if method == "ilqr"
+            else f", CEM {config.candidates} x {config.iterations} h{config.horizon} refined by "
+            f"iLQR ({iterations} iterations) on the RGP means"
+            if method == "cem_ilqr"
             else ""
         )
         + "; --evidence is not used (the RGP carries its own inducing points)",
@@ -182,6 +211,7 @@ def run_evaluation_d2e(args: argparse.Namespace) -> int:
             task=task.name,
             policy=policy,
             plan_budget=budget,
+            ilqr_iterations=iterations,
         ),
     )
     result = summary(trials) | {
@@ -191,7 +221,8 @@ def run_evaluation_d2e(args: argparse.Namespace) -> int:
         "task": task.name,
         "variant": args.variant,
         "method": method,
-        "cem": dataclasses.asdict(config) if method == "cem" else None,
+        "cem": dataclasses.asdict(config) if method != "policy" else None,
+        "ilqr_iterations": iterations if "ilqr" in method else None,
         "plan_budget": budget,
         "policy": None
         if policy is None

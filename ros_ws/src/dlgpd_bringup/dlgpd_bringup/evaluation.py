@@ -23,7 +23,7 @@ from latent_encoder.preprocess import FrameStacker
 from planner.actor import PolicyRuntime
 from planner.cem import CEM, CEMConfig
 from planner.ilqr import ILQRConfig
-from planner.methods import MethodPlanner
+from planner.methods import MethodPlanner, RGPPlanner
 from planner.policies import PlannerConfig
 from sim_bridge.tasks import TaskEnv, get_task, sanitize_action
 
@@ -294,7 +294,7 @@ def summary(trials: list[Trial]) -> dict:
     }
 
 
-D2E_METHODS = ("cem", "policy")
+D2E_METHODS = ("cem", "ilqr", "cem_ilqr", "policy")
 
 
 def run_d2e_trial(
@@ -309,13 +309,15 @@ def run_d2e_trial(
     policy: PolicyRuntime | None = None,
     plan_budget: float | None = None,
     on_step: Callable[[np.ndarray, np.ndarray, np.ndarray, float], None] | None = None,
+    ilqr_iterations: int = PlannerConfig.ilqr_iterations,
 ) -> Trial:
     """One trial on a D2E world model (``gp_dynamics.d2e``): each frame's encoder mean joins the
-    lag-stacked state (``LaggedState``), the actor (``method`` policy) or CEM on the RGP's
-    closed-form means (``mean``, an ``RGPMean``; ``method`` cem) picks the action.
+    lag-stacked state (``LaggedState``), the actor (``method`` policy) or a planner on the
+    RGP's closed-form means (``mean``, an ``RGPMean``; ``method`` cem, ilqr or cem_ilqr:
+    ``planner.methods.RGPPlanner``, ``plan_budget`` seconds per plan) picks the action.
     ``on_step(image, state, action, reward)`` sees every step (the D2E loop records episodes
     with it)."""
-    from gp_dynamics.d2e_control import LaggedState, rollout_objective
+    from gp_dynamics.d2e_control import LaggedState
 
     if method not in D2E_METHODS:
         raise ValueError(f"a d2e model plans with {D2E_METHODS}, got {method!r}")
@@ -323,7 +325,9 @@ def run_d2e_trial(
         raise ValueError("method policy needs a policy (planner.actor.load_policy)")
     env, stacker = trial_env(task, variant, seed, model.action_dim, model.network.resolution)
     history = LaggedState(model.latent_dim, model.action_dim, model.config.rgp.lag)
-    cem = CEM(cem_config, model.action_dim, seed=seed)
+    planner = None
+    if method != "policy":
+        planner = RGPPlanner(mean, cem_config, ilqr_iterations, model.action_dim, seed=seed)
     trial = Trial(seed, task=task)
     try:
         for _ in range(steps):
@@ -334,10 +338,11 @@ def run_d2e_trial(
             with torch.no_grad():
                 latent, _ = model.encoder(obs[None])
             state = history.observe(latent[0].double().numpy())
-            if method == "policy":
+            if planner is None:
                 action = policy.act(state)
             else:
-                action = cem.plan(rollout_objective(mean, state), plan_budget).actions[0]
+                with torch.no_grad():
+                    action = planner.plan(method, state, plan_budget)[0]
             trial.plan_ms.append((time.perf_counter() - started) * 1e3)
             action, _ = sanitize_action(np.asarray(action, dtype=float).reshape(-1), env.task)
             history.acted(action)

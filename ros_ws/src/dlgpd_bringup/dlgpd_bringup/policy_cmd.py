@@ -4,6 +4,12 @@ Conditions the model's GPs on evidence rollouts exactly as ``dlgpd evaluate`` do
 draw, posterior and inducing points), then trains ``planner.actor`` on imagined rollouts from
 the evidence's encoded states and writes the policy with its provenance and learning curve;
 ``dlgpd evaluate --method policy --policy PATH`` and the planner's ``policy_file`` run it.
+
+With ``--seeds C --select-trials N`` it learns C policies (seeds ``seed`` .. ``seed + C - 1``)
+and keeps the one whose deterministic actor did best in N real trials of the model's task
+(ROS-free env, starts ``select_seed`` .. ``select_seed + N - 1``, none of the evaluation's).
+The imagined return cannot choose: it ranks the seeds the wrong way round (README, "A learned
+policy"). The trials are real-environment steps; the policy's record counts them.
 """
 
 from __future__ import annotations
@@ -12,8 +18,10 @@ import argparse
 import dataclasses
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import torch
 from gp_dynamics.data import bag_digest, load_rollouts, select_rollouts
 from gp_dynamics.evidence import build_evidence
@@ -25,6 +33,7 @@ from gp_dynamics.store import GPDynamicsConfig
 from planner.actor import (
     ActorConfig,
     PolicyError,
+    PolicyRuntime,
     TrainedPolicy,
     load_trained,
     save_policy,
@@ -72,6 +81,91 @@ def actor_config(args: argparse.Namespace) -> ActorConfig:
     )
 
 
+SELECT_SEED = 5000  # the first selection start: far from the evaluations' seeds (0, 20, 100..)
+
+
+def selection_variant(args: argparse.Namespace, variants) -> str:
+    """The variant the selection trials run in: ``--variant``, else the one variant of the
+    evidence (the world the policy was learned for); a clear exit when it is ambiguous."""
+    if args.variant:
+        return args.variant
+    names = sorted(set(variants))
+    if len(names) != 1:
+        raise SystemExit(
+            f"train-policy: the evidence holds variants {names}; say which world the selection "
+            "trials run in (--variant)"
+        )
+    return names[0]
+
+
+def check_selection(args: argparse.Namespace) -> None:
+    """Refuse several seeds without selection trials, and counts below their minimum."""
+    if args.seeds < 1 or args.select_trials < 0:
+        raise SystemExit("train-policy: need --candidates >= 1 and --select-trials >= 0")
+    if args.seeds > 1 and not args.select_trials:
+        raise SystemExit(
+            "train-policy: --candidates needs --select-trials N: the imagined return ranks "
+            "policies the wrong way round, so only real trials can choose among them"
+        )
+
+
+def learn_and_select(
+    args: argparse.Namespace,
+    config: ActorConfig,
+    learn: Callable[[ActorConfig], TrainedPolicy],
+    judge: Callable[[TrainedPolicy, str, int], object],
+    variant: str | None,
+) -> tuple[TrainedPolicy, ActorConfig, dict | None]:
+    """Learn ``args.seeds`` policies (``config.seed`` + 0, 1, ..), and with
+    ``args.select_trials`` N judge each by ``judge(trained, label, start_seed)`` (a trial with
+    ``total`` and ``success``) from starts ``args.select_seed`` + 0 .. N - 1. Returns the kept
+    policy (best mean selection return; a tie keeps the earlier seed), its config and the
+    selection's record (None without selection trials)."""
+    start = SELECT_SEED if args.select_seed is None else args.select_seed
+    starts = [start + j for j in range(args.select_trials)]
+    best, rows = None, []
+    for c in range(args.seeds):
+        cfg = dataclasses.replace(config, seed=config.seed + c)
+        if args.seeds > 1:
+            print(f"train-policy: candidate {c + 1}/{args.seeds} (seed {cfg.seed})", flush=True)
+        trained = learn(cfg)
+        if not starts:
+            return trained, cfg, None
+        trials = [judge(trained, f"candidate-{cfg.seed}", s) for s in starts]
+        row = {
+            "seed": cfg.seed,
+            "imagined_return": trained.history[-1]["imagined_return"],
+            "selection_returns": [round(t.total, 3) for t in trials],
+            "selection_return": float(np.mean([t.total for t in trials])),
+            "selection_solved": sum(bool(t.success) for t in trials),
+            "real_steps": sum(len(t.rewards) for t in trials),
+        }
+        rows.append(row)
+        print(
+            f"train-policy: seed {cfg.seed}: selection return {row['selection_return']:.1f} "
+            f"({row['selection_solved']}/{len(starts)} solved), imagined "
+            f"{row['imagined_return']:.1f}",
+            flush=True,
+        )
+        if best is None or row["selection_return"] > best[0]:
+            best = (row["selection_return"], trained, cfg)
+    kept = best[2].seed
+    record = {
+        "trials": len(starts),
+        "select_seed": start,
+        "variant": variant,
+        "candidates": rows,
+        "kept_seed": kept,
+        "real_steps": sum(r["real_steps"] for r in rows),
+    }
+    print(
+        f"train-policy: kept seed {kept} (selection return {best[0]:.1f}); the selection "
+        f"used {record['real_steps']} real steps",
+        flush=True,
+    )
+    return best[1], best[2], record
+
+
 def initial_policy(
     args: argparse.Namespace, checkpoint_id: str, command: str = "train-policy"
 ) -> TrainedPolicy | None:
@@ -91,6 +185,7 @@ def run_train_policy(args: argparse.Namespace) -> int:
     warning = unfit_warning(loaded.record, args.model)
     if warning:
         print(f"train-policy: {warning}", flush=True)
+    check_selection(args)
     init = initial_policy(args, loaded.checkpoint_id)  # checked before the evidence is built
     model = loaded.model
     task = task_of_record(loaded.record)
@@ -111,6 +206,7 @@ def run_train_policy(args: argparse.Namespace) -> int:
     bound = task.action_bound
     k = model.action_dim
     out = Path(args.out or Path(args.model) / "policy").with_suffix(".safetensors")
+    variant = selection_variant(args, evidence.variants) if args.select_trials else None
     print(
         f"train-policy: model {args.model} ({loaded.checkpoint_id}), evidence "
         f"{evidence.rollouts} rollouts / {evidence.transitions} transitions (id "
@@ -121,15 +217,29 @@ def run_train_policy(args: argparse.Namespace) -> int:
     )
     started = time.monotonic()
 
-    trained = train_policy(
-        step,
-        evidence.states,
-        [-bound] * k,
-        [bound] * k,
-        config,
-        progress=progress,
-        init=init,
-    )
+    def learn(cfg: ActorConfig) -> TrainedPolicy:
+        return train_policy(
+            step, evidence.states, [-bound] * k, [bound] * k, cfg, progress=progress, init=init
+        )
+
+    def judge(trained: TrainedPolicy, label: str, seed: int):
+        from dlgpd_bringup.evaluate_cmd import CEM_PRESETS
+        from dlgpd_bringup.evaluation import run_trial
+
+        cem = dataclasses.replace(CEM_PRESETS["fast"], action_low=-bound, action_high=bound)
+        fused = FusedMean(*snapshots)
+        return run_trial(
+            loaded,
+            fused,
+            cem,
+            variant,
+            seed,
+            method="policy",
+            task=task.name,
+            policy=PolicyRuntime.of(trained, label),
+        )
+
+    trained, config, selection = learn_and_select(args, config, learn, judge, variant)
     record = save_policy(
         out,
         trained,
@@ -148,6 +258,7 @@ def run_train_policy(args: argparse.Namespace) -> int:
             "inducing_points": inducing if args.posterior == "sparse" else None,
             "reward": "labels" if args.success_model else "dense",
             "success_model": str(args.success_model) if args.success_model else None,
+            "selection": selection,
         },
     )
     _plot(out.with_suffix(".png"), trained.history, config.eval_steps)
