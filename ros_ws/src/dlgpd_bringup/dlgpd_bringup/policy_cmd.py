@@ -101,10 +101,10 @@ def selection_variant(args: argparse.Namespace, variants) -> str:
 def check_selection(args: argparse.Namespace) -> None:
     """Refuse several seeds without selection trials, and counts below their minimum."""
     if args.seeds < 1 or args.select_trials < 0:
-        raise SystemExit("train-policy: need --candidates >= 1 and --select-trials >= 0")
+        raise SystemExit("train-policy: need --seeds >= 1 and --select-trials >= 0")
     if args.seeds > 1 and not args.select_trials:
         raise SystemExit(
-            "train-policy: --candidates needs --select-trials N: the imagined return ranks "
+            "train-policy: --seeds needs --select-trials N: the imagined return ranks "
             "policies the wrong way round, so only real trials can choose among them"
         )
 
