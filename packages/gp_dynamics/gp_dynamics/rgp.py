@@ -289,22 +289,42 @@ def closed_form(gp: SparseGP, dtype: torch.dtype):
     if not bool(base.variational_params_initialized):
         # gpytorch would reset the variational mean to the prior's on its first call
         raise ValueError("the RGP was never evaluated or trained: its variational means are unset")
-    points = base.inducing_points.to(dtype)
-    mean_u = base._variational_distribution.variational_mean.to(dtype)
+    # K_ZZ is factorised in float64 whatever ``dtype``: with near-duplicate inducing points and
+    # a large outputscale, float32 rounding (~1e-7 x M x outputscale) outgrows the jitter and
+    # the factorisation fails (it stopped a d2e training at its 4th update, 2026-12-24)
+    work = torch.float64
+    points = base.inducing_points.to(work)
+    mean_u = base._variational_distribution.variational_mean.to(work)
     if points.ndim == 2:  # the reward GP: one output
         points, mean_u = points[None], mean_u[None]
     g = points.shape[0]
     kernel = gp.covar_module
-    scales = kernel.base_kernel.lengthscale.to(dtype).reshape(g, -1)
-    outputscale = kernel.outputscale.to(dtype).reshape(g)
+    scales = kernel.base_kernel.lengthscale.to(work).reshape(g, -1)
+    outputscale = kernel.outputscale.to(work).reshape(g)
     z = points / scales[:, None]
     sq = (z * z).sum(-1)[..., None] + (z * z).sum(-1)[:, None] - 2 * z @ z.transpose(1, 2)
     k_zz = outputscale[:, None, None] * torch.exp(-0.5 * sq.clamp_min(0))
     jitter = base.jitter_val if base.jitter_val is not None else 1e-4
-    chol = torch.linalg.cholesky(k_zz + jitter * torch.eye(points.shape[1], dtype=dtype))
+    chol = jittered_cholesky(k_zz, jitter)
     alpha = torch.linalg.solve_triangular(chol.transpose(1, 2), mean_u[..., None], upper=True)
     if isinstance(gp.mean_module, gpytorch.means.ConstantMean):
         constants = gp.mean_module.constant.to(dtype).reshape(1).expand(g)
     else:
         constants = torch.zeros(g, dtype=dtype)
-    return points, scales, outputscale[:, None] * alpha[..., 0], constants
+    weights = (outputscale[:, None] * alpha[..., 0]).to(dtype)
+    return points.to(dtype), scales.to(dtype), weights, constants
+
+
+def jittered_cholesky(matrix: torch.Tensor, jitter: float, tries: int = 4) -> torch.Tensor:
+    """Cholesky factors of ``matrix + jitter I`` (batched), the jitter ten times larger on each
+    of up to ``tries - 1`` retries when the factorisation fails (as gpytorch's
+    ``psd_safe_cholesky``); a ValueError naming the last jitter when none succeeds."""
+    eye = torch.eye(matrix.shape[-1], dtype=matrix.dtype)
+    for attempt in range(tries):
+        chol, info = torch.linalg.cholesky_ex(matrix + jitter * 10**attempt * eye)
+        if not bool(info.any()):
+            return chol
+    raise ValueError(
+        f"the inducing points' kernel matrix is not positive definite even with jitter "
+        f"{jitter * 10 ** (tries - 1):g}"
+    )

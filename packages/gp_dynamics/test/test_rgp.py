@@ -162,3 +162,37 @@ def test_the_closed_form_means_equal_gpytorch_for_several_outputs_and_step_alike
     # the history part of the next state is a pure shift: z_t and a_t move down
     torch.testing.assert_close(nxt[:, d : 2 * d], x[:, :d])
     torch.testing.assert_close(nxt[:, 2 * d :], x[:, -k:])
+
+
+def test_near_duplicate_inducing_points_with_a_large_outputscale_still_factorise():
+    """float32 rounding of K_ZZ outgrows the jitter here (it stopped a d2e training); the
+    closed-form means factorise in float64 and stay equal to the float64 planning copy."""
+    torch.manual_seed(0)
+    d, k, lag = 3, 1, 1
+    din = input_dim(d, k, lag)
+    points = torch.randn(1, din) + 1e-4 * torch.randn(256, din)  # 256 near-duplicates
+    model = RGPDynamics(d, k, RGPConfig(lag=lag, inducing=256), points)
+    with torch.no_grad():
+        model.predict(torch.zeros(1, din))
+        for gp in (model.transition, model.reward):
+            gp.covar_module.outputscale = torch.full_like(gp.covar_module.outputscale, 1e3)
+            strategy = gp.variational_strategy
+            base = getattr(strategy, "base_variational_strategy", strategy)
+            base._variational_distribution.variational_mean.normal_()
+    model.eval()
+    from gp_dynamics.rgp import closed_form, jittered_cholesky, mean_function
+
+    k_zz = 1e3 * torch.ones(256, 256)  # what float32 would have to factorise
+    _, info = torch.linalg.cholesky_ex(k_zz + 1e-4 * torch.eye(256))
+    assert info.item() > 0  # the float32 failure this guards against
+    x = points[:1] + 0.3 * torch.randn(7, din)
+    got, got_r = mean_function(model, torch.float32)(x)
+    assert torch.isfinite(got).all() and torch.isfinite(got_r).all()
+    # the float32 copy's weights are the float64 factorisation's, rounded
+    for gp in (model.transition, model.reward):
+        single, double = closed_form(gp, torch.float32)[2], closed_form(gp, torch.float64)[2]
+        torch.testing.assert_close(single, double.float())
+        assert torch.isfinite(double).all()
+    assert closed_form(model.reward, torch.float32)[2].dtype == torch.float32
+    with pytest.raises(ValueError, match="not positive definite even with jitter"):
+        jittered_cholesky(-torch.eye(3, dtype=torch.float64)[None], 1e-4)
