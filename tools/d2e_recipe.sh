@@ -6,8 +6,10 @@
 # usage: tools/d2e_recipe.sh BAG OUT [more train args, e.g. --seed 1 or --prior gaussian]
 # env: POLICY_FIRST=1: train-policy on the world model first (50 rollouts of
 #   bags/pendulum_evidence), and the loop continues that actor (--init-policy; with the
-#   selection it is iteration 0, a candidate like the others). WORLD=DIR: use the world model
-#   in DIR instead of training one (its minutes are then not counted).
+#   selection it is iteration 0, a candidate like the others). POLICY_SEEDS=C (with
+#   POLICY_FIRST): train-policy learns C policies and keeps the best by 5 real trials
+#   (--seeds C --select-trials 5). WORLD=DIR: use the world model in DIR instead of training
+#   one (its minutes are then not counted).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 [ $# -ge 2 ] || { echo "usage: tools/d2e_recipe.sh BAG OUT [train args...]" >&2; exit 2; }
@@ -24,7 +26,8 @@ t1=$(date +%s)
 init=()
 if [ -n "${POLICY_FIRST:-}" ]; then
   "$dlgpd" train-policy --model "$world" --evidence bags/pendulum_evidence --max-rollouts 50 \
-    --out "$out/policy0" > "$out/policy0.log" 2>&1
+    --out "$out/policy0" ${POLICY_SEEDS:+--seeds "$POLICY_SEEDS" --select-trials 5} \
+    > "$out/policy0.log" 2>&1
   init=(--init-policy "$out/policy0")
 fi
 tp=$(date +%s)
