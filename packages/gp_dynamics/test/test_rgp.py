@@ -6,8 +6,11 @@ from gp_dynamics.rgp import (
     RGPConfig,
     RGPDynamics,
     RGPMean,
+    closed_form,
     input_dim,
+    jittered_cholesky,
     lagged_inputs,
+    mean_function,
     pad_history,
     state_dim,
     step_targets,
@@ -175,14 +178,13 @@ def test_near_duplicate_inducing_points_with_a_large_outputscale_still_factorise
     with torch.no_grad():
         model.predict(torch.zeros(1, din))
         for gp in (model.transition, model.reward):
-            gp.covar_module.outputscale = torch.full_like(gp.covar_module.outputscale, 1e3)
+            gp.covar_module.outputscale = torch.full_like(gp.covar_module.outputscale, 1e5)
             strategy = gp.variational_strategy
             base = getattr(strategy, "base_variational_strategy", strategy)
             base._variational_distribution.variational_mean.normal_()
     model.eval()
-    from gp_dynamics.rgp import closed_form, jittered_cholesky, mean_function
-
-    k_zz = 1e3 * torch.ones(256, 256)  # what float32 would have to factorise
+    # what float32 would have to factorise (at 1e3 its failure depends on the thread count)
+    k_zz = 1e5 * torch.ones(256, 256)
     _, info = torch.linalg.cholesky_ex(k_zz + 1e-4 * torch.eye(256))
     assert info.item() > 0  # the float32 failure this guards against
     x = points[:1] + 0.3 * torch.randn(7, din)
