@@ -18,7 +18,7 @@ from gp_dynamics.posterior import FusedMean
 from planner.actor import PolicyRuntime
 from planner.cem import CEMConfig
 from planner.ilqr import ILQRConfig
-from planner.methods import METHODS, MethodPlanner
+from planner.methods import METHODS, MethodPlanner, ilqr_beside
 
 
 @dataclass(frozen=True)
@@ -57,9 +57,7 @@ class Controller:
         plan_ahead: bool = False,
         ahead_radius: float = 1.0,
     ) -> None:
-        ilqr = ilqr or ILQRConfig(
-            horizon=cem.horizon, action_low=cem.action_low, action_high=cem.action_high
-        )
+        ilqr = ilqr or ilqr_beside(cem)
         self.planner = MethodPlanner(
             cem,
             ilqr,

@@ -10,6 +10,14 @@ from gp_dynamics.posterior import FusedMean
 from planner.ilqr import Expansion
 
 
+def positive_definite(hessian: np.ndarray, min_curvature: float) -> np.ndarray:
+    """``hessian`` (``... x N x N``, symmetric) with its eigenvalues clipped at ``min_curvature``."""
+    values, vectors = np.linalg.eigh(hessian)
+    return (vectors * np.maximum(values, min_curvature)[..., None, :]) @ np.swapaxes(
+        vectors, -1, -2
+    )
+
+
 class MeanModel:
     """The GP means of one snapshot as an iLQR model (``planner.ilqr``): cost = -reward.
 
@@ -89,10 +97,7 @@ class MeanModel:
         return total
 
     def _positive(self, hessian: np.ndarray) -> np.ndarray:
-        values, vectors = np.linalg.eigh(hessian)
-        return (vectors * np.maximum(values, self.min_curvature)[..., None, :]) @ np.swapaxes(
-            vectors, -1, -2
-        )
+        return positive_definite(hessian, self.min_curvature)
 
     def terminal_expansion(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Gradient ``D`` and positive-definite (Gauss-Newton) Hessian ``D x D`` of ``terminal``
@@ -198,20 +203,13 @@ class RGPMeanModel:
         d = self.latent_dim
         return self._shift(x, u, out[:d].T), -out[d]
 
-    def _positive(self, hessian: np.ndarray) -> np.ndarray:
-        values, vectors = np.linalg.eigh(hessian)
-        return (vectors * np.maximum(values, self.min_curvature)[..., None, :]) @ np.swapaxes(
-            vectors, -1, -2
-        )
-
-    def derivatives(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """At GP inputs ``N x Din``: the means ``G x N``, their gradients ``G x N x Din`` and the
-        reward GP's Hessian ``N x Din x Din``."""
+    def derivatives(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """At GP inputs ``N x Din``: the means' gradients ``G x N x Din`` and the reward GP's
+        Hessian ``N x Din x Din``."""
         diff = (
             x[None, :, None, :] / self._scales[:, None, None] - self._scaled[:, None]
         )  # GxNxMxDin
         wk = np.exp(-0.5 * (diff * diff).sum(-1)) * self._weights[:, None]  # G x N x M
-        means = wk.sum(-1) + self._constants[:, None]
         grads = -np.einsum("gnm,gnmi->gni", wk, diff) / self._scales[:, None]
         r = self.latent_dim  # the reward GP
         outer = np.einsum("nm,nmi,nmj->nij", wk[r], diff[r], diff[r])
@@ -219,13 +217,13 @@ class RGPMeanModel:
         hessian = (outer - wk[r].sum(-1)[:, None, None] * np.eye(x.shape[1])) / np.outer(
             scale, scale
         )
-        return means, grads, hessian
+        return grads, hessian
 
     def linearize(self, states: np.ndarray, actions: np.ndarray) -> Expansion:
         d, k, lag, s = self.latent_dim, self.action_dim, self.lag, self.state_dim
         x = np.concatenate([states[:-1], actions], axis=1)  # H x Din
         h = x.shape[0]
-        _, grads, hessian = self.derivatives(x)
+        grads, hessian = self.derivatives(x)
         jac = np.zeros((h, s, s + k))  # d next state / d (state, action)
         jac[:, :d, :d] = np.eye(d)
         jac[:, :d] += np.transpose(grads[:d], (1, 0, 2))  # the newest latent's mean step
@@ -235,7 +233,7 @@ class RGPMeanModel:
             jac[:, rows : rows + k, s : s + k] = np.eye(k)
             older = (lag - 2) * k
             jac[:, rows + k : rows + k + older, lag * d : lag * d + older] = np.eye(older)
-        cost_h = self._positive(-hessian)
+        cost_h = positive_definite(-hessian, self.min_curvature)
         return Expansion(
             fx=jac[:, :, :s],
             fu=jac[:, :, s:],

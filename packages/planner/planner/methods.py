@@ -233,6 +233,17 @@ class MethodPlanner:
         return Plan(actions, predicted, method, dropped)
 
 
+def ilqr_beside(cem: CEMConfig, iterations: int = ILQRConfig.iterations) -> ILQRConfig:
+    """iLQR's settings for planning beside ``cem``: its horizon and action box, ``iterations``
+    per plan."""
+    return ILQRConfig(
+        horizon=cem.horizon,
+        iterations=iterations,
+        action_low=cem.action_low,
+        action_high=cem.action_high,
+    )
+
+
 def refine(cem: CEM, ilqr: ILQR, model, x0: np.ndarray, objective, proposal, budget, started):
     """``cem_ilqr``'s second half: iLQR on ``model`` refines CEM's ``proposal`` from ``x0`` in
     what is left of ``budget`` (s, since ``started``); the better plan by ``objective`` (the
@@ -268,13 +279,7 @@ class RGPPlanner:
     ) -> None:
         self.mean, self.model = mean, RGPMeanModel(mean)
         self.cem = CEM(cem, action_dim, seed)
-        config = ILQRConfig(
-            horizon=cem.horizon,
-            iterations=ilqr_iterations,
-            action_low=cem.action_low,
-            action_high=cem.action_high,
-        )
-        self.ilqr = ILQR(config, action_dim)
+        self.ilqr = ILQR(ilqr_beside(cem, ilqr_iterations), action_dim)
         self.cem_share = cem_share
 
     def plan(self, method: str, state: np.ndarray, budget: float | None = None) -> np.ndarray:

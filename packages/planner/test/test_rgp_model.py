@@ -58,7 +58,7 @@ def test_steps_jacobians_and_reward_hessian_equal_autograd(d, k, lag):
         np.testing.assert_allclose(e.lx[t], -grad[:s], atol=1e-9)
         np.testing.assert_allclose(e.lu[t], -grad[s:], atol=1e-9)
         hess = torch.autograd.functional.hessian(reward, x).numpy()
-        np.testing.assert_allclose(model.derivatives(x.numpy()[None])[2][0], hess, atol=1e-9)
+        np.testing.assert_allclose(model.derivatives(x.numpy()[None])[1][0], hess, atol=1e-9)
         # the cost Hessian given to iLQR is -hess with its eigenvalues clipped at 1e-4
         cost_h = np.block([[e.lxx[t], e.lux[t].T], [e.lux[t], e.luu[t]]])
         values, vectors = np.linalg.eigh(-hess)

@@ -91,8 +91,9 @@ def run_train_policy_d2e(args: argparse.Namespace) -> int:
             mean.imagine, starts, [-bound] * k, [bound] * k, cfg, progress=progress, init=init
         )
 
+    cem = CEMConfig(action_low=-bound, action_high=bound)  # unused by method policy
+
     def judge(trained, label: str, seed: int):
-        cem = CEMConfig(action_low=-bound, action_high=bound)
         return run_d2e_trial(
             model,
             mean,
@@ -180,20 +181,17 @@ def run_evaluation_d2e(args: argparse.Namespace) -> int:
     )
     budget = args.plan_budget or None
     iterations = args.ilqr_iterations or PlannerConfig.ilqr_iterations
+    cem_size = f"CEM {config.candidates} x {config.iterations} h{config.horizon}"
+    planning = {
+        "cem": f", {cem_size} on the RGP means",
+        "ilqr": f", iLQR h{config.horizon} ({iterations} iterations per step) on the RGP means",
+        "cem_ilqr": f", {cem_size} refined by iLQR ({iterations} iterations) on the RGP means",
+    }
     print(
         f"evaluate: d2e model {args.model} ({record['checkpoint_id']}), variant {args.variant}, "
         f"method {method}"
         + (f" ({args.policy}, policy {policy.policy_id})" if policy else "")
-        + (
-            f", CEM {config.candidates} x {config.iterations} h{config.horizon} on the RGP means"
-            if method == "cem"
-            else f", iLQR h{config.horizon} ({iterations} iterations per step) on the RGP means"
-            if method == "ilqr"
-            else f", CEM {config.candidates} x {config.iterations} h{config.horizon} refined by "
-            f"iLQR ({iterations} iterations) on the RGP means"
-            if method == "cem_ilqr"
-            else ""
-        )
+        + planning.get(method, "")
         + "; --evidence is not used (the RGP carries its own inducing points)",
         flush=True,
     )

@@ -22,8 +22,7 @@ from latent_encoder.preprocess import FrameStacker
 
 from planner.actor import PolicyRuntime
 from planner.cem import CEM, CEMConfig
-from planner.ilqr import ILQRConfig
-from planner.methods import MethodPlanner, RGPPlanner
+from planner.methods import MethodPlanner, RGPPlanner, ilqr_beside
 from planner.policies import PlannerConfig
 from sim_bridge.tasks import TaskEnv, get_task, sanitize_action
 
@@ -175,15 +174,9 @@ def run_trial(
         if not isinstance(dynamics, FusedMean):
             what = f"method {method}" if method != "cem" else "planning ahead"
             raise ValueError(f"{what} plans on a GP mean snapshot (no --reward-samples)")
-        ilqr = ILQRConfig(
-            horizon=cem_config.horizon,
-            iterations=ilqr_iterations,
-            action_low=cem_config.action_low,
-            action_high=cem_config.action_high,
-        )
         planner = MethodPlanner(
             cem_config,
-            ilqr,
+            ilqr_beside(cem_config, ilqr_iterations),
             model.action_dim,
             seed=seed,
             terminal_weight=terminal_weight,

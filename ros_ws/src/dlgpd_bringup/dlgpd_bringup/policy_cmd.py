@@ -222,12 +222,14 @@ def run_train_policy(args: argparse.Namespace) -> int:
             step, evidence.states, [-bound] * k, [bound] * k, cfg, progress=progress, init=init
         )
 
-    def judge(trained: TrainedPolicy, label: str, seed: int):
-        from dlgpd_bringup.evaluate_cmd import CEM_PRESETS
-        from dlgpd_bringup.evaluation import run_trial
+    from dlgpd_bringup.evaluate_cmd import CEM_PRESETS
+    from dlgpd_bringup.evaluation import run_trial
 
-        cem = dataclasses.replace(CEM_PRESETS["fast"], action_low=-bound, action_high=bound)
-        fused = FusedMean(*snapshots)
+    # the selection trials' planner settings (unused by method policy, but run_trial takes them)
+    cem = dataclasses.replace(CEM_PRESETS["fast"], action_low=-bound, action_high=bound)
+    fused = FusedMean(*snapshots)
+
+    def judge(trained: TrainedPolicy, label: str, seed: int):
         return run_trial(
             loaded,
             fused,
