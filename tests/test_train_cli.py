@@ -366,6 +366,7 @@ def test_tiny_d2e_model_trains_learns_a_policy_and_runs_trials(
         ("cem", ["--candidates", "20", "--iterations", "2", "--horizon", "5"]),
         ("ilqr", ["--horizon", "5"]),
         ("cem_ilqr", ["--candidates", "20", "--iterations", "2", "--horizon", "5"]),
+        ("ilqr", ["--horizon", "5", "--policy", policy]),  # the critic as terminal value
     ):
         trial = dlgpd(
             "evaluate", "--model", out, "--method", method, *extra, *short, tmp_path / method
@@ -374,6 +375,13 @@ def test_tiny_d2e_model_trains_learns_a_policy_and_runs_trials(
         result = json.loads((tmp_path / method).read_text())
         assert result["family"] == "d2e" and result["method"] == method
         assert len(result["episodes"]) == 1 and len(result["episodes"][0]["rewards"]) == 6
+        valued = method != "policy" and "--policy" in extra
+        assert (result["terminal_value"] is not None) == valued
+        assert ("terminal value: the critic of" in trial.stdout) == valued
+    assert result["terminal_value"]["critic_of"] == policy_record["policy_id"]
+    assert result["terminal_value"]["weight"] == pytest.approx(
+        policy_record["config"]["gamma"] ** 5
+    )
     assert result["ilqr_iterations"] == PlannerConfig().ilqr_iterations
     # two seeds, each judged by one real trial from start 9 (d2e's trials: the lagged state)
     chosen = tmp_path / "chosen"
@@ -453,8 +461,6 @@ def test_tiny_d2e_model_trains_learns_a_policy_and_runs_trials(
     )  # fmt: skip
     assert trial.returncode == 0, trial.stderr[-2000:]
     # the live graph runs the loop's policy: no gp_dynamics, every plan the actor's
-    refused = dlgpd("control", "--model", loop / "model", "--episodes", "1")
-    assert refused.returncode != 0 and "is a d2e model" in refused.stderr
     run, bag = tmp_path / "live.json", tmp_path / "live_bag"
     live = dlgpd(
         "control", "--model", loop / "model", "--method", "policy", "--policy", loop / "policy",
@@ -478,3 +484,22 @@ def test_tiny_d2e_model_trains_learns_a_policy_and_runs_trials(
     ]
     used = [m for m in methods if m != "zero"]  # (zeros outside the episode: none inside)
     assert len(used) >= 20 and set(used) == {"policy"}
+    # and cem_ilqr in the planner node, on the recurrent GP's means with the critic as value
+    run, bag = tmp_path / "mpc.json", tmp_path / "mpc_bag"
+    live = dlgpd(
+        "control", "--model", loop / "model", "--method", "cem_ilqr", "--policy", loop / "policy",
+        "--candidates", "20", "--iterations", "2", "--horizon", "5", "--episodes", "1",
+        "--steps", "10", "--bag", bag, "--json", run,
+    )  # fmt: skip
+    assert live.returncode == 0, live.stdout[-2000:] + live.stderr[-2000:]
+    assert "method cem_ilqr on the lag-stacked state" in live.stdout
+    assert "terminal value: the policy's critic" in live.stdout
+    (episode,) = json.loads(run.read_text())["episodes"]
+    assert len(episode["rewards"]) == 10 and episode["zero_plans"] == 0
+    methods = [
+        store.deserialize_cdr(m.data, m.msgtype).method
+        for m in read_messages(bag)
+        if m.topic == "/planner/info"
+    ]
+    used = [m for m in methods if m != "zero"]
+    assert len(used) >= 10 and set(used) == {"cem_ilqr"}

@@ -76,10 +76,13 @@ def encoded_states(model, rollouts: Rollouts) -> torch.Tensor:
 
 
 def rollout_objective(
-    mean: RGPMean, state: np.ndarray | torch.Tensor
+    mean: RGPMean,
+    state: np.ndarray | torch.Tensor,
+    terminal: Callable[[torch.Tensor], torch.Tensor] | None = None,
 ) -> Callable[[torch.Tensor], torch.Tensor]:
     """CEM's objective from the lag-stacked ``state``: action sequences ``N x H x K`` -> the sum
-    of the reward GP's means along the RGP's mean rollout (reward of each (s_t, a_t))."""
+    of the reward GP's means along the RGP's mean rollout (reward of each (s_t, a_t)), plus
+    ``terminal(final states N x S)`` (values ``N``) when given."""
     start = torch.as_tensor(np.asarray(state), dtype=mean.points.dtype).reshape(1, -1)
 
     def objective(actions: torch.Tensor) -> torch.Tensor:
@@ -90,6 +93,8 @@ def rollout_objective(
             for t in range(horizon):
                 s, r = mean.step(s, actions[:, t].to(start.dtype))
                 total = total + r
+            if terminal is not None:
+                total = total + terminal(s).to(start.dtype)
         return total
 
     return objective

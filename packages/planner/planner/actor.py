@@ -316,6 +316,8 @@ class PolicyRuntime:
         ]
         self._mid, self._radius = tensors["actor.mid"], tensors["actor.radius"]
         self._scale = float(tensors["critic.scale"])
+        # the critic's discount (a terminal value's H-step weight is gamma^H)
+        self.gamma = float(record.get("config", {}).get("gamma", ActorConfig.gamma))
         if self._actor[0][0].shape[1] != self.latent_dim or len(self._mid) != self.action_dim:
             raise PolicyError("the policy's weights do not match its record's dimensions")
 
@@ -345,6 +347,37 @@ class PolicyRuntime:
 
     def value(self, z: np.ndarray) -> float:
         return float(self._run(self._critic, np.asarray(z, dtype=np.float64))[0] * self._scale)
+
+    def values(self, z: np.ndarray) -> np.ndarray:
+        """The critic's values ``N`` of states ``N x D``."""
+        h = np.asarray(z, dtype=np.float64)
+        for i, (w, b) in enumerate(self._critic):
+            h = h @ w.T + b
+            if i < len(self._critic) - 1:
+                h = np.where(h > 0, h, np.expm1(np.minimum(h, 0.0)))
+        return h[:, 0] * self._scale
+
+    def value_expansion(self, z: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        """The critic's value, gradient ``D`` and Hessian ``D x D`` at ``z``, in closed form.
+
+        With pre-activations a1 = W1 z + b1, a2 = W2 e(a1) + b2 and V = s (w3 . e(a2) + b3)
+        (e the ELU: e' = 1, e'' = 0 above zero, e' = e'' = exp(a) below): the gradient is
+        J1' g1 with J1 = diag(e'(a1)) W1 and g1 = W2' (e'(a2) w3) s; the Hessian is
+        W1' diag(e''(a1) g1) W1 + J1' W2' diag(e''(a2) w3 s) W2 J1."""
+        (w1, b1), (w2, b2), (w3, b3) = self._critic
+        x = np.asarray(z, dtype=np.float64)
+        a1 = w1 @ x + b1
+        e1, d1 = np.where(a1 > 0, a1, np.expm1(np.minimum(a1, 0.0))), np.exp(np.minimum(a1, 0))
+        a2 = w2 @ e1 + b2
+        e2, d2 = np.where(a2 > 0, a2, np.expm1(np.minimum(a2, 0.0))), np.exp(np.minimum(a2, 0))
+        c1, c2 = np.where(a1 > 0, 0.0, d1), np.where(a2 > 0, 0.0, d2)  # e'' of each layer
+        out = w3[0] * self._scale  # d V / d e(a2)
+        g1 = w2.T @ (d2 * out)  # d V / d e(a1)
+        j1 = d1[:, None] * w1  # d e(a1) / d z
+        m = w2 @ j1  # d a2 / d z
+        hessian = (w1.T * (c1 * g1)) @ w1 + (m.T * (c2 * out)) @ m
+        value = float((w3 @ e2 + b3)[0] * self._scale)
+        return value, j1.T @ g1, 0.5 * (hessian + hessian.T)
 
 
 def _read_policy(path: str | Path, checkpoint_id: str | None) -> tuple[Path, dict, dict]:

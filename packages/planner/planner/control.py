@@ -28,6 +28,15 @@ class Snapshot:
     checkpoint_id: str = ""  # the model whose latent space the GPs live in
 
 
+@dataclass(frozen=True)
+class RecurrentWorld:
+    """A D2E world model's recurrent-GP means (``gp_dynamics.rgp.RGPMean``) to plan on from the
+    lag-stacked state, and the model whose latent space they live in."""
+
+    mean: object
+    checkpoint_id: str = ""
+
+
 @dataclass
 class Decision:
     action: np.ndarray
@@ -56,6 +65,7 @@ class Controller:
         value_support: float = 0.0,
         plan_ahead: bool = False,
         ahead_radius: float = 1.0,
+        world: RecurrentWorld | None = None,
     ) -> None:
         ilqr = ilqr or ilqr_beside(cem)
         self.planner = MethodPlanner(
@@ -73,6 +83,12 @@ class Controller:
         self.planner.policy = policy
         # a policy of a recurrent model (D2E) acts on the lag-stacked state the controller keeps
         self.history = lagged_history(policy) if policy is not None else None
+        # a recurrent world model: cem, ilqr and cem_ilqr on its means, from that state too
+        self.world, self.recurrent = world, None
+        if world is not None:
+            self.recurrent, self.history = recurrent_planner(
+                world, cem, ilqr.iterations, action_dim, seed, policy, self.history
+            )
         self.method = ""
         self.set_method(method)
         self.plan_budget = plan_budget or None
@@ -95,10 +111,10 @@ class Controller:
             raise ValueError(f"method must be one of {METHODS}, got {method!r}")
         if method == "policy" and self.planner.policy is None:
             raise ValueError("method policy needs a policy: set the planner's policy_file")
-        if self.history is not None and method != "policy":
+        if self.history is not None and method != "policy" and self.recurrent is None:
             raise ValueError(
                 "this planner runs a lag-stacked (D2E) policy: no GP snapshot serves its model, "
-                "so only method policy plans"
+                f"so only method policy plans ({method} needs the planner's world_model)"
             )
         self.method = method
 
@@ -141,7 +157,7 @@ class Controller:
                 self.history.reset()  # a step is missing: the history starts again
             return self.zero("non-finite latent")
         if self.history is not None:
-            return self._act_lagged(latent, episode, step, model_id)
+            return self._act_lagged(latent, episode, step, model_id, budget)
         problem = self.dynamics_problem(now)
         if problem:
             return self.zero(problem)
@@ -219,32 +235,80 @@ class Controller:
         self._ahead_for = (episode, step + 1)
         return True
 
-    def _act_lagged(self, latent: np.ndarray, episode: int, step: int, model_id: str) -> Decision:
-        """A lag-stacked policy's decision: the latent joins the history (reset at an episode's
-        start), the actor acts on the state, the applied action joins the history."""
-        policy, history = self.planner.policy, self.history
-        if model_id and policy.checkpoint_id and model_id != policy.checkpoint_id:
-            self.counters["latents_other_policy"] += 1
+    def _act_lagged(
+        self, latent: np.ndarray, episode: int, step: int, model_id: str, budget: float | None
+    ) -> Decision:
+        """A decision on the lag-stacked state: the latent joins the history (reset at an
+        episode's start), the actor acts on the state (method policy) or a planner plans on the
+        world model's means (``recurrent``), and the applied action joins the history."""
+        policy, history, world = self.planner.policy, self.history, self.world
+        owner = ("world model", world.checkpoint_id) if world else ("policy", "")
+        if policy is not None and not owner[1]:
+            owner = ("policy", policy.checkpoint_id)
+        if model_id and owner[1] and model_id != owner[1]:
+            counter = "latents_other_policy" if owner[0] == "policy" else "latents_other_model"
+            self.counters[counter] += 1
             history.reset()
-            return self.zero(
-                f"latent from model {model_id}, policy of model {policy.checkpoint_id}"
-            )
+            return self.zero(f"latent from model {model_id}, {owner[0]} of model {owner[1]}")
         if latent.shape[0] != history.latent_dim:
             self.counters["latents_wrong_size"] += 1
             history.reset()
             return self.zero(
-                f"latent of size {latent.shape[0]}, policy expects {history.latent_dim}"
+                f"latent of size {latent.shape[0]}, {owner[0]} expects {history.latent_dim}"
             )
+        method = self.method  # one method per plan, even if a switch arrives meanwhile
         if step == 0 or episode != self._episode:
             history.reset()
+            if self.recurrent is not None:
+                self.recurrent.reset()
         self._episode = episode
         state = history.observe(latent)
         c = self.cem.config
-        action = np.clip(policy.act(state), c.action_low, c.action_high)
+        if method == "policy":
+            action = np.clip(policy.act(state), c.action_low, c.action_high)
+            planned, predicted = action[None], policy.value(state)
+        else:
+            try:
+                with torch.no_grad():
+                    planned = self.recurrent.plan(
+                        method, state, self.plan_budget if budget is None else budget
+                    )
+            except Exception:
+                history.reset()  # the step is lost: the next latent starts the history again
+                raise
+            action, predicted = np.clip(planned[0], c.action_low, c.action_high), float("nan")
+            self.counters["plans_cut_by_budget"] = (
+                self.recurrent.cem.budget_stops + self.recurrent.ilqr.budget_stops
+            )
         history.acted(action)
         self.counters["plans"] += 1
-        self.counters["plans_policy"] += 1
-        return Decision(action.copy(), "policy", "", policy.value(state), action[None])
+        self.counters[f"plans_{method}"] += 1
+        return Decision(action.copy(), method, "", predicted, planned)
+
+
+def recurrent_planner(world, cem, ilqr_iterations, action_dim, seed, policy, history):
+    """The ``RGPPlanner`` on ``world``'s means (``policy``'s critic as its terminal value) and
+    the lag-stacked history it plans from (``history``: the policy's, which must agree)."""
+    from gp_dynamics.d2e_control import LaggedState
+
+    from planner.methods import RGPPlanner
+
+    mean = world.mean
+    if mean.action_dim != action_dim:
+        raise ValueError(f"world model commands {mean.action_dim} actions, planner {action_dim}")
+    if policy is not None and policy.checkpoint_id and world.checkpoint_id:
+        if policy.checkpoint_id != world.checkpoint_id:
+            raise ValueError(
+                f"policy of model {policy.checkpoint_id}, world model {world.checkpoint_id}"
+            )
+    ours = LaggedState(mean.latent_dim, action_dim, mean.lag)
+    if policy is not None and (history is None or history.state_dim != ours.state_dim):
+        raise ValueError(
+            f"policy {policy.policy_id} acts on states of {policy.latent_dim}, the world "
+            f"model's lag-stacked state has {ours.state_dim}"
+        )
+    # the policy's critic values the plans' final states
+    return RGPPlanner(mean, cem, ilqr_iterations, action_dim, seed=seed, value=policy), ours
 
 
 def lagged_history(policy: PolicyRuntime):

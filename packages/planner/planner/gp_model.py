@@ -156,10 +156,18 @@ class RGPMeanModel:
     k_i the bump, grad = -sum_i w_i k_i d_i / l and Hess = sum_i w_i k_i (d_i d_i' - I) / (l l').
     The cost Hessian is made positive definite by clipping its eigenvalues at ``min_curvature``
     (as ``MeanModel``). Any latent, action and lag size.
+
+    ``value``: a terminal value of the final state (a policy's critic, ``PolicyRuntime``, on the
+    same lag-stacked state), weighted by ``value_weight`` (gamma^H: the critic's H-step backup);
+    terminal cost = -value_weight x V, its Hessian clipped positive definite as the steps'.
+    Without it a plan sees only its H steps.
     """
 
-    def __init__(self, mean, min_curvature: float = 1e-4) -> None:
+    def __init__(
+        self, mean, min_curvature: float = 1e-4, value=None, value_weight: float = 1.0
+    ) -> None:
         self.min_curvature = min_curvature
+        self.value, self.value_weight = value, float(value_weight)
         self.latent_dim, self.action_dim, self.lag = mean.latent_dim, mean.action_dim, mean.lag
         self.state_dim = mean.state_dim
         self._scaled = mean.scaled.double().numpy()  # G x M x Din
@@ -173,6 +181,21 @@ class RGPMeanModel:
                 f"RGP inputs {self.input_dim} != state {self.state_dim} + actions "
                 f"{self.action_dim}"
             )
+        if value is not None and value.latent_dim != self.state_dim:
+            raise ValueError(
+                f"the terminal value takes states of size {value.latent_dim}, this model's "
+                f"lag-stacked state has {self.state_dim}"
+            )
+
+    def terminal(self, x: np.ndarray) -> float:
+        """The terminal cost of the final state ``S`` (0 without a value)."""
+        return float(self.terminal_batch(np.asarray(x, dtype=np.float64)[None])[0])
+
+    def terminal_batch(self, x: np.ndarray) -> np.ndarray:
+        """``terminal`` of ``M`` final states ``M x S``: costs ``M``."""
+        if self.value is None:
+            return np.zeros(x.shape[0])
+        return -self.value_weight * self.value.values(x)
 
     def _means(self, x: np.ndarray) -> np.ndarray:
         """``G x N`` means at GP inputs ``N x Din``."""
@@ -234,6 +257,11 @@ class RGPMeanModel:
             older = (lag - 2) * k
             jac[:, rows + k : rows + k + older, lag * d : lag * d + older] = np.eye(older)
         cost_h = positive_definite(-hessian, self.min_curvature)
+        vx = vxx = None
+        if self.value is not None:
+            _, grad, value_h = self.value.value_expansion(states[-1])
+            vx = -self.value_weight * grad
+            vxx = positive_definite(-self.value_weight * value_h, self.min_curvature)
         return Expansion(
             fx=jac[:, :, :s],
             fu=jac[:, :, s:],
@@ -242,4 +270,6 @@ class RGPMeanModel:
             lxx=cost_h[:, :s, :s],
             luu=cost_h[:, s:, s:],
             lux=cost_h[:, s:, :s],
+            vx=vx,
+            vxx=vxx,
         )

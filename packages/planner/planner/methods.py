@@ -264,7 +264,11 @@ class RGPPlanner:
     """``cem``, ``ilqr`` and ``cem_ilqr`` on a D2E world model's recurrent-GP means
     (``gp_dynamics.rgp.RGPMean``), from its lag-stacked state (``d2e_control.LaggedState``):
     CEM on the means' rollout objective (``d2e_control.rollout_objective``), iLQR on
-    ``planner.gp_model.RGPMeanModel``; stateful (warm starts) like ``MethodPlanner``."""
+    ``planner.gp_model.RGPMeanModel``; stateful (warm starts) like ``MethodPlanner``.
+
+    ``value``: a policy (``PolicyRuntime``) of this model whose critic values the plans' final
+    states (weight gamma^H, its discount over the horizon), for CEM and iLQR alike: without one
+    a plan looks only H steps ahead."""
 
     METHODS = ("cem", "ilqr", "cem_ilqr")
 
@@ -276,11 +280,18 @@ class RGPPlanner:
         action_dim: int,
         seed: int = 0,
         cem_share: float = CEM_SHARE,
+        value: PolicyRuntime | None = None,
     ) -> None:
-        self.mean, self.model = mean, RGPMeanModel(mean)
+        weight = 1.0 if value is None else value.gamma**cem.horizon
+        self.mean, self.model = mean, RGPMeanModel(mean, value=value, value_weight=weight)
         self.cem = CEM(cem, action_dim, seed)
         self.ilqr = ILQR(ilqr_beside(cem, ilqr_iterations), action_dim)
         self.cem_share = cem_share
+
+    def reset(self) -> None:
+        """Forget the warm starts (an episode's start)."""
+        self.cem.reset()
+        self.ilqr.reset()
 
     def plan(self, method: str, state: np.ndarray, budget: float | None = None) -> np.ndarray:
         """The plan ``H x K`` from ``state``; ``budget`` (s) bounds the optimisers."""
@@ -294,7 +305,13 @@ class RGPPlanner:
             result = self.ilqr.plan(self.model, x0, budget)
             self.cem.remember(torch.from_numpy(result.actions))
             return result.actions
-        objective = rollout_objective(self.mean, x0)
+        terminal = None
+        if self.model.value is not None:
+
+            def terminal(states: torch.Tensor) -> torch.Tensor:
+                return torch.from_numpy(-self.model.terminal_batch(states.double().numpy()))
+
+        objective = rollout_objective(self.mean, x0, terminal)
         share = self.cem_share if method == "cem_ilqr" else 1.0
         proposal = self.cem.plan(objective, None if budget is None else budget * share)
         if method == "cem":

@@ -89,7 +89,7 @@ class Planner(TotalNode):
         from gp_dynamics.posterior import FusedMean
         from gp_dynamics.snapshot_msg import msg_to_means
 
-        from planner.control import Controller, Snapshot
+        from planner.control import Controller, RecurrentWorld, Snapshot
 
         c = self.config
         torch.set_num_threads(c.threads)
@@ -108,6 +108,17 @@ class Planner(TotalNode):
                 f"policy {policy.policy_id} for model {policy.checkpoint_id} loaded from "
                 f"{c.policy_file}"
             )
+        world = None
+        if c.world_model:  # a d2e model: plan on its recurrent GP (a bad folder stops the start)
+            from gp_dynamics import d2e
+            from gp_dynamics.rgp import RGPMean
+
+            model, record = d2e.load_model(c.world_model)
+            world = RecurrentWorld(RGPMean(model.dynamics), str(record["checkpoint_id"]))
+            self.get_logger().info(
+                f"world model {record['checkpoint_id']} from {c.world_model}: recurrent GP of "
+                f"lag {model.config.rgp.lag}, lag-stacked state of {world.mean.state_dim}"
+            )
         self.controller = Controller(
             c.cem(),
             c.action_dim,
@@ -124,6 +135,7 @@ class Planner(TotalNode):
             c.value_support,
             c.plan_ahead,
             c.ahead_radius,
+            world,
         )
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._last_latent: float | None = None

@@ -71,6 +71,9 @@ class PlannerConfig:
     dynamics_timeout: float = 1.5
     threads: int = 1
     policy_file: str = ""  # method policy: the actor (dlgpd train-policy), .safetensors
+    # a d2e model folder: cem, ilqr and cem_ilqr plan on its recurrent GP's means from the
+    # lag-stacked state (no gp_dynamics; policy_file's critic, if any, is the terminal value)
+    world_model: str = ""
 
     def __post_init__(self) -> None:
         if self.policy not in POLICIES:
@@ -206,6 +209,9 @@ DESCRIPTIONS = {
     "threads": "cem: torch threads for planning",
     "policy_file": "cem: a latent policy learned in imagination (dlgpd train-policy; "
     "NAME.safetensors + NAME.json) for method policy; '' = none",
+    "world_model": "cem: a d2e model folder (dlgpd train --config d2e): methods cem, ilqr and "
+    "cem_ilqr plan on its recurrent GP's means from the lag-stacked state, with policy_file's "
+    "critic as terminal value when one is set; no gp_dynamics is needed; '' = none",
 }
 
 

@@ -8,8 +8,12 @@ import torch
 from gp_dynamics.posterior import FusedMean, GPHyper, GPPosterior, snapshot
 
 from planner.actor import (
+    Actor,
     ActorConfig,
+    Critic,
     PolicyError,
+    PolicyRuntime,
+    TrainedPolicy,
     lambda_returns,
     load_policy,
     load_trained,
@@ -89,6 +93,37 @@ def test_the_runtime_equals_the_networks_and_bad_files_are_refused(trained, tmp_
     (tmp_path / "q.json").write_text(json.dumps({"format": "x"}))
     with pytest.raises(PolicyError, match="missing"):
         load_policy(tmp_path / "q")
+
+
+def test_the_critics_closed_form_expansion_equals_autograd():
+    """``value_expansion`` (the critic as a terminal value) against autograd, at states where
+    the ELUs run on both sides of zero; ``values`` of a batch equals ``value`` of each."""
+    torch.manual_seed(4)
+    low, high = np.array([-1.0]), np.array([1.0])
+    critic = Critic(5, SMALL, scale=7.0)
+    with torch.no_grad():
+        for layer in critic.net:
+            if isinstance(layer, torch.nn.Linear):
+                layer.bias.normal_()  # pre-activations of both signs
+    runtime = PolicyRuntime.of(TrainedPolicy(Actor(5, low, high, SMALL), critic))
+    assert runtime.gamma == ActorConfig.gamma
+    states = np.random.default_rng(2).normal(size=(4, 5)) * 2
+    np.testing.assert_allclose(
+        runtime.values(states), [runtime.value(z) for z in states], rtol=1e-12
+    )
+    double = critic.double()
+    for z in states:
+        x = torch.from_numpy(z)
+        value, grad, hessian = runtime.value_expansion(z)
+        assert value == pytest.approx(float(double(x[None])[0]), rel=1e-10)
+
+        def v(q):
+            return double(q[None])[0]
+
+        np.testing.assert_allclose(grad, torch.autograd.functional.jacobian(v, x), atol=1e-9)
+        want = torch.autograd.functional.hessian(v, x).numpy()
+        assert np.abs(want).max() > 1e-3  # the ELUs' curvature is exercised
+        np.testing.assert_allclose(hessian, want, atol=1e-9)
 
 
 def test_a_saved_policy_loads_as_the_same_networks_and_trains_on(trained, tmp_path):

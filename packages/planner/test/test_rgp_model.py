@@ -6,8 +6,11 @@ import pytest
 import torch
 from gp_dynamics.rgp import RGPConfig, RGPDynamics, RGPMean, input_dim
 
+from planner.actor import Actor, ActorConfig, Critic, PolicyRuntime, TrainedPolicy
+from planner.cem import CEMConfig
 from planner.gp_model import RGPMeanModel
 from planner.ilqr import ILQR, ILQRConfig
+from planner.methods import RGPPlanner
 
 
 def random_rgp(d: int, k: int, lag: int, seed: int = 3) -> RGPMean:
@@ -85,3 +88,115 @@ def test_a_model_of_another_size_is_refused():
     mean.action_dim = 2  # as if the inputs were built for another action size
     with pytest.raises(ValueError, match="RGP inputs"):
         RGPMeanModel(mean)
+
+
+def critic_of(state_dim: int, k: int, seed: int = 6) -> PolicyRuntime:
+    """A policy on the lag-stacked state with a random critic (its terminal value)."""
+    torch.manual_seed(seed)
+    config = ActorConfig(hidden=16)
+    critic = Critic(state_dim, config, scale=3.0)
+    actor = Actor(state_dim, -np.ones(k), np.ones(k), config)
+    return PolicyRuntime.of(TrainedPolicy(actor, critic))
+
+
+def test_the_critic_is_the_terminal_cost_of_ilqr_and_cem():
+    """With a policy's critic as terminal value: the terminal cost is -gamma^H V of the final
+    state, its gradient and (clipped) Hessian reach iLQR's expansion, iLQR's replayed cost and
+    CEM's objective both include it, and the plans stay in the box."""
+    mean = random_rgp(3, 2, 2, seed=5)
+    s = RGPMeanModel(mean).state_dim
+    policy = critic_of(s, 2)
+    horizon = 6
+    cem = CEMConfig(
+        candidates=40,
+        iterations=3,
+        elites=4,
+        keep_elites=2,
+        horizon=horizon,
+        action_low=-1.0,
+        action_high=1.0,
+    )
+    planner = RGPPlanner(mean, cem, 2, 2, seed=0, value=policy)
+    model, weight = planner.model, policy.gamma**horizon
+    assert model.value_weight == pytest.approx(weight)
+    rng = np.random.default_rng(3)
+    x0, actions = rng.normal(size=s), rng.uniform(-1, 1, size=(horizon, 2))
+    states, cost = ILQR.rollout(model, x0, actions)
+    bare_states, bare = ILQR.rollout(RGPMeanModel(mean), x0, actions)
+    np.testing.assert_allclose(states, bare_states)
+    assert cost == pytest.approx(bare - weight * policy.value(states[-1]))
+    e = model.linearize(states, actions)
+    _, grad, hessian = policy.value_expansion(states[-1])
+    np.testing.assert_allclose(e.vx, -weight * grad, atol=1e-12)
+    values, vectors = np.linalg.eigh(-weight * hessian)
+    np.testing.assert_allclose(e.vxx, (vectors * np.maximum(values, 1e-4)) @ vectors.T, atol=1e-12)
+    from gp_dynamics.d2e_control import rollout_objective
+
+    with_value = rollout_objective(
+        mean, x0, lambda z: torch.from_numpy(-model.terminal_batch(z.numpy()))
+    )
+    got = float(with_value(torch.from_numpy(actions)[None])[0])
+    assert got == pytest.approx(-cost, rel=1e-9)
+    for method in RGPPlanner.METHODS:
+        plan = planner.plan(method, x0)
+        assert plan.shape == (horizon, 2) and np.abs(plan).max() <= 1.0
+    result = planner.ilqr.plan(model, x0)
+    assert result.cost == pytest.approx(ILQR.rollout(model, x0, result.actions)[1])
+
+
+def test_a_terminal_value_of_another_state_size_is_refused():
+    mean = random_rgp(3, 1, 2)
+    with pytest.raises(ValueError, match="terminal value takes states of size 4"):
+        RGPMeanModel(mean, value=critic_of(4, 1))
+
+
+def test_the_controller_plans_on_a_recurrent_world_model():
+    """``world_model``: cem, ilqr and cem_ilqr plan on the RGP's means from the lag-stacked
+    state the controller keeps (no snapshot, no heartbeat), the first planned action is the
+    decision and joins the history; a latent of another model, a policy of another state size
+    and a method switch to policy without a policy are refused."""
+    from gp_dynamics.d2e_control import LaggedState
+
+    from planner.control import Controller, RecurrentWorld
+
+    d, k, lag = 3, 2, 2
+    mean = random_rgp(d, k, lag, seed=5)
+    world = RecurrentWorld(mean, "d2e1")
+    cem = CEMConfig(
+        candidates=20,
+        iterations=2,
+        elites=4,
+        keep_elites=2,
+        horizon=4,
+        action_low=-1.0,
+        action_high=1.0,
+    )
+    c = Controller(cem, k, dynamics_timeout=1.0, method="cem", world=world)
+    with pytest.raises(ValueError, match="needs a policy"):
+        c.set_method("policy")
+    mirror, g = LaggedState(d, k, lag), np.random.default_rng(2)
+    for t, method in enumerate(("cem", "ilqr", "cem_ilqr", "ilqr")):
+        c.set_method(method)
+        z = g.normal(size=d)
+        state = mirror.observe(z)
+        decision = c.act(z, 0, t, 0.0, "d2e1")
+        assert decision.method == method and decision.planned.shape == (4, k)
+        assert np.abs(decision.planned).max() <= 1.0
+        np.testing.assert_allclose(decision.action, decision.planned[0])
+        mirror.acted(decision.action)
+        assert c.history.state_dim == state.shape[0] == RGPMeanModel(mean).state_dim
+    assert c.counters["plans"] == 4 and c.counters["plans_ilqr"] == 2
+    z = g.normal(size=d)  # the controller's history holds the applied actions and latents
+    np.testing.assert_allclose(c.history.observe(z), mirror.observe(z))
+    refused = c.act(g.normal(size=d), 0, 4, 0.0, "other")
+    assert refused.method == "zero" and "world model of model d2e1" in refused.reason
+    assert c.counters["latents_other_model"] == 1
+    with pytest.raises(ValueError, match="acts on states of 5"):
+        Controller(cem, k, 1.0, method="cem", world=world, policy=critic_of(5, k))
+    lagged = critic_of(RGPMeanModel(mean).state_dim, k)
+    lagged.record["lag"] = lag  # a D2E policy of this model: its critic is the terminal value
+    lagged.checkpoint_id = "d2e1"
+    valued = Controller(cem, k, 1.0, method="policy", world=world, policy=lagged)
+    assert valued.recurrent.model.value is lagged
+    valued.set_method("cem_ilqr")
+    assert valued.act(g.normal(size=d), 0, 0, 0.0, "d2e1").method == "cem_ilqr"

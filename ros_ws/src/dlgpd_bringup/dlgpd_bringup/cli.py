@@ -824,7 +824,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--policy; default: the planner's)",
     )
     ev.add_argument(
-        "--policy", default=None, help="method policy: the policy file (dlgpd train-policy)"
+        "--policy",
+        default=None,
+        help="method policy: the policy file (dlgpd train-policy); on a d2e model cem, ilqr "
+        "and cem_ilqr take its critic as the plans' terminal value",
     )
     ev.add_argument(
         "--ilqr-iterations",

@@ -542,11 +542,6 @@ def _preflight(
         raise SystemExit(f"dlgpd control: {exc}") from None
     if method == "policy" and not policy:
         raise SystemExit("dlgpd control: --method policy needs --policy FILE (train-policy)")
-    if record.get("family") == "d2e" and (method != "policy" or not policy):
-        raise SystemExit(
-            f"dlgpd control: {model} is a d2e model: the live graph runs it by --method policy "
-            "--policy FILE (dlgpd train-policy on it); no GP snapshot serves its recurrent GP"
-        )
     if policy:
         try:
             load_policy(policy, record["checkpoint_id"])
@@ -611,7 +606,7 @@ def control(args) -> int:
         args.model, [root / e for e in evidence], args.method, args.policy
     )
     task.variant(args.variant)
-    d2e = model_record.get("family") == "d2e"  # a lag-stacked policy, no gp_dynamics
+    d2e = model_record.get("family") == "d2e"  # the lag-stacked state, no gp_dynamics
     if d2e:
         given = [
             flag
@@ -652,11 +647,14 @@ def control(args) -> int:
             ("budget_quantile", args.budget_quantile),
             ("deadline", realtime_deadline(args, task)),
             ("policy_file", str(Path(args.policy).resolve()) if args.policy else None),
+            # a d2e model: cem, ilqr and cem_ilqr plan on its recurrent GP in the planner
+            ("world_model", str(Path(args.model).resolve()) if d2e else None),
         )
         if v is not None
     }
-    if args.candidates is not None:
+    if args.candidates is not None:  # as evaluate's: a tenth are elites, at most all kept
         planner["elites"] = max(1, args.candidates // 10)
+        planner["keep_elites"] = min(PlannerConfig.keep_elites, planner["elites"])
     spec = with_parameters(
         load_graph(graph_path(args.graph)),
         {
@@ -747,7 +745,19 @@ def control(args) -> int:
             print("control: labeller on the graph; its labels are recorded", flush=True)
         ev = client.evidence
         if d2e:
-            print("control: d2e policy on the lag-stacked state (no gp_dynamics)", flush=True)
+            method = planner_config.get("method", PlannerConfig.method)
+            print(
+                f"control: d2e model, method {method} on the lag-stacked state"
+                + (
+                    ""
+                    if method == "policy"
+                    else " (the planner plans on the recurrent GP's means, terminal value: "
+                    + ("the policy's critic" if args.policy else "none")
+                    + ")"
+                )
+                + " (no gp_dynamics)",
+                flush=True,
+            )
         else:
             print(
                 f"control: evidence {ev.evidence_id} in force ({ev.rollouts} rollouts, "

@@ -167,30 +167,36 @@ def run_evaluation_d2e(args: argparse.Namespace) -> int:
             f"evaluate: a d2e model plans with --method {' or '.join(D2E_METHODS)}, got {method}"
         )
     policy = None
-    if method == "policy":
-        if not args.policy:
-            raise SystemExit("evaluate: --method policy needs --policy FILE (dlgpd train-policy)")
+    if method == "policy" and not args.policy:
+        raise SystemExit("evaluate: --method policy needs --policy FILE (dlgpd train-policy)")
+    if args.policy:  # method policy acts with it; the planners take its critic as terminal value
         try:
             policy = load_policy(args.policy, record["checkpoint_id"])
         except PolicyError as exc:
             raise SystemExit(f"evaluate: {exc}") from None
-    elif args.policy:
-        raise SystemExit("evaluate: --policy is used by --method policy only")
     config = dataclasses.replace(
         cem_config(args), action_low=-task.action_bound, action_high=task.action_bound
     )
     budget = args.plan_budget or None
     iterations = args.ilqr_iterations or PlannerConfig.ilqr_iterations
     cem_size = f"CEM {config.candidates} x {config.iterations} h{config.horizon}"
+    value = (
+        f", terminal value: the critic of {args.policy} (policy {policy.policy_id}, weight "
+        f"gamma^H = {policy.gamma**config.horizon:.3f})"
+        if policy
+        else " (no terminal value: plans see their horizon only; --policy FILE adds one)"
+    )
     planning = {
-        "cem": f", {cem_size} on the RGP means",
-        "ilqr": f", iLQR h{config.horizon} ({iterations} iterations per step) on the RGP means",
-        "cem_ilqr": f", {cem_size} refined by iLQR ({iterations} iterations) on the RGP means",
+        "cem": f", {cem_size} on the RGP means" + value,
+        "ilqr": f", iLQR h{config.horizon} ({iterations} iterations per step) on the RGP means"
+        + value,
+        "cem_ilqr": f", {cem_size} refined by iLQR ({iterations} iterations) on the RGP means"
+        + value,
     }
     print(
         f"evaluate: d2e model {args.model} ({record['checkpoint_id']}), variant {args.variant}, "
         f"method {method}"
-        + (f" ({args.policy}, policy {policy.policy_id})" if policy else "")
+        + (f" ({args.policy}, policy {policy.policy_id})" if method == "policy" else "")
         + planning.get(method, "")
         + "; --evidence is not used (the RGP carries its own inducing points)",
         flush=True,
@@ -225,6 +231,10 @@ def run_evaluation_d2e(args: argparse.Namespace) -> int:
         "policy": None
         if policy is None
         else {"path": str(args.policy), "policy_id": policy.policy_id, "record": policy.record},
+        # the planners' terminal value: the policy's critic, weighted gamma^H
+        "terminal_value": None
+        if policy is None or method == "policy"
+        else {"critic_of": policy.policy_id, "weight": policy.gamma**config.horizon},
     }
     report(result, args.json)
     return 0

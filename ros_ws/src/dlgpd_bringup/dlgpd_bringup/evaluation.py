@@ -307,7 +307,8 @@ def run_d2e_trial(
     """One trial on a D2E world model (``gp_dynamics.d2e``): each frame's encoder mean joins the
     lag-stacked state (``LaggedState``), the actor (``method`` policy) or a planner on the
     RGP's closed-form means (``mean``, an ``RGPMean``; ``method`` cem, ilqr or cem_ilqr:
-    ``planner.methods.RGPPlanner``, ``plan_budget`` seconds per plan) picks the action.
+    ``planner.methods.RGPPlanner``, ``plan_budget`` seconds per plan; with a ``policy`` its
+    critic is the plans' terminal value) picks the action.
     ``on_step(image, state, action, reward)`` sees every step (the D2E loop records episodes
     with it)."""
     from gp_dynamics.d2e_control import LaggedState
@@ -320,7 +321,9 @@ def run_d2e_trial(
     history = LaggedState(model.latent_dim, model.action_dim, model.config.rgp.lag)
     planner = None
     if method != "policy":
-        planner = RGPPlanner(mean, cem_config, ilqr_iterations, model.action_dim, seed=seed)
+        planner = RGPPlanner(
+            mean, cem_config, ilqr_iterations, model.action_dim, seed=seed, value=policy
+        )
     trial = Trial(seed, task=task)
     try:
         for _ in range(steps):
