@@ -10,7 +10,8 @@
 
 - methods: ROS-free ms per plan of cem, ilqr and cem_ilqr (live settings, 50 rollouts).
 - live_methods: each planning method in the live graph at 20 Hz (latency, misses, frame ages),
-  planning ahead (the default), and cem_ilqr and ilqr without (--no-plan-ahead) as the yardstick.
+  planning ahead (the default), and cem_ilqr and ilqr without (--no-plan-ahead) as the yardstick;
+  then each method on the shipped D2E model (its policy; the planners on its recurrent GP).
 - play: `dlgpd bag play` arrival-time error p95 at rate 1 and the highest sustained image rate.
 
 - recipe_study (opt-in, hours): issue 15's training study, tools/recipe_study.sh over the fresh
@@ -469,9 +470,15 @@ def bench_live_methods(episodes: int = 3) -> dict:
     runs = [(m, [m]) for m in METHODS] + [
         (f"{m}_no_plan_ahead", [m, "--no-plan-ahead"]) for m in ("cem_ilqr", "ilqr")
     ]
+    # the shipped D2E model: its policy, and each planner on its recurrent GP in the planner
+    # node with the policy's critic as terminal value (no gp_dynamics, no plan ahead)
+    d2e = ["--model", "models/d2e_pendulum", "--policy", "models/d2e_pendulum/policy"]
+    runs += [(f"d2e_{m}", [m, *d2e]) for m in METHODS]
     for name, (method, *options) in runs:
         extra = ["--max-rollouts", "50", "--method", method, *options]
-        extra += ["--policy", str(policy)] if method == "policy" else []
+        extra += (
+            ["--policy", str(policy)] if method == "policy" and "--policy" not in options else []
+        )
         r = _control_run(tmp, name, extra, episodes, env)
         out[name] = {
             "latency_ms": r["latency_ms"],
@@ -491,7 +498,7 @@ def bench_live_methods(episodes: int = 3) -> dict:
     shutil.rmtree(tmp, ignore_errors=True)
     return out | {
         "target": "p95 <= 40 ms for every method, ilqr <= 15 ms, no missed deadlines; policy: "
-        "decision p95 <= 2 ms"
+        "decision p95 <= 2 ms (d2e_*: the shipped D2E model, the same targets)"
     }
 
 

@@ -276,7 +276,8 @@ class Controller:
             except Exception:
                 history.reset()  # the step is lost: the next latent starts the history again
                 raise
-            action, predicted = np.clip(planned[0], c.action_low, c.action_high), float("nan")
+            action = np.clip(planned[0], c.action_low, c.action_high)
+            predicted = self.recurrent.predicted_return
             self.counters["plans_cut_by_budget"] = (
                 self.recurrent.cem.budget_stops + self.recurrent.ilqr.budget_stops
             )

@@ -22,6 +22,7 @@ of a millisecond instead of a plan between frame and command. A deviation larger
 
 from __future__ import annotations
 
+import copy
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -284,9 +285,13 @@ class RGPPlanner:
     ) -> None:
         weight = 1.0 if value is None else value.gamma**cem.horizon
         self.mean, self.model = mean, RGPMeanModel(mean, value=value, value_weight=weight)
+        # CEM scores its candidates on a float32 copy of the means: 100 candidates x 10 steps
+        # cost 8.8 ms there and 13.9 ms in float64 (one thread), returns equal to ~1e-6
+        self.cem_mean = copy.deepcopy(mean).float()
         self.cem = CEM(cem, action_dim, seed)
         self.ilqr = ILQR(ilqr_beside(cem, ilqr_iterations), action_dim)
         self.cem_share = cem_share
+        self.predicted_return = float("nan")  # of the last plan
 
     def reset(self) -> None:
         """Forget the warm starts (an episode's start)."""
@@ -294,7 +299,8 @@ class RGPPlanner:
         self.ilqr.reset()
 
     def plan(self, method: str, state: np.ndarray, budget: float | None = None) -> np.ndarray:
-        """The plan ``H x K`` from ``state``; ``budget`` (s) bounds the optimisers."""
+        """The plan ``H x K`` from ``state``; ``budget`` (s) bounds the optimisers. Its
+        predicted return (the terminal value included) is kept as ``predicted_return``."""
         from gp_dynamics.d2e_control import rollout_objective
 
         if method not in self.METHODS:
@@ -304,6 +310,7 @@ class RGPPlanner:
         if method == "ilqr":
             result = self.ilqr.plan(self.model, x0, budget)
             self.cem.remember(torch.from_numpy(result.actions))
+            self.predicted_return = -result.cost
             return result.actions
         terminal = None
         if self.model.value is not None:
@@ -311,9 +318,13 @@ class RGPPlanner:
             def terminal(states: torch.Tensor) -> torch.Tensor:
                 return torch.from_numpy(-self.model.terminal_batch(states.double().numpy()))
 
-        objective = rollout_objective(self.mean, x0, terminal)
+        objective = rollout_objective(self.cem_mean, x0, terminal)
         share = self.cem_share if method == "cem_ilqr" else 1.0
         proposal = self.cem.plan(objective, None if budget is None else budget * share)
         if method == "cem":
+            self.predicted_return = float(proposal.predicted_return)
             return proposal.actions.double().numpy()
-        return refine(self.cem, self.ilqr, self.model, x0, objective, proposal, budget, started)[0]
+        actions, self.predicted_return = refine(
+            self.cem, self.ilqr, self.model, x0, objective, proposal, budget, started
+        )
+        return actions

@@ -183,6 +183,8 @@ def test_the_controller_plans_on_a_recurrent_world_model():
         assert decision.method == method and decision.planned.shape == (4, k)
         assert np.abs(decision.planned).max() <= 1.0
         np.testing.assert_allclose(decision.action, decision.planned[0])
+        assert decision.predicted_return == c.recurrent.predicted_return
+        assert np.isfinite(decision.predicted_return)
         mirror.acted(decision.action)
         assert c.history.state_dim == state.shape[0] == RGPMeanModel(mean).state_dim
     assert c.counters["plans"] == 4 and c.counters["plans_ilqr"] == 2
