@@ -379,6 +379,9 @@ def test_tiny_d2e_model_trains_learns_a_policy_and_runs_trials(
         assert (result["terminal_value"] is not None) == valued
         assert ("terminal value: the critic of" in trial.stdout) == valued
     assert result["terminal_value"]["critic_of"] == policy_record["policy_id"]
+    # the planners plan each next step ahead by default, as the live planner does
+    assert result["plan_ahead"] and result["episodes"][0]["plans_ahead"] >= 0
+    assert "planning each next step ahead" in trial.stdout
     assert result["terminal_value"]["weight"] == pytest.approx(
         policy_record["config"]["gamma"] ** 5
     )
@@ -393,8 +396,11 @@ def test_tiny_d2e_model_trains_learns_a_policy_and_runs_trials(
     assert selection["real_steps"] == 2 * 150 and selection["kept_seed"] in (0, 1)
     refused = dlgpd("evaluate", "--model", out, "--evidence", bag, "--reward-samples", "3")
     assert refused.returncode != 0 and "--reward-samples apply to DLGPD models" in refused.stderr
-    refused = dlgpd("evaluate", "--model", out, "--evidence", bag, "--plan-ahead")
-    assert refused.returncode != 0 and "--plan-ahead apply to DLGPD models" in refused.stderr
+    refused = dlgpd(
+        "evaluate", "--model", out, "--evidence", bag, "--plan-ahead", "--method", "policy",
+        "--policy", policy,
+    )  # fmt: skip
+    assert refused.returncode != 0 and "--plan-ahead plans with cem" in refused.stderr
     refused = dlgpd("judge", "--model", out, "--bags", bag)
     assert refused.returncode == 2 and "is a d2e model" in refused.stderr
     # Dream to Explore's loop: world model, actor-critic, one real episode, per iteration

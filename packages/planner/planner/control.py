@@ -89,6 +89,8 @@ class Controller:
             self.recurrent, self.history = recurrent_planner(
                 world, cem, ilqr.iterations, action_dim, seed, policy, self.history
             )
+            self.recurrent.deviations = self.planner.deviations  # one diagnostics series
+        self._lag_decided: tuple | None = None  # (method, state, action, episode, step)
         self.method = ""
         self.set_method(method)
         self.plan_budget = plan_budget or None
@@ -150,11 +152,12 @@ class Controller:
     ) -> Decision:
         """One decision; ``model_id`` is the encoder's checkpoint (checked when both are known);
         ``budget`` (seconds) replaces ``plan_budget`` for this plan (a deadline's remainder)."""
-        self._decided = None  # only a planned decision is prepared for (``prepare``)
+        self._decided = self._lag_decided = None  # only a planned decision is prepared for
         if not np.all(np.isfinite(latent)):
             self.counters["latents_nonfinite"] += 1
             if self.history is not None:
                 self.history.reset()  # a step is missing: the history starts again
+                self._ahead_for = None
             return self.zero("non-finite latent")
         if self.history is not None:
             return self._act_lagged(latent, episode, step, model_id, budget)
@@ -221,6 +224,14 @@ class Controller:
         (``plan_budget``), for the next ``act``. Call it after the decision's command is out;
         True if a plan was prepared."""
         decided, self._decided = self._decided, None
+        lagged, self._lag_decided = self._lag_decided, None
+        if self.plan_ahead and lagged is not None:  # on a recurrent world model
+            method, state, action, episode, step = lagged
+            with torch.no_grad():
+                if not self.recurrent.prepare(method, state, action, self.plan_budget):
+                    return False
+            self._ahead_for = (episode, step + 1)
+            return True
         if not self.plan_ahead or decided is None:
             return False
         snapshot, method, latent, action, episode, step = decided
@@ -249,10 +260,12 @@ class Controller:
             counter = "latents_other_policy" if owner[0] == "policy" else "latents_other_model"
             self.counters[counter] += 1
             history.reset()
+            self._ahead_for = None
             return self.zero(f"latent from model {model_id}, {owner[0]} of model {owner[1]}")
         if latent.shape[0] != history.latent_dim:
             self.counters["latents_wrong_size"] += 1
             history.reset()
+            self._ahead_for = None
             return self.zero(
                 f"latent of size {latent.shape[0]}, {owner[0]} expects {history.latent_dim}"
             )
@@ -268,11 +281,19 @@ class Controller:
             action = np.clip(policy.act(state), c.action_low, c.action_high)
             planned, predicted = action[None], policy.value(state)
         else:
+            planned = None
             try:
-                with torch.no_grad():
-                    planned = self.recurrent.plan(
-                        method, state, self.plan_budget if budget is None else budget
-                    )
+                if self._ahead_for == (episode, step):  # prepared for this very step
+                    planned = self.recurrent.from_prepared(method, state, self.ahead_radius)
+                    self.counters[
+                        "plans_ahead" if planned is not None else "plans_ahead_refused"
+                    ] += 1
+                self._ahead_for, self.recurrent.prepared = None, None  # never a stale one
+                if planned is None:
+                    with torch.no_grad():
+                        planned = self.recurrent.plan(
+                            method, state, self.plan_budget if budget is None else budget
+                        )
             except Exception:
                 history.reset()  # the step is lost: the next latent starts the history again
                 raise
@@ -281,6 +302,7 @@ class Controller:
             self.counters["plans_cut_by_budget"] = (
                 self.recurrent.cem.budget_stops + self.recurrent.ilqr.budget_stops
             )
+            self._lag_decided = (method, state, action, episode, step)
         history.acted(action)
         self.counters["plans"] += 1
         self.counters[f"plans_{method}"] += 1

@@ -292,11 +292,55 @@ class RGPPlanner:
         self.ilqr = ILQR(ilqr_beside(cem, ilqr_iterations), action_dim)
         self.cem_share = cem_share
         self.predicted_return = float("nan")  # of the last plan
+        # plan_ahead: (method, predicted state, plan, first action's gain, predicted return)
+        self.prepared: tuple | None = None
+        self.deviations: deque[float] = deque(maxlen=10_000)  # |state - prediction| offered
 
     def reset(self) -> None:
-        """Forget the warm starts (an episode's start)."""
+        """Forget the warm starts and any plan made ahead (an episode's start)."""
         self.cem.reset()
         self.ilqr.reset()
+        self.prepared = None
+
+    def prepare(
+        self, method: str, state: np.ndarray, action: np.ndarray, budget: float | None = None
+    ) -> bool:
+        """Plan ahead, as ``MethodPlanner.prepare``: from the predicted next lag-stacked state
+        (the RGP means' step from ``state`` with the ``action`` sent), then the first action's
+        feedback gain on the means (the critic's terminal cost included). True if kept."""
+        self.prepared = None
+        predicted = self.model.step(
+            np.asarray(state, dtype=np.float64), np.asarray(action, dtype=np.float64)
+        )[0]
+        actions = self.plan(method, predicted, budget)
+        gain = self.ilqr.feedback(self.model, predicted, actions)
+        if gain is None:  # the plan's Q_uu is not positive definite: no linear policy
+            return False
+        self.prepared = (method, predicted, actions, gain, self.predicted_return)
+        return True
+
+    def from_prepared(self, method: str, state: np.ndarray, radius: float) -> np.ndarray | None:
+        """The plan made ahead for this step, its first action corrected by its gain for the
+        observed ``state`` (the step along the correction chosen as ``MethodPlanner``'s), or
+        None: none prepared for ``method``, or the state more than ``radius`` from the
+        prediction (only the newest latent can differ: the older ones and the actions are the
+        observed ones). Used at most once."""
+        ready, self.prepared = self.prepared, None
+        if ready is None or ready[0] != method:
+            return None
+        prepared_method, predicted, actions, gain, predicted_return = ready
+        state = np.asarray(state, dtype=np.float64)
+        deviation = state - predicted
+        distance = float(np.linalg.norm(deviation))
+        self.deviations.append(distance)
+        if not np.isfinite(distance) or distance > radius:
+            return None
+        actions = actions.copy()
+        actions[0] = self.ilqr.best_first_step(
+            self.model, state, actions, gain @ deviation, AHEAD_STEPS
+        )
+        self.predicted_return = predicted_return
+        return actions
 
     def plan(self, method: str, state: np.ndarray, budget: float | None = None) -> np.ndarray:
         """The plan ``H x K`` from ``state``; ``budget`` (s) bounds the optimisers. Its

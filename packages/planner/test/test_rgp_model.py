@@ -202,3 +202,62 @@ def test_the_controller_plans_on_a_recurrent_world_model():
     assert valued.recurrent.model.value is lagged
     valued.set_method("cem_ilqr")
     assert valued.act(g.normal(size=d), 0, 0, 0.0, "d2e1").method == "cem_ilqr"
+
+
+def test_plans_made_ahead_on_the_rgp():
+    """``RGPPlanner.prepare`` plans from the predicted next state; ``from_prepared`` gives that
+    plan for the predicted state itself, corrects its first action within the box for a nearby
+    one, and refuses another method or a state beyond the radius. In the controller the next
+    step's decision comes from it and is counted."""
+    from planner.control import Controller, RecurrentWorld
+
+    d, k, lag = 3, 2, 2
+    mean = random_rgp(d, k, lag, seed=5)
+    cem = CEMConfig(
+        candidates=20,
+        iterations=2,
+        elites=4,
+        keep_elites=2,
+        horizon=4,
+        action_low=-1.0,
+        action_high=1.0,
+    )
+    s = RGPMeanModel(mean).state_dim
+    policy = critic_of(s, k)
+    planner = RGPPlanner(mean, cem, 2, k, seed=0, value=policy)
+    rng = np.random.default_rng(4)
+    state, action = rng.normal(size=s), np.array([0.3, -0.2])
+    assert planner.prepare("cem_ilqr", state, action)
+    method, predicted, actions, gain, _ = planner.prepared
+    np.testing.assert_allclose(predicted, planner.model.step(state, action)[0])
+    assert gain.shape == (k, s)
+    np.testing.assert_allclose(planner.from_prepared("cem_ilqr", predicted, 1.0), actions)
+    assert planner.from_prepared("cem_ilqr", predicted, 1.0) is None  # used at most once
+    planner.prepare("cem_ilqr", state, action)
+    assert planner.from_prepared("ilqr", predicted, 1.0) is None  # made for another method
+    planner.prepare("cem_ilqr", state, action)
+    actions = planner.prepared[2]  # each prepare plans again (warm-started)
+    near = predicted.copy()
+    near[:d] += 0.05  # only the newest latent can differ from the prediction
+    corrected = planner.from_prepared("cem_ilqr", near, 1.0)
+    np.testing.assert_allclose(corrected[1:], actions[1:])
+    assert np.abs(corrected).max() <= 1.0
+    planner.prepare("cem_ilqr", state, action)
+    far = predicted.copy()
+    far[:d] += 2.0
+    assert planner.from_prepared("cem_ilqr", far, 1.0) is None
+    lagged = critic_of(s, k)
+    lagged.record["lag"] = lag
+    c = Controller(
+        cem, k, 1.0, method="cem_ilqr", policy=lagged, world=RecurrentWorld(mean),
+        plan_ahead=True,
+    )  # fmt: skip
+    z = rng.normal(size=d)
+    c.act(z, 0, 0, 0.0)
+    assert c.prepare()
+    c.act(z + 0.01, 0, 1, 0.0)
+    assert c.counters["plans_ahead"] == 1
+    assert c.prepare()
+    c.act(z + 5.0, 0, 2, 0.0)  # far from its prediction: planned from itself
+    assert c.counters["plans_ahead_refused"] == 1 and c.counters["plans"] == 3
+    assert len(c.planner.deviations) == 2  # the node's diagnostics read this series

@@ -153,8 +153,6 @@ def run_evaluation_d2e(args: argparse.Namespace) -> int:
             "terminal_weight": None,
             "coast_steps": None,
             "inducing_points": None,
-            "plan_ahead": None,
-            "ahead_radius": None,
         },
         "evaluate",
     )
@@ -178,6 +176,12 @@ def run_evaluation_d2e(args: argparse.Namespace) -> int:
         cem_config(args), action_low=-task.action_bound, action_high=task.action_bound
     )
     budget = args.plan_budget or None
+    if args.plan_ahead and method == "policy":
+        raise SystemExit("evaluate: --plan-ahead plans with cem, ilqr or cem_ilqr, not policy")
+    ahead = method != "policy" and (
+        PlannerConfig.plan_ahead if args.plan_ahead is None else args.plan_ahead
+    )
+    radius = PlannerConfig.ahead_radius if args.ahead_radius is None else args.ahead_radius
     iterations = args.ilqr_iterations or PlannerConfig.ilqr_iterations
     cem_size = f"CEM {config.candidates} x {config.iterations} h{config.horizon}"
     value = (
@@ -198,6 +202,7 @@ def run_evaluation_d2e(args: argparse.Namespace) -> int:
         f"method {method}"
         + (f" ({args.policy}, policy {policy.policy_id})" if method == "policy" else "")
         + planning.get(method, "")
+        + (", planning each next step ahead" if ahead else "")
         + "; --evidence is not used (the RGP carries its own inducing points)",
         flush=True,
     )
@@ -216,6 +221,8 @@ def run_evaluation_d2e(args: argparse.Namespace) -> int:
             policy=policy,
             plan_budget=budget,
             ilqr_iterations=iterations,
+            plan_ahead=args.plan_ahead,
+            ahead_radius=radius,
         ),
     )
     result = summary(trials) | {
@@ -228,6 +235,7 @@ def run_evaluation_d2e(args: argparse.Namespace) -> int:
         "cem": dataclasses.asdict(config) if method != "policy" else None,
         "ilqr_iterations": iterations if "ilqr" in method else None,
         "plan_budget": budget,
+        "plan_ahead": ahead,
         "policy": None
         if policy is None
         else {"path": str(args.policy), "policy_id": policy.policy_id, "record": policy.record},

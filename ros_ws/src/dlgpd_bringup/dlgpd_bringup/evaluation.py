@@ -303,14 +303,18 @@ def run_d2e_trial(
     plan_budget: float | None = None,
     on_step: Callable[[np.ndarray, np.ndarray, np.ndarray, float], None] | None = None,
     ilqr_iterations: int = PlannerConfig.ilqr_iterations,
+    plan_ahead: bool | None = None,
+    ahead_radius: float = PlannerConfig.ahead_radius,
 ) -> Trial:
     """One trial on a D2E world model (``gp_dynamics.d2e``): each frame's encoder mean joins the
     lag-stacked state (``LaggedState``), the actor (``method`` policy) or a planner on the
     RGP's closed-form means (``mean``, an ``RGPMean``; ``method`` cem, ilqr or cem_ilqr:
     ``planner.methods.RGPPlanner``, ``plan_budget`` seconds per plan; with a ``policy`` its
-    critic is the plans' terminal value) picks the action.
-    ``on_step(image, state, action, reward)`` sees every step (the D2E loop records episodes
-    with it)."""
+    critic is the plans' terminal value) picks the action. The planners plan each next step
+    ahead after its action (``RGPPlanner.prepare``), as the live planner does with
+    ``plan_ahead`` (None: the planner's default); ``plan_ms`` counts both plans of a step,
+    ``decide_ms`` the frame-to-action part. ``on_step(image, state, action, reward)`` sees every
+    step (the D2E loop records episodes with it)."""
     from gp_dynamics.d2e_control import LaggedState
 
     if method not in D2E_METHODS:
@@ -324,6 +328,9 @@ def run_d2e_trial(
         planner = RGPPlanner(
             mean, cem_config, ilqr_iterations, model.action_dim, seed=seed, value=policy
         )
+    ahead = planner is not None and (
+        PlannerConfig.plan_ahead if plan_ahead is None else plan_ahead
+    )
     trial = Trial(seed, task=task)
     try:
         for _ in range(steps):
@@ -338,9 +345,21 @@ def run_d2e_trial(
                 action = policy.act(state)
             else:
                 with torch.no_grad():
-                    action = planner.plan(method, state, plan_budget)[0]
-            trial.plan_ms.append((time.perf_counter() - started) * 1e3)
+                    actions = planner.from_prepared(method, state, ahead_radius)
+                    trial.plans_ahead += int(actions is not None)
+                    if actions is None:
+                        actions = planner.plan(method, state, plan_budget)
+                action = actions[0]
+            decide_ms = (time.perf_counter() - started) * 1e3
+            trial.decide_ms.append(decide_ms)
             action, _ = sanitize_action(np.asarray(action, dtype=float).reshape(-1), env.task)
+            ahead_ms = 0.0
+            if ahead:
+                started = time.perf_counter()
+                with torch.no_grad():
+                    planner.prepare(method, state, action, plan_budget)
+                ahead_ms = (time.perf_counter() - started) * 1e3
+            trial.plan_ms.append(decide_ms + ahead_ms)
             history.acted(action)
             reward = env.step(action).reward
             trial.rewards.append(reward)
