@@ -366,7 +366,8 @@ def test_tiny_d2e_model_trains_learns_a_policy_and_runs_trials(
         ("cem", ["--candidates", "20", "--iterations", "2", "--horizon", "5"]),
         ("ilqr", ["--horizon", "5"]),
         ("cem_ilqr", ["--candidates", "20", "--iterations", "2", "--horizon", "5"]),
-        ("ilqr", ["--horizon", "5", "--policy", policy]),  # the critic as terminal value
+        # the critic as terminal value, planning each next step ahead
+        ("ilqr", ["--horizon", "5", "--policy", policy, "--plan-ahead"]),
     ):
         trial = dlgpd(
             "evaluate", "--model", out, "--method", method, *extra, *short, tmp_path / method
@@ -376,10 +377,11 @@ def test_tiny_d2e_model_trains_learns_a_policy_and_runs_trials(
         assert result["family"] == "d2e" and result["method"] == method
         assert len(result["episodes"]) == 1 and len(result["episodes"][0]["rewards"]) == 6
         valued = method != "policy" and "--policy" in extra
+        assert result["plan_ahead"] == ("--plan-ahead" in extra)  # off unless asked for
         assert (result["terminal_value"] is not None) == valued
         assert ("terminal value: the critic of" in trial.stdout) == valued
     assert result["terminal_value"]["critic_of"] == policy_record["policy_id"]
-    # the planners plan each next step ahead by default, as the live planner does
+    # asked for, the planners plan each next step ahead (a d2e model's default: not)
     assert result["plan_ahead"] and result["episodes"][0]["plans_ahead"] >= 0
     assert "planning each next step ahead" in trial.stdout
     assert result["terminal_value"]["weight"] == pytest.approx(
@@ -500,7 +502,9 @@ def test_tiny_d2e_model_trains_learns_a_policy_and_runs_trials(
     assert live.returncode == 0, live.stdout[-2000:] + live.stderr[-2000:]
     assert "method cem_ilqr on the lag-stacked state" in live.stdout
     assert "terminal value: the policy's critic" in live.stdout
-    (episode,) = json.loads(run.read_text())["episodes"]
+    mpc = json.loads(run.read_text())
+    assert mpc["planner"]["plan_ahead"] is False  # a d2e model's default (ahead_default)
+    (episode,) = mpc["episodes"]
     assert len(episode["rewards"]) == 10 and episode["zero_plans"] == 0
     methods = [
         store.deserialize_cdr(m.data, m.msgtype).method

@@ -211,7 +211,8 @@ DESCRIPTIONS = {
     "NAME.safetensors + NAME.json) for method policy; '' = none",
     "world_model": "cem: a d2e model folder (dlgpd train --config d2e): methods cem, ilqr and "
     "cem_ilqr plan on its recurrent GP's means from the lag-stacked state, with policy_file's "
-    "critic as terminal value when one is set; no gp_dynamics is needed; '' = none",
+    "critic as terminal value when one is set; no gp_dynamics is needed (dlgpd control turns "
+    "plan_ahead off for a world model unless asked: live it cost swing-ups); '' = none",
 }
 
 

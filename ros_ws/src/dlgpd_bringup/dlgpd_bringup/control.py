@@ -597,6 +597,16 @@ def realtime_deadline(args, task: Task) -> float | None:
     return max(0.0, task.dt / SimConfig.realtime_factor - DEADLINE_MARGIN)
 
 
+def ahead_default(requested: bool | None, d2e: bool) -> bool | None:
+    """``plan_ahead`` for a run: as requested; on a d2e model off unless requested (None: the
+    planner's default). Live on `models/d2e_pendulum` planning ahead cut the latency p95 from
+    34 to 8 ms but solved 6/9 where planning between frame and command solved 9/9 (README,
+    "The D2E world model")."""
+    if requested is None and d2e:
+        return False
+    return requested
+
+
 def control(args) -> int:
     """`dlgpd control`: the whole graph, K trials, recorded."""
     prepare_environment(args.domain_id)
@@ -641,7 +651,7 @@ def control(args) -> int:
             ("coast_steps", args.coast_steps),
             ("value_along", getattr(args, "value_along", None)),
             ("value_support", getattr(args, "value_support", None)),
-            ("plan_ahead", getattr(args, "plan_ahead", None)),
+            ("plan_ahead", ahead_default(getattr(args, "plan_ahead", None), d2e)),
             ("ahead_radius", getattr(args, "ahead_radius", None)),
             ("plan_budget", getattr(args, "plan_budget", None)),
             ("budget_quantile", args.budget_quantile),

@@ -138,6 +138,7 @@ def run_train_policy_d2e(args: argparse.Namespace) -> int:
 
 
 def run_evaluation_d2e(args: argparse.Namespace) -> int:
+    from dlgpd_bringup.control import ahead_default
     from dlgpd_bringup.evaluate_cmd import cem_config
     from dlgpd_bringup.evaluation import D2E_METHODS, report, run_d2e_trial, summary, trial_series
     from planner.actor import PolicyError, load_policy
@@ -178,9 +179,7 @@ def run_evaluation_d2e(args: argparse.Namespace) -> int:
     budget = args.plan_budget or None
     if args.plan_ahead and method == "policy":
         raise SystemExit("evaluate: --plan-ahead plans with cem, ilqr or cem_ilqr, not policy")
-    ahead = method != "policy" and (
-        PlannerConfig.plan_ahead if args.plan_ahead is None else args.plan_ahead
-    )
+    ahead = method != "policy" and bool(ahead_default(args.plan_ahead, d2e=True))
     radius = PlannerConfig.ahead_radius if args.ahead_radius is None else args.ahead_radius
     iterations = args.ilqr_iterations or PlannerConfig.ilqr_iterations
     cem_size = f"CEM {config.candidates} x {config.iterations} h{config.horizon}"

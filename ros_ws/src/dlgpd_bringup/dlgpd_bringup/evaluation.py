@@ -310,9 +310,9 @@ def run_d2e_trial(
     lag-stacked state (``LaggedState``), the actor (``method`` policy) or a planner on the
     RGP's closed-form means (``mean``, an ``RGPMean``; ``method`` cem, ilqr or cem_ilqr:
     ``planner.methods.RGPPlanner``, ``plan_budget`` seconds per plan; with a ``policy`` its
-    critic is the plans' terminal value) picks the action. The planners plan each next step
-    ahead after its action (``RGPPlanner.prepare``), as the live planner does with
-    ``plan_ahead`` (None: the planner's default); ``plan_ms`` counts both plans of a step,
+    critic is the plans' terminal value) picks the action. With ``plan_ahead`` the planners
+    plan each next step ahead after its action (``RGPPlanner.prepare``), as the live planner
+    does (None: the planner's default); ``plan_ms`` counts both plans of a step,
     ``decide_ms`` the frame-to-action part. ``on_step(image, state, action, reward)`` sees every
     step (the D2E loop records episodes with it)."""
     from gp_dynamics.d2e_control import LaggedState
