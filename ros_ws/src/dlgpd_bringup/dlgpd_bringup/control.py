@@ -600,8 +600,8 @@ def realtime_deadline(args, task: Task) -> float | None:
 def ahead_default(requested: bool | None, d2e: bool) -> bool | None:
     """``plan_ahead`` for a run: as requested; on a d2e model off unless requested (None: the
     planner's default). Live on `models/d2e_pendulum` planning ahead cut the latency p95 from
-    34 to 8 ms but solved 6/9 where planning between frame and command solved 9/9 (README,
-    "The D2E world model")."""
+    34 to 8 ms, but cem_ilqr solved 9 of 12 swing-ups where planning between frame and command
+    solved 30 of 30 (README, "The D2E world model")."""
     if requested is None and d2e:
         return False
     return requested
