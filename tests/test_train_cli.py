@@ -378,6 +378,8 @@ def test_tiny_d2e_model_trains_learns_a_policy_and_runs_trials(
         assert len(result["episodes"]) == 1 and len(result["episodes"][0]["rewards"]) == 6
         valued = method != "policy" and "--policy" in extra
         assert result["plan_ahead"] == ("--plan-ahead" in extra)  # off unless asked for
+        if "--plan-ahead" not in extra:  # and the trials did as recorded
+            assert result["episodes"][0]["plans_ahead"] == 0
         assert (result["terminal_value"] is not None) == valued
         assert ("terminal value: the critic of" in trial.stdout) == valued
     assert result["terminal_value"]["critic_of"] == policy_record["policy_id"]

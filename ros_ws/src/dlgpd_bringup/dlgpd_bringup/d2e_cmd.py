@@ -220,7 +220,7 @@ def run_evaluation_d2e(args: argparse.Namespace) -> int:
             policy=policy,
             plan_budget=budget,
             ilqr_iterations=iterations,
-            plan_ahead=args.plan_ahead,
+            plan_ahead=ahead,
             ahead_radius=radius,
         ),
     )

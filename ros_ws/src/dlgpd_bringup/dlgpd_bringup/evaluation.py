@@ -144,7 +144,7 @@ def run_trial(
     policy: PolicyRuntime | None = None,
     value_along: float = PlannerConfig.value_along,
     value_support: float = PlannerConfig.value_support,
-    plan_ahead: bool | None = None,
+    plan_ahead: bool = False,
     ahead_radius: float = PlannerConfig.ahead_radius,
 ) -> Trial:
     """One trial of ``task`` from its evaluation start (``swingup``; the pendulum's: theta = pi
@@ -303,7 +303,7 @@ def run_d2e_trial(
     plan_budget: float | None = None,
     on_step: Callable[[np.ndarray, np.ndarray, np.ndarray, float], None] | None = None,
     ilqr_iterations: int = PlannerConfig.ilqr_iterations,
-    plan_ahead: bool | None = None,
+    plan_ahead: bool = False,
     ahead_radius: float = PlannerConfig.ahead_radius,
 ) -> Trial:
     """One trial on a D2E world model (``gp_dynamics.d2e``): each frame's encoder mean joins the
@@ -312,7 +312,8 @@ def run_d2e_trial(
     ``planner.methods.RGPPlanner``, ``plan_budget`` seconds per plan; with a ``policy`` its
     critic is the plans' terminal value) picks the action. With ``plan_ahead`` the planners
     plan each next step ahead after its action (``RGPPlanner.prepare``), as the live planner
-    does (None: the planner's default); ``plan_ms`` counts both plans of a step,
+    does with it (a d2e model's default is off: ``control.ahead_default``); ``plan_ms`` counts
+    both plans of a step,
     ``decide_ms`` the frame-to-action part. ``on_step(image, state, action, reward)`` sees every
     step (the D2E loop records episodes with it)."""
     from gp_dynamics.d2e_control import LaggedState
@@ -328,9 +329,7 @@ def run_d2e_trial(
         planner = RGPPlanner(
             mean, cem_config, ilqr_iterations, model.action_dim, seed=seed, value=policy
         )
-    ahead = planner is not None and (
-        PlannerConfig.plan_ahead if plan_ahead is None else plan_ahead
-    )
+    ahead = planner is not None and plan_ahead
     trial = Trial(seed, task=task)
     try:
         for _ in range(steps):
