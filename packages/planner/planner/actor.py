@@ -334,11 +334,12 @@ class PolicyRuntime:
 
     @staticmethod
     def _run(layers, z: np.ndarray) -> np.ndarray:
+        """The MLP of ``layers`` at one state ``D`` or a batch ``N x D``."""
         h = z
         for i, (w, b) in enumerate(layers):
-            h = w @ h + b
+            h = h @ w.T + b
             if i < len(layers) - 1:
-                h = np.where(h > 0, h, np.expm1(np.minimum(h, 0.0)))  # ELU
+                h = _elu(h)
         return h
 
     def act(self, z: np.ndarray) -> np.ndarray:
@@ -350,12 +351,7 @@ class PolicyRuntime:
 
     def values(self, z: np.ndarray) -> np.ndarray:
         """The critic's values ``N`` of states ``N x D``."""
-        h = np.asarray(z, dtype=np.float64)
-        for i, (w, b) in enumerate(self._critic):
-            h = h @ w.T + b
-            if i < len(self._critic) - 1:
-                h = np.where(h > 0, h, np.expm1(np.minimum(h, 0.0)))
-        return h[:, 0] * self._scale
+        return self._run(self._critic, np.asarray(z, dtype=np.float64))[:, 0] * self._scale
 
     def value_expansion(self, z: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         """The critic's value, gradient ``D`` and Hessian ``D x D`` at ``z``, in closed form.
@@ -367,9 +363,9 @@ class PolicyRuntime:
         (w1, b1), (w2, b2), (w3, b3) = self._critic
         x = np.asarray(z, dtype=np.float64)
         a1 = w1 @ x + b1
-        e1, d1 = np.where(a1 > 0, a1, np.expm1(np.minimum(a1, 0.0))), np.exp(np.minimum(a1, 0))
+        e1, d1 = _elu(a1), np.exp(np.minimum(a1, 0))
         a2 = w2 @ e1 + b2
-        e2, d2 = np.where(a2 > 0, a2, np.expm1(np.minimum(a2, 0.0))), np.exp(np.minimum(a2, 0))
+        e2, d2 = _elu(a2), np.exp(np.minimum(a2, 0))
         c1, c2 = np.where(a1 > 0, 0.0, d1), np.where(a2 > 0, 0.0, d2)  # e'' of each layer
         out = w3[0] * self._scale  # d V / d e(a2)
         g1 = w2.T @ (d2 * out)  # d V / d e(a1)
@@ -378,6 +374,10 @@ class PolicyRuntime:
         hessian = (w1.T * (c1 * g1)) @ w1 + (m.T * (c2 * out)) @ m
         value = float((w3 @ e2 + b3)[0] * self._scale)
         return value, j1.T @ g1, 0.5 * (hessian + hessian.T)
+
+
+def _elu(a: np.ndarray) -> np.ndarray:
+    return np.where(a > 0, a, np.expm1(np.minimum(a, 0.0)))
 
 
 def _read_policy(path: str | Path, checkpoint_id: str | None) -> tuple[Path, dict, dict]:

@@ -148,20 +148,18 @@ class MethodPlanner:
         ready, self.prepared = self.prepared, None
         if ready is None or ready.fused is not fused or ready.method != method:
             return None
-        latent = np.asarray(latent, dtype=np.float64)
-        deviation = latent - ready.state
-        distance = float(np.linalg.norm(deviation))
-        self.deviations.append(distance)
-        if not np.isfinite(distance) or distance > radius:
-            return None
-        # the prepared first action plus a step along its feedback correction: near the top the
-        # gains reach tens to hundreds (a latent 0.03 off then asks for more than the whole
-        # torque range), so the step of AHEAD_STEPS is chosen by the cost of the prepared plan
-        # from the latent under the GP means (one batched pass, like iLQR's line search)
-        actions = ready.plan.actions.copy()
-        actions[0] = self.ilqr.best_first_step(
-            ready.model, latent, actions, ready.gain @ deviation, AHEAD_STEPS
+        actions = corrected_plan(
+            self.ilqr,
+            ready.model,
+            ready.state,
+            ready.plan.actions,
+            ready.gain,
+            latent,
+            radius,
+            self.deviations,
         )
+        if actions is None:
+            return None
         return Plan(actions, ready.plan.predicted_return, method, ready.plan.value_dropped)
 
     def _model(self, fused: FusedMean) -> MeanModel:
@@ -234,6 +232,28 @@ class MethodPlanner:
         return Plan(actions, predicted, method, dropped)
 
 
+def corrected_plan(
+    ilqr: ILQR, model, predicted, actions, gain, state, radius: float, deviations: deque
+) -> np.ndarray | None:
+    """A plan made ahead from the ``predicted`` state, for the observed ``state``: ``actions``
+    with the first one moved along its feedback correction ``gain @ (state - predicted)``, or
+    None when ``state`` lies more than ``radius`` (Euclidean) from the prediction. The distance
+    joins ``deviations`` either way.
+
+    Near the top the gains reach tens to hundreds (a latent 0.03 off then asks for more than the
+    whole torque range), so the step of AHEAD_STEPS is chosen by the cost of the plan from
+    ``state`` under ``model`` (one batched pass, like iLQR's line search)."""
+    state = np.asarray(state, dtype=np.float64)
+    deviation = state - predicted
+    distance = float(np.linalg.norm(deviation))
+    deviations.append(distance)
+    if not np.isfinite(distance) or distance > radius:
+        return None
+    actions = actions.copy()
+    actions[0] = ilqr.best_first_step(model, state, actions, gain @ deviation, AHEAD_STEPS)
+    return actions
+
+
 def ilqr_beside(cem: CEMConfig, iterations: int = ILQRConfig.iterations) -> ILQRConfig:
     """iLQR's settings for planning beside ``cem``: its horizon and action box, ``iterations``
     per plan."""
@@ -284,7 +304,7 @@ class RGPPlanner:
         value: PolicyRuntime | None = None,
     ) -> None:
         weight = 1.0 if value is None else value.gamma**cem.horizon
-        self.mean, self.model = mean, RGPMeanModel(mean, value=value, value_weight=weight)
+        self.model = RGPMeanModel(mean, value=value, value_weight=weight)
         # CEM scores its candidates on a float32 copy of the means: 100 candidates x 10 steps
         # cost 8.8 ms there and 13.9 ms in float64 (one thread), returns equal to ~1e-6
         self.cem_mean = copy.deepcopy(mean).float()
@@ -328,18 +348,12 @@ class RGPPlanner:
         ready, self.prepared = self.prepared, None
         if ready is None or ready[0] != method:
             return None
-        prepared_method, predicted, actions, gain, predicted_return = ready
-        state = np.asarray(state, dtype=np.float64)
-        deviation = state - predicted
-        distance = float(np.linalg.norm(deviation))
-        self.deviations.append(distance)
-        if not np.isfinite(distance) or distance > radius:
-            return None
-        actions = actions.copy()
-        actions[0] = self.ilqr.best_first_step(
-            self.model, state, actions, gain @ deviation, AHEAD_STEPS
+        _, predicted, actions, gain, predicted_return = ready
+        actions = corrected_plan(
+            self.ilqr, self.model, predicted, actions, gain, state, radius, self.deviations
         )
-        self.predicted_return = predicted_return
+        if actions is not None:
+            self.predicted_return = predicted_return
         return actions
 
     def plan(self, method: str, state: np.ndarray, budget: float | None = None) -> np.ndarray:

@@ -90,6 +90,19 @@ def test_a_model_of_another_size_is_refused():
         RGPMeanModel(mean)
 
 
+def small_cem(horizon: int = 4, candidates: int = 20, iterations: int = 2) -> CEMConfig:
+    """A small CEM in the box [-1, 1] (4 elites, 2 kept)."""
+    return CEMConfig(
+        candidates=candidates,
+        iterations=iterations,
+        elites=4,
+        keep_elites=2,
+        horizon=horizon,
+        action_low=-1.0,
+        action_high=1.0,
+    )
+
+
 def critic_of(state_dim: int, k: int, seed: int = 6) -> PolicyRuntime:
     """A policy on the lag-stacked state with a random critic (its terminal value)."""
     torch.manual_seed(seed)
@@ -107,15 +120,7 @@ def test_the_critic_is_the_terminal_cost_of_ilqr_and_cem():
     s = RGPMeanModel(mean).state_dim
     policy = critic_of(s, 2)
     horizon = 6
-    cem = CEMConfig(
-        candidates=40,
-        iterations=3,
-        elites=4,
-        keep_elites=2,
-        horizon=horizon,
-        action_low=-1.0,
-        action_high=1.0,
-    )
+    cem = small_cem(horizon, candidates=40, iterations=3)
     planner = RGPPlanner(mean, cem, 2, 2, seed=0, value=policy)
     model, weight = planner.model, policy.gamma**horizon
     assert model.value_weight == pytest.approx(weight)
@@ -162,15 +167,7 @@ def test_the_controller_plans_on_a_recurrent_world_model():
     d, k, lag = 3, 2, 2
     mean = random_rgp(d, k, lag, seed=5)
     world = RecurrentWorld(mean, "d2e1")
-    cem = CEMConfig(
-        candidates=20,
-        iterations=2,
-        elites=4,
-        keep_elites=2,
-        horizon=4,
-        action_low=-1.0,
-        action_high=1.0,
-    )
+    cem = small_cem()
     c = Controller(cem, k, dynamics_timeout=1.0, method="cem", world=world)
     with pytest.raises(ValueError, match="needs a policy"):
         c.set_method("policy")
@@ -213,15 +210,7 @@ def test_plans_made_ahead_on_the_rgp():
 
     d, k, lag = 3, 2, 2
     mean = random_rgp(d, k, lag, seed=5)
-    cem = CEMConfig(
-        candidates=20,
-        iterations=2,
-        elites=4,
-        keep_elites=2,
-        horizon=4,
-        action_low=-1.0,
-        action_high=1.0,
-    )
+    cem = small_cem()
     s = RGPMeanModel(mean).state_dim
     policy = critic_of(s, k)
     planner = RGPPlanner(mean, cem, 2, k, seed=0, value=policy)
