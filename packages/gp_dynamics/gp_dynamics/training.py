@@ -125,6 +125,11 @@ class TrainConfig:
     ``multistep_weight``: weight of the held-out open-loop term (``multistep_loss``): the
     transition GP conditioned on half of the batch's episodes predicts the other half
     ``multistep_horizon`` steps ahead (0: off, the paper's one-step objective alone).
+    ``predict_weight``: weight of decoding those open-loop predictions (``predicted_frames``):
+    each predicted latent is decoded and scored against the observation it predicts, by the
+    reconstruction's BCE per observation, averaged over the horizons (0: off). The latent-space
+    term can be lowered by a latent that drops what is hard to predict (a velocity); this one is
+    lowered only by a latent from which the future frames follow.
     ``candidates``: train that many initialisations for ``candidate_epochs`` epochs each and
     continue the best (see ``train``). ``candidate_score``: how the best is chosen, ``verdict``
     (the held-out open-loop verdict margin) or ``loss`` (the training objective of the
@@ -160,6 +165,7 @@ class TrainConfig:
     latent_dim: int = 0
     multistep_weight: float = 0.0
     multistep_horizon: int = 10
+    predict_weight: float = 0.0
     final_transition_weight: float | None = None
     sample_noise: float = 0.0
     motion_weight: float = 0.0
@@ -208,6 +214,8 @@ class TrainConfig:
                 f"multistep_weight must be >= 0 and multistep_horizon >= 1, got "
                 f"{self.multistep_weight}, {self.multistep_horizon}"
             )
+        if not self.predict_weight >= 0:
+            raise ValueError(f"predict_weight must be >= 0, got {self.predict_weight}")
         if self.transition_warmup < 0:
             raise ValueError(f"transition_warmup must be >= 0, got {self.transition_warmup}")
         if self.select_every < 0:
@@ -296,6 +304,7 @@ class EpochLog:
     snr: float
     seconds: float
     multistep: float = 0.0
+    predict: float = 0.0
 
 
 def _batch_statistics(s: torch.Tensor, s2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -337,6 +346,7 @@ def batch_loss(
     multistep_horizon: int = 10,
     sample_noise: float = 0.0,
     motion_weight: float = 0.0,
+    predict_weight: float = 0.0,
 ):
     """Loss terms of one batch: ``obs`` E x (T+1) x 6 x R x R, ``actions`` E x T x K, ``rewards`` E x T."""
     e, t1 = obs.shape[:2]
@@ -381,10 +391,16 @@ def batch_loss(
     snr = snr_penalty(gp) + snr_penalty(rg)
     loss = reconstruction - entropy - transition_weight * transition_mll - reward_mll + snr
     multistep = torch.zeros(())
-    if multistep_weight and e >= 2:
+    predict = torch.zeros(())
+    if (multistep_weight or predict_weight) and e >= 2:
         centre, scale = _batch_statistics(s, s2)
-        multistep = multistep_loss(gp, (latent - centre) / scale, actions, multistep_horizon)
-        loss = loss + multistep_weight * multistep
+        multistep, predicted = open_loop(gp, (latent - centre) / scale, actions, multistep_horizon)
+        if multistep_weight:
+            loss = loss + multistep_weight * multistep
+        if predict_weight:
+            predicted = [p * scale + centre for p in predicted]
+            predict = predicted_frames(model, predicted, obs, motion_weight)
+            loss = loss + predict_weight * predict
     return loss, {
         "reconstruction": reconstruction.item(),
         "entropy": entropy.item(),
@@ -392,6 +408,7 @@ def batch_loss(
         "reward_mll": reward_mll.item(),
         "snr": snr.item(),
         "multistep": multistep.item(),
+        "predict": predict.item(),
     }
 
 
@@ -425,7 +442,13 @@ def _frame_code_terms(model: DLGPDModel, obs: torch.Tensor, sample_noise: float)
 
 
 def multistep_loss(gp, latent: torch.Tensor, actions: torch.Tensor, horizon: int) -> torch.Tensor:
-    """Held-out open-loop error of the transition GP, differentiable in latents and GP.
+    """Held-out open-loop error of the transition GP (``open_loop``'s first value)."""
+    return open_loop(gp, latent, actions, horizon)[0]
+
+
+def open_loop(gp, latent: torch.Tensor, actions: torch.Tensor, horizon: int):
+    """Held-out open-loop error of the transition GP, differentiable in latents and GP, and
+    the predictions behind it.
 
     ``latent`` E x (T+1) x D (batch-standardised samples), ``actions`` E x T x K. The GP mean
     (identity prior mean, current hyperparameters) conditioned on the transitions of the first
@@ -434,6 +457,8 @@ def multistep_loss(gp, latent: torch.Tensor, actions: torch.Tensor, horizon: int
     against that half's latents over all steps, horizons and dimensions. Training points are
     interpolated almost exactly by the GP, so the one-step MLL cannot see how predictions
     compound away from them; this term does (what the fitness verdict measures).
+    The predictions: one ``(E - E//2) * S x D`` tensor per horizon h = 1..H (S = T + 1 - H
+    starts; episode-major), of the query half's latents at steps h .. h + S - 1.
     """
     e, t1, d = latent.shape
     horizon = min(horizon, t1 - 1)
@@ -448,12 +473,44 @@ def multistep_loss(gp, latent: torch.Tensor, actions: torch.Tensor, horizon: int
     state = query[:, :starts].reshape(-1, d)
     q_actions = actions[half:]
     error = torch.zeros((), dtype=latent.dtype)
+    predicted = []
     for h in range(horizon):
         a = q_actions[:, h : h + starts].reshape(-1, q_actions.shape[-1])
         state = posterior.mean(torch.cat([state, a], 1)).T
         target = query[:, h + 1 : h + 1 + starts].reshape(-1, d)
         error = error + (state - target).pow(2).mean()
-    return error / horizon
+        predicted.append(state)
+    return error / horizon, predicted
+
+
+def predicted_frames(
+    model: DLGPDModel, predicted: list, obs: torch.Tensor, motion_weight: float = 0.0
+) -> torch.Tensor:
+    """The decoder's BCE of ``open_loop``'s predictions (here in latent units) against the
+    observations they predict, per observation, averaged over the horizons.
+
+    ``obs`` is the batch's E x (T+1) x 6 x R x R. A stacked-frame network decodes the whole
+    predicted observation (weighted by ``motion_weights`` as the reconstruction is); a
+    ``frame_code`` network decodes the newer frame from the predicted code (the latent's first M).
+    """
+    e, t1 = obs.shape[:2]
+    query = obs[e // 2 :]
+    horizon = len(predicted)
+    starts = t1 - horizon
+    m = model.network.frame_code
+    total = torch.zeros(())
+    for h, state in enumerate(predicted):
+        target = query[:, h + 1 : h + 1 + starts].reshape(-1, *obs.shape[2:])
+        if m:
+            logits = model.decoder.decode_frames(state[:, :m])
+            target = target[:, 3:]
+            weight = None
+        else:
+            logits = model.decoder(state)
+            weight = motion_weights(target, motion_weight) if motion_weight else None
+        bce = F.binary_cross_entropy_with_logits(logits, target, weight=weight, reduction="sum")
+        total = total + bce / len(target)
+    return total / horizon
 
 
 STATE_FILE = "train_state.pt"
@@ -542,6 +599,7 @@ def _train_epoch(model, optimiser, generator, train_set: Rollouts, config, epoch
             config.multistep_horizon,
             config.sample_noise,
             config.motion_weight,
+            config.predict_weight,
         )
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
@@ -811,7 +869,16 @@ def checkpoint_score(
     return {"latent_rmse": latent, "image_mae": image, "margin": margin(latent, image)}
 
 
-TERMS = ("loss", "reconstruction", "entropy", "transition_mll", "reward_mll", "snr", "multistep")
+TERMS = (
+    "loss",
+    "reconstruction",
+    "entropy",
+    "transition_mll",
+    "reward_mll",
+    "snr",
+    "multistep",
+    "predict",
+)
 
 
 @torch.no_grad()

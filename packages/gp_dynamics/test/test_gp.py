@@ -222,3 +222,57 @@ def test_multistep_loss_is_the_held_out_gp_prediction_error():
     assert float(multistep_loss(gp, walk, actions, horizon=50)) == pytest.approx(
         float(multistep_loss(gp, walk, actions, horizon=8))
     )
+
+
+@pytest.mark.parametrize("frame_code", [0, 2])
+def test_predicted_frames_scores_each_prediction_against_the_observation_it_predicts(frame_code):
+    import dataclasses
+
+    import torch.nn.functional as F
+    from gp_dynamics.training import batch_loss, predicted_frames
+
+    torch.manual_seed(5)
+    network = dataclasses.replace(TINY, frame_code=frame_code, latent_dim=2 * frame_code or 3)
+    model = DLGPDModel(network, 1)
+    with torch.no_grad():  # sharper logits, so a misaligned target costs visibly more
+        for p in model.decoder.parameters():
+            p.mul_(4.0)
+    obs = fake_rollouts(episodes=5, steps=6).observations(slice(None))  # 5 x 7 x 6 x 16 x 16
+    e, t1, d, horizon = 5, 7, model.latent_dim, 3
+    starts = t1 - horizon
+    predicted = [torch.randn((e - e // 2) * starts, d) for _ in range(horizon)]
+    got = predicted_frames(model, predicted, obs)
+    # one prediction at a time: horizon h's row q * starts + j predicts episode e//2 + q at
+    # step j + h + 1 (stacked: the whole observation; frame code: the newer frame from the code)
+    def reference(offset):
+        total = 0.0
+        for h in range(horizon):
+            for q in range(e - e // 2):
+                for j in range(starts):
+                    state = predicted[h][q * starts + j][None]
+                    target = obs[e // 2 + q, j + h + offset][None]
+                    if frame_code:
+                        logits, target = model.decoder.decode_frames(state[:, :2]), target[:, 3:]
+                    else:
+                        logits = model.decoder(state)
+                    bce = F.binary_cross_entropy_with_logits(logits, target, reduction="sum")
+                    total += float(bce)
+        return total / ((e - e // 2) * starts) / horizon
+
+    aligned, one_early = reference(1), reference(0)
+    assert float(got) == pytest.approx(aligned, rel=1e-5)
+    assert abs(float(got) - aligned) < abs(float(got) - one_early) / 10
+    # in the batch loss the term is reported, weighted, and reaches the encoder
+    actions = torch.rand(e, t1 - 1, 1) * 4 - 2
+    rewards = torch.rand(e, t1 - 1)
+    torch.manual_seed(7)  # the same latent samples in both
+    off, terms_off = batch_loss(model, obs, actions, rewards, multistep_horizon=horizon)
+    model.zero_grad()
+    torch.manual_seed(7)
+    on, terms = batch_loss(
+        model, obs, actions, rewards, multistep_horizon=horizon, predict_weight=2.0
+    )
+    assert terms_off["predict"] == 0.0 and terms["predict"] > 0
+    assert float(on - off) == pytest.approx(2.0 * terms["predict"], rel=1e-4)
+    on.backward()
+    assert sum(p.grad.abs().sum() for p in model.encoder.parameters() if p.grad is not None) > 0

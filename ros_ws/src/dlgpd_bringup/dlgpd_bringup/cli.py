@@ -714,6 +714,15 @@ def build_parser() -> argparse.ArgumentParser:
         "d2e: 0; 0 = the paper's one-step objective alone)",
     )
     tr.add_argument(
+        "--predict-weight",
+        type=float,
+        default=None,
+        metavar="W",
+        help="weight of decoding the open-loop term's predictions and scoring them against the "
+        "observations they predict, so the latent must carry what the future frames need (a "
+        "velocity) (default: the recipe's, 0 = off; uses --multistep-horizon)",
+    )
+    tr.add_argument(
         "--multistep-horizon",
         type=int,
         default=None,

@@ -33,6 +33,7 @@ def _progress(total: int):
             trans=f"{entry.transition_mll:.2f}",
             rew=f"{entry.reward_mll:.2f}",
             **({"multi": f"{entry.multistep:.3f}"} if entry.multistep else {}),
+            **({"pred": f"{entry.predict:.1f}"} if entry.predict else {}),
         )
 
     return update, bar
@@ -129,6 +130,7 @@ RECIPE_FLAGS = (
     ("--initial-std", "initial_std"),
     ("--multistep-weight", "multistep_weight"),
     ("--multistep-horizon", "multistep_horizon"),
+    ("--predict-weight", "predict_weight"),
     ("--candidates", "candidates"),
     ("--candidate-epochs", "candidate_epochs"),
     ("--candidate-score", "candidate_score"),
