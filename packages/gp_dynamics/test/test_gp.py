@@ -242,6 +242,7 @@ def test_predicted_frames_scores_each_prediction_against_the_observation_it_pred
     starts = t1 - horizon
     predicted = [torch.randn((e - e // 2) * starts, d) for _ in range(horizon)]
     got = predicted_frames(model, predicted, obs)
+
     # one prediction at a time: horizon h's row q * starts + j predicts episode e//2 + q at
     # step j + h + 1 (stacked: the whole observation; frame code: the newer frame from the code)
     def reference(offset):
