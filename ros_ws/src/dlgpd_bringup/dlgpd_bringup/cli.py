@@ -287,6 +287,30 @@ CORNERS_HELP = (
 LIVE = PlannerConfig()  # the live planner's defaults, quoted in help texts
 
 
+def _planner_override_args(parser) -> None:
+    """The planner settings `control` and `evaluate` both override (default: the planner's)."""
+    parser.add_argument("--horizon", type=int, default=None, help="override the planning horizon")
+    parser.add_argument("--candidates", type=int, default=None, help="override CEM candidates")
+    parser.add_argument("--iterations", type=int, default=None, help="override CEM iterations")
+    parser.add_argument("--noise-beta", type=float, default=None, help=NOISE_BETA_HELP)
+    parser.add_argument(
+        "--corners", action=argparse.BooleanOptionalAction, default=None, help=CORNERS_HELP
+    )
+    parser.add_argument(
+        "--coast-steps",
+        type=int,
+        default=None,
+        help="steps at zero action predicted after each plan's horizon, rewards added "
+        "(default: the planner's)",
+    )
+    parser.add_argument("--value-along", type=float, default=None, help=VALUE_ALONG_HELP)
+    parser.add_argument("--value-support", type=float, default=None, help=VALUE_SUPPORT_HELP)
+    parser.add_argument(
+        "--plan-ahead", action=argparse.BooleanOptionalAction, default=None, help=PLAN_AHEAD_HELP
+    )
+    parser.add_argument("--ahead-radius", type=float, default=None, help=AHEAD_RADIUS_HELP)
+
+
 def _add_control_parsers(sub) -> None:
     co = sub.add_parser(
         "control",
@@ -314,33 +338,7 @@ def _add_control_parsers(sub) -> None:
     co.add_argument(
         "--inducing-points", type=int, default=None, help="at most N per GP (gp_dynamics default)"
     )
-    co.add_argument("--horizon", type=int, default=None, help="override the CEM horizon")
-    co.add_argument("--candidates", type=int, default=None, help="override CEM candidates")
-    co.add_argument("--iterations", type=int, default=None, help="override CEM iterations")
-    co.add_argument(
-        "--noise-beta",
-        type=float,
-        default=None,
-        help=NOISE_BETA_HELP,
-    )
-    co.add_argument(
-        "--corners",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help=CORNERS_HELP,
-    )
-    co.add_argument(
-        "--coast-steps",
-        type=int,
-        default=None,
-        help="override the planner's coast steps (zero-action look-ahead after the horizon)",
-    )
-    co.add_argument("--value-along", type=float, default=None, help=VALUE_ALONG_HELP)
-    co.add_argument("--value-support", type=float, default=None, help=VALUE_SUPPORT_HELP)
-    co.add_argument(
-        "--plan-ahead", action=argparse.BooleanOptionalAction, default=None, help=PLAN_AHEAD_HELP
-    )
-    co.add_argument("--ahead-radius", type=float, default=None, help=AHEAD_RADIUS_HELP)
+    _planner_override_args(co)
     co.add_argument(
         "--plan-budget",
         type=float,
@@ -791,21 +789,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="paper: 1000 x 30 iterations, horizon 20; fast: the live planner's CEM (planner "
         f"defaults: {LIVE.cem_size()}, warm start, kept elites, smooth noise)",
     )
-    ev.add_argument("--candidates", type=int, default=None, help="override CEM candidates")
-    ev.add_argument("--iterations", type=int, default=None, help="override CEM iterations")
-    ev.add_argument(
-        "--noise-beta",
-        type=float,
-        default=None,
-        help=NOISE_BETA_HELP,
-    )
-    ev.add_argument(
-        "--corners",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help=CORNERS_HELP,
-    )
-    ev.add_argument("--horizon", type=int, default=None, help="override the planning horizon")
+    _planner_override_args(ev)
     ev.add_argument(
         "--reward-samples",
         type=int,
@@ -850,19 +834,6 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="weight of the final state's reward in each plan's return (default: the planner's)",
     )
-    ev.add_argument(
-        "--coast-steps",
-        type=int,
-        default=None,
-        help="steps at zero action predicted after each plan's horizon, rewards added "
-        "(default: the planner's)",
-    )
-    ev.add_argument("--value-along", type=float, default=None, help=VALUE_ALONG_HELP)
-    ev.add_argument("--value-support", type=float, default=None, help=VALUE_SUPPORT_HELP)
-    ev.add_argument(
-        "--plan-ahead", action=argparse.BooleanOptionalAction, default=None, help=PLAN_AHEAD_HELP
-    )
-    ev.add_argument("--ahead-radius", type=float, default=None, help=AHEAD_RADIUS_HELP)
     ev.add_argument(
         "--budget-quantile",
         type=float,
