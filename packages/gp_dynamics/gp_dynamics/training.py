@@ -336,6 +336,13 @@ def motion_weights(obs: torch.Tensor, motion_weight: float) -> torch.Tensor:
     return (1.0 + motion_weight * motion).expand_as(obs)
 
 
+def observation_bce(logits, target, motion_weight: float = 0.0) -> torch.Tensor:
+    """Summed BCE of decoded ``logits`` against ``target`` observations, each pixel weighted by
+    ``motion_weights`` when ``motion_weight`` > 0 (the reconstruction's and the predictions')."""
+    weight = motion_weights(target, motion_weight) if motion_weight else None
+    return F.binary_cross_entropy_with_logits(logits, target, weight=weight, reduction="sum")
+
+
 def batch_loss(
     model: DLGPDModel,
     obs: torch.Tensor,
@@ -362,10 +369,7 @@ def batch_loss(
         next_idx = torch.arange(e * t1).reshape(e, t1)[:, 1:].reshape(-1)
         logits = model.decoder(sample[next_idx])
         target = flat[next_idx]
-        weight = motion_weights(target, motion_weight) if motion_weight else None
-        reconstruction = (
-            F.binary_cross_entropy_with_logits(logits, target, weight=weight, reduction="sum") / n
-        )
+        reconstruction = observation_bce(logits, target, motion_weight) / n
         entropy = std[next_idx].log().sum(-1).mean()
     s = latent[:, :-1].reshape(-1, model.latent_dim)
     s2 = latent[:, 1:].reshape(-1, model.latent_dim)
@@ -502,13 +506,9 @@ def predicted_frames(
     for h, state in enumerate(predicted):
         target = query[:, h + 1 : h + 1 + starts].reshape(-1, *obs.shape[2:])
         if m:
-            logits = model.decoder.decode_frames(state[:, :m])
-            target = target[:, 3:]
-            weight = None
+            bce = observation_bce(model.decoder.decode_frames(state[:, :m]), target[:, 3:])
         else:
-            logits = model.decoder(state)
-            weight = motion_weights(target, motion_weight) if motion_weight else None
-        bce = F.binary_cross_entropy_with_logits(logits, target, weight=weight, reduction="sum")
+            bce = observation_bce(model.decoder(state), target, motion_weight)
         total = total + bce / len(target)
     return total / horizon
 
