@@ -32,7 +32,7 @@ class PlannerConfig:
     # unstable top amplifies the model's small errors (the frame-code models swung up and fell),
     # and 10 holds the default recipe's models best; the stacked-frame models (--config stacked)
     # need 15 (at 10 they can fall into the hanging trap; docs/NOTEBOOK.md, "Planning horizon"). A task
-    # may set its own (sim_bridge Task.plan_horizon: the cart-pole's 15), which dlgpd control,
+    # may set its own (sim_bridge Task.plan_horizon: the cart-pole's 20), which dlgpd control,
     # evaluate and yardstick pass on.
     horizon: int = 10
     # iCEM-style: few candidates, many iterations, kept elites, smooth noise. On this 2-core

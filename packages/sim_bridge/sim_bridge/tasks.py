@@ -155,9 +155,11 @@ TASKS: dict[str, Task] = {
         reward=lambda qpos, qvel, ctrl, v: cartpole.reward(qpos, qvel, ctrl),
         rewards=lambda qpos, qvel, ctrl, v: cartpole.rewards(qpos, qvel, ctrl),
         solved=lambda qpos, qvel, v: cartpole.solved(qpos, qvel),
-        # the swing-up takes longer to pay off: the perfect-model CEM at the live budget fails
-        # at 10 steps and solves it at 15 (test_yardstick.py)
-        plan_horizon=15,
+        # the swing-up takes longer to pay off, and a balanced pole's cart drifts: the
+        # perfect-model CEM at the live budget fails at 10 steps; at 15 it balances but lets the
+        # cart drift off the centre on start seeds 1 and 2 (1/3); at 20 it solves seeds 0-8
+        # (9/9; test_yardstick.py; docs/NOTEBOOK.md, "Tasks")
+        plan_horizon=20,
     ),
     reacher.TASK_NAME: Task(
         name=reacher.TASK_NAME,

@@ -53,12 +53,14 @@ def test_yardstick_command_writes_its_record(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("task", ["cartpole", "reacher"])
-def test_perfect_model_solves_the_other_tasks_at_the_live_budget(task):
+@pytest.mark.parametrize(("task", "seed"), [("cartpole", 0), ("cartpole", 1), ("reacher", 0)])
+def test_perfect_model_solves_the_other_tasks_at_the_live_budget(task, seed):
     """The new tasks are solvable by the live planner's CEM on the true dynamics (MuJoCo
-    rollouts), within the trial length, from their evaluation start."""
+    rollouts), within the trial length, from their evaluation start. The cart-pole's start
+    seed 1 fails at a 15-step horizon (balanced, the cart drifts off the centre), seed 0 does
+    not, so seed 0 alone passed the horizon that lost two of three yardstick trials."""
     horizon = get_task(task).plan_horizon or CEM_PRESETS["fast"].horizon  # what dlgpd uses
     config = dataclasses.replace(CEM_PRESETS["fast"], horizon=horizon)
-    trial = perfect_trial(config, "standard", seed=0, task=task)
+    trial = perfect_trial(config, "standard", seed=seed, task=task)
     assert trial.task == task and len(trial.rewards) == 150
     assert trial.success, (task, trial.total, sum(trial.solved))
