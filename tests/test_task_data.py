@@ -14,7 +14,7 @@ from conftest import REPO
 from recording.dataset import load_episodes
 from recording.info import bag_info, format_info
 from recording.offline import OfflineBag
-from sim_bridge.tasks import TaskEnv, sanitize_action
+from sim_bridge.tasks import TaskEnv, get_task, sanitize_action
 
 
 def dlgpd(*args, timeout=900):
@@ -86,10 +86,18 @@ def test_explore_train_evaluate_and_control_another_task_through_the_cli(
     on it with the task's bounds; a pendulum training refuses the bag, naming the task."""
     joints, k, plausible = TASK_CASES[task]
     bag = tmp_path / task
-    result = dlgpd("explore", "--task", task, "--episodes", "12", "--bag", bag, "--seed", "5")
+    explore = ("explore", "--task", task, "--episodes", "10", "--goal-episodes", "2")
+    result = dlgpd(*explore, "--bag", bag, "--seed", "5")
     assert result.returncode == 0, result.stderr[-2000:]
+    assert "12 episodes" in result.stdout and "2 of them from the goal" in result.stdout
     data = load_episodes(bag)
     assert len(data.episodes) == 12 and {e.task for e in data.episodes} == {task}
+    spec = get_task(task)
+    variant = spec.variant("standard")
+    starts_solved = [  # the random starts first, then the goal distribution's
+        spec.solved(e.states[0, :joints], e.states[0, joints:], variant) for e in data.episodes
+    ]
+    assert starts_solved[10:] == [True, True] and sum(starts_solved[:10]) < 5
     actions = np.concatenate([e.actions for e in data.episodes])
     assert actions.shape[1] == k and np.abs(actions).max() <= 1.0 and actions.std(0).min() > 0.4
     assert data.episodes[0].states.shape == (30, 2 * joints)

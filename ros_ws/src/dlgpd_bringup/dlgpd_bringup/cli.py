@@ -61,6 +61,7 @@ def _cmd_explore(args: argparse.Namespace) -> int:
         domain_id=args.domain_id,
         goal_images=args.goal_images,
         task=args.task,
+        goal_episodes=args.goal_episodes,
     )
     rate = result.transitions / result.seconds if result.seconds > 0 else float("nan")
     print(
@@ -71,6 +72,8 @@ def _cmd_explore(args: argparse.Namespace) -> int:
         + (
             f"; {result.goal_episodes} goal episodes, {result.goal_images} frames labelled solved"
             if args.goal_images
+            else f"; {result.goal_episodes} of them from the goal"
+            if args.goal_episodes
             else ""
         )
     )
@@ -527,6 +530,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="SOLAR goal images: a scripted labeller labels solved frames, and after the "
         "random episodes further ones start near the solved state until N frames are "
         "labelled solved",
+    )
+    ex.add_argument(
+        "--goal-episodes",
+        type=int,
+        default=0,
+        metavar="N",
+        help="after the random episodes, N more start near the task's solved state (its goal "
+        "distribution) under the same random actions: evidence where control needs it (any "
+        "task, no labels)",
     )
     ex.add_argument("--json", default=None, help="write the run summary to this JSON file")
     ex.add_argument("--info", action="store_true", help="print `bag info` of the result")

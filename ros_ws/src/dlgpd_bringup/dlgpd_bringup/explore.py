@@ -10,6 +10,8 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
+
 from dlgpd_bringup.graphs import graph_path
 from dlgpd_bringup.launcher import GraphSpec, Launcher, NodeSpec, load_graph
 from sim_bridge.config import SimConfig
@@ -25,7 +27,9 @@ class ExploreResult:
     command_timeouts: int
     recorder_exit: int | None
     recorder_missing: int = 0
-    goal_episodes: int = 0  # extra episodes started near the solved state (--goal-images)
+    # extra episodes started near the solved state (--goal-images, --goal-episodes); the
+    # episodes and transitions above count them too
+    goal_episodes: int = 0
     goal_images: int = 0  # frames the scripted labeller labelled solved
 
 
@@ -184,6 +188,7 @@ def explore(
     domain_id: int | None = None,
     goal_images: int = 0,
     task: str = "pendulum",
+    goal_episodes: int = 0,
 ) -> ExploreResult:
     """Run the exploration graph for ``episodes`` episodes; returns what was recorded.
 
@@ -193,6 +198,11 @@ def explore(
     until at least that many frames are labelled solved. They are ordinary 30-frame episodes
     (the pendulum falls under the random torques), so they are valid dynamics data too.
 
+    ``goal_episodes`` > 0 (any task, without labels): after the random episodes, that many more
+    start from the task's ``goal`` distribution (near the solved state, seeded), under the same
+    random actions. Random starts rarely sit near an unstable goal at low speed (a balanced
+    cart-pole), so the GPs would have little evidence where control needs it most.
+
     ``task``: a ``sim_bridge.tasks`` name; the random planner draws that task's action size
     within its bounds. Goal images exist for the pendulum only (the scripted labeller judges
     the pendulum).
@@ -201,6 +211,13 @@ def explore(
 
     spec_task = get_task(task)
     spec_task.variant(variant)
+    if goal_episodes < 0:
+        raise ValueError(f"--goal-episodes must be >= 0, got {goal_episodes}")
+    if goal_episodes and goal_images:
+        raise ValueError(
+            "--goal-episodes and --goal-images both add episodes near the solved state; "
+            "choose one (--goal-images labels them too)"
+        )
     if goal_images and task != "pendulum":
         raise ValueError(
             f"--goal-images needs the pendulum (the scripted labeller judges its angle); task "
@@ -273,30 +290,31 @@ def explore(
                 print(f"explore: {monitor.complete}/{episodes} episodes", flush=True)
                 last_report = monitor.complete
             time.sleep(0.02)
-        goal_episodes = 0
+        added = 0
         if goal_images:
             rng = random.Random(f"goal-{seed}")
             while True:
                 time.sleep(0.2)  # the labels of the episode that just ended
                 if monitor.solved_labels >= goal_images:
                     break
-                if goal_episodes >= goal_images:  # every goal episode labels its first frame
+                if added >= goal_images:  # every goal episode labels its first frame
                     raise RuntimeError(
-                        f"only {monitor.solved_labels} solved labels after {goal_episodes} goal "
+                        f"only {monitor.solved_labels} solved labels after {added} goal "
                         f"episodes; see {log_dir}/labeler.log"
                     )
-                done = monitor.complete
                 state = (rng.uniform(-0.1, 0.1), rng.uniform(-0.5, 0.5))
-                monitor.start(seed + 1 + goal_episodes, initial_state=state)
-                goal_episodes += 1
-                deadline = time.monotonic() + timeout_per_episode
-                while monitor.complete <= done:
-                    _check_alive(launcher, log_dir)
-                    if time.monotonic() > deadline:
-                        raise TimeoutError(f"goal episode {goal_episodes} did not end")
-                    time.sleep(0.02)
+                added += 1
+                _one_episode(monitor, launcher, log_dir, seed + added, state, timeout_per_episode)
+        elif goal_episodes:
+            rng = np.random.default_rng([seed, 1])  # not the sim's own sampler's stream
+            for added in range(1, goal_episodes + 1):
+                qpos, qvel = spec_task.initial_state(rng, "goal", spec_task.variant(variant))
+                state = np.concatenate([qpos, qvel])
+                _one_episode(monitor, launcher, log_dir, seed + added, state, timeout_per_episode)
+                if verbose or sys.stdout.isatty():
+                    print(f"explore: {added}/{goal_episodes} goal episodes", flush=True)
         seconds = time.monotonic() - t0
-        frames = (episodes + goal_episodes) * episode_frames
+        frames = (episodes + added) * episode_frames
         missing = _wait_for_recorder(monitor, frames, timeout=15.0)
         timeouts = monitor.timeouts
     finally:
@@ -310,16 +328,29 @@ def explore(
         )
     return ExploreResult(
         bag=str(bag_path),
-        episodes=episodes,
-        transitions=episodes * (episode_frames - 2),
+        episodes=episodes + added,
+        transitions=(episodes + added) * (episode_frames - 2),
         seconds=seconds,
         wall_seconds=time.monotonic() - started,
         command_timeouts=timeouts,
         recorder_exit=codes.get("recorder"),
         recorder_missing=missing,
-        goal_episodes=goal_episodes,
+        goal_episodes=added,
         goal_images=monitor.solved_labels if monitor is not None else 0,
     )
+
+
+def _one_episode(monitor, launcher, log_dir, seed: int, state, timeout: float) -> None:
+    """Start one episode from ``state`` (joint positions, then velocities) and wait for its
+    end."""
+    done = monitor.complete
+    monitor.start(seed, initial_state=state)
+    deadline = time.monotonic() + timeout
+    while monitor.complete <= done:
+        _check_alive(launcher, log_dir)
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"the episode from {list(state)} did not end; see {log_dir}")
+        time.sleep(0.02)
 
 
 def _sim_param(spec: GraphSpec, name: str, default):
