@@ -8,7 +8,7 @@ wants() { [ "$wanted" = "  " ] || [[ "$wanted" == *" $1 "* ]]; }
 # explore BAG EPISODES SEED VARIANT [TASK]
 explore() {
   wants "$1" || return 0
-  [ -f "bags/$1/metadata.yaml" ] || ./dlgpd explore --bag "bags/$1" --episodes "$2" --seed "$3" --variant "$4" --task "${5:-pendulum}"
+  [ -f "bags/$1/metadata.yaml" ] || ./dlgpd explore --bag "bags/$1" --episodes "$2" --seed "$3" --variant "$4" --task "${5:-pendulum}" ${GOAL:+--goal-episodes "$GOAL"}
 }
 explore pendulum_train     500 1 standard         # training data (paper: 500 random rollouts)
 explore pendulum_evidence  200 2 standard         # separate evidence pool for evaluation
@@ -49,5 +49,8 @@ explore train_s98 500 98 standard
 # more tasks (issue 10; README "Tasks"): training data and a separate evidence pool each
 explore cartpole_train    500 61 standard cartpole
 explore cartpole_evidence 200 62 standard cartpole
+# episodes started near the balanced pole (docs/NOTEBOOK.md "Tasks", 2026-12-25): 1 random + GOAL
+GOAL=150 explore cartpole_goal_train    1 63 standard cartpole
+GOAL=100 explore cartpole_goal_evidence 1 64 standard cartpole
 explore reacher_train     500 71 standard reacher
 explore reacher_evidence  200 72 standard reacher
