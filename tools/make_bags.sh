@@ -52,5 +52,6 @@ explore cartpole_evidence 200 62 standard cartpole
 # episodes started near the balanced pole (docs/NOTEBOOK.md "Tasks", 2026-12-25): 1 random + GOAL
 GOAL=150 explore cartpole_goal_train    1 63 standard cartpole
 GOAL=100 explore cartpole_goal_evidence 1 64 standard cartpole
+GOAL=50 explore pendulum_goal_evidence 1 105 standard  # the same for the pendulum (not used)
 explore reacher_train     500 71 standard reacher
 explore reacher_evidence  200 72 standard reacher
