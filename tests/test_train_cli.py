@@ -78,11 +78,16 @@ def test_tiny_train_and_evaluate_end_to_end(tmp_path, ros_domain):
         "fast",
         "--noise-beta",
         "0",
+        "--refit-steps",
+        "3",
         "--json",
         report,
     )
     assert result.returncode == 0, result.stderr[-2000:]
     data = json.loads(report.read_text())
+    refit = data["refit"]  # the GPs' hyperparameters re-fitted on the 5 rollouts first
+    assert refit["steps"] == 3 and refit["transition_nll"][1] < refit["transition_nll"][0]
+    assert "3 hyperparameter refit steps" in result.stdout
     assert len(data["episodes"]) == 1 and len(data["episodes"][0]["rewards"]) == 10
     assert data["cem"]["noise_beta"] == 0.0 and data["cem"]["candidates"] == 100
     assert data["cem"]["horizon"] == PlannerConfig().horizon  # --cem fast: the live planner's

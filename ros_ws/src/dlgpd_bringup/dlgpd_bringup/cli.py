@@ -867,6 +867,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="seconds per plan, cut as the live planner cuts it (0: none; default: the live "
         "planner's with --cem fast, none with --cem paper)",
     )
+    ev.add_argument(
+        "--refit-steps",
+        type=int,
+        default=0,
+        metavar="N",
+        help="before planning, N Adam steps on the GPs' hyperparameters (exact marginal "
+        "likelihood of the evidence, from the trained values; about 1.2 s per step at 50 "
+        "rollouts on one thread); 0: the trained hyperparameters",
+    )
     ev.add_argument("--json", default=None, help="write the per-episode record here")
     ev.add_argument(
         "--success-model",

@@ -66,6 +66,10 @@ def run_evaluation(args) -> int:
     if args.inducing_points is None:
         args.inducing_points = GPDynamicsConfig.inducing_points  # the live graph's default
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
+    if getattr(args, "refit_steps", 0) < 0:
+        raise SystemExit(f"evaluate: --refit-steps must be >= 0, got {args.refit_steps}")
+    if getattr(args, "refit_steps", 0) and args.neural:
+        raise SystemExit("evaluate: --refit-steps re-fits the GPs; --neural plans without them")
     loaded = load_model(args.model)
     warning = unfit_warning(loaded.record, args.model)
     if warning:
@@ -80,6 +84,11 @@ def run_evaluation(args) -> int:
     chosen = select_rollouts(pool, args.max_rollouts, args.evidence_seed)
     adapt_started = time.monotonic()
     evidence = build_evidence(model, chosen, checkpoint_id=loaded.checkpoint_id)
+    refit_info = None
+    if getattr(args, "refit_steps", 0):  # the GPs' hyperparameters re-fitted on this evidence
+        from gp_dynamics.refit import refit
+
+        model, refit_info = refit(model, evidence, args.refit_steps)
     neural_record = None
     if args.neural and (args.success_model or args.reward_samples):
         raise SystemExit("--neural plans on its own reward head (no --success-model or samples)")
@@ -187,7 +196,15 @@ def run_evaluation(args) -> int:
             if args.value_gamma and args.value_support
             else ""
         )
-        + f"; adapted to the evidence in {adaptation_s:.2f} s",
+        + f"; adapted to the evidence in {adaptation_s:.2f} s"
+        + (
+            f" (with {refit_info.steps} hyperparameter refit steps, {refit_info.seconds:.1f} s: "
+            f"transition NLL {refit_info.transition_nll[0]:.2f} -> "
+            f"{refit_info.transition_nll[1]:.2f}, reward {refit_info.reward_nll[0]:.2f} -> "
+            f"{refit_info.reward_nll[1]:.2f})"
+            if refit_info
+            else ""
+        ),
         flush=True,
     )
     trials = trial_series(
@@ -250,6 +267,7 @@ def run_evaluation(args) -> int:
         "dynamics": "neural" if args.neural else "gp",
         "neural": neural_record,
         "adaptation_s": adaptation_s,
+        "refit": dataclasses.asdict(refit_info) if refit_info else None,
     }
     report(record, args.json)
     return 0
