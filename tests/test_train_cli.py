@@ -405,6 +405,8 @@ def test_tiny_d2e_model_trains_learns_a_policy_and_runs_trials(
     assert selection["real_steps"] == 2 * 150 and selection["kept_seed"] in (0, 1)
     refused = dlgpd("evaluate", "--model", out, "--evidence", bag, "--reward-samples", "3")
     assert refused.returncode != 0 and "--reward-samples apply to DLGPD models" in refused.stderr
+    refused = dlgpd("evaluate", "--model", out, "--evidence", bag, "--refit-steps", "3")
+    assert refused.returncode != 0 and "--refit-steps apply to DLGPD models" in refused.stderr
     refused = dlgpd(
         "evaluate", "--model", out, "--evidence", bag, "--plan-ahead", "--method", "policy",
         "--policy", policy,

@@ -154,6 +154,7 @@ def run_evaluation_d2e(args: argparse.Namespace) -> int:
             "terminal_weight": None,
             "coast_steps": None,
             "inducing_points": None,
+            "refit_steps": 0,
         },
         "evaluate",
     )

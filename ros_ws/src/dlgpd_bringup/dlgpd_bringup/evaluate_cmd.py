@@ -66,9 +66,9 @@ def run_evaluation(args) -> int:
     if args.inducing_points is None:
         args.inducing_points = GPDynamicsConfig.inducing_points  # the live graph's default
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
-    if getattr(args, "refit_steps", 0) < 0:
+    if args.refit_steps < 0:
         raise SystemExit(f"evaluate: --refit-steps must be >= 0, got {args.refit_steps}")
-    if getattr(args, "refit_steps", 0) and args.neural:
+    if args.refit_steps and args.neural:
         raise SystemExit("evaluate: --refit-steps re-fits the GPs; --neural plans without them")
     loaded = load_model(args.model)
     warning = unfit_warning(loaded.record, args.model)
@@ -85,7 +85,7 @@ def run_evaluation(args) -> int:
     adapt_started = time.monotonic()
     evidence = build_evidence(model, chosen, checkpoint_id=loaded.checkpoint_id)
     refit_info = None
-    if getattr(args, "refit_steps", 0):  # the GPs' hyperparameters re-fitted on this evidence
+    if args.refit_steps:  # the GPs' hyperparameters re-fitted on this evidence
         from gp_dynamics.refit import refit
 
         model, refit_info = refit(model, evidence, args.refit_steps)
