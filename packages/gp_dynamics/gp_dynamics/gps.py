@@ -104,6 +104,15 @@ def hyperparameters(gp: gpytorch.models.ExactGP, detach: bool = True) -> dict[st
     }
 
 
+def marginal_log_likelihood(
+    gp: gpytorch.models.ExactGP, inputs: torch.Tensor, targets: torch.Tensor
+) -> torch.Tensor:
+    """The GP conditioned on (``inputs``, ``targets``) and its exact marginal log likelihood of
+    them, per point (summed over a batch of GPs): training's GP terms and the evidence refit's."""
+    gp.set_train_data(inputs=inputs, targets=targets, strict=False)
+    return gpytorch.mlls.ExactMarginalLogLikelihood(gp.likelihood, gp)(gp(inputs), targets).sum()
+
+
 def enforce_noise_floor(gp: gpytorch.models.ExactGP) -> None:
     """Project the noise variance onto >= NOISE_FLOOR_RATIO x outputscale (paper section 3.1)."""
     with torch.no_grad():

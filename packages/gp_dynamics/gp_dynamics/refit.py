@@ -18,6 +18,7 @@ import gpytorch
 import torch
 
 from gp_dynamics.evidence import Evidence
+from gp_dynamics.gps import marginal_log_likelihood
 from gp_dynamics.model import DLGPDModel
 
 
@@ -30,10 +31,6 @@ class RefitInfo:
     seconds: float
     transition_nll: tuple[float, float]
     reward_nll: tuple[float, float]
-
-
-def _nll(gp, inputs: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
-    return -gpytorch.mlls.ExactMarginalLogLikelihood(gp.likelihood, gp)(gp(inputs), targets).sum()
 
 
 def refit(
@@ -54,8 +51,6 @@ def refit(
     xr = torch.cat([evidence.reward_states, evidence.reward_actions], 1).float()
     r = evidence.rewards.float()
     xb = transition.batched_inputs(x)
-    transition.set_train_data(inputs=xb, targets=y, strict=False)
-    reward.set_train_data(inputs=xr, targets=r, strict=False)
     params = [
         p
         for name, p in [*transition.named_parameters(), *reward.named_parameters()]
@@ -69,13 +64,17 @@ def refit(
         with gpytorch.settings.max_cholesky_size(100_000):
             for step in range(steps):
                 optimiser.zero_grad()
-                t, w = _nll(transition, xb, y), _nll(reward, xr, r)
+                t = -marginal_log_likelihood(transition, xb, y)
+                w = -marginal_log_likelihood(reward, xr, r)
                 if step == 0:
                     first = (t.item(), w.item())
                 (t + w).backward()
                 optimiser.step()
             with torch.no_grad():
-                last = (_nll(transition, xb, y).item(), _nll(reward, xr, r).item())
+                last = (
+                    -marginal_log_likelihood(transition, xb, y).item(),
+                    -marginal_log_likelihood(reward, xr, r).item(),
+                )
     finally:
         transition.eval()
         reward.eval()

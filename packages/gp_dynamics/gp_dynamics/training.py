@@ -21,7 +21,6 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import gpytorch
 import numpy as np
 import torch
 from latent_encoder.networks import CONFIGS, STD_FLOOR, NetworkConfig, combine_codes
@@ -36,7 +35,12 @@ from gp_dynamics.fitness import (
     margin,
     plateau_summary,
 )
-from gp_dynamics.gps import enforce_noise_floor, hyperparameters, snr_penalty
+from gp_dynamics.gps import (
+    enforce_noise_floor,
+    hyperparameters,
+    marginal_log_likelihood,
+    snr_penalty,
+)
 from gp_dynamics.model import DLGPDModel, Dynamics
 from gp_dynamics.posterior import MEAN_IDENTITY, GPHyper, GPPosterior
 
@@ -381,16 +385,12 @@ def batch_loss(
     x = torch.cat([sn, a], dim=1)
     gp = model.transition
     xb = gp.batched_inputs(x)
-    gp.set_train_data(inputs=xb, targets=s2n.T, strict=False)
-    transition_mll = gpytorch.mlls.ExactMarginalLogLikelihood(gp.likelihood, gp)(
-        gp(xb), s2n.T
-    ).sum()
+    transition_mll = marginal_log_likelihood(gp, xb, s2n.T)
 
     # (IV) reward GP, no gradient into the encoder
     xr = torch.cat([sn.detach(), a], dim=1)
     rg = model.reward
-    rg.set_train_data(inputs=xr, targets=r, strict=False)
-    reward_mll = gpytorch.mlls.ExactMarginalLogLikelihood(rg.likelihood, rg)(rg(xr), r)
+    reward_mll = marginal_log_likelihood(rg, xr, r)
 
     snr = snr_penalty(gp) + snr_penalty(rg)
     loss = reconstruction - entropy - transition_weight * transition_mll - reward_mll + snr
