@@ -53,5 +53,6 @@ explore cartpole_evidence 200 62 standard cartpole
 GOAL=150 explore cartpole_goal_train    1 63 standard cartpole
 GOAL=100 explore cartpole_goal_evidence 1 64 standard cartpole
 GOAL=50 explore pendulum_goal_evidence 1 105 standard  # the same for the pendulum (not used)
+explore new_mass_0.2 100 106 mass_0.2  # the refit's check on a pool it was not tuned on (2026-12-25)
 explore reacher_train     500 71 standard reacher
 explore reacher_evidence  200 72 standard reacher
