@@ -32,6 +32,7 @@ from gp_dynamics.labelled import LabelledMean
 from gp_dynamics.live import LiveEpisode
 from gp_dynamics.model import POSTERIORS, LoadedModel, mean_snapshots
 from gp_dynamics.posterior import FusedMean, MeanSnapshot
+from gp_dynamics.refit import REFIT_POINTS
 from gp_dynamics.success import (
     CURVATURE,
     SuccessModel,
@@ -95,6 +96,8 @@ class GPDynamicsConfig:
     reward: str = "dense"
     success_model: str = ""
     value_gamma: float = ValueConfig.gamma  # README, "Terminal value"
+    refit_steps: int = 0
+    refit_points: int = REFIT_POINTS
 
     def __post_init__(self) -> None:
         if not self.evidence:
@@ -118,6 +121,10 @@ class GPDynamicsConfig:
             raise ValueError(
                 f"value_gamma must be in [0, 1) (0 = no value), got {self.value_gamma}"
             )
+        if self.refit_steps < 0:
+            raise ValueError(f"refit_steps must be >= 0 (0 = none), got {self.refit_steps}")
+        if self.refit_points < 0:
+            raise ValueError(f"refit_points must be >= 0 (0 = all), got {self.refit_points}")
         if self.reward not in REWARDS:
             raise ValueError(f"reward must be one of {REWARDS}, got {self.reward!r}")
 

@@ -876,6 +876,14 @@ def build_parser() -> argparse.ArgumentParser:
         "likelihood of the evidence, from the trained values; about 1.2 s per step at 50 "
         "rollouts on one thread); 0: the trained hyperparameters",
     )
+    ev.add_argument(
+        "--refit-points",
+        type=int,
+        default=None,
+        metavar="M",
+        help="fit the refit's likelihood on M evidence transitions drawn at random (seed 0; "
+        "the cost falls as M^3); 0: all (default: gp_dynamics' refit_points)",
+    )
     ev.add_argument("--json", default=None, help="write the per-episode record here")
     ev.add_argument(
         "--success-model",

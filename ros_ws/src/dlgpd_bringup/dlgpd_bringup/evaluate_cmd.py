@@ -68,6 +68,10 @@ def run_evaluation(args) -> int:
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
     if args.refit_steps < 0:
         raise SystemExit(f"evaluate: --refit-steps must be >= 0, got {args.refit_steps}")
+    if args.refit_points is None:
+        args.refit_points = GPDynamicsConfig.refit_points  # the live graph's default
+    if args.refit_points < 0:
+        raise SystemExit(f"evaluate: --refit-points must be >= 0, got {args.refit_points}")
     if args.refit_steps and args.neural:
         raise SystemExit("evaluate: --refit-steps re-fits the GPs; --neural plans without them")
     loaded = load_model(args.model)
@@ -88,7 +92,13 @@ def run_evaluation(args) -> int:
     if args.refit_steps:  # the GPs' hyperparameters re-fitted on this evidence
         from gp_dynamics.refit import refit
 
-        model, refit_info = refit(model, evidence, args.refit_steps)
+        model, refit_info = refit(
+            model,
+            evidence,
+            args.refit_steps,
+            points=args.refit_points,
+            reward=not args.success_model,  # planning on labels: the reward GP is not used
+        )
     neural_record = None
     if args.neural and (args.success_model or args.reward_samples):
         raise SystemExit("--neural plans on its own reward head (no --success-model or samples)")
@@ -198,7 +208,8 @@ def run_evaluation(args) -> int:
         )
         + f"; adapted to the evidence in {adaptation_s:.2f} s"
         + (
-            f" (with {refit_info.steps} hyperparameter refit steps, {refit_info.seconds:.1f} s: "
+            f" (with {refit_info.steps} hyperparameter refit steps on "
+            f"{refit_info.points[0]} transitions, {refit_info.seconds:.1f} s: "
             f"transition NLL {refit_info.transition_nll[0]:.2f} -> "
             f"{refit_info.transition_nll[1]:.2f}, reward {refit_info.reward_nll[0]:.2f} -> "
             f"{refit_info.reward_nll[1]:.2f})"
