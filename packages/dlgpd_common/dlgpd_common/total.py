@@ -11,11 +11,14 @@ of the project derives from ``TotalNode``, which wraps each callback it register
   response type has those fields.
 
 Callbacks should still validate their input and answer cleanly; this is the final guard.
+A coroutine callback (``async def``, which rclpy's executor awaits, e.g. a service that waits
+for work on another thread) gets a coroutine guard, so it is still awaited.
 """
 
 from __future__ import annotations
 
 import functools
+import inspect
 from collections import Counter
 
 from rclpy.node import Node
@@ -63,25 +66,44 @@ class TotalNode(Node):
             except Exception as exc:  # noqa: BLE001 (the final guard: log, count, drop)
                 self._guard(where, exc)
 
-        return super().create_subscription(msg_type, topic, total, qos_profile, **kwargs)
+        @functools.wraps(callback)
+        async def total_async(*args) -> None:
+            try:
+                await callback(*args)
+            except Exception as exc:  # noqa: BLE001 (the final guard: log, count, drop)
+                self._guard(where, exc)
+
+        guarded = total_async if inspect.iscoroutinefunction(callback) else total
+        return super().create_subscription(msg_type, topic, guarded, qos_profile, **kwargs)
 
     def create_service(self, srv_type, srv_name, callback, **kwargs):
         where = f"service {srv_name}"
+
+        def refused(exc: Exception):
+            reason = self._guard(where, exc)
+            fresh = srv_type.Response()
+            if hasattr(fresh, "success"):
+                fresh.success = False
+            if hasattr(fresh, "message"):
+                fresh.message = f"request refused: {reason}"
+            return fresh
 
         @functools.wraps(callback)
         def total(request, response):
             try:
                 return callback(request, response)
             except Exception as exc:  # noqa: BLE001 (the final guard: answer with the reason)
-                reason = self._guard(where, exc)
-                fresh = srv_type.Response()
-                if hasattr(fresh, "success"):
-                    fresh.success = False
-                if hasattr(fresh, "message"):
-                    fresh.message = f"request refused: {reason}"
-                return fresh
+                return refused(exc)
 
-        return super().create_service(srv_type, srv_name, total, **kwargs)
+        @functools.wraps(callback)
+        async def total_async(request, response):
+            try:
+                return await callback(request, response)
+            except Exception as exc:  # noqa: BLE001 (the final guard: answer with the reason)
+                return refused(exc)
+
+        guarded = total_async if inspect.iscoroutinefunction(callback) else total
+        return super().create_service(srv_type, srv_name, guarded, **kwargs)
 
     def create_timer(self, timer_period_sec, callback, *args, **kwargs):
         where = f"timer {getattr(callback, '__name__', 'callback')}"
@@ -93,4 +115,12 @@ class TotalNode(Node):
             except Exception as exc:  # noqa: BLE001 (the final guard: log, count, go on)
                 self._guard(where, exc)
 
-        return super().create_timer(timer_period_sec, total, *args, **kwargs)
+        @functools.wraps(callback)
+        async def total_async() -> None:
+            try:
+                await callback()
+            except Exception as exc:  # noqa: BLE001 (the final guard: log, count, go on)
+                self._guard(where, exc)
+
+        guarded = total_async if inspect.iscoroutinefunction(callback) else total
+        return super().create_timer(timer_period_sec, guarded, *args, **kwargs)

@@ -55,6 +55,62 @@ def test_raising_callbacks_are_counted_and_services_still_answer(ros_domain):
         context.try_shutdown()
 
 
+def test_coroutine_callbacks_are_awaited_and_guarded_while_the_executor_goes_on(ros_domain):
+    """An async service (in a callback group of its own) that waits for work on another thread
+    answers when it is done, and the executor runs a timer meanwhile; a raising async service or
+    timer is counted and answered like a plain one (a guard that did not await would answer at
+    once with no result)."""
+    import threading
+
+    from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+    from rclpy.task import Future
+
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=ros_domain)
+    try:
+        node = TotalNode("total_async_under_test", context=context)
+        ticks, ticks_while_waiting = [], []
+
+        async def slow(request, response):
+            done = Future()
+            threading.Timer(1.0, lambda: done.set_result("built")).start()
+            started = len(ticks)
+            response.message = await done
+            ticks_while_waiting.append(len(ticks) - started)
+            response.success = True
+            return response
+
+        async def hostile(request, response):
+            raise RuntimeError("hostile request")
+
+        async def failing_tick():
+            ticks.append(1)
+            if len(ticks) == 1:
+                raise ValueError("first tick")
+
+        node.create_service(Trigger, "slow", slow, callback_group=MutuallyExclusiveCallbackGroup())
+        node.create_service(Trigger, "hostile", hostile)
+        node.create_timer(0.05, failing_tick)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        futures = [
+            node.create_client(Trigger, name).call_async(Trigger.Request())
+            for name in ("slow", "hostile")
+        ]
+        deadline = time.monotonic() + 15
+        while not all(f.done() for f in futures) and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+        slow_answer, hostile_answer = (f.result() for f in futures)
+        assert slow_answer.success and slow_answer.message == "built"
+        assert ticks_while_waiting[0] >= 10  # the timer ran on while the service waited
+        assert not hostile_answer.success and "hostile request" in hostile_answer.message
+        assert node.callback_errors["service hostile"] == 1
+        assert node.callback_errors["timer failing_tick"] == 1
+        node.destroy_node()
+    finally:
+        context.try_shutdown()
+
+
 def test_a_callback_that_takes_the_message_info_gets_it(ros_domain):
     """rclpy passes MessageInfo to callbacks with two parameters; the guard passes it on."""
     context = rclpy.Context()

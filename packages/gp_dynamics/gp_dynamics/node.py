@@ -7,9 +7,12 @@ It also follows ``latent`` and ``sim/step`` and collects each episode the graph 
 Planners evaluate the published snapshot locally (one plan = one snapshot), so prediction never
 waits for this node and continues on the old evidence while a swap is being built here.
 
-One executor thread runs every callback; a swap or growth (seconds) holds it while the latents
-and steps that arrive meanwhile wait in their queues. The heartbeat has a thread of its own, so
-planners hear it during a swap too. (rclpy's MultiThreadedExecutor, used here before, kept
+One executor thread runs every callback. A swap or growth (seconds; a hyperparameter refit adds
+more) is built on a thread of its own while the service callback, a coroutine, waits for it, so
+the executor goes on taking latents, steps and the diagnostics timer meanwhile. The service and
+the live-growth timer share a mutually exclusive callback group of their own: builds run one
+after another, a request that arrives during one waits for it. The heartbeat has a thread of
+its own too. (rclpy's MultiThreadedExecutor, used here before, kept
 this node at 30-96 % of a core in a 20 Hz run, spinning in its wait-set loop, and its heartbeat
 fell silent for up to 2.5 s, so the planner held zero effort for up to 15 steps of an episode;
 docs/NOTEBOOK.md, "The gp_dynamics heartbeat".)
@@ -26,7 +29,9 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 from dlgpd_interfaces.msg import DynamicsSnapshot, EvidenceInfo, Latent, StepInfo
 from dlgpd_interfaces.srv import SwapEvidence
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.task import Future
 
 from dlgpd_common.diagnostics import ERROR, OK, publish_counters
 from dlgpd_common.ros_params import declare_config
@@ -83,7 +88,8 @@ class GPDynamicsNode(TotalNode):
                 f"gp_dynamics: model {self.config.model} ({self.loaded.checkpoint_id}); {how}: "
                 f"{list(version.bag_paths)}, {version.evidence.rollouts} rollouts, "
                 f"{version.evidence.transitions} transitions, evidence {version.evidence_id} "
-                f"({self.config.posterior} posterior, built in {version.seconds:.2f} s)"
+                f"({self.config.posterior} posterior{_refit_text(version)}, built in "
+                f"{version.seconds:.2f} s)"
             )
             self._warn(version)
             self._publish(version)
@@ -103,8 +109,10 @@ class GPDynamicsNode(TotalNode):
         deep = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
         self.create_subscription(Latent, "latent", self._on_latent, deep)
         self.create_subscription(StepInfo, "sim/step", self._on_step, deep)
-        self.create_service(SwapEvidence, "~/swap_evidence", self._on_swap)
-        self.create_timer(0.5, self._grow_live)
+        self._wake = self.create_guard_condition(lambda: None)  # a build finished: resume
+        builds = MutuallyExclusiveCallbackGroup()  # one swap or growth at a time, in turn
+        self.create_service(SwapEvidence, "~/swap_evidence", self._on_swap, callback_group=builds)
+        self.create_timer(0.5, self._grow_live, callback_group=builds)
         self.create_timer(1.0, self._publish_diagnostics)
         self._stopping = threading.Event()
         self._beating = threading.Thread(target=self._heartbeats, name="heartbeat", daemon=True)
@@ -124,6 +132,7 @@ class GPDynamicsNode(TotalNode):
             inducing_points=self.config.inducing_points
             if self.config.posterior == "sparse"
             else 0,
+            refit_steps=version.refit_steps,
         )
 
     def _publish(self, version) -> None:
@@ -176,7 +185,23 @@ class GPDynamicsNode(TotalNode):
         self.get_logger().warning(response.message)
         return response
 
-    def _on_swap(self, request: SwapEvidence.Request, response: SwapEvidence.Response):
+    async def _off_thread(self, build):
+        """``build()`` run on a thread of its own; its result (or exception) once it is done.
+        The executor serves other callbacks meanwhile and is woken when the build ends."""
+        done = Future()
+
+        def work() -> None:
+            try:
+                done.set_result(build())
+            except BaseException as exc:  # noqa: BLE001 (handed to the waiting coroutine)
+                done.set_exception(exc)
+            finally:
+                self._wake.trigger()
+
+        threading.Thread(target=work, name="evidence-build", daemon=True).start()
+        return await done
+
+    async def _on_swap(self, request: SwapEvidence.Request, response: SwapEvidence.Response):
         started = time.monotonic()
         old = self.store.current
         mode = request.mode or "replace"
@@ -184,11 +209,19 @@ class GPDynamicsNode(TotalNode):
             return self._refusal(
                 response, started, f"mode must be one of {MODES}, got {request.mode[:40]!r}", old
             )
+        steps = int(request.refit_steps)
         if mode == "append":
-            return self._grow(list(request.bag_paths), int(request.max_rollouts), response)
+            return await self._grow(
+                list(request.bag_paths), int(request.max_rollouts), response, steps
+            )
+        paths, max_rollouts, which = (
+            list(request.bag_paths),
+            int(request.max_rollouts),
+            request.model,
+        )
         try:
-            version = self.store.swap(
-                list(request.bag_paths), int(request.max_rollouts), request.model
+            version = await self._off_thread(
+                lambda: self.store.swap(paths, max_rollouts, which, refit_steps=steps, wait=True)
             )
         except SwapError as exc:
             return self._refusal(response, started, f"swap refused: {exc}", old)
@@ -207,6 +240,7 @@ class GPDynamicsNode(TotalNode):
                 if version.success_bags
                 else ""
             )
+            + _refit_text(version)
             + f" (was {old.evidence_id if old else 'none'})"
             + self._warn(version)
         )
@@ -221,13 +255,19 @@ class GPDynamicsNode(TotalNode):
         self.get_logger().warning(f"evidence {version.evidence_id}: {version.note}")
         return f"; WARNING: {version.note}"
 
-    def _grow(self, bag_paths: list[str], max_rollouts: int, response=None):
-        """Append bags' rollouts, or (no bags) the live episodes collected since last time."""
+    async def _grow(
+        self, bag_paths: list[str], max_rollouts: int, response=None, refit_steps: int = 0
+    ):
+        """Append bags' rollouts, or (no bags) the live episodes collected since last time. A
+        request waits for a build in progress; the live-growth timer (no response) does not."""
         started = time.monotonic()
         old = self.store.current
         live = [] if bag_paths else self.collector.take()
+        wait = response is not None
         try:
-            version, appended, evicted = self.store.grow(bag_paths, max_rollouts, live)
+            version, appended, evicted = await self._off_thread(
+                lambda: self.store.grow(bag_paths, max_rollouts, live, refit_steps, wait)
+            )
         except SwapError as exc:
             self.collector.put_back(live)
             if response is None:
@@ -243,8 +283,8 @@ class GPDynamicsNode(TotalNode):
             f"evidence {version.evidence_id} in force: appended {appended} rollout(s) "
             f"({'live episodes ' + ','.join(str(x.episode) for x in live) if live else bag_paths}), "
             f"evicted {evicted} oldest transitions; now {e.rollouts} rollouts, {e.transitions} "
-            f"transitions of {list(e.variants)} (was {old.evidence_id if old else 'none'})"
-            + self._warn(version)
+            f"transitions of {list(e.variants)}{_refit_text(version)} "
+            f"(was {old.evidence_id if old else 'none'})" + self._warn(version)
         )
         self.get_logger().info(f"growth: {message} in {time.monotonic() - started:.2f} s")
         if response is None:
@@ -256,9 +296,9 @@ class GPDynamicsNode(TotalNode):
         response.message = message
         return response
 
-    def _grow_live(self) -> None:
+    async def _grow_live(self) -> None:
         if self.config.grow_live and self.collector.pending:
-            self._grow([], 0)
+            await self._grow([], 0)
 
     def _on_latent(self, msg: Latent) -> None:
         self.collector.on_latent(stamp_ns(msg.header.stamp), msg.mean, msg.model_id)
@@ -293,6 +333,20 @@ class GPDynamicsNode(TotalNode):
             f"evidence {version.evidence_id}" if version else "no evidence in force",
             self.loaded.checkpoint_id,
         )
+
+
+def _refit_text(version) -> str:
+    """How ``version``'s hyperparameters came about, as a message part ("" = trained ones)."""
+    if not version.refit_steps:
+        return ""
+    info = version.refit
+    if info is None:
+        return f", hyperparameters of an earlier {version.refit_steps}-step refit"
+    return (
+        f", hyperparameters refitted in {info.steps} steps on {info.points[0]} transitions "
+        f"({info.seconds:.1f} s; transition NLL {info.transition_nll[0]:.2f} -> "
+        f"{info.transition_nll[1]:.2f})"
+    )
 
 
 def main(args=None) -> None:

@@ -16,6 +16,8 @@ the evidence as before. ``REFIT_POINTS`` is the default of every caller (evaluat
 from __future__ import annotations
 
 import copy
+import hashlib
+import os
 import time
 from dataclasses import dataclass
 
@@ -26,8 +28,7 @@ from gp_dynamics.evidence import Evidence
 from gp_dynamics.gps import marginal_log_likelihood
 from gp_dynamics.model import DLGPDModel
 
-
-REFIT_POINTS = 0  # 0 = every transition; see the module docstring
+REFIT_POINTS = 500  # 0 = every transition; see the module docstring
 
 
 @dataclass(frozen=True)
@@ -120,3 +121,62 @@ def refit(
         reward_nll=(first[1], last[1]) if reward else (nan, nan),
     )
     return fitted, info
+
+
+def _gp_state(model: DLGPDModel) -> dict[str, torch.Tensor]:
+    """The GPs' hyperparameters (what a refit changes), by state-dict key."""
+    return {
+        k: v.detach().contiguous()
+        for k, v in model.state_dict().items()
+        if k.startswith(("transition.", "reward."))
+    }
+
+
+def hyperparameters_id(model: DLGPDModel) -> str:
+    """A short digest of the GPs' hyperparameters: equal for equal values (a restored refit)."""
+    digest = hashlib.sha256()
+    for key, value in sorted(_gp_state(model).items()):
+        digest.update(key.encode())
+        digest.update(value.double().numpy().tobytes())
+    return digest.hexdigest()[:12]
+
+
+def save_hyperparameters(model: DLGPDModel, path: str, checkpoint_id: str) -> str:
+    """Write the GPs' hyperparameters of a refitted ``model`` to a safetensors file atomically."""
+    from safetensors.torch import save_file
+
+    tmp = path + ".tmp"
+    save_file(_gp_state(model), tmp, metadata={"checkpoint_id": checkpoint_id})
+    os.replace(tmp, path)
+    return path
+
+
+def load_hyperparameters(base: DLGPDModel, path: str, checkpoint_id: str) -> DLGPDModel:
+    """A copy of ``base`` with the GP hyperparameters ``save_hyperparameters`` wrote; ValueError
+    when the file belongs to another checkpoint or does not hold this model's GPs."""
+    from safetensors import safe_open
+
+    try:
+        with safe_open(path, framework="pt") as f:
+            meta = f.metadata() or {}
+            tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (no iteration)
+    except OSError:
+        raise
+    except Exception as exc:  # noqa: BLE001 (safetensors' own error type for damaged files)
+        raise ValueError(f"{path} is not a hyperparameter file: {exc}") from None
+    if meta.get("checkpoint_id") != checkpoint_id:
+        raise ValueError(
+            f"hyperparameters of model {meta.get('checkpoint_id')!r}, not {checkpoint_id!r}"
+        )
+    expected = _gp_state(base)
+    if set(tensors) != set(expected) or any(
+        tensors[k].shape != v.shape for k, v in expected.items()
+    ):
+        raise ValueError(f"{path} does not hold this model's GP hyperparameters")
+    learned = {k for k, _ in base.named_parameters()}  # (constraint bounds may be infinite)
+    if not all(torch.isfinite(t).all() for k, t in tensors.items() if k in learned):
+        raise ValueError(f"{path} holds non-finite hyperparameters")
+    model = copy.deepcopy(base)
+    model.load_state_dict(tensors, strict=False)
+    model.eval()
+    return model

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import threading
 import time
 from dataclasses import dataclass, replace
@@ -30,9 +31,16 @@ from gp_dynamics.evidence import (
 )
 from gp_dynamics.labelled import LabelledMean
 from gp_dynamics.live import LiveEpisode
-from gp_dynamics.model import POSTERIORS, LoadedModel, mean_snapshots
+from gp_dynamics.model import POSTERIORS, DLGPDModel, LoadedModel, mean_snapshots
 from gp_dynamics.posterior import FusedMean, MeanSnapshot
-from gp_dynamics.refit import REFIT_POINTS
+from gp_dynamics.refit import (
+    REFIT_POINTS,
+    RefitInfo,
+    hyperparameters_id,
+    load_hyperparameters,
+    refit,
+    save_hyperparameters,
+)
 from gp_dynamics.success import (
     CURVATURE,
     SuccessModel,
@@ -50,6 +58,7 @@ SUCCESS_FILE = "success.json"  # the success model `dlgpd train-reward` adds to 
 MAX_BAGS = 64  # bag paths per request
 MAX_PATH_CHARS = 1024  # per bag path (Linux allows 4096 bytes in all, 255 per component)
 MAX_COMPONENT_CHARS = 255
+MAX_REFIT_STEPS = 1000  # per request: a refit step costs up to ~1.2 s (50 rollouts, all points)
 
 
 class SwapError(RuntimeError):
@@ -163,6 +172,11 @@ DESCRIPTIONS = {
     "few seconds per swap; planners add it at each plan's final state); 0 = none",
     "success_model": "reward labels: the success.json to start from ('' = the model folder's "
     "success.json, written by `dlgpd train-reward` or `dlgpd improve`)",
+    "refit_steps": "Adam steps on the GPs' hyperparameters (marginal likelihood of the evidence, "
+    "from the trained values) before the start evidence goes out; 0 = the trained ones. A "
+    "SwapEvidence request asks for its own (refit_steps)",
+    "refit_points": "transitions a refit fits the likelihood on, drawn at random (seed 0; the "
+    "cost grows as the cube); 0 = all of them",
     "max_evidence_transitions": "growth (SwapEvidence mode 'append') keeps at most this many "
     "transitions per GP, dropping the oldest first (the start or swapped evidence before any "
     "appended episode); 0 = no limit. 5600 = 200 rollouts, the largest evidence in make bench",
@@ -185,14 +199,27 @@ class EvidenceVersion:
     success_bags: tuple[str, ...] = ()  # the labelled bags it was fitted to (() = the file's)
     value: ValueFunction | None = None  # terminal value for the planners (value_gamma > 0)
     note: str = ""  # what the user should know about the bags it came from (unfinished files)
+    model: DLGPDModel | None = None  # refitted GP hyperparameters (None = the trained ones)
+    refit: RefitInfo | None = None  # what the refit that made ``model`` did (None: restored)
+    refit_steps: int = 0  # the steps of that refit (0 = the trained hyperparameters)
+
+    @property
+    def hyper_id(self) -> str:
+        """The refitted hyperparameters' digest ("" = the trained ones)."""
+        return "" if self.model is None else hyperparameters_id(self.model)
 
     @property
     def evidence_id(self) -> str:
-        """The evidence's id; under reward labels combined with the success model's, so that a
-        reward swap (new success model, same transitions) is a new version too."""
-        if self.success is None:
-            return self.evidence.evidence_id
-        text = self.evidence.evidence_id + json.dumps(self.success.to_dict(), sort_keys=True)
+        """The evidence's id; combined with the success model's under reward labels (a reward
+        swap, new success model and same transitions, is a new version too) and with refitted
+        hyperparameters' (the same evidence refitted is another version)."""
+        text = self.evidence.evidence_id
+        if self.success is not None:
+            text += json.dumps(self.success.to_dict(), sort_keys=True)
+        if self.model is not None:
+            text += "refit" + self.hyper_id
+        if text == self.evidence.evidence_id:
+            return text
         return hashlib.sha256(text.encode()).hexdigest()[:12]
 
 
@@ -259,12 +286,23 @@ class EvidenceStore:
         max_rollouts: int = 0,
         which: str = "both",
         seed: int = -1,
+        refit_steps: int = 0,
+        hyper: DLGPDModel | None = None,
     ) -> EvidenceVersion:
-        """Build (but do not install) a new version; raises SwapError with the reason."""
+        """Build (but do not install) a new version; raises SwapError with the reason.
+        ``refit_steps`` > 0 refits the GPs' hyperparameters on the new evidence first;
+        ``hyper`` conditions with these hyperparameters instead (a restored refit of
+        ``refit_steps``)."""
         which = which or "both"
         if which not in WHICH:
             raise SwapError(f"model must be one of {WHICH}, got {_short(which)}")
         labels = self.config.labels
+        _check_refit_steps(refit_steps)
+        if refit_steps and labels and which == "reward":
+            raise SwapError(
+                "refit_steps refit the transition GPs on new transitions; a reward-only swap "
+                "under reward labels keeps the transitions"
+            )
         if which != "both" and self._current is None and not (labels and which == "transition"):
             raise SwapError(f"a {which}-only swap needs evidence in force for the other model")
         started = time.monotonic()
@@ -295,7 +333,9 @@ class EvidenceStore:
             new = build_evidence(model, rollouts, checkpoint_id=checkpoint)
             if which != "both" and not labels:
                 new = _combine(current.evidence, new, which, checkpoint)
-        version = self._conditioned(new, rel, max_rollouts, started)
+        model, info = (hyper, None) if hyper is not None else self._refitted(new, refit_steps)
+        version = self._conditioned(new, rel, max_rollouts, started, model=model, refit=info)
+        version = replace(version, refit_steps=refit_steps if model is not None else 0)
         if labels:
             version = replace(version, success=success, success_bags=bags)
         return replace(version, note=unfinished_note(rollouts))
@@ -324,6 +364,34 @@ class EvidenceStore:
                 f"cannot fit a success model to the labels of {[p.name for p in paths]}: {exc}"
             ) from None
 
+    def _refitted(
+        self, evidence: Evidence, steps: int
+    ) -> tuple[DLGPDModel | None, RefitInfo | None]:
+        """The model with its GP hyperparameters refitted on ``evidence`` (None, None for 0
+        steps); SwapError if the refit fails or ends in non-finite values."""
+        if not steps:
+            return None, None
+        labels = self.config.labels
+        try:
+            model, info = refit(
+                self.loaded.model,
+                without_rewards(evidence) if labels else evidence,
+                steps,
+                points=self.config.refit_points,
+                reward=not labels,  # reward labels: the reward GP is not conditioned at all
+            )
+        except Exception as exc:  # noqa: BLE001 (a failed Cholesky, an optimiser error)
+            raise SwapError(
+                f"cannot refit the GPs' hyperparameters on this evidence: {exc}"
+            ) from None
+        if not all(torch.isfinite(p).all() for p in model.parameters()) or not all(
+            math.isfinite(v) for v in info.transition_nll
+        ):
+            raise SwapError(
+                f"the refit of {steps} steps ended in non-finite values; not installed"
+            )
+        return model, info
+
     def _conditioned(
         self,
         evidence: Evidence,
@@ -331,15 +399,18 @@ class EvidenceStore:
         max_rollouts: int,
         started: float,
         grown: bool = False,
+        model: DLGPDModel | None = None,
+        refit: RefitInfo | None = None,
     ) -> EvidenceVersion:
-        """The snapshots of ``evidence`` as a version ready to install; SwapError if unusable."""
+        """The snapshots of ``evidence`` as a version ready to install, conditioned with
+        ``model``'s hyperparameters (None: the trained ones); SwapError if unusable."""
         labels = self.config.labels
         if labels:
             evidence = without_rewards(evidence)  # no recorded reward is kept or used
         with torch.no_grad():
             try:
                 transition, reward = mean_snapshots(
-                    self.loaded.model,
+                    self.loaded.model if model is None else model,
                     evidence,
                     self.config.posterior,
                     self.config.inducing_points,
@@ -375,6 +446,8 @@ class EvidenceStore:
             success=success,
             success_bags=(current.success_bags if current else self._start_bags) if labels else (),
             value=value,
+            model=model,
+            refit=refit,
         )
 
     def prepare_growth(
@@ -382,13 +455,17 @@ class EvidenceStore:
         bag_paths: list[str] | tuple[str, ...] = (),
         max_rollouts: int = 0,
         live: list[LiveEpisode] | tuple[LiveEpisode, ...] = (),
+        refit_steps: int = 0,
     ) -> tuple[EvidenceVersion, int, int]:
         """The current evidence plus the rollouts of ``bag_paths`` and the ``live`` episodes,
         bounded by ``max_evidence_transitions`` (oldest transitions leave first). Returns the
-        version (not installed), the rollouts appended and the transitions evicted."""
+        version (not installed), the rollouts appended and the transitions evicted. The
+        hyperparameters in force stay, unless ``refit_steps`` refit them on the grown evidence
+        (from the trained values)."""
         current = self._current
         if current is None:
             raise SwapError("growing needs evidence in force; swap some in first")
+        _check_refit_steps(refit_steps)
         started = time.monotonic()
         model, checkpoint = self.loaded.model, self.loaded.checkpoint_id
         parts, rel, note = [], (), ""
@@ -412,20 +489,30 @@ class EvidenceStore:
             current.evidence, parts, self.config.max_evidence_transitions, checkpoint
         )
         sources = tuple(dict.fromkeys(current.bag_paths + rel + (("live",) if live else ())))
-        version = self._conditioned(evidence, sources, 0, started, grown=True)
-        return replace(version, note=note), sum(p.rollouts for p in parts), evicted
+        model, info = (
+            self._refitted(evidence, refit_steps) if refit_steps else (current.model, None)
+        )
+        version = self._conditioned(
+            evidence, sources, 0, started, grown=True, model=model, refit=info
+        )
+        steps = refit_steps or current.refit_steps
+        version = replace(version, note=note, refit_steps=steps)
+        return version, sum(p.rollouts for p in parts), evicted
 
     def grow(
-        self, bag_paths=(), max_rollouts: int = 0, live=()
+        self, bag_paths=(), max_rollouts: int = 0, live=(), refit_steps: int = 0, wait=False
     ) -> tuple[EvidenceVersion, int, int]:
         """Build and install a grown version (see prepare_growth), atomically like a swap."""
         return self._build_and_install(
-            lambda: self.prepare_growth(bag_paths, max_rollouts, live), "grow the evidence"
+            lambda: self.prepare_growth(bag_paths, max_rollouts, live, refit_steps),
+            "grow the evidence",
+            wait,
         )
 
-    def _build_and_install(self, build, what: str):
-        """One build at a time; anything unforeseen while building is a refusal too."""
-        if not self._swap_lock.acquire(blocking=False):
+    def _build_and_install(self, build, what: str, wait: bool = False):
+        """One build at a time (``wait``: after the one being built, else refused); anything
+        unforeseen while building is a refusal too."""
+        if not self._swap_lock.acquire(blocking=wait):
             raise SwapError("another swap is being built; try again when it has finished")
         try:
             try:
@@ -452,6 +539,13 @@ class EvidenceStore:
                 state["evidence_file"] = save_evidence(
                     version.evidence, self.config.state_file + ".evidence.safetensors"
                 )
+            if version.model is not None:  # a refit: keep its result, not its 30 s of work
+                state["refit_steps"] = version.refit_steps
+                state["hyperparameters_file"] = save_hyperparameters(
+                    version.model,
+                    self.config.state_file + ".hyperparameters.safetensors",
+                    self.loaded.checkpoint_id,
+                )
             tmp = Path(self.config.state_file + ".tmp")
             tmp.parent.mkdir(parents=True, exist_ok=True)
             tmp.write_text(json.dumps(state))
@@ -461,11 +555,20 @@ class EvidenceStore:
             self.state_error = f"cannot write {self.config.state_file}: {exc}"
 
     def swap(
-        self, bag_paths, max_rollouts: int = 0, which: str = "both", seed: int = -1
+        self,
+        bag_paths,
+        max_rollouts: int = 0,
+        which: str = "both",
+        seed: int = -1,
+        refit_steps: int = 0,
+        hyper: DLGPDModel | None = None,
+        wait: bool = False,
     ) -> EvidenceVersion:
         """Build and install a version from bags (see prepare)."""
         return self._build_and_install(
-            lambda: self.prepare(bag_paths, max_rollouts, which, seed), "build this evidence"
+            lambda: self.prepare(bag_paths, max_rollouts, which, seed, refit_steps, hyper),
+            "build this evidence",
+            wait,
         )
 
     def start(self) -> tuple[EvidenceVersion, str]:
@@ -478,19 +581,32 @@ class EvidenceStore:
                 if c.labels and "success_model" in state:  # a reward swap is remembered too
                     success = SuccessModel.from_dict(state["success_model"])
                     self._start_success, self._start_bags = success, tuple(state["success_bags"])
+                hyper = None
+                if "hyperparameters_file" in state:
+                    hyper = load_hyperparameters(
+                        self.loaded.model,
+                        state["hyperparameters_file"],
+                        self.loaded.checkpoint_id,
+                    )
+                steps = int(state.get("refit_steps", 0)) if hyper is not None else 0
                 if "evidence_file" in state:
-                    version = self._restore_grown(state)
+                    version = self._restore_grown(state, hyper, steps)
                     return version, f"restored the grown evidence from {state['evidence_file']}"
-                version = self.swap(state["bag_paths"], int(state["max_rollouts"]), start)
+                max_rollouts = int(state["max_rollouts"])
+                version = self.swap(state["bag_paths"], max_rollouts, start, -1, steps, hyper)
                 return version, f"restored the last swap from {c.state_file}"
             except (SwapError, KeyError, ValueError, TypeError, OSError) as exc:
                 note = f"ignored {c.state_file} ({exc}); "
         else:
             note = ""
-        version = self.swap(list(c.evidence), c.max_rollouts, start, c.evidence_seed)
+        version = self.swap(
+            list(c.evidence), c.max_rollouts, start, c.evidence_seed, c.refit_steps
+        )
         return version, note + "evidence from the parameters"
 
-    def _restore_grown(self, state: dict) -> EvidenceVersion:
+    def _restore_grown(
+        self, state: dict, hyper: DLGPDModel | None, refit_steps: int
+    ) -> EvidenceVersion:
         evidence = load_evidence(state["evidence_file"])
         if evidence.checkpoint_id != self.loaded.checkpoint_id:
             raise SwapError(
@@ -498,10 +614,16 @@ class EvidenceStore:
                 f"not {self.loaded.checkpoint_id}"
             )
         version = self._conditioned(
-            evidence, tuple(state["bag_paths"]), 0, time.monotonic(), grown=True
+            evidence, tuple(state["bag_paths"]), 0, time.monotonic(), grown=True, model=hyper
         )
+        version = replace(version, refit_steps=refit_steps)
         self._current = version
         return version
+
+
+def _check_refit_steps(steps: int) -> None:
+    if not 0 <= steps <= MAX_REFIT_STEPS:
+        raise SwapError(f"refit_steps must be in [0, {MAX_REFIT_STEPS}], got {steps}")
 
 
 def _combine(current: Evidence, new: Evidence, which: str, checkpoint: str) -> Evidence:

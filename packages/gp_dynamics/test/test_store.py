@@ -212,3 +212,45 @@ def test_a_swap_from_a_bag_still_being_recorded_uses_its_complete_episodes_and_s
     assert appended == 2 and grown.note == ""
     grown, _, _ = store.grow(["still_recording"], 1)
     assert "no MCAP footer" in grown.note
+
+
+def test_a_refit_swap_is_a_new_version_and_a_restart_restores_its_hyperparameters(
+    loaded, evidence_bags, tmp_path
+):
+    """refit_steps: the same bags conditioned with refitted hyperparameters are another
+    version (other lengthscales in the snapshot, another id); the state file keeps the refit's
+    result, so a restarted store comes back with the same version without refitting; a growth
+    keeps the hyperparameters in force; bad step counts are refused, the old version stays."""
+    import torch
+    from gp_dynamics.store import MAX_REFIT_STEPS
+
+    root = evidence_bags["root"]
+    state = tmp_path / "state.json"
+    store = make_store(loaded, root, max_rollouts=3, state_file=str(state), refit_points=50)
+    plain, _ = store.start()
+    assert plain.refit_steps == 0 and plain.model is None
+    refitted = store.swap(["explore_standard"], 3, refit_steps=5)
+    assert refitted.evidence.evidence_id == plain.evidence.evidence_id  # the same transitions
+    assert refitted.evidence_id != plain.evidence_id  # but another version
+    assert refitted.refit.steps == 5 and refitted.refit.points == (50, 50)
+    assert refitted.refit.transition_nll[1] < refitted.refit.transition_nll[0]
+    assert not torch.equal(refitted.transition.lengthscale, plain.transition.lengthscale)
+    assert refitted.refit_steps == 5
+    # the trained model is untouched: a plain swap of the same bags is the first version again
+    assert store.swap(["explore_standard"], 3).evidence_id == plain.evidence_id
+    store.swap(["explore_standard"], 3, refit_steps=5)
+    restarted = make_store(loaded, root, max_rollouts=3, state_file=str(state), refit_points=50)
+    version, how = restarted.start()
+    assert "restored" in how and version.refit is None  # read back, not refitted again
+    assert version.evidence_id == refitted.evidence_id and version.refit_steps == 5
+    torch.testing.assert_close(version.transition.weights, refitted.transition.weights)
+    grown, _, _ = restarted.grow(["explore_mass_1.5"], 2)
+    assert grown.refit_steps == 5 and grown.hyper_id == refitted.hyper_id
+    for steps in (-1, MAX_REFIT_STEPS + 1):
+        with pytest.raises(SwapError, match="refit_steps must be in"):
+            restarted.swap(["explore_standard"], 3, refit_steps=steps)
+        assert restarted.current is grown
+    # a hyperparameter file of another model is ignored with a note: the parameters are used
+    (tmp_path / "state.json.hyperparameters.safetensors").write_bytes(b"not safetensors")
+    version, how = make_store(loaded, root, max_rollouts=3, state_file=str(state)).start()
+    assert "ignored" in how and version.refit_steps == 0

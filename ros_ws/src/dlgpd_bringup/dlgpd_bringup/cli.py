@@ -369,6 +369,15 @@ def _add_control_parsers(sub) -> None:
         default=None,
         help="override gp_dynamics' terminal value discount (0: no terminal value)",
     )
+    co.add_argument(
+        "--refit-steps",
+        type=int,
+        default=None,
+        metavar="N",
+        help="gp_dynamics refits the GPs' hyperparameters on the start evidence in N Adam "
+        "steps before it goes out (its refit_steps; a few seconds at 50 rollouts; default 0: "
+        "the trained ones)",
+    )
     co.add_argument("--threads", type=int, default=1, help="planner torch threads")
     co.add_argument(
         "--method",
@@ -449,6 +458,14 @@ def _add_control_parsers(sub) -> None:
     sw.add_argument("--max-rollouts", type=int, default=0, help="rollouts to use (0 = all)")
     sw.add_argument(
         "--model", default="both", choices=["both", "transition", "reward"], help="which GPs"
+    )
+    sw.add_argument(
+        "--refit-steps",
+        type=int,
+        default=0,
+        metavar="N",
+        help="refit the GPs' hyperparameters on the new evidence in N Adam steps before it goes "
+        "out (seconds; the old evidence stays in force meanwhile); 0: the trained ones",
     )
     sw.add_argument("--timeout", type=float, default=300.0, help="seconds to wait for the answer")
     _graph_client_args(sw)

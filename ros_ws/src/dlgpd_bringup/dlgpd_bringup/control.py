@@ -398,10 +398,18 @@ class GraphClient:
         return False
 
     def swap(
-        self, bag_paths: list[str], max_rollouts: int = 0, model: str = "both", timeout=300.0
+        self,
+        bag_paths: list[str],
+        max_rollouts: int = 0,
+        model: str = "both",
+        timeout=300.0,
+        refit_steps: int = 0,
     ):
         request = self.SwapEvidence.Request(
-            bag_paths=list(bag_paths), max_rollouts=max_rollouts, model=model
+            bag_paths=list(bag_paths),
+            max_rollouts=max_rollouts,
+            model=model,
+            refit_steps=refit_steps,
         )
         return self._call(self.swap_client, request, timeout)
 
@@ -625,6 +633,7 @@ def control(args) -> int:
                 ("--success-model", args.success_model),
                 ("--value-gamma", args.value_gamma),
                 ("--inducing-points", args.inducing_points),
+                ("--refit-steps", getattr(args, "refit_steps", None)),
             )
             if value
         ]
@@ -707,6 +716,11 @@ def control(args) -> int:
         spec = with_parameters(spec, {"gp_dynamics": {"inducing_points": args.inducing_points}})
     if args.value_gamma is not None:
         spec = with_parameters(spec, {"gp_dynamics": {"value_gamma": args.value_gamma}})
+    refit_steps = getattr(args, "refit_steps", None)
+    if refit_steps is not None:
+        if refit_steps < 0:
+            raise SystemExit(f"dlgpd control: --refit-steps must be >= 0, got {refit_steps}")
+        spec = with_parameters(spec, {"gp_dynamics": {"refit_steps": refit_steps}})
     if args.success_model:  # SOLAR: plan on learned success, no dense reward leaves the sim
         labels = {"reward": "labels", "success_model": str(Path(args.success_model).resolve())}
         spec = with_parameters(
@@ -771,7 +785,13 @@ def control(args) -> int:
         else:
             print(
                 f"control: evidence {ev.evidence_id} in force ({ev.rollouts} rollouts, "
-                f"{ev.transitions} transitions, {ev.posterior} posterior)",
+                f"{ev.transitions} transitions, {ev.posterior} posterior"
+                + (
+                    f", hyperparameters refitted in {ev.refit_steps} steps"
+                    if ev.refit_steps
+                    else ""
+                )
+                + ")",
                 flush=True,
             )
         records = run_trials(
@@ -790,6 +810,7 @@ def control(args) -> int:
                     "rollouts": int(ev.rollouts),
                     "evidence_seed": args.evidence_seed,
                     "evidence_id": ev.evidence_id,
+                    "refit_steps": int(ev.refit_steps),
                 },
                 "variant": args.variant,
                 "mode": "realtime" if args.realtime else "lockstep",
@@ -861,10 +882,16 @@ def trials(args) -> int:
 
 def swap_evidence(args) -> int:
     """`dlgpd swap-evidence`: one ~/swap_evidence call; exit 0 when the swap succeeded."""
+    if not 0 <= args.refit_steps <= 2**32 - 1:
+        raise SystemExit(
+            f"dlgpd swap-evidence: --refit-steps must be >= 0, got {args.refit_steps}"
+        )
     prepare_environment(args.domain_id)
     client = GraphClient(args.namespace, name="dlgpd_swap")
     try:
-        response = client.swap(args.bags, args.max_rollouts, args.model, timeout=args.timeout)
+        response = client.swap(
+            args.bags, args.max_rollouts, args.model, args.timeout, args.refit_steps
+        )
     except TimeoutError as exc:
         print(
             f"dlgpd swap-evidence: error: {exc} (domain {os.environ['ROS_DOMAIN_ID']})",

@@ -9,3 +9,5 @@ builtin_interfaces/Time stamp   # when this evidence went into force
 string[] variants               # sim variants the transition evidence was recorded on
 string posterior                # "sparse" or "exact"
 uint32 inducing_points          # per GP, for "sparse"
+uint32 refit_steps              # hyperparameter refit steps this version was conditioned after
+                                # (0 = the trained hyperparameters; a growth keeps the count)
