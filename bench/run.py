@@ -6,7 +6,8 @@
 - train: wall time of the default training recipe from bags, validation, a 3-trial evaluation.
 - control: `dlgpd control --realtime` frame-in -> command-out latency p50/p95, deadline misses
   per episode and returns for 25..200 evidence rollouts; evidence swap time through the
-  service for 50 and 200 rollouts; ROS-free plan time of the sparse and exact posteriors.
+  service for 50 and 200 rollouts, plain and with a 30-step hyperparameter refit; ROS-free plan
+  time of the sparse and exact posteriors.
 
 - methods: ROS-free ms per plan of cem, ilqr and cem_ilqr (live settings, 50 rollouts).
 - live_methods: each planning method in the live graph at 20 Hz (latency, misses, frame ages),
@@ -543,7 +544,8 @@ def bench_control(sizes=(25, 50, 100, 200), episodes: int = 3) -> dict:
         for line in serve.stdout:
             if "graph keeps running" in line:
                 break
-        for n in (50, 200, 50, 200):
+        # plain, then with the hyperparameter refit (30 steps on refit_points transitions)
+        for refit, n in [(r, n) for r in (0, 30) for n in (50, 200, 50, 200)]:
             proc = subprocess.run(
                 [
                     str(REPO / "dlgpd"),
@@ -552,6 +554,8 @@ def bench_control(sizes=(25, 50, 100, 200), episodes: int = 3) -> dict:
                     "pendulum_evidence",
                     "--max-rollouts",
                     str(n),
+                    "--refit-steps",
+                    str(refit),
                 ],
                 check=True,
                 capture_output=True,
@@ -560,7 +564,8 @@ def bench_control(sizes=(25, 50, 100, 200), episodes: int = 3) -> dict:
                 cwd=REPO,
             )
             seconds = float(proc.stdout.split(" in ")[1].split(" s")[0])
-            swaps.setdefault(str(n), []).append(seconds)
+            key = str(n) if not refit else f"{n}_refit{refit}"
+            swaps.setdefault(key, []).append(seconds)
     finally:
         serve.terminate()
         serve.wait(timeout=30)

@@ -5,7 +5,9 @@
 #  2. switch the sim to a changed system (DEMO_VARIANT, default inverted_action: an inverted
 #     motor; mass_1.5 for a heavier pole): the controller struggles;
 #  3. record an exploration bag on the changed system and swap the GP evidence with one service
-#     call while the graph keeps running; 4. swing up the changed pendulum again.
+#     call while the graph keeps running (the GPs' hyperparameters refitted on it in 30 steps,
+#     a few seconds; the old evidence stays in force meanwhile); 4. swing up the changed
+#     pendulum again.
 # DEMO_TASK (default pendulum; cartpole) runs the same story on another task's shipped model
 # (models/TASK; its variants: README, "Tasks").
 set -euo pipefail
@@ -43,7 +45,7 @@ echo "== 3/5 the sim switches to $variant; same evidence"
 
 echo "== 4/5 record 100 exploration episodes on $variant, swap the evidence (graph keeps running)"
 ./dlgpd explore --task "$task" --episodes 100 --bag "$dir/evidence_$variant" --variant "$variant" --seed 7
-./dlgpd swap-evidence --bags "$run/evidence_$variant" --max-rollouts 100
+./dlgpd swap-evidence --bags "$run/evidence_$variant" --max-rollouts 100 --refit-steps 30
 
 echo "== 5/5 $variant again, on the swapped evidence"
 ./dlgpd trials --variant "$variant" --episodes 2 --seed 0 --json "$dir/3_${variant}_after.json"

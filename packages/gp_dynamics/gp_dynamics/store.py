@@ -8,6 +8,7 @@ version replaces the current one, by a single reference assignment. Any failure 
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import math
@@ -203,7 +204,7 @@ class EvidenceVersion:
     refit: RefitInfo | None = None  # what the refit that made ``model`` did (None: restored)
     refit_steps: int = 0  # the steps of that refit (0 = the trained hyperparameters)
 
-    @property
+    @functools.cached_property  # the heartbeat asks for the id twice a second
     def hyper_id(self) -> str:
         """The refitted hyperparameters' digest ("" = the trained ones)."""
         return "" if self.model is None else hyperparameters_id(self.model)
