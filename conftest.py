@@ -207,6 +207,23 @@ def empty_bag(target: Path) -> Path:
 MODEL = str(REPO / "models" / "pendulum")
 
 
+def gp_dynamics_node(root, **parameters) -> dict:
+    """gp_dynamics alone (a graph node dict) on the small test evidence under ``root``: the
+    shipped model, 8 rollouts of explore_standard, plus ``parameters``."""
+    return {
+        "name": "gp_dynamics",
+        "package": "gp_dynamics",
+        "executable": "gp_dynamics",
+        "parameters": {
+            "model": MODEL,
+            "bag_root": str(root),
+            "evidence": ["explore_standard"],
+            "max_rollouts": 8,
+        }
+        | parameters,
+    }
+
+
 def control_command(root, bag, json_path, steps: int) -> list[str]:
     """`dlgpd control`: one lockstep trial of ``steps`` steps on the small test evidence, light
     CEM settings, recorded to ``bag``."""

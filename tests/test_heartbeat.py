@@ -7,9 +7,8 @@ import time
 import numpy as np
 import pytest
 
-from conftest import REPO
+from conftest import gp_dynamics_node
 
-MODEL = str(REPO / "models" / "pendulum")
 pytestmark = pytest.mark.slow
 
 
@@ -23,22 +22,7 @@ def test_heartbeat_goes_on_while_swaps_are_built(evidence_bags, run_graph, ros_p
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
     root = evidence_bags["root"]
-    run_graph(
-        [
-            {
-                "name": "gp_dynamics",
-                "package": "gp_dynamics",
-                "executable": "gp_dynamics",
-                "parameters": {
-                    "model": MODEL,
-                    "bag_root": str(root),
-                    "evidence": ["explore_standard"],
-                    "max_rollouts": 8,
-                    "heartbeat_period": 0.02,
-                },
-            }
-        ]
-    )
+    run_graph([gp_dynamics_node(root, heartbeat_period=0.02)])
     node = ros_probe.node
     arrivals: list[tuple[float, str]] = []
     latched = QoSProfile(

@@ -9,9 +9,8 @@ import time
 import numpy as np
 import pytest
 
-from conftest import REPO
+from conftest import gp_dynamics_node
 
-MODEL = str(REPO / "models" / "pendulum")
 pytestmark = pytest.mark.slow
 
 
@@ -23,23 +22,8 @@ def test_a_refit_swap_is_built_off_the_executor_and_a_second_request_waits(
     from dlgpd_interfaces.srv import SwapEvidence
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
-    run_graph(
-        [
-            {
-                "name": "gp_dynamics",
-                "package": "gp_dynamics",
-                "executable": "gp_dynamics",
-                "parameters": {
-                    "model": MODEL,
-                    "bag_root": str(evidence_bags["root"]),
-                    "evidence": ["explore_standard"],
-                    "max_rollouts": 8,
-                    "refit_steps": 2,  # the start evidence is refitted too
-                    "refit_points": 0,
-                },
-            }
-        ]
-    )
+    # the start evidence is refitted too
+    run_graph([gp_dynamics_node(evidence_bags["root"], refit_steps=2, refit_points=0)])
     node = ros_probe.node
     latched = QoSProfile(
         depth=1,
