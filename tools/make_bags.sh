@@ -54,5 +54,11 @@ GOAL=150 explore cartpole_goal_train    1 63 standard cartpole
 GOAL=100 explore cartpole_goal_evidence 1 64 standard cartpole
 GOAL=50 explore pendulum_goal_evidence 1 105 standard  # the same for the pendulum (not used)
 explore new_mass_0.2 100 106 mass_0.2  # the refit's check on a pool it was not tuned on (2026-12-25)
+# the live transfer matrix with the refit on pools recorded after its settings were chosen
+# (POOL=refitcheck tools/eval_transfer_live.sh OUT models/pendulum --refit-steps 30, 2026-12-25)
+explore refitcheck_standard         100 111 standard
+explore refitcheck_mass_0.2         100 112 mass_0.2
+explore refitcheck_mass_1.5         100 113 mass_1.5
+explore refitcheck_inverted_action  100 114 inverted_action
 explore reacher_train     500 71 standard reacher
 explore reacher_evidence  200 72 standard reacher
