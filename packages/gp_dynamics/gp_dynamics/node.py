@@ -221,7 +221,7 @@ class GPDynamicsNode(TotalNode):
         )
         try:
             version = await self._off_thread(
-                lambda: self.store.swap(paths, max_rollouts, which, refit_steps=steps, wait=True)
+                lambda: self.store.swap(paths, max_rollouts, which, refit_steps=steps)
             )
         except SwapError as exc:
             return self._refusal(response, started, f"swap refused: {exc}", old)
@@ -258,15 +258,13 @@ class GPDynamicsNode(TotalNode):
     async def _grow(
         self, bag_paths: list[str], max_rollouts: int, response=None, refit_steps: int = 0
     ):
-        """Append bags' rollouts, or (no bags) the live episodes collected since last time. A
-        request waits for a build in progress; the live-growth timer (no response) does not."""
+        """Append bags' rollouts, or (no bags) the live episodes collected since last time."""
         started = time.monotonic()
         old = self.store.current
         live = [] if bag_paths else self.collector.take()
-        wait = response is not None
         try:
             version, appended, evicted = await self._off_thread(
-                lambda: self.store.grow(bag_paths, max_rollouts, live, refit_steps, wait)
+                lambda: self.store.grow(bag_paths, max_rollouts, live, refit_steps)
             )
         except SwapError as exc:
             self.collector.put_back(live)

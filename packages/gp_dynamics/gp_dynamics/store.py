@@ -335,8 +335,9 @@ class EvidenceStore:
             if which != "both" and not labels:
                 new = _combine(current.evidence, new, which, checkpoint)
         model, info = (hyper, None) if hyper is not None else self._refitted(new, refit_steps)
-        version = self._conditioned(new, rel, max_rollouts, started, model=model, refit=info)
-        version = replace(version, refit_steps=refit_steps if model is not None else 0)
+        version = self._conditioned(
+            new, rel, max_rollouts, started, model=model, refit=info, refit_steps=refit_steps
+        )
         if labels:
             version = replace(version, success=success, success_bags=bags)
         return replace(version, note=unfinished_note(rollouts))
@@ -402,9 +403,11 @@ class EvidenceStore:
         grown: bool = False,
         model: DLGPDModel | None = None,
         refit: RefitInfo | None = None,
+        refit_steps: int = 0,
     ) -> EvidenceVersion:
         """The snapshots of ``evidence`` as a version ready to install, conditioned with
-        ``model``'s hyperparameters (None: the trained ones); SwapError if unusable."""
+        ``model``'s hyperparameters (None: the trained ones; a refit of ``refit_steps``
+        otherwise); SwapError if unusable."""
         labels = self.config.labels
         if labels:
             evidence = without_rewards(evidence)  # no recorded reward is kept or used
@@ -449,6 +452,7 @@ class EvidenceStore:
             value=value,
             model=model,
             refit=refit,
+            refit_steps=refit_steps if model is not None else 0,
         )
 
     def prepare_growth(
@@ -494,26 +498,29 @@ class EvidenceStore:
             self._refitted(evidence, refit_steps) if refit_steps else (current.model, None)
         )
         version = self._conditioned(
-            evidence, sources, 0, started, grown=True, model=model, refit=info
+            evidence,
+            sources,
+            0,
+            started,
+            grown=True,
+            model=model,
+            refit=info,
+            refit_steps=refit_steps or current.refit_steps,
         )
-        steps = refit_steps or current.refit_steps
-        version = replace(version, note=note, refit_steps=steps)
-        return version, sum(p.rollouts for p in parts), evicted
+        return replace(version, note=note), sum(p.rollouts for p in parts), evicted
 
     def grow(
-        self, bag_paths=(), max_rollouts: int = 0, live=(), refit_steps: int = 0, wait=False
+        self, bag_paths=(), max_rollouts: int = 0, live=(), refit_steps: int = 0
     ) -> tuple[EvidenceVersion, int, int]:
         """Build and install a grown version (see prepare_growth), atomically like a swap."""
         return self._build_and_install(
             lambda: self.prepare_growth(bag_paths, max_rollouts, live, refit_steps),
             "grow the evidence",
-            wait,
         )
 
-    def _build_and_install(self, build, what: str, wait: bool = False):
-        """One build at a time (``wait``: after the one being built, else refused); anything
-        unforeseen while building is a refusal too."""
-        if not self._swap_lock.acquire(blocking=wait):
+    def _build_and_install(self, build, what: str):
+        """One build at a time; anything unforeseen while building is a refusal too."""
+        if not self._swap_lock.acquire(blocking=False):
             raise SwapError("another swap is being built; try again when it has finished")
         try:
             try:
@@ -563,13 +570,11 @@ class EvidenceStore:
         seed: int = -1,
         refit_steps: int = 0,
         hyper: DLGPDModel | None = None,
-        wait: bool = False,
     ) -> EvidenceVersion:
         """Build and install a version from bags (see prepare)."""
         return self._build_and_install(
             lambda: self.prepare(bag_paths, max_rollouts, which, seed, refit_steps, hyper),
             "build this evidence",
-            wait,
         )
 
     def start(self) -> tuple[EvidenceVersion, str]:
@@ -615,9 +620,14 @@ class EvidenceStore:
                 f"not {self.loaded.checkpoint_id}"
             )
         version = self._conditioned(
-            evidence, tuple(state["bag_paths"]), 0, time.monotonic(), grown=True, model=hyper
+            evidence,
+            tuple(state["bag_paths"]),
+            0,
+            time.monotonic(),
+            grown=True,
+            model=hyper,
+            refit_steps=refit_steps,
         )
-        version = replace(version, refit_steps=refit_steps)
         self._current = version
         return version
 
