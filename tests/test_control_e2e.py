@@ -119,17 +119,23 @@ def test_control_with_a_learned_policy(evidence_bags, tmp_path, ros_domain):
         timeout=60,  # refused before any node starts
     )
     assert proc.returncode != 0 and "--method policy needs --policy" in proc.stderr
-    for flag, value in (("--value-support", "-1"), ("--value-along", "-0.5")):
+    # the planner's and gp_dynamics' parameters are checked by their configs before any node
+    # starts, not after the graph's 120 s wait
+    for flag, value, reason in (
+        ("--value-support", "-1", "planner: value_support must be >= 0"),
+        ("--value-along", "-0.5", "planner: value_along must be >= 0"),
+        ("--refit-steps", "-1", "gp_dynamics: refit_steps must be >= 0"),
+        ("--inducing-points", "0", "gp_dynamics: inducing_points must be >= 1"),
+    ):
         bad = tmp_path / f"bag_{flag[2:]}"
         proc = subprocess.run(
             control_command(root, bad, tmp_path / "r3.json", 5) + [flag, value],
             cwd=REPO,
             capture_output=True,
             text=True,
-            timeout=60,  # refused before any node starts, not after the graph's 120 s wait
+            timeout=60,
         )
-        name = flag[2:].replace("-", "_")
-        assert proc.returncode != 0 and f"planner: {name} must be >= 0" in proc.stderr, proc
+        assert proc.returncode != 0 and reason in proc.stderr, proc
         assert not bad.exists()
 
 

@@ -718,14 +718,20 @@ def control(args) -> int:
         spec = with_parameters(spec, {"gp_dynamics": {"value_gamma": args.value_gamma}})
     refit_steps = getattr(args, "refit_steps", None)
     if refit_steps is not None:
-        if refit_steps < 0:
-            raise SystemExit(f"dlgpd control: --refit-steps must be >= 0, got {refit_steps}")
         spec = with_parameters(spec, {"gp_dynamics": {"refit_steps": refit_steps}})
     if args.success_model:  # SOLAR: plan on learned success, no dense reward leaves the sim
         labels = {"reward": "labels", "success_model": str(Path(args.success_model).resolve())}
         spec = with_parameters(
             spec, {"gp_dynamics": labels, "sim_bridge": {"publish_reward": False}}
         )
+    gp_params = next((n.parameters for n in spec.nodes if n.name == "gp_dynamics"), None)
+    if gp_params is not None:  # as the planner's: refused here, not by a node that never starts
+        from gp_dynamics.store import GPDynamicsConfig
+
+        try:
+            GPDynamicsConfig(**dict(gp_params))
+        except ValueError as exc:
+            raise SystemExit(f"dlgpd control: gp_dynamics: {exc}") from None
     labeller = getattr(args, "labeller", None)
     if labeller == "scripted":  # stands in for a person: judges from the ground truth
         spec = dataclasses.replace(
