@@ -6,12 +6,15 @@ well the support states cover it; below about 0.3 the value leans on its neighbo
 prior) at rendered pendulum states: angle (0 = upright) / velocity. The README's "Terminal
 value" numbers (upright at rest -107 with 1-step backups, -9 with 3) come from it.
 
-usage: python tools/value_probe.py MODEL [--bag B] [--variant V] [--draw D]
-                                   [--success-model S] [SETTING ...]
+usage: python tools/value_probe.py MODEL [SETTING ...] [--bag B] [--variant V] [--draw D]
+                                   [--success-model S] [--states A:W,A:W,...]
   --success-model: the value of planning on labels (reward log p(solved), gp_dynamics
   ``reward: labels``) instead of the reward GP
   SETTING: ValueConfig fields, e.g. hold=1 or gamma=0.98,hold=3 (one fit per setting;
   none: the defaults)
+  --states: the states to probe, angle:velocity pairs (rad, rad/s); default: hanging to
+  upright, as below. The heavy pole's catch (docs/NOTEBOOK.md, "What fails on the heavy pole's
+  new pools") used 0:0,0.1:0,0.2:0,0.25:0,0.3:0,0.35:0,0.4:0,0.3:-1,0.5:-1.5,0.5:0
 """
 
 from __future__ import annotations
@@ -48,6 +51,19 @@ def parse_setting(text: str) -> ValueConfig:
     return ValueConfig(**values)
 
 
+def parse_states(text: str) -> list[tuple[float, float]]:
+    try:
+        pairs = [item.split(":") for item in filter(None, text.split(","))]
+        states = [(float(a), float(w)) for a, w in pairs]
+    except ValueError:
+        raise SystemExit(
+            f"--states wants angle:velocity pairs, e.g. 0:0,0.3:-1; got {text!r}"
+        ) from None
+    if not states:
+        raise SystemExit("--states: no state given")
+    return states
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("model")
@@ -57,6 +73,7 @@ def main() -> None:
     parser.add_argument("--draw", type=int, default=0, help="evidence draw (--evidence-seed)")
     parser.add_argument("--rollouts", type=int, default=50)
     parser.add_argument("--success-model", help="success.json: plan on labels (log p)")
+    parser.add_argument("--states", type=parse_states, default=STATES, help="A:W,A:W,...")
     args = parser.parse_args()
     torch.set_num_threads(1)
     loaded = load_model(args.model)
@@ -73,7 +90,7 @@ def main() -> None:
         fused = FusedMean(*snapshots)
     env = TaskEnv("pendulum", args.variant, image_size=64, seed=0)
     latents = []
-    for angle, velocity in STATES:
+    for angle, velocity in args.states:
         stack = FrameStacker(model.network.resolution)
         for shown in (angle - velocity * DT, angle):  # the previous frame one step back
             env.reset((np.array([shown]), np.array([velocity])))
@@ -93,7 +110,9 @@ def main() -> None:
             f"{text or 'defaults'}: fit {value.info['seconds']:.1f} s, lengthscale factors "
             f"{factors}, worst value {value.constant:.0f}"
         )
-        for (angle, velocity), v, k in zip(STATES, value(z).numpy(), mass.numpy(), strict=True):
+        for (angle, velocity), v, k in zip(
+            args.states, value(z).numpy(), mass.numpy(), strict=True
+        ):
             print(f"  {angle:4.2f} rad {velocity:+4.1f} rad/s: V {v:7.1f}  kernel mass {k:.2f}")
 
 
