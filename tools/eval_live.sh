@@ -28,5 +28,5 @@ print(f"{len(eps)} trials: mean return {sum(e['return'] for e in eps)/len(eps):.
       f"successes {sum(e['success'] for e in eps)}/{len(eps)}, deadline misses "
       f"{sum(e['deadline_misses'] for e in eps)}, worst episode latency p95 {p95:.1f} ms, "
       f"planner compute p95 {compute:.2f} ms (deciding alone {decide:.2f} ms); "
-      f"returns {[round(e['return']) for e in eps]}")
+      f"returns {[round(e['return']) for e in eps]}; held from step {[e.get('held_from') for e in eps]}")
 PY

@@ -21,5 +21,6 @@ python3 - "$out" <<'PY'
 import json, sys, glob
 eps = [e for f in sorted(glob.glob(sys.argv[1] + "/draw*.json")) for e in json.load(open(f))["episodes"]]
 print(f"{len(eps)} trials: mean return {sum(e['return'] for e in eps)/len(eps):.1f}, "
-      f"successes {sum(e['success'] for e in eps)}/{len(eps)}; returns {[round(e['return']) for e in eps]}")
+      f"successes {sum(e['success'] for e in eps)}/{len(eps)}; returns {[round(e['return']) for e in eps]}; "
+      f"held from step {[e.get('held_from') for e in eps]}")
 PY

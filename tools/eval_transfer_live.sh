@@ -59,7 +59,8 @@ for variant in variants:
         gap_f, gap_p = (mean - pf) / abs(pf), (mean - pp) / abs(pp)
         summary[f"{variant}/{evidence}"] = {
             "solved": solved, "trials": len(eps), "mean_return": mean,
-            "returns": [e["return"] for e in eps], "perfect_live": pf, "perfect_paper": pp,
+            "returns": [e["return"] for e in eps], "held_from": [e.get("held_from") for e in eps],
+            "perfect_live": pf, "perfect_paper": pp,
             "gap_to_perfect_live": gap_f, "gap_to_perfect_paper": gap_p,
             "latency_p95_ms": p95, "deadline_misses": misses,
         }

@@ -44,14 +44,21 @@ SUCCESS_WINDOW = 25
 PENDULUM_SUCCESS_REWARD = -1.0
 
 
-def _solved_tail(rewards, solved) -> bool:
-    tail = list(solved)[-SUCCESS_WINDOW:]
-    return len(tail) == SUCCESS_WINDOW and all(tail)
+def _solved_band(rewards, solved) -> list[bool]:
+    return [bool(s) for s in solved]
 
 
-def _pendulum_success(rewards, solved) -> bool:
-    tail = list(rewards)[-SUCCESS_WINDOW:]
-    return len(tail) == SUCCESS_WINDOW and all(r > PENDULUM_SUCCESS_REWARD for r in tail)
+def _pendulum_band(rewards, solved) -> list[bool]:
+    return [r > PENDULUM_SUCCESS_REWARD for r in rewards]
+
+
+def held_from(band: list[bool]) -> int | None:
+    """The first step of the run of in-band steps that ends a trial (``band``: one flag per
+    step); None when its last step is out of the band."""
+    k = len(band)
+    while k > 0 and band[k - 1]:
+        k -= 1
+    return k if k < len(band) else None
 
 
 @dataclass(frozen=True)
@@ -73,8 +80,9 @@ class Task:
     rewards: Callable[[np.ndarray, np.ndarray, np.ndarray, Any], np.ndarray] | None
     solved: Callable[[np.ndarray, np.ndarray, Any], bool]
     max_speed: float | None = None  # velocity clip after each step (gym's pendulum)
-    # (rewards, solved flags of the states the frames showed) of a trial -> success
-    trial_success: Callable[[list[float], list[bool]], bool] = _solved_tail
+    # (rewards, solved flags of the states the frames showed) of a trial -> one flag per step:
+    # in the success band (trial_success: the last SUCCESS_WINDOW steps all in it)
+    success_band: Callable[[list[float], list[bool]], list[bool]] = _solved_band
     # the planners' horizon (steps) for this task when no --horizon is given (dlgpd evaluate,
     # control, yardstick); None: the planner's default (PlannerConfig.horizon)
     plan_horizon: int | None = None
@@ -93,6 +101,16 @@ class Task:
     @property
     def state_dim(self) -> int:
         return 2 * len(self.joint_names)
+
+    def trial_success(self, rewards, solved) -> bool:
+        """A trial's success: its last SUCCESS_WINDOW steps in the task's success band."""
+        tail = self.success_band(list(rewards), list(solved))[-SUCCESS_WINDOW:]
+        return len(tail) == SUCCESS_WINDOW and all(tail)
+
+    def held_from(self, rewards, solved) -> int | None:
+        """The step from which a trial stayed in the success band to its end (None: it ended
+        out of it). A swing-up caught on its second arrival shows here as a late step."""
+        return held_from(self.success_band(list(rewards), list(solved)))
 
     def variant(self, name: str):
         try:
@@ -140,7 +158,7 @@ TASKS: dict[str, Task] = {
             and abs(float(qvel[0])) <= PENDULUM_SOLVED[1]
         ),
         max_speed=pendulum.MAX_SPEED,
-        trial_success=_pendulum_success,
+        success_band=_pendulum_band,
     ),
     cartpole.TASK_NAME: Task(
         name=cartpole.TASK_NAME,

@@ -177,3 +177,32 @@ def test_the_perfect_model_returns_what_stepping_the_env_earns(task, variant):
         earned = sum(env.step(a).reward for a in actions[k])
         assert predicted[k] == pytest.approx(earned, rel=1e-9, abs=1e-9)
         env.set_state(*start)
+
+
+def test_success_needs_the_last_window_in_the_band_and_held_from_says_where_it_began():
+    """The pendulum's band is reward > -1, the other tasks' the solved flags; a trial succeeds
+    when its last SUCCESS_WINDOW steps are in it, and held_from is the step its final run in the
+    band began (a late step: caught on a second arrival), None when it ended out of the band."""
+    from sim_bridge.tasks import SUCCESS_WINDOW, held_from
+
+    pendulum, cartpole = get_task("pendulum"), get_task("cartpole")
+    w = SUCCESS_WINDOW
+    caught_early = [-9.0] * 70 + [-0.1] * 80  # up at step 70 and held
+    caught_late = [-9.0] * 70 + [-0.1] * 20 + [-12.0] * 35 + [-0.1] * 25  # fell, back at 125
+    too_late = caught_late[:-1] + [-0.1]
+    too_late[125] = -1.5  # the second catch one step short of the window
+    assert pendulum.trial_success(caught_early, [])
+    assert pendulum.held_from(caught_early, []) == 70
+    assert pendulum.trial_success(caught_late, [])
+    assert pendulum.held_from(caught_late, []) == 150 - w
+    assert not pendulum.trial_success(too_late, [])
+    assert pendulum.held_from(too_late, []) == 150 - w + 1
+    fell = caught_early[:-1] + [-1.0]  # -1 itself is outside the band
+    assert not pendulum.trial_success(fell, []) and pendulum.held_from(fell, []) is None
+    assert not pendulum.trial_success([-0.1] * (w - 1), [])  # shorter than the window
+    # solved-flag tasks ignore the rewards
+    flags = [False] * 100 + [True] * w
+    assert cartpole.trial_success([0.0] * len(flags), flags)
+    assert cartpole.held_from([0.0] * len(flags), flags) == 100
+    assert not cartpole.trial_success([1.0] * len(flags), flags[:-1] + [False])
+    assert held_from([]) is None and held_from([True]) == 0 and held_from([True, False]) is None

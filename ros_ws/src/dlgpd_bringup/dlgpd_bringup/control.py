@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dlgpd_bringup.evaluation import TaskScore
+from dlgpd_bringup.evaluation import TaskScore, held_text
 from dlgpd_bringup.evaluation import percentiles as _percentiles
 from dlgpd_bringup.explore import _check_alive, scripted_labeller_node, with_parameters
 from dlgpd_bringup.graphs import graph_path
@@ -438,7 +438,7 @@ def print_episode(k: int, r: EpisodeRecord) -> None:
     lat = _percentiles(r.latency_ms)
     print(
         f"  episode {k} (seed {r.seed}, {r.variant}): return {r.total:9.1f}  success "
-        f"{str(r.success):5}  latency p50 {lat['p50']:.1f} ms p95 {lat['p95']:.1f} ms  "
+        f"{str(r.success):5} ({held_text(r.held_from)})  latency p50 {lat['p50']:.1f} ms p95 {lat['p95']:.1f} ms  "
         f"planner compute p95 {_percentiles(r.compute_ms)['p95']:.2f} ms (deciding "
         + f"{r.planner_times.get('decide_us_p95', float('nan')) / 1e3:.2f}"
         + (
@@ -468,6 +468,7 @@ def summary(records: list[EpisodeRecord], extra: dict) -> dict:
                 "task": r.task,
                 "variant": r.variant,
                 "solved_steps": int(sum(r.solved)),
+                "held_from": r.held_from,
                 "latency_ms": _percentiles(r.latency_ms),
                 "compute_ms": _percentiles(r.compute_ms),
                 "planner_times_us": r.planner_times,

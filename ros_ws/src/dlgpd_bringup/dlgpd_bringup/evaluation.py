@@ -45,6 +45,12 @@ class TaskScore:
     def success(self) -> bool:
         return get_task(self.task).trial_success(self.rewards, self.solved)
 
+    @property
+    def held_from(self) -> int | None:
+        """The step from which the trial stayed in its task's success band (None: it ended out
+        of the band)."""
+        return get_task(self.task).held_from(self.rewards, self.solved)
+
 
 class SwingupScore(TaskScore):
     """The pendulum's score (success: the last 25 rewards > -1), for callers that only keep
@@ -248,10 +254,14 @@ def trial_series(episodes: int, seed: int, run: Callable[[int], Trial]) -> list[
                 else ""
             )
             + (f", {trial.plans_ahead} planned ahead" if trial.plans_ahead else "")
-            + ")",
+            + f", {held_text(trial.held_from)})",
             flush=True,
         )
     return trials
+
+
+def held_text(step: int | None) -> str:
+    return "ended out of the success band" if step is None else f"held from step {step}"
 
 
 def report(record: dict, json_path) -> None:
@@ -271,6 +281,7 @@ def summary(trials: list[Trial]) -> dict:
             {
                 "return": t.total,
                 "success": t.success,
+                "held_from": t.held_from,
                 "rewards": t.rewards,
                 "seed": t.seed,
                 "plan_ms_p50": float(np.median(t.plan_ms)) if t.plan_ms else 0.0,
