@@ -438,7 +438,8 @@ def print_episode(k: int, r: EpisodeRecord) -> None:
     lat = _percentiles(r.latency_ms)
     print(
         f"  episode {k} (seed {r.seed}, {r.variant}): return {r.total:9.1f}  success "
-        f"{str(r.success):5} ({held_text(r.held_from)})  latency p50 {lat['p50']:.1f} ms p95 {lat['p95']:.1f} ms  "
+        f"{str(r.success):5} ({held_text(r.held_from)})  "
+        f"latency p50 {lat['p50']:.1f} ms p95 {lat['p95']:.1f} ms  "
         f"planner compute p95 {_percentiles(r.compute_ms)['p95']:.2f} ms (deciding "
         + f"{r.planner_times.get('decide_us_p95', float('nan')) / 1e3:.2f}"
         + (
