@@ -617,6 +617,19 @@ def ahead_default(requested: bool | None, d2e: bool) -> bool | None:
     return requested
 
 
+def _checked_parameters(spec, name: str, config):
+    """Node ``name``'s parameters in ``spec`` (None: the graph has no such node), checked by its
+    ``config`` class: a bad value is refused here, since the node would refuse it at start and
+    the graph never become ready."""
+    parameters = next((n.parameters for n in spec.nodes if n.name == name), None)
+    if parameters is not None:
+        try:
+            config(**dict(parameters))
+        except ValueError as exc:
+            raise SystemExit(f"dlgpd control: {name}: {exc}") from None
+    return parameters
+
+
 def control(args) -> int:
     """`dlgpd control`: the whole graph, K trials, recorded."""
     prepare_environment(args.domain_id)
@@ -709,11 +722,7 @@ def control(args) -> int:
         spec = dataclasses.replace(
             spec, nodes=tuple(n for n in spec.nodes if n.name != "gp_dynamics")
         )
-    planner_config = dict(next(n.parameters for n in spec.nodes if n.name == "planner"))
-    try:  # the planner node would refuse them at start and the graph never become ready
-        PlannerConfig(**planner_config)
-    except ValueError as exc:
-        raise SystemExit(f"dlgpd control: planner: {exc}") from None
+    planner_config = dict(_checked_parameters(spec, "planner", PlannerConfig))
     if args.inducing_points is not None:
         spec = with_parameters(spec, {"gp_dynamics": {"inducing_points": args.inducing_points}})
     if args.value_gamma is not None:
@@ -726,14 +735,9 @@ def control(args) -> int:
         spec = with_parameters(
             spec, {"gp_dynamics": labels, "sim_bridge": {"publish_reward": False}}
         )
-    gp_params = next((n.parameters for n in spec.nodes if n.name == "gp_dynamics"), None)
-    if gp_params is not None:  # as the planner's: refused here, not by a node that never starts
-        from gp_dynamics.store import GPDynamicsConfig
+    from gp_dynamics.store import GPDynamicsConfig
 
-        try:
-            GPDynamicsConfig(**dict(gp_params))
-        except ValueError as exc:
-            raise SystemExit(f"dlgpd control: gp_dynamics: {exc}") from None
+    _checked_parameters(spec, "gp_dynamics", GPDynamicsConfig)
     labeller = getattr(args, "labeller", None)
     if labeller == "scripted":  # stands in for a person: judges from the ground truth
         spec = dataclasses.replace(
