@@ -41,6 +41,11 @@ PENDULUM_SOLVED = (0.3, 1.5)
 # pendulum every reward > -1 (the rule of every pendulum number so far), for the other tasks
 # every state solved (``Task.solved``).
 SUCCESS_WINDOW = 25
+# the cart-pole's and the reacher's render factor (Task.supersample): at 4 (256 px renders for
+# 64 px frames, about 2 ms a frame here) a slowly moving edge changes the frame as a 512 px
+# render would, within 15-22 % of that change, against 123-161 % for a direct render
+# (docs/NOTEBOOK.md, "Tasks": the supersampling probe)
+SUPERSAMPLE = 4
 PENDULUM_SUCCESS_REWARD = -1.0
 
 
@@ -86,6 +91,11 @@ class Task:
     # the planners' horizon (steps) for this task when no --horizon is given (dlgpd evaluate,
     # control, yardstick); None: the planner's default (PlannerConfig.horizon)
     plan_horizon: int | None = None
+    # frames are rendered at this many times the image size and area-averaged down to it: an
+    # edge moving a fraction of a pixel then changes the frame in proportion, where a direct
+    # render flips whole pixels (the velocity the encoders read is a frame difference);
+    # 1: a direct render (the pendulum, whose shipped model was trained on those frames)
+    supersample: int = 1
 
     @property
     def action_dim(self) -> int:
@@ -173,6 +183,7 @@ TASKS: dict[str, Task] = {
         reward=lambda qpos, qvel, ctrl, v: cartpole.reward(qpos, qvel, ctrl),
         rewards=lambda qpos, qvel, ctrl, v: cartpole.rewards(qpos, qvel, ctrl),
         solved=lambda qpos, qvel, v: cartpole.solved(qpos, qvel),
+        supersample=SUPERSAMPLE,
         # the swing-up takes longer to pay off, and a balanced pole's cart drifts: the
         # perfect-model CEM at the live budget fails at 10 steps; at 15 it balances but lets the
         # cart drift off the centre on start seeds 1 and 2 (1/3); at 20 it solves seeds 0-8
@@ -195,6 +206,7 @@ TASKS: dict[str, Task] = {
             np.linalg.norm(reacher.fingertip(qpos) - np.asarray(v.target))
             < reacher.SOLVED_DISTANCE
         ),
+        supersample=SUPERSAMPLE,
     ),
 }
 
@@ -262,7 +274,9 @@ class TaskEnv:
         variant = self.task.variant(name)
         state = self._state() if hasattr(self, "data") else None
         self.variant = variant
-        self.model = mujoco.MjModel.from_xml_string(self.task.mjcf(variant, self.image_size))
+        self.model = mujoco.MjModel.from_xml_string(
+            self.task.mjcf(variant, self.image_size * self.task.supersample)
+        )
         self.data = mujoco.MjData(self.model)
         self._qpos = [self.model.jnt_qposadr[self._joint(j)] for j in self.task.joint_names]
         self._qvel = [self.model.jnt_dofadr[self._joint(j)] for j in self.task.joint_names]
@@ -399,9 +413,16 @@ class TaskEnv:
     def render(self) -> np.ndarray:
         """RGB frame of the current state from the task's ``front`` camera, uint8 [H, W, 3]."""
         if self._renderer is None:
-            self._renderer = mujoco.Renderer(self.model, self.image_size, self.image_size)
+            size = self.image_size * self.task.supersample
+            self._renderer = mujoco.Renderer(self.model, size, size)
         self._renderer.update_scene(self.data, camera="front")
-        return self._renderer.render().copy()
+        frame = self._renderer.render()
+        k = self.task.supersample
+        if k == 1:
+            return frame.copy()
+        n = self.image_size
+        mean = frame.reshape(n, k, n, k, 3).mean(axis=(1, 3), dtype=np.float32)
+        return np.rint(mean).astype(np.uint8)
 
     def close(self) -> None:
         if self._renderer is not None:

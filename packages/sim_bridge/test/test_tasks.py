@@ -155,6 +155,37 @@ def test_every_task_renders_its_state_and_resets_from_its_distributions(task):
     env.close()
 
 
+@pytest.mark.parametrize(("task", "joint"), [("cartpole", 1), ("reacher", 1)])
+def test_supersampled_frames_are_area_means_and_change_smoothly_with_a_slow_edge(task, joint):
+    """The cart-pole and the reacher render at Task.supersample times the frame size and
+    average it down: a frame is the block mean of the big render, and a pole or link moving
+    0.02 rad a step (0.4 rad/s at 20 Hz) changes each 32 px frame by nearly the same amount,
+    where a direct render flips whole pixels (the change's spread was 24-25 % of its size)."""
+    env = TaskEnv(task, image_size=64)
+    k = env.task.supersample
+    assert k > 1 and get_task("pendulum").supersample == 1
+    big = mujoco.Renderer(env.model, 64 * k, 64 * k)
+    changes, last = [], None
+    for step in range(30):
+        env.data.qpos[:] = 0.0
+        env.data.qpos[joint] = 0.1 + 0.02 * step
+        mujoco.mj_forward(env.model, env.data)
+        frame = env.render()
+        assert frame.shape == (64, 64, 3) and frame.dtype == np.uint8
+        if step == 0:
+            big.update_scene(env.data, camera="front")
+            blocks = big.render().reshape(64, k, 64, k, 3).mean(axis=(1, 3))
+            assert np.abs(frame - blocks).max() <= 0.5 + 1e-4
+        gray = frame.astype(np.float64).mean(-1).reshape(32, 2, 32, 2).mean(axis=(1, 3))
+        if last is not None:
+            changes.append(np.abs(gray - last).sum())
+        last = gray
+    big.close()
+    env.close()
+    changes = np.array(changes)
+    assert changes.min() > 0 and changes.std() / changes.mean() < 0.1
+
+
 @pytest.mark.parametrize(
     ("task", "variant"),
     [("pendulum", "mass_1.5"), ("cartpole", "inverted_action"), ("reacher", "swapped_motors")],
