@@ -19,6 +19,7 @@ from planner.actor import PolicyRuntime
 from planner.cem import CEMConfig
 from planner.ilqr import ILQRConfig
 from planner.methods import METHODS, MethodPlanner, ilqr_beside
+from planner.workers import RolloutWorkers
 
 
 @dataclass(frozen=True)
@@ -66,6 +67,7 @@ class Controller:
         plan_ahead: bool = False,
         ahead_radius: float = 1.0,
         world: RecurrentWorld | None = None,
+        rollout_workers: int = 0,
     ) -> None:
         ilqr = ilqr or ilqr_beside(cem)
         self.planner = MethodPlanner(
@@ -81,6 +83,8 @@ class Controller:
         )
         self.cem = self.planner.cem
         self.planner.policy = policy
+        if rollout_workers:
+            self.planner.workers = RolloutWorkers(rollout_workers)
         # a policy of a recurrent model (D2E) acts on the lag-stacked state the controller keeps
         self.history = lagged_history(policy) if policy is not None else None
         # a recurrent world model: cem, ilqr and cem_ilqr on its means, from that state too
@@ -105,6 +109,11 @@ class Controller:
         self.plan_ahead, self.ahead_radius = plan_ahead, ahead_radius
         self._decided: tuple | None = None  # (snapshot, method, latent, action, episode, step)
         self._ahead_for: tuple[int, int] | None = None  # (episode, step) of the prepared plan
+
+    def close(self) -> None:
+        """Stop the rollout workers, if any."""
+        if self.planner.workers is not None:
+            self.planner.workers.close()
 
     def set_method(self, method: str) -> None:
         """Switch the planning method; takes effect on the next plan (ValueError if unknown, or

@@ -39,6 +39,7 @@ from planner.cem import CEM, CEMConfig
 from planner.gp_model import MeanModel, RGPMeanModel
 from planner.ilqr import ILQR, ILQRConfig
 from planner.policies import METHODS  # noqa: F401 (re-exported: one list of methods)
+from planner.workers import RolloutWorkers
 
 CEM_SHARE = 0.6  # cem_ilqr: CEM's share of the plan budget; iLQR refines in the rest
 # the steps along a plan made ahead's feedback correction that its first action is chosen from
@@ -106,6 +107,8 @@ class MethodPlanner:
         # of the snapshots planned on last: one with its terminal value, one without
         self._mean_models: dict[int, MeanModel] = {}
         self.policy: PolicyRuntime | None = None  # method policy's actor
+        # worker processes scoring part of CEM's candidates (planner.workers; None: all here)
+        self.workers: RolloutWorkers | None = None
         self.prepared: Prepared | None = None
         # |latent - prediction| of the newest prepared plans offered (latent units)
         self.deviations: deque[float] = deque(maxlen=10_000)
@@ -208,9 +211,14 @@ class MethodPlanner:
             result = self.ilqr.plan(self._model(fused), start.numpy(), budget)
             self.cem.remember(torch.from_numpy(result.actions))  # keep CEM warm too
             return Plan(result.actions, -result.cost, method, dropped)
-        objective = make_mean_objective(
-            fused, start, self.terminal_weight, self.coast_steps, self.value_along
-        )
+        if self.workers is not None and self.workers.alive:
+            objective = self.workers.objective(
+                fused, start, self.terminal_weight, self.coast_steps, self.value_along
+            )
+        else:
+            objective = make_mean_objective(
+                fused, start, self.terminal_weight, self.coast_steps, self.value_along
+            )
         cem_budget = (
             None if budget is None else budget * (self.cem_share if method != "cem" else 1)
         )

@@ -136,7 +136,9 @@ class Planner(TotalNode):
             c.plan_ahead,
             c.ahead_radius,
             world,
+            c.rollout_workers,
         )
+        self._workers_lost = 0
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._last_latent: float | None = None
         self._last_header = None
@@ -335,6 +337,16 @@ class Planner(TotalNode):
             values["ahead_deviation_p95"] = round(float(np.percentile(deviations, 95)), 4)
         if ages:  # how old frames were when their plans started (tick to latent)
             values |= microseconds("frame_age", ages)
+        workers = self.controller.planner.workers
+        if workers is not None:  # planner.workers: processes scoring part of CEM's candidates
+            values["rollout_workers"] = workers.alive
+            values |= workers.counters
+            for problem in workers.problems[self._workers_lost :]:
+                self.get_logger().warning(
+                    f"rollout worker lost ({problem}); {workers.alive} left, the planner "
+                    "scores their share itself"
+                )
+            self._workers_lost = len(workers.problems)
         publish_counters(
             self,
             self.diag_pub,
@@ -342,6 +354,10 @@ class Planner(TotalNode):
             WARN if self._last_reason else OK,
             self._last_reason or "planning",
         )
+
+    def destroy_node(self) -> None:
+        self.controller.close()
+        super().destroy_node()
 
 
 def main(args=None) -> None:

@@ -70,6 +70,9 @@ class PlannerConfig:
     latent_timeout: float = 0.25
     dynamics_timeout: float = 1.5
     threads: int = 1
+    # worker processes that score a share of CEM's candidates on the other cores while the
+    # planner scores the rest (planner.workers; README, "Rollout workers"); 0 = none
+    rollout_workers: int = 0
     policy_file: str = ""  # method policy: the actor (dlgpd train-policy), .safetensors
     # a d2e model folder: cem, ilqr and cem_ilqr plan on its recurrent GP's means from the
     # lag-stacked state (no gp_dynamics; policy_file's critic, if any, is the terminal value)
@@ -96,6 +99,8 @@ class PlannerConfig:
             raise ValueError(f"budget_quantile must be in [0, 1], got {self.budget_quantile}")
         if self.threads < 1:
             raise ValueError(f"threads must be >= 1, got {self.threads}")
+        if self.rollout_workers < 0:
+            raise ValueError(f"rollout_workers must be >= 0, got {self.rollout_workers}")
         if self.method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
         if self.coast_steps < 0:
@@ -207,6 +212,9 @@ DESCRIPTIONS = {
     "dynamics_timeout": "cem: seconds without a gp_dynamics heartbeat after which the planner "
     "holds zero effort",
     "threads": "cem: torch threads for planning",
+    "rollout_workers": "cem: worker processes that score a share of CEM's candidates on other "
+    "cores while the planner scores the rest (a lost one is logged and its share scored here); "
+    "0 = none",
     "policy_file": "cem: a latent policy learned in imagination (dlgpd train-policy; "
     "NAME.safetensors + NAME.json) for method policy; '' = none",
     "world_model": "cem: a d2e model folder (dlgpd train --config d2e): methods cem, ilqr and "

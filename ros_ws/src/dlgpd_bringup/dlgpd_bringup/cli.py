@@ -356,6 +356,13 @@ def _add_control_parsers(sub) -> None:
         help="override the planner's budget_quantile (> 0: plan_budget bounds whole plans)",
     )
     co.add_argument(
+        "--rollout-workers",
+        type=int,
+        default=None,
+        help="worker processes scoring a share of CEM's candidates on the other cores "
+        "(default: the planner's rollout_workers)",
+    )
+    co.add_argument(
         "--deadline",
         type=float,
         default=None,
@@ -869,6 +876,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="> 0: --plan-budget bounds whole plans, as the planner's budget_quantile "
         "(default: the planner's; methods other than cem)",
+    )
+    ev.add_argument(
+        "--rollout-workers",
+        type=int,
+        default=None,
+        help="worker processes scoring a share of CEM's candidates on the other cores, as the "
+        "planner's rollout_workers (default: the planner's)",
     )
     ev.add_argument(
         "--value-gamma",

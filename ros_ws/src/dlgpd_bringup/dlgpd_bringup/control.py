@@ -679,6 +679,7 @@ def control(args) -> int:
             ("ahead_radius", getattr(args, "ahead_radius", None)),
             ("plan_budget", getattr(args, "plan_budget", None)),
             ("budget_quantile", args.budget_quantile),
+            ("rollout_workers", getattr(args, "rollout_workers", None)),
             ("deadline", realtime_deadline(args, task)),
             ("policy_file", str(Path(args.policy).resolve()) if args.policy else None),
             # a d2e model: cem, ilqr and cem_ilqr plan on its recurrent GP in the planner

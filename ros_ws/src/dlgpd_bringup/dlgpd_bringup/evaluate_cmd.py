@@ -20,6 +20,7 @@ from gp_dynamics.value import attach_value
 from dlgpd_bringup.evaluation import plans_ahead, report, run_trial, summary, trial_series
 from planner.cem import CEMConfig
 from planner.policies import PlannerConfig, labels_corners
+from planner.workers import RolloutWorkers
 from sim_bridge.tasks import task_of_record
 
 CEM_PRESETS = {
@@ -183,6 +184,14 @@ def run_evaluation(args) -> int:
         raise SystemExit(f"evaluate: {exc}") from None
     if args.budget_quantile is None:
         args.budget_quantile = PlannerConfig.budget_quantile
+    if args.rollout_workers is None:
+        args.rollout_workers = PlannerConfig.rollout_workers
+    if args.rollout_workers < 0:
+        raise SystemExit(f"evaluate: --rollout-workers must be >= 0, got {args.rollout_workers}")
+    if args.rollout_workers and not isinstance(dynamics, FusedMean):
+        raise SystemExit(
+            "evaluate: --rollout-workers score a GP mean snapshot (no --reward-samples)"
+        )
     if args.ilqr_iterations is None:
         args.ilqr_iterations = PlannerConfig.ilqr_iterations
     if args.plan_budget is None:
@@ -218,31 +227,37 @@ def run_evaluation(args) -> int:
         ),
         flush=True,
     )
-    trials = trial_series(
-        args.episodes,
-        args.seed,
-        lambda seed: run_trial(
-            loaded,
-            dynamics,
-            config,
-            args.variant,
-            seed,
-            args.steps,
-            args.reward_samples,
-            args.method,
-            args.ilqr_iterations,
-            args.plan_budget or None,
-            task=task.name,
-            terminal_weight=args.terminal_weight,
-            coast_steps=args.coast_steps,
-            budget_quantile=args.budget_quantile,
-            policy=policy,
-            value_along=args.value_along,
-            value_support=args.value_support,
-            plan_ahead=args.plan_ahead,
-            ahead_radius=args.ahead_radius,
-        ),
-    )
+    workers = RolloutWorkers(args.rollout_workers) if args.rollout_workers else None
+    try:
+        trials = trial_series(
+            args.episodes,
+            args.seed,
+            lambda seed: run_trial(
+                loaded,
+                dynamics,
+                config,
+                args.variant,
+                seed,
+                args.steps,
+                args.reward_samples,
+                args.method,
+                args.ilqr_iterations,
+                args.plan_budget or None,
+                task=task.name,
+                terminal_weight=args.terminal_weight,
+                coast_steps=args.coast_steps,
+                budget_quantile=args.budget_quantile,
+                policy=policy,
+                value_along=args.value_along,
+                value_support=args.value_support,
+                plan_ahead=args.plan_ahead,
+                ahead_radius=args.ahead_radius,
+                workers=workers,
+            ),
+        )
+    finally:
+        if workers is not None:
+            workers.close()
     record = summary(trials) | {
         "model": str(args.model),
         "checkpoint_id": loaded.checkpoint_id,
@@ -269,6 +284,8 @@ def run_evaluation(args) -> int:
         "plan_ahead": args.plan_ahead,
         "ahead_radius": args.ahead_radius,
         "budget_quantile": args.budget_quantile,
+        "rollout_workers": args.rollout_workers,
+        "rollout_workers_lost": workers.counters["workers_lost"] if workers else 0,
         "value_gamma": args.value_gamma,
         "value": value_info,
         "plan_budget": args.plan_budget or None,

@@ -24,6 +24,7 @@ from planner.actor import PolicyRuntime
 from planner.cem import CEM, CEMConfig
 from planner.methods import MethodPlanner, RGPPlanner, ilqr_beside
 from planner.policies import PlannerConfig
+from planner.workers import RolloutWorkers
 from sim_bridge.tasks import TaskEnv, get_task, sanitize_action
 
 TRIAL_STEPS = 150
@@ -152,6 +153,7 @@ def run_trial(
     value_support: float = PlannerConfig.value_support,
     plan_ahead: bool = False,
     ahead_radius: float = PlannerConfig.ahead_radius,
+    workers: RolloutWorkers | None = None,
 ) -> Trial:
     """One trial of ``task`` from its evaluation start (``swingup``; the pendulum's: theta = pi
     +- 0.05, theta_dot = +-0.05, seeded), ``steps`` planned steps.
@@ -167,7 +169,9 @@ def run_trial(
     ``plan_ahead`` plans each next step ahead, after its action, with the full ``plan_budget``
     (``MethodPlanner.prepare``), as the live planner with ``plan_ahead``; ``plan_ms`` counts
     both plans of a step, ``decide_ms`` the frame-to-action part. None: the planner's default
-    on a GP mean snapshot, off on other dynamics (neural, sampled rewards)."""
+    on a GP mean snapshot, off on other dynamics (neural, sampled rewards). ``workers``
+    (``planner.workers.RolloutWorkers``) score a share of CEM's candidates, as the live
+    planner's ``rollout_workers``."""
     model = loaded.model
     env, stacker = trial_env(task, variant, seed, model.action_dim, model.network.resolution)
     cem = CEM(cem_config, model.action_dim, seed=seed)
@@ -176,7 +180,7 @@ def run_trial(
     )
     plan_ahead = plans_ahead(plan_ahead, dynamics)
     planner = None
-    if method != "cem" or plan_ahead:
+    if method != "cem" or plan_ahead or workers is not None:
         if not isinstance(dynamics, FusedMean):
             what = f"method {method}" if method != "cem" else "planning ahead"
             raise ValueError(f"{what} plans on a GP mean snapshot (no --reward-samples)")
@@ -192,6 +196,7 @@ def run_trial(
             value_support=value_support,
         )
         planner.policy = policy
+        planner.workers = workers
     trial = Trial(seed, task=task)
     try:
         for _ in range(steps):
@@ -316,6 +321,7 @@ def run_d2e_trial(
     ilqr_iterations: int = PlannerConfig.ilqr_iterations,
     plan_ahead: bool = False,
     ahead_radius: float = PlannerConfig.ahead_radius,
+    workers: RolloutWorkers | None = None,
 ) -> Trial:
     """One trial on a D2E world model (``gp_dynamics.d2e``): each frame's encoder mean joins the
     lag-stacked state (``LaggedState``), the actor (``method`` policy) or a planner on the
