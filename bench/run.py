@@ -1,7 +1,8 @@
 """Benchmarks (`make bench`): numbers go to bench/results/bench.json and are printed.
 
 - explore: `dlgpd explore` throughput in transitions per second (lockstep, separate processes).
-- render: MuJoCo EGL rendering time per 64x64 frame.
+- render: MuJoCo EGL rendering time per 64x64 frame (the pendulum's; per task under "tasks",
+  the cart-pole's and the reacher's supersampled).
 - recorder: highest paced message rate the recorder node sustains with zero drops.
 - train: wall time of the default training recipe from bags, validation, a 3-trial evaluation.
 - control: `dlgpd control --realtime` frame-in -> command-out latency p50/p95, deadline misses
@@ -10,6 +11,8 @@
   time of the sparse and exact posteriors.
 
 - methods: ROS-free ms per plan of cem, ilqr and cem_ilqr (live settings, 50 rollouts).
+- workers: ROS-free ms per scoring of N candidates x horizon H, alone and with one rollout
+  worker process (planner.workers) scoring half.
 - live_methods: each planning method in the live graph at 20 Hz (latency, misses, frame ages),
   planning ahead (the default), and cem_ilqr and ilqr without (--no-plan-ahead) as the yardstick;
   then each method on the shipped D2E model (its policy; the planners on its recurrent GP).
@@ -21,7 +24,7 @@
 - recipe_aliasing (opt-in, hours): the reward-aliasing verdict's test, the default recipe on
   train_s97/s98 (recorded after the rule was set).
 
-Usage: python bench/run.py [explore] [render] [recorder] [train] [control] [methods]
+Usage: python bench/run.py [explore] [render] [recorder] [train] [control] [methods] [workers]
 [live_methods] [play] [recipe_study] [recipe_confirm] [recipe_aliasing] (default: all but the
 studies)
 """
@@ -94,26 +97,39 @@ def bench_explore(episodes: int = 100, repeats: int = 2) -> dict:
 
 
 def bench_render(frames: int = 2000) -> dict:
+    """ms per 64 px frame: the pendulum's direct render (top level, as before), and each task's
+    own (``tasks``: the cart-pole and the reacher render at Task.supersample x and average)."""
     from sim_bridge.env import PendulumEnv
+    from sim_bridge.tasks import TASKS, TaskEnv
 
-    env = PendulumEnv()
+    def timed(env, place) -> dict:
+        env.render()  # context creation
+        times = []
+        for _ in range(frames):
+            place()
+            t = time.perf_counter()
+            env.render()
+            times.append(time.perf_counter() - t)
+        env.close()
+        ms = np.array(times) * 1e3
+        return {
+            "frames": frames,
+            "ms_p50": float(np.median(ms)),
+            "ms_p95": float(np.percentile(ms, 95)),
+            "ms_mean": float(ms.mean()),
+        }
+
     rng = np.random.default_rng(0)
+    env = PendulumEnv()
     env.reset("random")
-    env.render()  # context creation
-    times = []
-    for _ in range(frames):
-        env.set_state(rng.uniform(-np.pi, np.pi), 0.0)
-        t = time.perf_counter()
-        env.render()
-        times.append(time.perf_counter() - t)
-    env.close()
-    ms = np.array(times) * 1e3
-    return {
-        "frames": frames,
-        "ms_p50": float(np.median(ms)),
-        "ms_p95": float(np.percentile(ms, 95)),
-        "ms_mean": float(ms.mean()),
-    }
+    out = timed(env, lambda: env.set_state(rng.uniform(-np.pi, np.pi), 0.0))
+    out["tasks"] = {}
+    for name in TASKS:
+        task_env = TaskEnv(name, image_size=64, seed=0)
+        out["tasks"][name] = timed(task_env, lambda e=task_env: e.reset("random")) | {
+            "supersample": task_env.task.supersample
+        }
+    return out
 
 
 def _recorder_trial(rate: float, seconds: float, payload: str, domain: int) -> dict:
@@ -358,6 +374,53 @@ for n in {sizes}:
             t = time.perf_counter(); cem.plan(objective); times.append(time.perf_counter() - t)
         out[f"{{posterior}}_{{n}}"] = {{"plan_ms_median": 1e3 * sorted(times)[5],
                                         "points_per_gp": fused.points_per_gp}}
+print(json.dumps(out))
+"""
+    proc = subprocess.run(
+        [sys.executable, "-c", code], check=True, capture_output=True, text=True, cwd=REPO
+    )
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def bench_workers(sizes=((100, 10), (100, 20), (300, 20), (500, 20)), calls: int = 30) -> dict:
+    """ROS-free: ms per scoring of N candidates x horizon H on the sparse means (50 rollouts,
+    1 thread), by the planner alone and with one rollout worker (planner.workers) scoring half:
+    the best of 3 rounds of ``calls`` each."""
+    code = f"""
+import json, time, torch
+from gp_dynamics.data import load_rollouts, select_rollouts
+from gp_dynamics.evidence import build_evidence
+from gp_dynamics.model import load_model, mean_snapshots
+from gp_dynamics.posterior import FusedMean
+from planner.workers import RolloutWorkers
+torch.set_num_threads(1)
+loaded = load_model("models/pendulum"); m = loaded.model
+pool = load_rollouts(["bags/pendulum_evidence"], m.network.resolution)
+ev = build_evidence(m, select_rollouts(pool, 50, 0), checkpoint_id=loaded.checkpoint_id)
+fused = FusedMean(*mean_snapshots(m, ev, "sparse"))
+start = ev.states[0].to(fused.dtype)
+workers = RolloutWorkers(1)
+shared = workers.objective(fused, start)
+out = {{}}
+g = torch.Generator().manual_seed(0)
+with torch.no_grad():
+    for n, h in {list(sizes)}:
+        actions = torch.rand(n, h, 1, generator=g) * 4 - 2
+        shared(actions); fused.rollout_returns(start, actions)
+        alone, split = [], []
+        for _ in range(3):
+            t = time.perf_counter()
+            for _ in range({calls}):
+                fused.rollout_returns(start, actions)
+            alone.append((time.perf_counter() - t) / {calls})
+            t = time.perf_counter()
+            for _ in range({calls}):
+                shared(actions)
+            split.append((time.perf_counter() - t) / {calls})
+        out[f"{{n}}x{{h}}"] = {{"alone_ms": 1e3 * min(alone), "one_worker_ms": 1e3 * min(split),
+                               "speedup": min(alone) / min(split)}}
+out["workers_lost"] = workers.counters["workers_lost"]
+workers.close()
 print(json.dumps(out))
 """
     proc = subprocess.run(
@@ -686,6 +749,7 @@ def main(argv: list[str]) -> int:
         "train": bench_train,
         "control": bench_control,
         "methods": bench_methods,
+        "workers": bench_workers,
         "live_methods": bench_live_methods,
         "play": bench_play,
         "recipe_study": bench_recipe_study,
@@ -706,6 +770,7 @@ def main(argv: list[str]) -> int:
         "train",
         "control",
         "methods",
+        "workers",
         "live_methods",
         "play",
     ]

@@ -82,6 +82,51 @@ def test_control_cli_runs_a_recorded_lockstep_episode(evidence_bags, tmp_path, r
     assert "planned ahead" in proc.stdout
 
 
+def _workers_of_domain(domain: int) -> list[int]:
+    """pids of rollout worker processes (python -m planner.workers) started in this ROS
+    domain (their environment says which)."""
+    pids = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            cmdline = open(f"/proc/{entry}/cmdline", "rb").read().split(b"\0")
+            environ = open(f"/proc/{entry}/environ", "rb").read().split(b"\0")
+        except OSError:
+            continue
+        if b"planner.workers" in cmdline and f"ROS_DOMAIN_ID={domain}".encode() in environ:
+            pids.append(int(entry))
+    return pids
+
+
+def test_control_with_a_rollout_worker_scores_through_it_and_leaves_no_process(
+    evidence_bags, tmp_path, ros_domain
+):
+    """--rollout-workers reaches the planner node: its worker scores a share of every CEM
+    batch (counted in the episode's record from the planner's diagnostics), nothing is lost,
+    and the worker is gone when the graph is."""
+    root = evidence_bags["root"]
+    out, bag = tmp_path / "run.json", tmp_path / "bag"
+    extra = ["--rollout-workers", "1", "--candidates", "200", "--horizon", "20"]
+    proc = subprocess.run(
+        control_command(root, bag, out, 20) + extra,
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    (episode,) = json.loads(out.read_text())["episodes"]
+    assert episode["zero_plans"] == 0 and len(episode["rewards"]) == 20
+    assert episode["rollout_workers"] == 1, episode
+    assert episode["worker_batches"] >= 20, episode  # at least one batch a plan
+    assert "rollout workers 1" in proc.stdout
+    deadline = time.monotonic() + 5.0
+    while _workers_of_domain(ros_domain) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert _workers_of_domain(ros_domain) == []
+
+
 def test_control_with_a_learned_policy(evidence_bags, tmp_path, ros_domain):
     """train-policy on the test evidence, then the live graph runs method policy: every plan
     is the actor's, and the planner reports its decision time apart from publishing."""

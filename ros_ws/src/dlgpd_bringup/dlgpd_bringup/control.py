@@ -78,6 +78,10 @@ class EpisodeRecord(TaskScore):
     # diagnostics after the episode did not arrive
     plans_without_value: int | None = None
     plans_ahead: int | None = None  # decisions from a plan made ahead (planner plan_ahead)
+    # batches of CEM candidates scored by rollout workers (planner rollout_workers), and the
+    # workers alive at the episode's end; None without any
+    worker_batches: int | None = None
+    rollout_workers: int | None = None
 
     @property
     def success(self) -> bool:
@@ -345,6 +349,10 @@ class GraphClient:
             return n if fresh and n >= 0 else None
 
         without_value, ahead = planned("plans_without_value"), planned("plans_ahead")
+        workers = (
+            int(planner["rollout_workers"]) if fresh and "rollout_workers" in planner else None
+        )
+        batches = planned("worker_batches") if workers is not None else None
         stamps = [stamp_ns(s.header.stamp) for s in infos if len(s.effort)]
         latency, compute, zeros, ids = [], [], 0, []
         time.sleep(0.05)  # the PlanInfo of the last frame
@@ -384,6 +392,8 @@ class GraphClient:
             planner_times=planner_times,
             plans_without_value=without_value,
             plans_ahead=ahead,
+            worker_batches=batches,
+            rollout_workers=workers,
         )
 
     def wait_for_recorder(self, timeout: float = 10.0) -> bool:
@@ -451,6 +461,11 @@ def print_episode(k: int, r: EpisodeRecord) -> None:
         f"deadline misses {r.deadline_misses}  zero plans {r.zero_plans}  "
         + (f"without value {r.plans_without_value}  " if r.plans_without_value else "")
         + (f"planned ahead {r.plans_ahead}  " if r.plans_ahead else "")
+        + (
+            f"rollout workers {r.rollout_workers} ({r.worker_batches} batches)  "
+            if r.rollout_workers is not None
+            else ""
+        )
         + "evidence "
         f"{','.join(r.evidence_ids) or '-'}" + (f"  LOST: {r.lost}" if r.lost else ""),
         flush=True,
@@ -478,6 +493,11 @@ def summary(records: list[EpisodeRecord], extra: dict) -> dict:
                 "zero_plans": r.zero_plans,
                 "plans_without_value": r.plans_without_value,
                 "plans_ahead": r.plans_ahead,
+                **(
+                    {"rollout_workers": r.rollout_workers, "worker_batches": r.worker_batches}
+                    if r.rollout_workers is not None
+                    else {}
+                ),
                 "evidence_ids": r.evidence_ids,
                 **({"growth": r.growth} if r.growth else {}),
                 **({"lost": r.lost} if r.lost else {}),
