@@ -7,8 +7,8 @@ times the candidates of one, docs/NOTEBOOK.md), so the share is handed to proces
 each holds a copy of the snapshot it was sent (once per snapshot, pickled), gets its slice of
 the candidates over a pipe, and sends their returns back while the planner scores the rest.
 
-A worker that dies, answers late or fails is dropped (``lost``, its reason kept in
-``problems``), and the planner scores its slice itself from then on: a lost worker costs speed,
+A worker that dies, answers late or fails is dropped (counted as ``workers_lost``, its reason
+kept in ``problems``), and the planner scores its slice itself from then on: a lost worker costs speed,
 never a plan. ``close`` stops them; a planner that dies leaves its workers an end of file, on
 which they exit.
 """
@@ -30,7 +30,7 @@ import torch
 
 # a slice is a fraction of a plan's budget; a worker this late is taken for stuck
 ANSWER_TIMEOUT = 2.0
-STARTUP_TIMEOUT = 60.0  # a spawned worker imports torch first: about 2 s here
+STARTUP_TIMEOUT = 60.0  # a new worker imports torch before it is ready: about 2 s here
 # fewer candidates than this per worker are scored by the planner alone (cem_ilqr's final
 # comparison of two plans): the pipe's round trip would cost more than it saves
 MIN_SLICE = 16
@@ -58,7 +58,7 @@ def _serve(conn) -> None:
     snapshots: dict[int, object] = {}
     while True:
         try:
-            message = pickle.loads(conn.recv_bytes())
+            message = _receive(conn)
         except (EOFError, OSError):
             return
         kind = message[0]
