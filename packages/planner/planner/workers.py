@@ -8,8 +8,8 @@ each holds a copy of the snapshot it was sent (once per snapshot, pickled), gets
 the candidates over a pipe, and sends their returns back while the planner scores the rest.
 
 A worker that dies, answers late or fails is dropped (counted as ``workers_lost``, its reason
-kept in ``problems``), and the planner scores its slice itself from then on: a lost worker costs speed,
-never a plan. ``close`` stops them; a planner that dies leaves its workers an end of file, on
+kept in ``problems``), and the planner scores its slice itself from then on: a lost worker
+costs speed, never a plan. ``close`` stops them; a planner that dies leaves its workers an end of file, on
 which they exit.
 """
 
@@ -27,6 +27,7 @@ from collections.abc import Callable
 from multiprocessing.connection import Connection
 
 import torch
+from gp_dynamics.objective import make_mean_objective
 
 # a slice is a fraction of a plan's budget; a worker this late is taken for stuck
 ANSWER_TIMEOUT = 2.0
@@ -173,10 +174,8 @@ class RolloutWorkers:
         """``fused.rollout_returns`` over actions ``N x H x K`` from ``start`` with the
         workers scoring their share; the same returns as the planner alone, to float32
         rounding."""
-        start = start.reshape(-1).to(fused.dtype)
-
-        def local(actions: torch.Tensor) -> torch.Tensor:
-            return fused.rollout_returns(start, actions, terminal_weight, coast_steps, value_along)
+        local = make_mean_objective(fused, start, terminal_weight, coast_steps, value_along)
+        start = start.reshape(-1).to(fused.dtype)  # as the workers get it
 
         def objective(actions: torch.Tensor) -> torch.Tensor:
             n = actions.shape[0]

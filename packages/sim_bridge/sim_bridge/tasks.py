@@ -42,9 +42,9 @@ PENDULUM_SOLVED = (0.3, 1.5)
 # every state solved (``Task.solved``).
 SUCCESS_WINDOW = 25
 # the cart-pole's and the reacher's render factor (Task.supersample): at 4 (256 px renders for
-# 64 px frames, about 2 ms a frame here) a slowly moving edge changes the frame as a 512 px
-# render would, within 15-22 % of that change, against 123-161 % for a direct render
-# (docs/NOTEBOOK.md, "Tasks": the supersampling probe)
+# 64 px frames, about 3.3 ms a frame here, `bench/run.py render`) a slowly moving edge changes
+# the frame as a 512 px render would, within 15-22 % of that change, against 123-161 % for a
+# direct render (tools/render_probe.py; docs/NOTEBOOK.md, "Supersampled frames")
 SUPERSAMPLE = 4
 PENDULUM_SUCCESS_REWARD = -1.0
 

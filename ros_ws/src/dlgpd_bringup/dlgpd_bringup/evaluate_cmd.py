@@ -173,21 +173,20 @@ def run_evaluation(args) -> int:
         args.value_support = PlannerConfig.value_support
     if args.ahead_radius is None:
         args.ahead_radius = PlannerConfig.ahead_radius
+    if args.rollout_workers is None:
+        args.rollout_workers = PlannerConfig.rollout_workers
     try:  # the planner's own checks
         args.plan_ahead = plans_ahead(args.plan_ahead, dynamics)
         PlannerConfig(
             value_along=args.value_along,
             value_support=args.value_support,
             ahead_radius=args.ahead_radius,
+            rollout_workers=args.rollout_workers,
         )
     except ValueError as exc:
         raise SystemExit(f"evaluate: {exc}") from None
     if args.budget_quantile is None:
         args.budget_quantile = PlannerConfig.budget_quantile
-    if args.rollout_workers is None:
-        args.rollout_workers = PlannerConfig.rollout_workers
-    if args.rollout_workers < 0:
-        raise SystemExit(f"evaluate: --rollout-workers must be >= 0, got {args.rollout_workers}")
     if args.rollout_workers and not isinstance(dynamics, FusedMean):
         raise SystemExit(
             "evaluate: --rollout-workers score a GP mean snapshot (no --reward-samples)"
