@@ -60,5 +60,7 @@ explore refitcheck_standard         100 111 standard
 explore refitcheck_mass_0.2         100 112 mass_0.2
 explore refitcheck_mass_1.5         100 113 mass_1.5
 explore refitcheck_inverted_action  100 114 inverted_action
+# the heavy catch's optimiser check on a pool recorded after it was measured (2026-12-25)
+explore check25_mass_1.5 100 125 mass_1.5
 explore reacher_train     500 71 standard reacher
 explore reacher_evidence  200 72 standard reacher
