@@ -81,31 +81,105 @@ def reference_step(
     return theta + new_dot * DT, new_dot
 
 
+def _step_arrays(
+    th: np.ndarray, dot: np.ndarray, efforts: np.ndarray, variant: Variant
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``reference_step`` and ``reward`` on arrays: next angles, velocities, and rewards."""
+    u = np.clip(variant.action_sign * efforts, -MAX_TORQUE, MAX_TORQUE)
+    wrapped = angle_normalize(th)
+    reward = -(wrapped * wrapped + 0.1 * dot * dot + 0.001 * u * u)
+    acc = 3 * GRAVITY / (2 * LENGTH) * np.sin(th) + 3.0 / (variant.mass * LENGTH**2) * u
+    dot = np.clip(dot + acc * DT, -MAX_SPEED, MAX_SPEED)
+    return th + dot * DT, dot, reward
+
+
 def rollout_returns(
     theta: float,
     theta_dot: float,
     efforts: np.ndarray,
     variant: Variant,
     terminal_weight: float = 0.0,
+    terminal_value: ExactValue | None = None,
 ) -> np.ndarray:
     """Returns of ``N`` effort sequences ``N x H`` (raw commands) from one state under the true
     dynamics: ``reference_step`` and ``reward`` vectorised over candidates (a perfect model);
-    plus ``terminal_weight`` x the reward of the final state at zero effort."""
+    plus ``terminal_weight`` x the reward of the final state at zero effort, plus
+    ``terminal_value`` (``exact_value``) of the final state."""
     efforts = np.asarray(efforts, dtype=np.float64)
     th = np.full(efforts.shape[0], float(theta))
     dot = np.full(efforts.shape[0], float(theta_dot))
     total = np.zeros(efforts.shape[0])
     for t in range(efforts.shape[1]):
-        u = np.clip(variant.action_sign * efforts[:, t], -MAX_TORQUE, MAX_TORQUE)
-        wrapped = angle_normalize(th)
-        total -= wrapped * wrapped + 0.1 * dot * dot + 0.001 * u * u
-        acc = 3 * GRAVITY / (2 * LENGTH) * np.sin(th) + 3.0 / (variant.mass * LENGTH**2) * u
-        dot = np.clip(dot + acc * DT, -MAX_SPEED, MAX_SPEED)
-        th = th + dot * DT
+        th, dot, reward = _step_arrays(th, dot, efforts[:, t], variant)
+        total += reward
     if terminal_weight:
         wrapped = angle_normalize(th)
         total -= terminal_weight * (wrapped * wrapped + 0.1 * dot * dot)
+    if terminal_value is not None:
+        total += terminal_value(th, dot)
     return total
+
+
+@dataclass(frozen=True)
+class ExactValue:
+    """The pendulum's optimal discounted value V(theta, theta_dot) on a grid (periodic in the
+    angle, clamped in the velocity), read by bilinear interpolation: the terminal value a
+    perfect model would give a planner (``exact_value``)."""
+
+    values: np.ndarray  # angles x velocities
+    gamma: float
+    actions: int
+    iterations: int
+
+    def __call__(self, theta: np.ndarray, theta_dot: np.ndarray) -> np.ndarray:
+        na, nv = self.values.shape
+        a = (np.asarray(angle_normalize(theta), dtype=np.float64) + math.pi) / (2 * math.pi) * na
+        i0 = np.floor(a).astype(int)
+        fa = a - i0
+        i0 %= na
+        i1 = (i0 + 1) % na
+        v = (np.asarray(theta_dot, dtype=np.float64) + MAX_SPEED) / (2 * MAX_SPEED) * (nv - 1)
+        v = np.clip(v, 0.0, nv - 1 - 1e-9)
+        j0 = np.floor(v).astype(int)
+        fv = v - j0
+        g = self.values
+        return (1 - fv) * ((1 - fa) * g[i0, j0] + fa * g[i1, j0]) + fv * (
+            (1 - fa) * g[i0, j0 + 1] + fa * g[i1, j0 + 1]
+        )
+
+    def describe(self) -> str:
+        na, nv = self.values.shape
+        return f"exact (gamma {self.gamma}, grid {na} x {nv}, {self.actions} actions)"
+
+
+def exact_value(
+    variant: Variant,
+    gamma: float,
+    angles: int = 201,
+    velocities: int = 161,
+    actions: int = 21,
+    tol: float = 1e-6,
+    max_iterations: int = 3000,
+) -> ExactValue:
+    """Value iteration on the closed-form dynamics over an ``angles`` x ``velocities`` grid with
+    ``actions`` evenly spaced torques: V(s) = max_u r(s, u) + gamma V(f(s, u)) until no value
+    moves by more than ``tol``. The true counterpart of the value gp_dynamics fits on a learned
+    model (``gp_dynamics.value``); about 6 s for the default grid."""
+    if not 0 < gamma < 1:
+        raise ValueError(f"gamma must be in (0, 1), got {gamma}")
+    th = np.linspace(-math.pi, math.pi, angles, endpoint=False)
+    dot = np.linspace(-MAX_SPEED, MAX_SPEED, velocities)
+    th, dot = (g.ravel() for g in np.meshgrid(th, dot, indexing="ij"))
+    torques = np.linspace(-MAX_TORQUE, MAX_TORQUE, actions)
+    successors = [_step_arrays(th, dot, np.full(th.shape, u), variant) for u in torques]
+    value = ExactValue(np.zeros((angles, velocities)), gamma, actions, 0)
+    for k in range(1, max_iterations + 1):
+        backup = np.max([r + gamma * value(a, v) for a, v, r in successors], axis=0)
+        change = float(np.abs(backup - value.values.ravel()).max())
+        value = ExactValue(backup.reshape(angles, velocities), gamma, actions, k)
+        if change < tol:
+            break
+    return value
 
 
 def mjcf(variant: Variant, image_size: int = 64) -> str:

@@ -364,19 +364,29 @@ class TaskEnv:
     def solved(self) -> bool:
         return bool(self.task.solved(*self._state(), self.variant))
 
-    def returns(self, actions: np.ndarray, terminal_weight: float = 0.0) -> np.ndarray:
+    def returns(
+        self,
+        actions: np.ndarray,
+        terminal_weight: float = 0.0,
+        terminal_value: pendulum.ExactValue | None = None,
+    ) -> np.ndarray:
         """Returns of ``N`` action sequences ``N x H x K`` (sanitised actions) from the current
         state under the true dynamics: a perfect model, for the planner's yardstick. The
         pendulum uses its closed form (gym's velocity clip is not MuJoCo's); the other tasks
         roll MuJoCo itself out (``mujoco.rollout``, the same model, substeps and reward).
         ``terminal_weight``: add that many times the final state's reward at zero action (the
-        planner's terminal value)."""
+        planner's terminal value); ``terminal_value``: the pendulum's ``exact_value`` of the
+        final state (no other task has one)."""
         actions = np.asarray(actions, dtype=np.float64)
         n, h, _ = actions.shape
         if self.task.rewards is None:
             qpos, qvel = self._state()
             return pendulum.rollout_returns(
-                qpos[0], qvel[0], actions[..., 0], self.variant, terminal_weight
+                qpos[0], qvel[0], actions[..., 0], self.variant, terminal_weight, terminal_value
+            )
+        if terminal_value is not None:
+            raise ValueError(
+                f"an exact terminal value exists for the pendulum only, not {self.task.name}"
             )
         ctrl = self.task.actuation(self.variant, actions)  # N x H x K
         physics = np.repeat(ctrl, self.task.substeps, axis=1)

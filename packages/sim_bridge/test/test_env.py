@@ -48,6 +48,36 @@ def test_vectorised_rollout_returns_equal_mujoco_episodes(variant):
     assert len(set(np.round(returns, 6))) == 4
 
 
+@pytest.mark.parametrize("variant", ["standard", "mass_1.5"])
+def test_exact_value_satisfies_bellman_off_its_grid(variant):
+    """The yardstick's exact terminal value is a fixed point of the true Bellman backup, also
+    between grid points (what a plan's final state hits), and ranks upright above hanging."""
+    v = pendulum.get_variant(variant)
+    value = pendulum.exact_value(v, 0.97, angles=61, velocities=49, actions=11)
+    assert value.iterations < 3000  # converged
+    rng = np.random.default_rng(2)
+    th, dot = rng.uniform(-math.pi, math.pi, 500), rng.uniform(-8.0, 8.0, 500)
+    backups = []
+    for u in np.linspace(-2.0, 2.0, 11):
+        efforts = np.full((500, 1), u)
+        nxt = [pendulum.reference_step(a, b, u, v) for a, b in zip(th, dot, strict=True)]
+        reward = [
+            pendulum.reward(a, b, float(np.clip(u, -2, 2))) for a, b in zip(th, dot, strict=True)
+        ]
+        end = np.array(nxt).T
+        backups.append(np.array(reward) + 0.97 * value(*end))
+        # rollout_returns adds the value of the final state it reaches
+        with_value = pendulum.rollout_returns(th[0], dot[0], efforts[:1], v, terminal_value=value)
+        assert with_value[0] == pytest.approx(reward[0] + value(*end[:, :1])[0], abs=1e-9)
+    residual = np.abs(np.max(backups, axis=0) - value(th, dot))
+    spread = value.values.max() - value.values.min()
+    assert np.median(residual) < 1e-3 * spread, np.median(residual)
+    assert float(value(0.0, 0.0)) > -0.5  # upright at rest: nothing left to gain
+    assert float(value(math.pi, 0.0)) < -100  # hanging: a swing-up still to pay for
+    with pytest.raises(ValueError, match="gamma"):
+        pendulum.exact_value(v, 1.0)
+
+
 def test_velocity_clip_matches_gym():
     env = PendulumEnv("mass_0.2")
     env.reset((0.0, 7.9))

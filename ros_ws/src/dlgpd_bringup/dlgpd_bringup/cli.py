@@ -1019,6 +1019,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="steps at zero action simulated after each plan's horizon, true rewards added "
         "(default: the planner's)",
     )
+    ys.add_argument(
+        "--value",
+        default="none",
+        choices=["none", "exact"],
+        help="exact: add the pendulum's true optimal value (value iteration on its closed form, "
+        "the discount of gp_dynamics' value_gamma) at each plan's final state, as the live "
+        "planner adds the value it fits on the evidence: the same objective without model error",
+    )
     ys.add_argument("--json", default=None, help="write the per-variant record here")
     ys.set_defaults(func=_cmd_yardstick)
     _add_control_parsers(sub)

@@ -7,10 +7,12 @@ import subprocess
 import sys
 
 import pytest
+from gp_dynamics.store import GPDynamicsConfig
 
 from dlgpd_bringup.evaluate_cmd import CEM_PRESETS
 from dlgpd_bringup.yardstick import perfect_trial
 from planner.policies import PlannerConfig
+from sim_bridge.pendulum import exact_value, get_variant
 from sim_bridge.tasks import get_task
 
 
@@ -24,6 +26,26 @@ def test_perfect_model_swings_up_changed_pendulums(variant):
     assert trial.success, trial.total
     # hanging still from the bottom scores about -1480; a swing-up stays far above it
     assert trial.total > -700
+
+
+def test_exact_value_makes_the_live_cem_size_swing_up_faster():
+    """With the pendulum's exact value at each plan's final state, the live CEM's size (100 x
+    10, horizon 10) swings up near the optimum: -305 from start 0 (without the value -419 at
+    horizon 10, and the paper's 1000 x 30 at horizon 20 -324)."""
+    value = exact_value(get_variant("standard"), GPDynamicsConfig.value_gamma)
+    trial = perfect_trial(CEM_PRESETS["fast"], "standard", seed=0, value=value)
+    assert trial.success and trial.total > -330, trial.total
+
+
+def test_exact_value_is_refused_for_tasks_without_one():
+    proc = subprocess.run(
+        [sys.executable, "-m", "dlgpd_bringup.cli", "yardstick", "--task", "cartpole"]
+        + ["--value", "exact", "--episodes", "1"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode != 0 and "needs the pendulum" in proc.stderr, proc.stderr
 
 
 def test_yardstick_command_writes_its_record(tmp_path):
