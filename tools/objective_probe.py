@@ -26,12 +26,14 @@ import torch
 from gp_dynamics.data import load_rollouts, select_rollouts
 from gp_dynamics.evidence import build_evidence
 from gp_dynamics.model import load_model, mean_snapshots
+from gp_dynamics.objective import make_mean_objective
 from gp_dynamics.posterior import FusedMean
 from gp_dynamics.store import GPDynamicsConfig
 from gp_dynamics.value import attach_value
 
 from dlgpd_bringup.evaluate_cmd import CEM_PRESETS
 from dlgpd_bringup.evaluation import TRIAL_STEPS, trial_env
+from dlgpd_bringup.yardstick import _true_objective
 from planner.cem import CEM
 from sim_bridge import pendulum
 
@@ -87,14 +89,8 @@ def main() -> None:
             with torch.no_grad():
                 z = model.encode_mean(obs[None])[0]
 
-                def learned(actions, z=z):
-                    return fused.rollout_returns(z, actions.float())
-
-                def true(actions, theta=theta, speed=speed):
-                    efforts = actions.double().numpy()[..., 0]
-                    returns = pendulum.rollout_returns(theta, speed, efforts, variant, 0.0, value)
-                    return torch.from_numpy(returns)
-
+                learned = make_mean_objective(fused, z)
+                true = _true_objective(env, value=value)  # the current state's, until env.step
                 own = learned_cem.plan(learned).actions[None]
                 best = true_cem.plan(true).actions[None]
                 scores = [float(f(a)[0]) for f in (learned, true) for a in (own, best)]
